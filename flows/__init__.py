@@ -1,0 +1,1 @@
+"""Prefect flows composing the tasks; the CLI and dvc.yaml stages call these."""

@@ -1,0 +1,183 @@
+"""The `shakecam` command line. Parses arguments, validates input, calls flows.
+
+Bad input is reported on one line naming the file and the field (exit code 2),
+before any flow (and Prefect's temporary server) starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from pathlib import Path
+
+
+def _quiet_prefect_defaults() -> None:
+    # Measured on 2 cores: the ephemeral server can take > 20 s to start (docs/orchestration.md).
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    os.environ.setdefault("PREFECT_LOGGING_TO_API_ENABLED", "false")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+
+def _params(path: str | None):
+    from shakecam.params import load_params
+
+    if path is None and Path("params.yaml").is_file():
+        path = "params.yaml"
+    return load_params(path)
+
+
+def _runner(args):
+    from flows.campaign import task_runner_for
+
+    return task_runner_for(getattr(args, "dask_address", None))
+
+
+def cmd_simulate(args) -> int:
+    from flows.campaign import simulate_flow
+    from shakecam.simulate import SCENARIOS
+
+    if args.scenario not in SCENARIOS:
+        raise _usage(f"unknown scenario {args.scenario!r}; known: {', '.join(sorted(SCENARIOS))}")
+    out = simulate_flow(args.scenario, str(args.out), args.seed, not args.no_progress)
+    print(f"campaign written to {out}")
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from shakecam.pipeline import validate_inputs
+
+    c = validate_inputs(args.campaign)
+    print(f"{c.name}: OK ({len(c.cameras)} cameras, {len(c.reference_tags)} reference tags, "
+          f"{len(c.tracked_tags)} tracked tags)")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from flows.campaign import process_campaign
+    from shakecam.pipeline import validate_inputs
+
+    params = _params(args.params)
+    validate_inputs(args.campaign)
+    flow = process_campaign.with_options(task_runner=_runner(args))
+    metrics_path, table = flow(str(args.campaign), str(args.out), params, args.evaluate, not args.no_progress)
+    _report(args.out, metrics_path, table)
+    return 0
+
+
+def cmd_detect(args) -> int:
+    from flows.campaign import detect_flow
+    from shakecam.pipeline import validate_inputs
+
+    params = _params(args.params)
+    validate_inputs(args.campaign)
+    paths = detect_flow.with_options(task_runner=_runner(args))(str(args.campaign), str(args.out), params,
+                                                                not args.no_progress)
+    print("\n".join(paths))
+    return 0
+
+
+def cmd_sync(args) -> int:
+    from flows.campaign import sync_flow
+
+    print(sync_flow(str(args.campaign), str(args.out), _params(args.params)))
+    return 0
+
+
+def cmd_measure(args) -> int:
+    from flows.campaign import measure_flow
+
+    print(measure_flow(str(args.campaign), str(args.out), _params(args.params)))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from flows.campaign import evaluate_flow
+
+    metrics_path, table = evaluate_flow(str(args.campaign), str(args.results), _params(args.params), True)
+    _report(args.results, metrics_path, table)
+    return 0
+
+
+def _report(results_dir, metrics_path, table: str) -> None:
+    from shakecam.metrics import summary_lines
+
+    print("\nDetection hits / misses of the tracked tags (paper Table 2 layout):")
+    print(table)
+    for line in summary_lines(metrics_path):
+        print(line)
+    print(f"\nresults: {Path(results_dir).resolve()}")
+
+
+class _UsageError(Exception):
+    pass
+
+
+def _usage(msg: str) -> _UsageError:
+    return _UsageError(msg)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="shakecam", description=__doc__.splitlines()[0])
+    p.add_argument("-v", "--verbose", action="store_true", help="log progress of each step")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="write a synthetic campaign (with truth/) for a named scenario")
+    s.add_argument("--scenario", default="demo")
+    s.add_argument("--out", required=True, type=Path)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("validate", help="check a campaign folder against the contract")
+    s.add_argument("campaign", type=Path)
+    s.set_defaults(func=cmd_validate)
+
+    for name, func, helptext in (("run", cmd_run, "the whole pipeline for one campaign"),
+                                 ("detect", cmd_detect, "detect tags in every camera (parallel)"),
+                                 ("sync", cmd_sync, "audio + motion sync and camera poses"),
+                                 ("measure", cmd_measure, "displacements (single view, pairs, all)")):
+        s = sub.add_parser(name, help=helptext)
+        s.add_argument("campaign", type=Path)
+        s.add_argument("--out", required=True, type=Path, help="results folder of this campaign")
+        s.add_argument("--params", default=None, help="params.yaml (default: ./params.yaml if present)")
+        if name in ("run", "detect"):
+            s.add_argument("--dask-address", default=None, help="run tasks on this Dask scheduler (tcp://...)")
+            s.add_argument("--no-progress", action="store_true")
+        if name == "run":
+            s.add_argument("--evaluate", action="store_true", help="also compare with truth/ when present")
+        s.set_defaults(func=func)
+
+    s = sub.add_parser("evaluate", help="metrics.json incl. errors against a synthetic campaign's truth/")
+    s.add_argument("campaign", type=Path)
+    s.add_argument("results", type=Path)
+    s.add_argument("--params", default=None)
+    s.set_defaults(func=cmd_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    _quiet_prefect_defaults()
+    from shakecam.errors import CampaignError
+
+    try:
+        return args.func(args)
+    except CampaignError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except _UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,309 @@
+"""Load and validate a campaign folder (docs/campaign-format.md).
+
+Every problem is reported as a :class:`~shakecam.errors.CampaignError` that names
+the file and the field, so the command line can print one clear line.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from .errors import CampaignError
+
+__all__ = [
+    "CameraConfig",
+    "Campaign",
+    "TrackedTag",
+    "load_campaign",
+    "KNOWN_TAG_FAMILIES",
+    "CampaignError",
+]
+
+#: Families pupil-apriltags (libapriltag 3.1) can decode.
+KNOWN_TAG_FAMILIES = (
+    "tag16h5",
+    "tag25h9",
+    "tag36h11",
+    "tagCircle21h7",
+    "tagCircle49h12",
+    "tagCustom48h12",
+    "tagStandard41h12",
+    "tagStandard52h13",
+)
+
+_NAME_RE = re.compile(r"^[A-Za-z0-9._-]+$")
+_VIDEO_EXTS = {".mp4", ".mov", ".m4v", ".mkv", ".avi"}
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """One camera of a campaign, as written in campaign.yaml."""
+
+    name: str
+    video: Path
+    K: np.ndarray  # (3, 3) intrinsic matrix, px
+    dist: np.ndarray  # (5,) OpenCV order k1 k2 p1 p2 k3
+    exposure_s: float = 0.0
+    rolling_shutter_readout_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class TrackedTag:
+    tag_id: int
+    label: str
+    level: int
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A validated campaign folder."""
+
+    root: Path
+    name: str
+    tag_family: str
+    tag_size_mm: float
+    cameras: dict[str, CameraConfig]
+    sync_reference: str
+    sync_method: str  # "audio" | "none"
+    rest_window_s: tuple[float, float]
+    reference_tags: dict[int, np.ndarray]  # id -> (3,) world centre at rest, mm
+    tracked_tags: dict[int, TrackedTag]
+    motion_plane_point: np.ndarray  # (3,) mm
+    motion_plane_normal: np.ndarray  # (3,) unit
+    lvdt: Path | None = None
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def camera_names(self) -> list[str]:
+        return list(self.cameras)
+
+    @property
+    def expected_ids(self) -> set[int]:
+        return set(self.reference_tags) | set(self.tracked_tags)
+
+    @property
+    def levels(self) -> list[int]:
+        return sorted({t.level for t in self.tracked_tags.values()})
+
+    @property
+    def truth_dir(self) -> Path | None:
+        p = self.root / "truth"
+        return p if p.is_dir() else None
+
+
+def _num(value, file, fld, *, positive=False, nonneg=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CampaignError(file, fld, f"expected a number, got {value!r}")
+    x = float(value)
+    if not math.isfinite(x):
+        raise CampaignError(file, fld, f"expected a finite number, got {value!r}")
+    if positive and x <= 0:
+        raise CampaignError(file, fld, f"must be > 0, got {x}")
+    if nonneg and x < 0:
+        raise CampaignError(file, fld, f"must be >= 0, got {x}")
+    return x
+
+
+def _vec(value, n, file, fld) -> np.ndarray:
+    if not isinstance(value, (list, tuple)) or len(value) != n:
+        raise CampaignError(file, fld, f"expected a list of {n} numbers, got {value!r}")
+    return np.array([_num(v, file, f"{fld}[{i}]") for i, v in enumerate(value)], dtype=float)
+
+
+def _mapping(value, file, fld) -> dict:
+    if not isinstance(value, dict):
+        raise CampaignError(file, fld, f"expected a mapping, got {type(value).__name__}")
+    return value
+
+
+def _require(doc: dict, key: str, file, prefix: str = ""):
+    if key not in doc or doc[key] is None:
+        raise CampaignError(file, f"{prefix}{key}", "required field is missing")
+    return doc[key]
+
+
+def _tag_id(key, file, fld) -> int:
+    try:
+        tid = int(str(key))
+    except ValueError:
+        raise CampaignError(file, fld, f"tag id {key!r} is not an integer") from None
+    if tid < 0:
+        raise CampaignError(file, fld, f"tag id {tid} is negative")
+    return tid
+
+
+def _camera(name: str, doc, root: Path, file) -> CameraConfig:
+    p = f"cameras.{name}."
+    doc = _mapping(doc, file, f"cameras.{name}")
+    video_rel = _require(doc, "video", file, p)
+    if not isinstance(video_rel, str):
+        raise CampaignError(file, p + "video", f"expected a path, got {video_rel!r}")
+    video = (root / video_rel).resolve()
+    if not video.is_file():
+        raise CampaignError(file, p + "video", f"file not found: {video_rel}")
+    if video.suffix.lower() not in _VIDEO_EXTS:
+        raise CampaignError(file, p + "video", f"not a video file extension: {video.suffix}")
+    intr = _mapping(_require(doc, "intrinsics", file, p), file, p + "intrinsics")
+    q = p + "intrinsics."
+    fx = _num(_require(intr, "fx", file, q), file, q + "fx", positive=True)
+    fy = _num(_require(intr, "fy", file, q), file, q + "fy", positive=True)
+    cx = _num(_require(intr, "cx", file, q), file, q + "cx")
+    cy = _num(_require(intr, "cy", file, q), file, q + "cy")
+    dist = intr.get("distortion", [0.0] * 5)
+    if dist is None:
+        dist = [0.0] * 5
+    if isinstance(dist, (list, tuple)) and len(dist) in (4, 5):
+        dist = list(dist) + [0.0] * (5 - len(dist))
+    dist = _vec(dist, 5, file, q + "distortion")
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    exposure = _num(doc.get("exposure_s", 0.0) or 0.0, file, p + "exposure_s", nonneg=True)
+    if exposure > 1.0:
+        raise CampaignError(file, p + "exposure_s", f"{exposure} s is not a shutter time (seconds)")
+    readout = _num(
+        doc.get("rolling_shutter_readout_s", 0.0) or 0.0, file, p + "rolling_shutter_readout_s", nonneg=True
+    )
+    if readout > 1.0:
+        raise CampaignError(file, p + "rolling_shutter_readout_s", f"{readout} s is not a readout time (seconds)")
+    return CameraConfig(name, video, K, dist, exposure, readout)
+
+
+def load_campaign(path: str | Path) -> Campaign:
+    """Read and validate ``campaign.yaml`` in a campaign folder (or the yaml file itself).
+
+    Raises
+    ------
+    CampaignError
+        naming the file and field of the first problem found.
+    """
+    path = Path(path)
+    file = path if path.suffix in (".yaml", ".yml") else path / "campaign.yaml"
+    root = file.parent.resolve()
+    if not root.is_dir():
+        raise CampaignError(root, None, "campaign folder not found")
+    if not file.is_file():
+        raise CampaignError(file, None, "campaign.yaml not found")
+    try:
+        doc = yaml.safe_load(file.read_text())
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark else "?"
+        raise CampaignError(file, None, f"not valid YAML ({where})") from None
+    doc = _mapping(doc, file, "(top level)")
+
+    name = _require(doc, "name", file)
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise CampaignError(file, "name", f"must match [A-Za-z0-9._-]+, got {name!r}")
+    family = _require(doc, "tag_family", file)
+    if family not in KNOWN_TAG_FAMILIES:
+        raise CampaignError(file, "tag_family", f"unknown tag family {family!r}; known: {', '.join(KNOWN_TAG_FAMILIES)}")
+    tag_size = _num(_require(doc, "tag_size_mm", file), file, "tag_size_mm", positive=True)
+
+    cams_doc = _mapping(_require(doc, "cameras", file), file, "cameras")
+    if not cams_doc:
+        raise CampaignError(file, "cameras", "at least one camera is required")
+    cameras = {}
+    for cname, cdoc in cams_doc.items():
+        cname = str(cname)
+        if not _NAME_RE.match(cname):
+            raise CampaignError(file, f"cameras.{cname}", "camera names must match [A-Za-z0-9._-]+")
+        cameras[cname] = _camera(cname, cdoc, root, file)
+
+    sync = _mapping(doc.get("sync") or {"reference": next(iter(cameras)), "method": "none"}, file, "sync")
+    ref = str(sync.get("reference", next(iter(cameras))))
+    if ref not in cameras:
+        raise CampaignError(file, "sync.reference", f"{ref!r} is not one of the cameras {list(cameras)}")
+    method = sync.get("method", "audio")
+    if method not in ("audio", "none"):
+        raise CampaignError(file, "sync.method", f"must be 'audio' or 'none', got {method!r}")
+
+    rw = _vec(_require(doc, "rest_window_s", file), 2, file, "rest_window_s")
+    if not rw[1] > rw[0]:
+        raise CampaignError(file, "rest_window_s", f"end must be after start, got {rw.tolist()}")
+
+    ref_doc = _mapping(_require(doc, "reference_tags", file), file, "reference_tags")
+    reference_tags = {}
+    for k, v in ref_doc.items():
+        tid = _tag_id(k, file, f"reference_tags.{k}")
+        reference_tags[tid] = _vec(v, 3, file, f"reference_tags.{k}")
+    if len(reference_tags) < 4:
+        raise CampaignError(file, "reference_tags", f"at least 4 reference tags are required, got {len(reference_tags)}")
+    pts = np.array(list(reference_tags.values()))
+    centred = pts - pts.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] < 1e-6 * max(sv[0], 1e-12):
+        raise CampaignError(file, "reference_tags", "reference tags are collinear; a camera pose needs >= 4 non-collinear tags")
+
+    trk_doc = _mapping(_require(doc, "tracked_tags", file), file, "tracked_tags")
+    if not trk_doc:
+        raise CampaignError(file, "tracked_tags", "at least one tracked tag is required")
+    tracked = {}
+    for k, v in trk_doc.items():
+        tid = _tag_id(k, file, f"tracked_tags.{k}")
+        v = _mapping(v, file, f"tracked_tags.{k}")
+        level = v.get("level")
+        if isinstance(level, bool) or not isinstance(level, int) or level < 0:
+            raise CampaignError(file, f"tracked_tags.{k}.level", f"expected an integer >= 0, got {level!r}")
+        label = str(v.get("label", f"T{tid}"))
+        if tid in reference_tags:
+            raise CampaignError(file, f"tracked_tags.{k}", "the same id is also a reference tag")
+        tracked[tid] = TrackedTag(tid, label, level)
+
+    mp = _mapping(_require(doc, "motion_plane", file), file, "motion_plane")
+    point = _vec(_require(mp, "point", file, "motion_plane."), 3, file, "motion_plane.point")
+    normal = _vec(_require(mp, "normal", file, "motion_plane."), 3, file, "motion_plane.normal")
+    nn = np.linalg.norm(normal)
+    if nn < 1e-12:
+        raise CampaignError(file, "motion_plane.normal", "normal has zero length")
+
+    lvdt = None
+    if doc.get("lvdt"):
+        lvdt = (root / str(doc["lvdt"])).resolve()
+        if not lvdt.is_file():
+            raise CampaignError(file, "lvdt", f"file not found: {doc['lvdt']}")
+
+    known = {"name", "tag_family", "tag_size_mm", "cameras", "sync", "rest_window_s", "reference_tags",
+             "tracked_tags", "motion_plane", "lvdt"}
+    extra = {k: v for k, v in doc.items() if k not in known}
+    return Campaign(
+        root=root,
+        name=name,
+        tag_family=family,
+        tag_size_mm=tag_size,
+        cameras=cameras,
+        sync_reference=ref,
+        sync_method=method,
+        rest_window_s=(float(rw[0]), float(rw[1])),
+        reference_tags=reference_tags,
+        tracked_tags=tracked,
+        motion_plane_point=point,
+        motion_plane_normal=normal / nn,
+        lvdt=lvdt,
+        extra=extra,
+    )
+
+
+def read_lvdt(campaign: Campaign) -> tuple[np.ndarray, np.ndarray] | None:
+    """The LVDT record (time_s on its own clock (N,), displacement_mm (N,)), or None."""
+    if campaign.lvdt is None:
+        return None
+    import pandas as pd
+
+    try:
+        df = pd.read_csv(campaign.lvdt)
+    except Exception as exc:  # pandas raises many types for bad CSVs
+        raise CampaignError(campaign.lvdt, None, f"cannot read CSV: {exc}") from None
+    for col in ("time_s", "displacement_mm"):
+        if col not in df.columns:
+            raise CampaignError(campaign.lvdt, col, "required column is missing")
+        if not np.issubdtype(df[col].dtype, np.number):
+            raise CampaignError(campaign.lvdt, col, "column is not numeric")
+    t = df["time_s"].to_numpy(float)
+    if len(t) < 2 or np.any(np.diff(t) <= 0):
+        raise CampaignError(campaign.lvdt, "time_s", "time stamps must be strictly increasing")
+    return t, df["displacement_mm"].to_numpy(float)

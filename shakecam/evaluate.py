@@ -1,0 +1,97 @@
+"""Comparison of results with a synthetic campaign's truth/ (only this module reads truth/)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from .io import read_json, read_parquet
+
+log = logging.getLogger(__name__)
+
+__all__ = ["sync_errors", "displacement_errors", "load_truth_motion"]
+
+
+def sync_errors(sync: dict, truth_sync: dict) -> dict:
+    """Per camera: offset error (ms) and drift error (ppm) against truth/sync.json."""
+    out = {}
+    for cam, s in sync.items():
+        if cam not in truth_sync:
+            continue
+        tr = truth_sync[cam]
+        out[cam] = {"offset_error_ms": 1e3 * (s["offset_s"] - tr["offset_s"]),
+                    "drift_error_ppm": s["drift_ppm"] - tr["drift_ppm"],
+                    "offset_s": s["offset_s"], "truth_offset_s": tr["offset_s"],
+                    "drift_ppm": s["drift_ppm"], "truth_drift_ppm": tr["drift_ppm"]}
+    return out
+
+
+def load_truth_motion(truth_dir: Path) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """tag_id -> (time_s (N,), xyz_mm (N, 3)) from truth/motion.parquet."""
+    df = read_parquet(Path(truth_dir) / "motion.parquet")
+    out = {}
+    for tid, g in df.groupby("tag_id"):
+        g = g.sort_values("time_s")
+        out[int(tid)] = (g["time_s"].to_numpy(float), g[["x_mm", "y_mm", "z_mm"]].to_numpy(float))
+    return out
+
+
+def displacement_errors(disp: pd.DataFrame, truth: dict[int, tuple[np.ndarray, np.ndarray]],
+                        n_reference_frames: int | None = None) -> dict:
+    """RMSE per tag and view against truth (x = excitation axis, and 3-D), and coverage.
+
+    Returns {view: {tag_id: {"rmse_x_mm", "rmse_3d_mm", "max_abs_x_mm", "n", "coverage"}}}.
+    coverage = n / n_reference_frames for multi-view rows (which lie on the reference frames).
+    """
+    out: dict = {}
+    for (view, source, tid), g in disp.groupby(["view", "source", "tag_id"], sort=True):
+        if int(tid) not in truth:
+            continue
+        tt, xyz = truth[int(tid)]
+        t = g["time_s"].to_numpy(float)
+        inside = (t >= tt[0]) & (t <= tt[-1])
+        if not inside.any():
+            continue
+        true = np.column_stack([np.interp(t[inside], tt, xyz[:, k]) for k in range(3)])
+        meas = g[["x_mm", "y_mm", "z_mm"]].to_numpy(float)[inside]
+        e = meas - true
+        ok = np.all(np.isfinite(e), axis=1)
+        e = e[ok]
+        rec = {"rmse_x_mm": float(np.sqrt(np.mean(e[:, 0] ** 2))),
+               "rmse_3d_mm": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
+               "max_abs_x_mm": float(np.max(np.abs(e[:, 0]))), "n": int(ok.sum())}
+        if n_reference_frames and ("+" in view or view == "all"):
+            rec["coverage"] = float(ok.sum() / n_reference_frames)
+        key = view if source == "measured" else f"{view}:{source}"
+        out.setdefault(key, {})[str(int(tid))] = rec
+    return out
+
+
+def evaluate_results(campaign, results_dir: Path, n_reference_frames: int) -> dict:
+    """Everything truth/ lets us check: sync, displacement RMSE per tag and view, coverage."""
+    truth_dir = campaign.truth_dir
+    if truth_dir is None:
+        return {}
+    results_dir = Path(results_dir)
+    out: dict = {}
+    if (truth_dir / "sync.json").is_file():
+        out["sync_error"] = sync_errors(read_json(results_dir / "sync.json"), read_json(truth_dir / "sync.json"))
+    disp = read_parquet(results_dir / "displacement.parquet")
+    truth = load_truth_motion(truth_dir)
+    errs = displacement_errors(disp, truth, n_reference_frames)
+    out["displacement_error"] = errs
+    # headline: base level, multi-view
+    base_ids = [str(t) for t, tag in campaign.tracked_tags.items() if tag.level == 0]
+    allv = errs.get("all", {})
+    if base_ids and allv:
+        recs = [allv[i] for i in base_ids if i in allv]
+        if recs:
+            out["base_multiview"] = {
+                "rmse_x_mm": float(np.sqrt(np.mean([r["rmse_x_mm"] ** 2 for r in recs]))),
+                "rmse_3d_mm": float(np.sqrt(np.mean([r["rmse_3d_mm"] ** 2 for r in recs]))),
+                "coverage_min": float(min(r.get("coverage", 0.0) for r in recs)),
+            }
+    return out

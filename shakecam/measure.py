@@ -1,0 +1,238 @@
+"""From detections, poses and clocks to displacements (paper section 3.1, Eq. 6-8).
+
+- camera pose from the reference tags in the rest window (PnP),
+- the table's motion as each camera sees it (used to refine the sync),
+- single-view displacement: the ray through the tag centre meets the motion plane,
+- multi-view displacement: DLT triangulation for every camera pair and for all
+  cameras, on the reference camera's time stamps (the other cameras' image tracks
+  are interpolated in time to those instants; cameras are not frame-locked).
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from .geometry import CameraModel, ray_plane_intersection, solve_pose, triangulate_dlt
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "PoseFit",
+    "fit_pose",
+    "table_motion",
+    "single_view_displacement",
+    "multi_view_displacement",
+    "interpolate_track",
+    "view_names",
+]
+
+
+@dataclass
+class PoseFit:
+    """A camera's pose from its reference tags in the rest window."""
+
+    camera: CameraModel
+    rms_px: float
+    residuals_px: dict[int, float]
+    n_tags: int
+    n_frames: int
+
+
+def fit_pose(det: pd.DataFrame, in_rest: np.ndarray, reference_tags: dict[int, np.ndarray], K, dist,
+             *, camera_name: str = "?") -> PoseFit:
+    """Solve one camera's pose from the median image position of each reference tag at rest.
+
+    det: detections of one camera (tag_id, u, v, frame); in_rest: (len(det),) bool, the rows
+    whose time lies in the rest window.
+    """
+    rest = det[in_rest & det["tag_id"].isin(list(reference_tags)).to_numpy()]
+    med = rest.groupby("tag_id")[["u", "v"]].median()
+    ids = [int(i) for i in med.index]
+    if len(ids) < 4:
+        raise ValueError(
+            f"camera {camera_name}: only {len(ids)} reference tags detected in the rest window "
+            f"(need >= 4); check rest_window_s and the sync"
+        )
+    world = np.array([reference_tags[i] for i in ids], dtype=float)
+    uv = med.to_numpy(float)
+    res = solve_pose(world, uv, K, dist)
+    residuals = {i: float(r) for i, r in zip(ids, np.asarray(res.residuals_px))}
+    return PoseFit(res.camera, float(res.rms_px), residuals, len(ids), int(rest["frame"].nunique()))
+
+
+def table_motion(det: pd.DataFrame, times_s: np.ndarray, in_rest: np.ndarray, camera: CameraModel,
+                 reference_tags: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The table's X displacement per frame, from the reference tags on its top.
+
+    Each tag's ray meets the horizontal plane through its rest centre; its rest position
+    (median in the rest window) is removed; tags are averaged per frame.
+    Returns (times_s (F,), x_mm (F,)), times = mean of the tags' time stamps in that frame.
+    """
+    det = det.assign(_t=np.asarray(times_s, float), _rest=np.asarray(in_rest, bool))
+    parts = []
+    for tid, world in reference_tags.items():
+        d = det[det["tag_id"] == tid]
+        if len(d) == 0:
+            continue
+        xyz = ray_plane_intersection(d[["u", "v"]].to_numpy(float), camera, np.asarray(world, float),
+                                     np.array([0.0, 0.0, 1.0]))
+        rest = d["_rest"].to_numpy()
+        if rest.sum() == 0:
+            continue
+        x = xyz[:, 0] - np.median(xyz[rest, 0])
+        parts.append(pd.DataFrame({"frame": d["frame"].to_numpy(), "t": d["_t"].to_numpy(), "x": x}))
+    if not parts:
+        return np.empty(0), np.empty(0)
+    allp = pd.concat(parts)
+    g = allp.groupby("frame").agg(t=("t", "mean"), x=("x", "mean"), n=("x", "size"))
+    g = g[g["n"] >= 2]
+    return g["t"].to_numpy(), g["x"].to_numpy()
+
+
+def _rest_offsets(xyz: np.ndarray, t: np.ndarray, tag: np.ndarray, rest_window_s) -> np.ndarray:
+    """Per-row rest position (median over that tag's samples in the rest window; NaN if none)."""
+    out = np.full_like(xyz, np.nan)
+    in_rest = (t >= rest_window_s[0]) & (t <= rest_window_s[1])
+    for tid in np.unique(tag):
+        m = tag == tid
+        r = m & in_rest & np.all(np.isfinite(xyz), axis=1)
+        if r.sum():
+            out[m] = np.median(xyz[r], axis=0)
+    return out
+
+
+def single_view_displacement(det: pd.DataFrame, camera: CameraModel, view: str, plane_point, plane_normal,
+                             rest_window_s) -> pd.DataFrame:
+    """Displacement of each tracked tag seen by one camera, in the motion plane.
+
+    det: one camera's detections of tracked tags with time_s on the reference clock.
+    Returns rows time_s, tag_id, view, x_mm, y_mm, z_mm, source="measured".
+    """
+    if len(det) == 0:
+        return _empty_displacement()
+    xyz = ray_plane_intersection(det[["u", "v"]].to_numpy(float), camera, np.asarray(plane_point, float),
+                                 np.asarray(plane_normal, float))
+    t = det["time_s"].to_numpy(float)
+    tag = det["tag_id"].to_numpy()
+    d = xyz - _rest_offsets(xyz, t, tag, rest_window_s)
+    out = pd.DataFrame({"time_s": t, "tag_id": tag.astype("int64"), "view": view,
+                        "x_mm": d[:, 0], "y_mm": d[:, 1], "z_mm": d[:, 2], "source": "measured",
+                        "n_views": np.int64(1)})
+    return out.dropna(subset=["x_mm"]).reset_index(drop=True)
+
+
+def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_query: np.ndarray,
+                      max_gap_frames: int = 1) -> np.ndarray:
+    """Image positions of one tag at other instants, by cubic (else linear) interpolation in time.
+
+    t_s (M,) increasing sample times on the reference clock, frame (M,) their frame numbers,
+    uv (M, 2); t_query (Q,). A query is answered only between two samples at most
+    ``max_gap_frames + 1`` frames apart (never extrapolated); 4-point Lagrange interpolation is
+    used where the two outer neighbours exist and are as close, else linear.
+    Returns (Q, 2) with NaN where no answer.
+    """
+    out = np.full((len(t_query), 2), np.nan)
+    if len(t_s) < 2:
+        if len(t_s) == 1:
+            hit = np.isclose(t_query, t_s[0], atol=1e-9, rtol=0)
+            out[hit] = uv[0]
+        return out
+    i = np.searchsorted(t_s, t_query, side="right") - 1  # left neighbour
+    ok = (i >= 0) & (i < len(t_s) - 1)
+    i0 = np.clip(i, 0, len(t_s) - 2)
+    i1 = i0 + 1
+    gap = frame[i1] - frame[i0]
+    ok &= gap <= max_gap_frames + 1
+    # exact hits on the last sample
+    last = np.isclose(t_query, t_s[-1], atol=1e-9, rtol=0)
+    ta, tb = t_s[i0], t_s[i1]
+    w = np.where(tb > ta, (t_query - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
+    lin = uv[i0] * (1 - w)[:, None] + uv[i1] * w[:, None]
+    # cubic where i0-1 and i1+1 exist and are contiguous in frames
+    im, ip = i0 - 1, i1 + 1
+    cub_ok = (im >= 0) & (ip <= len(t_s) - 1)
+    imc, ipc = np.clip(im, 0, len(t_s) - 1), np.clip(ip, 0, len(t_s) - 1)
+    cub_ok &= (frame[i0] - frame[imc] <= max_gap_frames + 1) & (frame[ipc] - frame[i1] <= max_gap_frames + 1)
+    nodes = np.stack([t_s[imc], ta, tb, t_s[ipc]], axis=1)  # (Q, 4)
+    vals = np.stack([uv[imc], uv[i0], uv[i1], uv[ipc]], axis=1)  # (Q, 4, 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        L = np.ones((len(t_query), 4))
+        for a in range(4):
+            for b in range(4):
+                if a != b:
+                    L[:, a] *= (t_query - nodes[:, b]) / (nodes[:, a] - nodes[:, b])
+        cub = np.einsum("qa,qac->qc", L, vals)
+    cub_ok &= np.all(np.isfinite(cub), axis=1)
+    res = np.where(cub_ok[:, None], cub, lin)
+    out[ok] = res[ok]
+    out[last] = uv[-1]
+    return out
+
+
+def view_names(cameras: list[str]) -> list[tuple[str, tuple[str, ...]]]:
+    """Multi-view combinations: every pair, and "all" when there are more than two cameras."""
+    views = [("+".join(p), p) for p in itertools.combinations(cameras, 2)]
+    if len(cameras) >= 2:
+        views.append(("all", tuple(cameras)))  # with two cameras, "all" is the pair: kept so "all" always exists
+    return views
+
+
+def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel], reference: str,
+                            grid: pd.DataFrame, rest_window_s, *, max_gap_frames: int = 1,
+                            min_views: int = 2) -> pd.DataFrame:
+    """DLT triangulation for every camera pair and for all cameras, on a common time grid.
+
+    tracks: camera -> detections of tracked tags (tag_id, frame, time_s (reference clock), u, v).
+    grid: rows (tag_id, time_s) at which to triangulate (the reference camera's time stamps).
+    Returns displacement rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source, n_views,
+    reprojection_px).
+    """
+    names = [c for c in cameras if c in tracks]
+    if len(names) < 2:
+        return _empty_displacement()
+    rows = []
+    for tid, g in grid.groupby("tag_id", sort=True):
+        tq = g["time_s"].to_numpy(float)
+        uv = np.full((len(names), len(tq), 2), np.nan)
+        for ci, cname in enumerate(names):
+            d = tracks[cname]
+            d = d[d["tag_id"] == tid].sort_values("time_s")
+            if len(d) == 0:
+                continue
+            uv[ci] = interpolate_track(d["time_s"].to_numpy(float), d["frame"].to_numpy(), d[["u", "v"]].to_numpy(float),
+                                       tq, max_gap_frames)
+        for vname, members in view_names(names):
+            idx = [names.index(m) for m in members]
+            sub = uv[idx]
+            seen = np.all(np.isfinite(sub), axis=2)  # (V, Q)
+            need = len(idx) if vname != "all" else max(min_views, 2)
+            keep = seen.sum(axis=0) >= need
+            if not keep.any():
+                continue
+            xyz, nv, rms = triangulate_dlt(sub[:, keep], [cameras[m] for m in members])
+            rows.append(pd.DataFrame({"time_s": tq[keep], "tag_id": np.int64(tid), "view": vname,
+                                      "X": xyz[:, 0], "Y": xyz[:, 1], "Z": xyz[:, 2],
+                                      "n_views": np.asarray(nv, dtype="int64"), "reprojection_px": rms}))
+    if not rows:
+        return _empty_displacement()
+    df = pd.concat(rows, ignore_index=True)
+    out = []
+    for vname, g in df.groupby("view", sort=False):
+        xyz = g[["X", "Y", "Z"]].to_numpy()
+        d = xyz - _rest_offsets(xyz, g["time_s"].to_numpy(), g["tag_id"].to_numpy(), rest_window_s)
+        out.append(pd.DataFrame({"time_s": g["time_s"].to_numpy(), "tag_id": g["tag_id"].to_numpy(), "view": vname,
+                                 "x_mm": d[:, 0], "y_mm": d[:, 1], "z_mm": d[:, 2], "source": "measured",
+                                 "n_views": g["n_views"].to_numpy(), "reprojection_px": g["reprojection_px"].to_numpy()}))
+    return pd.concat(out, ignore_index=True).dropna(subset=["x_mm"]).reset_index(drop=True)
+
+
+def _empty_displacement() -> pd.DataFrame:
+    return pd.DataFrame({"time_s": pd.Series(dtype=float), "tag_id": pd.Series(dtype="int64"),
+                         "view": pd.Series(dtype=str), "x_mm": pd.Series(dtype=float),
+                         "y_mm": pd.Series(dtype=float), "z_mm": pd.Series(dtype=float),
+                         "source": pd.Series(dtype=str), "n_views": pd.Series(dtype="int64")})

@@ -1,0 +1,224 @@
+"""Metrics a machine compares and tables a person reads.
+
+- detection hit/miss counts per camera, per method (source) and per time window, in the
+  layout of the paper's Table 2 (cam1 .. camN and "multi": a tag at a reference-camera
+  frame counts as hit when any camera saw it within half a frame);
+- RMSE of the table-base displacement against an LVDT record, after aligning the LVDT's
+  own clock.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pandas as pd
+
+from . import clocks
+
+log = logging.getLogger(__name__)
+
+__all__ = ["auto_windows", "hit_miss_table", "format_hit_miss_table", "lvdt_comparison", "base_displacement"]
+
+
+def auto_windows(disp: pd.DataFrame, tracked_levels: dict[int, int], t_span: tuple[float, float]) -> dict:
+    """The paper's mild / medium / severe windows: the three seconds before resonance.
+
+    Resonance = the time of the largest measured |x| of the uppermost tracked level (best
+    multi-view, else any view). Also returns "all" = the whole record.
+    """
+    windows = {}
+    top = max(tracked_levels.values())
+    top_ids = [t for t, lv in tracked_levels.items() if lv == top]
+    d = disp[disp["tag_id"].isin(top_ids) & (disp["source"] == "measured")]
+    if "all" in set(d["view"]):
+        d = d[d["view"] == "all"]
+    if len(d):
+        i = int(np.nanargmax(np.abs(d["x_mm"].to_numpy())))
+        t_res = float(d["time_s"].iloc[i])
+        windows = {"mild": [t_res - 3.0, t_res - 2.0], "medium": [t_res - 2.0, t_res - 1.0],
+                   "severe": [t_res - 1.0, t_res]}
+    windows["all"] = [float(t_span[0]), float(t_span[1])]
+    return windows
+
+
+def _frame_times(info: dict, cam_cfg, sync: dict) -> np.ndarray:
+    frames = np.arange(int(info["n_frames"]))
+    tau = clocks.exposure_mid_tau_s(frames, np.full(len(frames), info["height"] / 2.0), info["fps"],
+                                    cam_cfg.exposure_s, cam_cfg.rolling_shutter_readout_s, info["height"])
+    return clocks.to_reference_s(tau, sync["offset_s"], sync["drift_ppm"])
+
+
+def hit_miss_table(campaign, detections: dict[str, pd.DataFrame], infos: dict[str, dict], sync: dict,
+                   windows: dict, sources_cumulative: list[tuple[str, list[str]]] | None = None) -> dict:
+    """Hit/miss counts of the tracked tags per method, window and camera (+ "multi").
+
+    detections: camera -> contract detections (frame, tag_id, time_s, source).
+    sources_cumulative: [(method name, [sources counted])], e.g. [("raw", ["raw"]),
+    ("GDD", ["raw", "gdd"]), ("GLDD", ["raw", "gdd", "ldd"])]; default: whatever sources exist.
+    Returns {method: {window: {camera|"multi": {"det", "mis", "expected"}}}, "per_level": ...}.
+    """
+    tracked = campaign.tracked_tags
+    ids = list(tracked)
+    if sources_cumulative is None:
+        present = sorted({s for d in detections.values() for s in d["source"].unique()})
+        order = ["raw"] + [s for s in present if s != "raw"]
+        sources_cumulative = [(order[0], [order[0]])]
+        for i, s in enumerate(order[1:], start=1):
+            sources_cumulative.append((s, order[: i + 1]))
+    ref = campaign.sync_reference
+    frame_t = {c: _frame_times(infos[c], campaign.cameras[c], sync[c]) for c in campaign.cameras}
+    out: dict = {}
+    per_level: dict = {}
+    for method, srcs in sources_cumulative:
+        out[method] = {}
+        per_level[method] = {}
+        # (camera, tag) -> sorted reference times of hits, for the multi-view count
+        hit_times = {}
+        hit_frames = {}
+        for c, d in detections.items():
+            d = d[d["tag_id"].isin(ids) & d["source"].isin(srcs)]
+            hit_frames[c] = d[["frame", "tag_id"]].drop_duplicates()
+            for tid, g in d.groupby("tag_id"):
+                hit_times[(c, int(tid))] = np.sort(g["time_s"].to_numpy())
+        for wname, (t0, t1) in windows.items():
+            row = {}
+            lv_row = {}
+            for c in campaign.cameras:
+                ft = frame_t[c]
+                in_w = np.flatnonzero((ft >= t0) & (ft < t1))
+                hf = hit_frames[c]
+                hf = hf[hf["frame"].isin(in_w)]
+                expected = len(in_w) * len(ids)
+                det = len(hf)
+                row[c] = {"det": int(det), "mis": int(expected - det), "expected": int(expected)}
+                lv_counts = hf["tag_id"].map(lambda t: tracked[int(t)].level).value_counts()
+                for lv in sorted({t.level for t in tracked.values()}):
+                    n_tags = sum(1 for t in tracked.values() if t.level == lv)
+                    lv_row.setdefault(str(lv), {})[c] = int(len(in_w) * n_tags - lv_counts.get(lv, 0))
+            # multi: reference-camera frames; hit if any camera saw the tag within half its frame
+            ft = frame_t[ref]
+            in_w = np.flatnonzero((ft >= t0) & (ft < t1))
+            tq = ft[in_w]
+            det_multi = 0
+            lv_multi = {}
+            for tid in ids:
+                seen = np.zeros(len(tq), bool)
+                for c in campaign.cameras:
+                    ht = hit_times.get((c, tid))
+                    if ht is None or len(ht) == 0:
+                        continue
+                    half = 0.5 / infos[c]["fps"]
+                    j = np.clip(np.searchsorted(ht, tq), 1, len(ht) - 1) if len(ht) > 1 else np.zeros(len(tq), int)
+                    near = np.minimum(np.abs(ht[j] - tq), np.abs(ht[np.maximum(j - 1, 0)] - tq))
+                    seen |= near <= half + 1e-9
+                det_multi += int(seen.sum())
+                lv = str(tracked[tid].level)
+                lv_multi[lv] = lv_multi.get(lv, 0) + int(len(tq) - seen.sum())
+            expected = len(in_w) * len(ids)
+            row["multi"] = {"det": int(det_multi), "mis": int(expected - det_multi), "expected": int(expected)}
+            for lv, m in lv_multi.items():
+                lv_row.setdefault(lv, {})["multi"] = m
+            out[method][wname] = row
+            per_level[method][wname] = lv_row
+    return {"windows": windows, "table": out, "misses_per_level": per_level}
+
+
+def format_hit_miss_table(table: dict) -> str:
+    """The hit/miss table as text, in the layout of the paper's Table 2."""
+    windows = table["windows"]
+    methods = list(table["table"])
+    if not methods:
+        return "(no detections)"
+    first = table["table"][methods[0]]
+    wnames = list(windows)
+    cams = list(first[wnames[0]])
+    head1 = f"{'method':<8}{'':<5}" + "".join(
+        f"{(w + ' %.2f-%.2fs' % tuple(windows[w])):<{9 * len(cams)}}" for w in wnames)
+    head2 = f"{'':<13}" + "".join("".join(f"{c:>9}" for c in cams) for _ in wnames)
+    lines = [head1.rstrip(), head2]
+    for m in methods:
+        for key in ("det", "mis"):
+            cells = "".join("".join(f"{table['table'][m][w][c][key]:>9}" for c in cams) for w in wnames)
+            lines.append(f"{m if key == 'det' else '':<8}{key:<5}{cells}")
+    return "\n".join(lines)
+
+
+def base_displacement(disp: pd.DataFrame, base_ids: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The table base's X displacement (mean of the base-level tags, best multi-view) over time."""
+    d = disp[disp["tag_id"].isin(base_ids) & (disp["source"] == "measured")]
+    views = set(d["view"])
+    view = "all" if "all" in views else (sorted(views)[0] if views else None)
+    if view is None:
+        return np.empty(0), np.empty(0)
+    d = d[d["view"] == view]
+    # tags of one level share the grid times in multi-view; round to group single-view stamps too
+    g = d.groupby(d["time_s"].round(6))["x_mm"].mean()
+    return g.index.to_numpy(float), g.to_numpy(float)
+
+
+def lvdt_comparison(t_meas: np.ndarray, x_meas: np.ndarray, t_lvdt: np.ndarray, x_lvdt: np.ndarray,
+                    rest_window_s, max_offset_s: float = 30.0) -> dict:
+    """Align the LVDT's clock to the reference clock and compute the RMSE of the measured base.
+
+    The LVDT clock offset is found by cross-correlating both records resampled to 200 Hz, then
+    refined below a sample by least squares (shakecam.sync.refine_sync_with_motion).
+    Returns {"offset_s", "rmse_mm", "n_samples", "max_abs_error_mm"}.
+    """
+    from .sync import refine_sync_with_motion
+
+    ok = np.isfinite(x_meas)
+    t_meas, x_meas = t_meas[ok], x_meas[ok]
+    if len(t_meas) < 50:
+        return {"offset_s": None, "rmse_mm": None, "n_samples": 0}
+    fs = 200.0
+    tg = np.arange(t_meas[0], t_meas[-1], 1 / fs)
+    xm = np.interp(tg, t_meas, x_meas)
+    tl = np.arange(t_lvdt[0], t_lvdt[-1], 1 / fs)
+    xl = np.interp(tl, t_lvdt, x_lvdt)
+    xm0, xl0 = xm - xm.mean(), xl - xl.mean()
+    n = 1 << int(np.ceil(np.log2(len(xm0) + len(xl0))))
+    cc = np.fft.irfft(np.fft.rfft(xm0, n) * np.conj(np.fft.rfft(xl0, n)), n)
+    lags = np.concatenate([np.arange(0, n // 2), np.arange(-n // 2, 0)])
+    allowed = np.abs(lags / fs + tg[0] - tl[0]) <= max_offset_s
+    k = int(np.argmax(np.where(allowed, cc, -np.inf)))
+    coarse = lags[k] / fs + tg[0] - tl[0]  # t_ref = t_lvdt + coarse
+    ms = refine_sync_with_motion(t_meas, x_meas, t_lvdt, x_lvdt, coarse, 0.0, max_shift_s=2.0 / fs)
+    t_on_ref = clocks.to_reference_s(t_lvdt, ms.offset_s, ms.drift_ppm)
+    inside = (t_meas >= t_on_ref[0]) & (t_meas <= t_on_ref[-1])
+    x_l = np.interp(t_meas[inside], t_on_ref, x_lvdt)
+    err = x_meas[inside] - x_l
+    rest = (t_meas[inside] >= rest_window_s[0]) & (t_meas[inside] <= rest_window_s[1])
+    if rest.any():
+        err = err - np.median(err[rest])  # both zeroed at rest: the LVDT's zero is arbitrary
+    return {"offset_s": float(ms.offset_s), "drift_ppm": float(ms.drift_ppm), "rmse_mm": float(np.sqrt(np.mean(err ** 2))),
+            "max_abs_error_mm": float(np.max(np.abs(err))), "n_samples": int(inside.sum())}
+
+
+def summary_lines(metrics_path) -> list[str]:
+    """The headline figures of a metrics.json, as lines for the console."""
+    from .io import read_json
+
+    m = read_json(metrics_path)
+    lines = ["", "Sync (reference clock):"]
+    for cam, s in m.get("sync", {}).items():
+        lines.append(f"  {cam:<8} offset {s['offset_s']:+.6f} s  drift {s['drift_ppm']:+7.2f} ppm  "
+                     f"confidence {s.get('confidence', float('nan')):.2f}")
+    lines.append("Camera poses (reference tags at rest):")
+    for cam, p in m.get("poses", {}).items():
+        lines.append(f"  {cam:<8} reprojection rms {p['reprojection_rms_px']:.3f} px over {p['n_reference_tags']} tags")
+    if m.get("lvdt") and m["lvdt"].get("rmse_mm") is not None:
+        lv = m["lvdt"]
+        lines.append(f"Base vs LVDT: RMSE {lv['rmse_mm']:.3f} mm over {lv['n_samples']} samples "
+                     f"(LVDT clock offset {lv['offset_s']:+.4f} s)")
+    tr = m.get("truth") or {}
+    if tr.get("sync_error"):
+        lines.append("Against truth:")
+        for cam, e in tr["sync_error"].items():
+            lines.append(f"  {cam:<8} sync offset error {e['offset_error_ms']:+.3f} ms, drift error "
+                         f"{e['drift_error_ppm']:+.2f} ppm")
+    if tr.get("base_multiview"):
+        b = tr["base_multiview"]
+        lines.append(f"  base level, multi-view: RMSE x {b['rmse_x_mm']:.3f} mm, 3-D {b['rmse_3d_mm']:.3f} mm, "
+                     f"coverage >= {100 * b['coverage_min']:.1f}% of frames")
+    return lines

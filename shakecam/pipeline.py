@@ -1,0 +1,332 @@
+"""The pipeline's steps, each from files to files (docs/architecture.md, "Results folder layout").
+
+Each step reads what the previous ones wrote under the results folder and writes
+its own outputs atomically, so any step can be rerun alone (DVC stages call them
+through the flows). Prefect tasks in ``tasks/`` wrap these functions one to one;
+a notebook can call them directly.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import clocks
+from .campaign import Campaign, load_campaign
+from .errors import CampaignError
+from .geometry import CameraModel
+from .io import read_json, read_parquet, write_json, write_parquet
+from .measure import fit_pose, multi_view_displacement, single_view_displacement, table_motion
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "detect_step",
+    "sync_step",
+    "measure_step",
+    "stage_paths",
+    "validate_inputs",
+]
+
+
+class StagePaths:
+    """Where each step writes, under one campaign's results folder."""
+
+    def __init__(self, results_dir: str | Path):
+        self.root = Path(results_dir)
+        self.detect_dir = self.root / "stages" / "detect"
+        self.sync = self.root / "sync.json"
+        self.poses = self.root / "poses.json"
+        self.detections_dir = self.root / "detections"
+        self.displacement = self.root / "displacement.parquet"
+        self.metrics = self.root / "metrics.json"
+
+    def raw_detections(self, camera: str) -> Path:
+        return self.detect_dir / f"{camera}.parquet"
+
+    def video_info(self, camera: str) -> Path:
+        return self.detect_dir / f"{camera}.json"
+
+
+def stage_paths(results_dir) -> StagePaths:
+    return StagePaths(results_dir)
+
+
+def validate_inputs(campaign_dir: str | Path) -> Campaign:
+    """Validate campaign.yaml and every video (streams present, audio when sync.method is audio)."""
+    from .video import probe_video
+
+    campaign = load_campaign(campaign_dir)
+    for name, cam in campaign.cameras.items():
+        info = probe_video(cam.video)
+        if info.n_frames < 2:
+            raise CampaignError(cam.video, "video", f"only {info.n_frames} frames")
+        if campaign.sync_method == "audio" and not info.has_audio:
+            raise CampaignError(cam.video, "audio", f"camera {name} has no audio track but sync.method is audio")
+    return campaign
+
+
+# ----------------------------------------------------------------------------------------- detect
+def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: bool = True) -> Path:
+    """Detect every expected tag on every frame of one camera -> stages/detect/<camera>.parquet.
+
+    Time stamps are on the camera's own clock (``tau_s``, mid-exposure of the tag's rows);
+    the sync step maps them onto the reference clock.
+    """
+    from .detect import DetectorConfig, detect_video
+    from .video import probe_video
+
+    campaign = load_campaign(campaign_dir)
+    if camera not in campaign.cameras:
+        raise CampaignError(campaign.root / "campaign.yaml", f"cameras.{camera}", "no such camera")
+    cam = campaign.cameras[camera]
+    info = probe_video(cam.video)
+    config = DetectorConfig(family=campaign.tag_family, **params["detect"])
+    df = detect_video(cam.video, campaign.expected_ids, config, progress=progress, desc=f"detect {camera}")
+    df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), info.fps,
+                                            cam.exposure_s, cam.rolling_shutter_readout_s, info.height)
+    paths = StagePaths(results_dir)
+    write_json({"camera": camera, "fps": info.fps, "fps_fraction": str(info.fps_fraction),
+                "n_frames": info.n_frames, "width": info.width, "height": info.height,
+                "duration_s": info.duration_s}, paths.video_info(camera))
+    return write_parquet(df, paths.raw_detections(camera))
+
+
+def _load_raw(campaign: Campaign, paths: StagePaths) -> tuple[dict[str, pd.DataFrame], dict[str, dict]]:
+    dets, infos = {}, {}
+    for name in campaign.cameras:
+        p = paths.raw_detections(name)
+        if not p.is_file():
+            raise CampaignError(p, None, f"detections of camera {name} not found: run the detect step first")
+        dets[name] = read_parquet(p)
+        infos[name] = read_json(paths.video_info(name))
+    return dets, infos
+
+
+def _rest_mask(det: pd.DataFrame, offset_s: float, drift_ppm: float, rest_window_s) -> np.ndarray:
+    t = clocks.to_reference_s(det["tau_s"].to_numpy(), offset_s, drift_ppm)
+    return (t >= rest_window_s[0]) & (t <= rest_window_s[1])
+
+
+# ------------------------------------------------------------------------------------------- sync
+def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
+    """Clock offsets and drifts of every camera (sync.json) and camera poses (poses.json).
+
+    1. audio cross-correlation against sync.reference (offset below one sample, drift from windows);
+    2. camera poses from the reference tags in the rest window (PnP);
+    3. sub-frame refinement from the table motion that every camera sees: removes the
+       acoustic path differences that audio alone cannot (docs/sync.md).
+    """
+    from .sync import estimate_audio_sync, refine_sync_with_motion
+    from .video import read_audio
+
+    campaign = load_campaign(campaign_dir)
+    paths = StagePaths(results_dir)
+    dets, infos = _load_raw(campaign, paths)
+    ref = campaign.sync_reference
+    sp = params["sync"]
+    sync = {name: {"offset_s": 0.0, "drift_ppm": 0.0, "confidence": 1.0} for name in campaign.cameras}
+    details: dict[str, dict] = {name: {} for name in campaign.cameras}
+
+    if campaign.sync_method == "audio" and len(campaign.cameras) > 1:
+        ref_audio = read_audio(campaign.cameras[ref].video)
+        for name, cam in campaign.cameras.items():
+            if name == ref:
+                continue
+            audio = read_audio(cam.video)
+            est = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s,
+                                      audio.samples, audio.rate_hz, audio.start_s,
+                                      max_offset_s=sp["max_offset_s"], window_s=sp["audio_window_s"])
+            sync[name] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
+                          "confidence": float(est.confidence)}
+            details[name]["audio"] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
+                                      "confidence": float(est.confidence)}
+            log.info("audio sync %s: offset %.6f s, drift %.1f ppm, confidence %.2f", name, est.offset_s,
+                     est.drift_ppm, est.confidence)
+
+    def poses_for(sync_now):
+        out = {}
+        for name, cam in campaign.cameras.items():
+            s = sync_now[name]
+            rest = _rest_mask(dets[name], s["offset_s"], s["drift_ppm"], campaign.rest_window_s)
+            try:
+                out[name] = fit_pose(dets[name], rest, campaign.reference_tags, cam.K, cam.dist, camera_name=name)
+            except ValueError as exc:
+                raise CampaignError(campaign.root / "campaign.yaml", "rest_window_s", str(exc)) from None
+        return out
+
+    poses = poses_for(sync)
+
+    if campaign.sync_method == "audio" and sp["refine_with_motion"] and len(campaign.cameras) > 1:
+        s_ref = sync[ref]
+        d_ref = dets[ref]
+        t_ref = clocks.to_reference_s(d_ref["tau_s"].to_numpy(), s_ref["offset_s"], s_ref["drift_ppm"])
+        rt, rx = table_motion(d_ref, t_ref, _rest_mask(d_ref, 0.0, 0.0, campaign.rest_window_s),
+                              poses[ref].camera, campaign.reference_tags)
+        for name in campaign.cameras:
+            if name == ref:
+                continue
+            d = dets[name]
+            s = sync[name]
+            ct, cx = table_motion(d, d["tau_s"].to_numpy(), _rest_mask(d, s["offset_s"], s["drift_ppm"],
+                                                                      campaign.rest_window_s),
+                                  poses[name].camera, campaign.reference_tags)
+            if len(ct) < 50 or len(rt) < 50:
+                log.warning("camera %s: too few table-motion samples to refine the sync", name)
+                continue
+            ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
+                                         max_shift_s=sp["max_motion_shift_s"])
+            details[name]["motion"] = {"offset_s": float(ms.offset_s), "drift_ppm": float(ms.drift_ppm),
+                                       "rms_mm": float(ms.rms_mm), "n_samples": int(ms.n_samples),
+                                       "shift_std_s": float(ms.shift_std_s)}
+            sync[name]["offset_s"] = float(ms.offset_s)
+            sync[name]["drift_ppm"] = float(ms.drift_ppm)
+            log.info("motion refinement %s: offset %.6f s, drift %.1f ppm (shift std %.1e s)", name,
+                     ms.offset_s, ms.drift_ppm, ms.shift_std_s)
+        poses = poses_for(sync)
+
+    for name in sync:
+        if details[name]:
+            sync[name]["details"] = details[name]
+    write_json(sync, paths.sync)
+    write_json({name: {**p.camera.to_json_dict(), "reprojection_rms_px": p.rms_px,
+                       "residuals_px": {str(k): v for k, v in p.residuals_px.items()},
+                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames}
+                for name, p in poses.items()}, paths.poses)
+    return paths.sync, paths.poses
+
+
+def load_poses(paths: StagePaths) -> dict[str, CameraModel]:
+    return {name: CameraModel.from_json_dict(d) for name, d in read_json(paths.poses).items()}
+
+
+# ---------------------------------------------------------------------------------------- measure
+DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
+
+
+def measure_step(campaign_dir, results_dir, params: dict) -> Path:
+    """Contract detections (time on the reference clock) and displacement.parquet."""
+    campaign = load_campaign(campaign_dir)
+    paths = StagePaths(results_dir)
+    dets, infos = _load_raw(campaign, paths)
+    sync = read_json(paths.sync)
+    cameras = load_poses(paths)
+    mp = params["measure"]
+    tracked = list(campaign.tracked_tags)
+
+    tracks: dict[str, pd.DataFrame] = {}
+    parts = []
+    for name in campaign.cameras:
+        d = dets[name].copy()
+        s = sync[name]
+        d["time_s"] = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
+        d = d.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
+        write_parquet(d[[c for c in DETECTION_COLUMNS if c in d.columns]], paths.detections_dir / f"{name}.parquet")
+        tr = d[d["tag_id"].isin(tracked)]
+        tracks[name] = tr
+        parts.append(single_view_displacement(tr, cameras[name], name, campaign.motion_plane_point,
+                                              campaign.motion_plane_normal, campaign.rest_window_s))
+
+    grid = reference_grid(campaign, tracks, infos)
+    parts.append(multi_view_displacement(tracks, cameras, campaign.sync_reference, grid, campaign.rest_window_s,
+                                         max_gap_frames=mp["max_interp_gap_frames"], min_views=mp["min_views"]))
+    disp = pd.concat([p for p in parts if len(p)], ignore_index=True)
+    disp = disp.sort_values(["view", "tag_id", "time_s"], kind="stable").reset_index(drop=True)
+    return write_parquet(disp, paths.displacement)
+
+
+def reference_grid(campaign: Campaign, tracks: dict[str, pd.DataFrame], infos: dict[str, dict]) -> pd.DataFrame:
+    """(tag_id, frame, time_s): every frame of the reference camera, per tracked tag.
+
+    The time is mid-exposure of the tag's row in the reference camera: its detected row
+    where it was detected, else the row interpolated from its track (rolling shutter).
+    """
+    ref = campaign.sync_reference
+    cam = campaign.cameras[ref]
+    info = infos[ref]
+    frames = np.arange(int(info["n_frames"]))
+    tr = tracks[ref]
+    rows = []
+    for tid in campaign.tracked_tags:
+        d = tr[tr["tag_id"] == tid]
+        if len(d) >= 2:
+            row = np.interp(frames, d["frame"].to_numpy(), d["v"].to_numpy())
+        elif len(d) == 1:
+            row = np.full(len(frames), float(d["v"].iloc[0]))
+        else:
+            row = np.full(len(frames), info["height"] / 2.0)
+        tau = clocks.exposure_mid_tau_s(frames, row, info["fps"], cam.exposure_s, cam.rolling_shutter_readout_s,
+                                        info["height"])
+        rows.append(pd.DataFrame({"tag_id": np.int64(tid), "frame": frames, "time_s": tau}))
+    return pd.concat(rows, ignore_index=True)
+
+
+# ---------------------------------------------------------------------------------------- metrics
+def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = False) -> tuple[Path, str]:
+    """metrics.json: hit/miss table (paper Table 2 layout), poses, sync, LVDT RMSE, provenance;
+    with ``with_truth`` and a truth/ folder, the errors against truth too.
+
+    Returns (path, the hit/miss table as text for the console).
+    """
+    from . import __version__
+    from .campaign import read_lvdt
+    from .evaluate import evaluate_results
+    from .metrics import auto_windows, base_displacement, format_hit_miss_table, hit_miss_table, lvdt_comparison
+
+    campaign = load_campaign(campaign_dir)
+    paths = StagePaths(results_dir)
+    _, infos = _load_raw(campaign, paths)
+    sync = read_json(paths.sync)
+    poses = read_json(paths.poses)
+    disp = read_parquet(paths.displacement)
+    dets = {c: read_parquet(paths.detections_dir / f"{c}.parquet") for c in campaign.cameras}
+
+    levels = {t: tag.level for t, tag in campaign.tracked_tags.items()}
+    ref_t = clocks.to_reference_s(np.arange(infos[campaign.sync_reference]["n_frames"]) /
+                                  infos[campaign.sync_reference]["fps"], 0.0, 0.0)
+    wp = params["metrics"]["windows"]
+    if wp == "auto":
+        windows = auto_windows(disp, levels, (float(ref_t[0]), float(ref_t[-1]) + 1e-9))
+    else:
+        windows = {str(w[0]): [float(w[1]), float(w[2])] for w in wp}
+        windows.setdefault("all", [float(ref_t[0]), float(ref_t[-1]) + 1e-9])
+    table = hit_miss_table(campaign, dets, infos, sync, windows)
+    text = format_hit_miss_table(table)
+
+    metrics: dict = {
+        "campaign": campaign.name,
+        "provenance": provenance(params),
+        "detection": table,
+        "sync": {c: {k: v for k, v in s.items() if k != "details"} for c, s in sync.items()},
+        "poses": {c: {"reprojection_rms_px": p["reprojection_rms_px"], "n_reference_tags": p["n_reference_tags"]}
+                  for c, p in poses.items()},
+        "n_reference_frames": int(infos[campaign.sync_reference]["n_frames"]),
+    }
+    base_ids = [t for t, lv in levels.items() if lv == 0]
+    lv = read_lvdt(campaign)
+    if lv is not None and base_ids:
+        tb, xb = base_displacement(disp, base_ids)
+        metrics["lvdt"] = lvdt_comparison(tb, xb, lv[0], lv[1], campaign.rest_window_s)
+    if with_truth and campaign.truth_dir is not None:
+        metrics["truth"] = evaluate_results(campaign, paths.root, metrics["n_reference_frames"])
+    write_json(metrics, paths.metrics)
+    return paths.metrics, text
+
+
+def provenance(params: dict) -> dict:
+    """Code version (git commit when available), shakecam version and the parameters used."""
+    import subprocess
+
+    from . import __version__
+
+    commit = None
+    try:
+        here = Path(__file__).resolve().parent
+        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                                timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return {"shakecam_version": __version__, "git_commit": commit, "params": params}

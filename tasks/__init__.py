@@ -1,0 +1,1 @@
+"""Prefect tasks: thin wrappers of shakecam library steps (retries, logging). No logic lives here."""

@@ -1,0 +1,45 @@
+"""One Prefect task per pipeline step; each calls exactly one shakecam function."""
+
+from __future__ import annotations
+
+from prefect import get_run_logger, task
+
+from shakecam import pipeline
+from shakecam.simulate import simulate_campaign
+
+
+@task(name="simulate-campaign", retries=0)
+def simulate(scenario: str, out_dir: str, seed: int, progress: bool = True) -> str:
+    get_run_logger().info("simulating scenario %s (seed %d) into %s", scenario, seed, out_dir)
+    return str(simulate_campaign(scenario, out_dir, seed=seed, progress=progress))
+
+
+@task(name="validate-campaign")
+def validate(campaign_dir: str) -> list[str]:
+    campaign = pipeline.validate_inputs(campaign_dir)
+    return campaign.camera_names
+
+
+# Decoding a video is the usual transient failure (a network share hiccup): retry once.
+@task(name="detect-camera", task_run_name="detect-{camera}", retries=1, retry_delay_seconds=5)
+def detect_camera(campaign_dir: str, results_dir: str, camera: str, params: dict, progress: bool = True) -> str:
+    path = pipeline.detect_step(campaign_dir, results_dir, camera, params, progress=progress)
+    get_run_logger().info("camera %s: detections written to %s", camera, path)
+    return str(path)
+
+
+@task(name="synchronise")
+def synchronise(campaign_dir: str, results_dir: str, params: dict) -> str:
+    sync_path, _ = pipeline.sync_step(campaign_dir, results_dir, params)
+    return str(sync_path)
+
+
+@task(name="measure-displacement")
+def measure(campaign_dir: str, results_dir: str, params: dict) -> str:
+    return str(pipeline.measure_step(campaign_dir, results_dir, params))
+
+
+@task(name="compute-metrics")
+def metrics(campaign_dir: str, results_dir: str, params: dict, with_truth: bool) -> tuple[str, str]:
+    path, text = pipeline.metrics_step(campaign_dir, results_dir, params, with_truth=with_truth)
+    return str(path), text

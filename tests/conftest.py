@@ -1,0 +1,40 @@
+"""Test isolation: Prefect in a private home without telemetry; helpers shared by tests."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import pytest
+
+_PREFECT_HOME = tempfile.mkdtemp(prefix="shakecam-prefect-")
+os.environ["PREFECT_HOME"] = _PREFECT_HOME
+os.environ.pop("PREFECT_API_URL", None)
+os.environ["PREFECT_SERVER_ANALYTICS_ENABLED"] = "false"
+os.environ["DO_NOT_TRACK"] = "1"
+os.environ["PREFECT_LOGGING_TO_API_ENABLED"] = "false"
+os.environ["PREFECT_LOGGING_LEVEL"] = "WARNING"
+os.environ["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "180"
+os.environ.setdefault("DVC_NO_ANALYTICS", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 1200) -> subprocess.CompletedProcess:
+    """Run `shakecam ARGS` in a subprocess (as a user would), capturing its output."""
+    return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=cwd or REPO, capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+@pytest.fixture(scope="session")
+def smoke_campaign(tmp_path_factory) -> Path:
+    """The simulator's smoke campaign, made once per test session."""
+    from shakecam.simulate import simulate_campaign
+
+    out = tmp_path_factory.mktemp("campaigns") / "smoke"
+    simulate_campaign("smoke", out, seed=0, progress=False)
+    return out

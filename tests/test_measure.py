@@ -1,0 +1,105 @@
+"""Displacement from exact projections: single view, DLT pairs and all, cameras not frame-locked."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from shakecam import clocks
+from shakecam.geometry import CameraModel, project_points
+from shakecam.measure import interpolate_track, multi_view_displacement, single_view_displacement, view_names
+
+
+def look_at(K, eye, target, dist=None):
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0, 0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.vstack([x, y, z])
+    return CameraModel(K=K, dist=np.zeros(5) if dist is None else dist, R=R, t=-R @ eye)
+
+
+K = np.array([[1300.0, 0, 955.0], [0, 1300.0, 545.0], [0, 0, 1]])
+CAMS = {
+    "cam1": look_at(K, [0, -1300, 350], [0, -100, 300]),
+    "cam2": look_at(K, [-700, -1100, 450], [0, -100, 300], dist=np.array([-0.05, 0.01, 0, 0, 0])),
+    "cam3": look_at(K, [650, -1150, 250], [0, -100, 300]),
+}
+REST = np.array([[40.0, -101.0, 460.0], [-40.0, -101.0, 0.0]])  # tag 0 on a floor, tag 6 on the base
+F_HZ, A_MM = 2.0, 25.0
+
+
+def truth_x(t):
+    return A_MM * np.sin(2 * np.pi * F_HZ * t) * (t > 0.5) * np.minimum(1, np.maximum(0, t - 0.5))
+
+
+def sample_camera(name, offset_s, drift_ppm, fps=59.94, n=300):
+    tau = clocks.exposure_mid_tau_s(np.arange(n), np.full(n, 540.0), fps, 0.006, 0.0, 1080)
+    t = clocks.to_reference_s(tau, offset_s, drift_ppm)
+    rows = []
+    for tid, rest in zip((0, 6), REST):
+        xyz = np.tile(rest, (n, 1))
+        xyz[:, 0] += truth_x(t)
+        uv = project_points(xyz, CAMS[name])
+        rows.append(pd.DataFrame({"frame": np.arange(n), "tag_id": tid, "time_s": t, "u": uv[:, 0], "v": uv[:, 1]}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def test_single_view_on_the_motion_plane_is_exact():
+    det = sample_camera("cam2", 0.0, 0.0)
+    disp = single_view_displacement(det, CAMS["cam2"], "cam2", [0, -101.0, 0], [0, 1.0, 0], (0.0, 0.4))
+    true = truth_x(disp["time_s"].to_numpy())
+    np.testing.assert_allclose(disp["x_mm"], true, atol=1e-6)
+    np.testing.assert_allclose(disp[["y_mm", "z_mm"]], 0.0, atol=1e-6)
+
+
+def test_interpolate_track_is_exact_for_cubics_and_never_extrapolates():
+    t = np.cumsum(np.full(20, 1 / 60.0))
+    frame = np.arange(20)
+    uv = np.column_stack([3 * t ** 3 - t + 1, -2 * t ** 2 + 5])
+    tq = np.array([t[3] + 0.004, t[10] + 0.011, t[0] - 0.001, t[-1] + 0.001, t[5]])
+    out = interpolate_track(t, frame, uv, tq)
+    np.testing.assert_allclose(out[:2, 0], 3 * tq[:2] ** 3 - tq[:2] + 1, atol=1e-12)
+    np.testing.assert_allclose(out[:2, 1], -2 * tq[:2] ** 2 + 5, atol=1e-12)
+    assert np.all(np.isnan(out[2:4]))
+    np.testing.assert_allclose(out[4], uv[5])
+    # a gap wider than max_gap_frames + 1 is not bridged
+    keep = np.r_[0:8, 11:20]
+    out = interpolate_track(t[keep], frame[keep], uv[keep], np.array([t[9]]), max_gap_frames=1)
+    assert np.all(np.isnan(out))
+
+
+@pytest.mark.parametrize("offsets", [(0.0, 0.0042, -0.0071)])
+def test_multi_view_dlt_with_unsynchronised_cameras(offsets):
+    drifts = (0.0, 30.0, -45.0)
+    tracks = {c: sample_camera(c, o, d) for c, o, d in zip(CAMS, offsets, drifts)}
+    ref = tracks["cam1"]
+    grid = ref[["tag_id", "frame", "time_s"]]
+    disp = multi_view_displacement(tracks, CAMS, "cam1", grid, (0.0, 0.4))
+    assert {v for v, _ in view_names(list(CAMS))} == set(disp["view"])
+    for view, g in disp.groupby("view"):
+        err = g["x_mm"].to_numpy() - truth_x(g["time_s"].to_numpy())
+        # interpolating the other cameras' tracks by < 1 frame: cubic error of a 2 Hz, 25 mm sine
+        assert np.sqrt(np.mean(err ** 2)) < 0.01, view
+        assert np.sqrt(np.mean(g[["y_mm", "z_mm"]].to_numpy() ** 2)) < 0.01
+        # at the record's ends only linear interpolation is possible: a Delta^2/8 bound
+        assert np.abs(err).max() < A_MM * (2 * np.pi * F_HZ / 59.94) ** 2 / 8 + 1e-3
+    n_all = (disp["view"] == "all").sum()
+    assert n_all >= 0.98 * len(grid)
+
+
+def test_library_never_imports_prefect_or_dvc():
+    code = ("import importlib, pkgutil, sys, shakecam\n"
+            "for m in pkgutil.walk_packages(shakecam.__path__, 'shakecam.'):\n"
+            "    importlib.import_module(m.name)\n"
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('prefect', 'dvc', 'prefect_dask')]\n"
+            "print(bad); sys.exit(1 if bad else 0)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
