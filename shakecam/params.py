@@ -17,9 +17,12 @@ from .errors import CampaignError
 DEFAULT_PARAMS: dict = {
     "detect": {
         # full-frame scans use quad_decimate 2 (4x faster, and more blur tolerant: docs/detection.md)
+        # (lowered to 1.0 per video when 2.0 loses small tags: detect.choose_full_frame_decimate)
         "quad_decimate_full": 2.0,
-        "quad_decimate_crop": 1.0,
-        "min_decision_margin": 20.0,
+        # crops: decimate 2 first, retried at 1 where a predicted tag was not found
+        "quad_decimate_crop": 2.0,
+        "crop_retry_decimate": 1.0,
+        "min_decision_margin": 25.0,
         "max_hamming": 1,
         "full_frame_every": 30,
     },
@@ -29,6 +32,8 @@ DEFAULT_PARAMS: dict = {
         # sub-frame refinement from the table motion every camera sees (removes acoustic path delays)
         "refine_with_motion": True,
         "max_motion_shift_s": 0.02,
+        # above this uncertainty the drift is taken from audio and only the offset is refined
+        "max_drift_std_ppm": 5.0,
     },
     "measure": {
         # multi-view: another camera's track is interpolated to the reference camera's time stamps

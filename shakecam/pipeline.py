@@ -179,9 +179,15 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                 continue
             ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
                                          max_shift_s=sp["max_motion_shift_s"])
+            if ms.drift_std_ppm > sp["max_drift_std_ppm"]:
+                # a short record cannot tell drift from noise: keep the audio drift, refine the offset
+                log.info("camera %s: motion drift undetermined (+-%.1f ppm); offset only", name, ms.drift_std_ppm)
+                ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
+                                             max_shift_s=sp["max_motion_shift_s"], fit_drift=False)
             details[name]["motion"] = {"offset_s": float(ms.offset_s), "drift_ppm": float(ms.drift_ppm),
                                        "rms_mm": float(ms.rms_mm), "n_samples": int(ms.n_samples),
-                                       "shift_std_s": float(ms.shift_std_s)}
+                                       "shift_std_s": float(ms.shift_std_s),
+                                       "drift_std_ppm": float(ms.drift_std_ppm)}
             sync[name]["offset_s"] = float(ms.offset_s)
             sync[name]["drift_ppm"] = float(ms.drift_ppm)
             log.info("motion refinement %s: offset %.6f s, drift %.1f ppm (shift std %.1e s)", name,
@@ -285,14 +291,14 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     dets = {c: read_parquet(paths.detections_dir / f"{c}.parquet") for c in campaign.cameras}
 
     levels = {t: tag.level for t, tag in campaign.tracked_tags.items()}
-    ref_t = clocks.to_reference_s(np.arange(infos[campaign.sync_reference]["n_frames"]) /
-                                  infos[campaign.sync_reference]["fps"], 0.0, 0.0)
+    spans = recording_spans(campaign, infos, sync)
+    ref_span = spans[campaign.sync_reference]
     wp = params["metrics"]["windows"]
     if wp == "auto":
-        windows = auto_windows(disp, levels, (float(ref_t[0]), float(ref_t[-1]) + 1e-9))
+        windows = auto_windows(disp, levels, ref_span)
     else:
         windows = {str(w[0]): [float(w[1]), float(w[2])] for w in wp}
-        windows.setdefault("all", [float(ref_t[0]), float(ref_t[-1]) + 1e-9])
+        windows.setdefault("all", list(ref_span))
     table = hit_miss_table(campaign, dets, infos, sync, windows)
     text = format_hit_miss_table(table)
 
@@ -304,6 +310,8 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         "poses": {c: {"reprojection_rms_px": p["reprojection_rms_px"], "n_reference_tags": p["n_reference_tags"]}
                   for c, p in poses.items()},
         "n_reference_frames": int(infos[campaign.sync_reference]["n_frames"]),
+        "n_multiview_frames": multiview_frames(campaign, infos, spans),
+        "recording_spans_s": spans,
     }
     base_ids = [t for t, lv in levels.items() if lv == 0]
     lv = read_lvdt(campaign)
@@ -311,7 +319,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         tb, xb = base_displacement(disp, base_ids)
         metrics["lvdt"] = lvdt_comparison(tb, xb, lv[0], lv[1], campaign.rest_window_s)
     if with_truth and campaign.truth_dir is not None:
-        metrics["truth"] = evaluate_results(campaign, paths.root, metrics["n_reference_frames"])
+        metrics["truth"] = evaluate_results(campaign, paths.root, metrics["n_multiview_frames"])
     write_json(metrics, paths.metrics)
     return paths.metrics, text
 
@@ -330,3 +338,24 @@ def provenance(params: dict) -> dict:
     except (OSError, subprocess.SubprocessError):
         pass
     return {"shakecam_version": __version__, "git_commit": commit, "params": params}
+
+
+def recording_spans(campaign: Campaign, infos: dict[str, dict], sync: dict) -> dict[str, list[float]]:
+    """Per camera, [start, end) of its record on the reference clock (exposure start of the
+    first frame to the end of the last frame's interval)."""
+    out = {}
+    for name in campaign.cameras:
+        n, fps = infos[name]["n_frames"], infos[name]["fps"]
+        s = sync[name]
+        t = clocks.to_reference_s(np.array([0.0, n / fps]), s["offset_s"], s["drift_ppm"])
+        out[name] = [float(t[0]), float(t[1])]
+    return out
+
+
+def multiview_frames(campaign: Campaign, infos: dict[str, dict], spans: dict[str, list[float]]) -> int:
+    """Reference-camera frames during which at least two cameras were recording."""
+    ref = campaign.sync_reference
+    info = infos[ref]
+    t = np.arange(int(info["n_frames"])) / info["fps"] + 0.5 / info["fps"]
+    n_rec = sum(((t >= a) & (t < b)).astype(int) for a, b in spans.values())
+    return int(np.sum(n_rec >= 2))

@@ -5,11 +5,12 @@ from __future__ import annotations
 from prefect import get_run_logger, task
 
 from shakecam import pipeline
-from shakecam.simulate import simulate_campaign
 
 
 @task(name="simulate-campaign", retries=0)
 def simulate(scenario: str, out_dir: str, seed: int, progress: bool = True) -> str:
+    from shakecam.simulate import simulate_campaign
+
     get_run_logger().info("simulating scenario %s (seed %d) into %s", scenario, seed, out_dir)
     return str(simulate_campaign(scenario, out_dir, seed=seed, progress=progress))
 

@@ -1,0 +1,636 @@
+"""AprilTag detection with pupil-apriltags: full-frame scans plus tracking crops.
+
+Conventions of everything this module returns (see docs/detection.md):
+
+- Pixels in OpenCV's convention, the centre of the top-left pixel is (0, 0).
+  pupil-apriltags reports +0.5 px from it; 0.5 is subtracted here.
+- Corners in OpenCV aruco order [TL, TR, BR, BL] of the upright tag; pupil's order
+  is [TR, TL, BL, BR] (``pupil[k] = aruco[(1 - k) % 4]``).
+- Tag centre = mean of the 4 corners (not pupil's ``center``, the diagonal crossing,
+  which is noisier under motion blur).
+
+Detectors are created once per (family, parameters) and per process, and are never
+freed: pupil-apriltags' ``Detector.__del__`` frees the tag family before the
+detector and corrupts the heap ("malloc(): mismatching next->prev_size", segfaults
+at interpreter exit).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from pupil_apriltags import Detector
+from tqdm.auto import tqdm
+
+from shakecam.errors import VideoError
+from shakecam.video import iter_gray_frames, probe_video
+
+log = logging.getLogger(__name__)
+
+#: Families the bundled libapriltag knows.
+KNOWN_FAMILIES = (
+    "tag16h5", "tag25h9", "tag36h11", "tagCircle21h7", "tagCircle49h12",
+    "tagCustom48h12", "tagStandard41h12", "tagStandard52h13",
+)
+
+#: pupil corner k -> aruco corner index: aruco[j] = pupil[_PUPIL_TO_ARUCO[j]]
+_PUPIL_TO_ARUCO = np.array([1, 0, 3, 2])
+
+DETECTION_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source"]
+
+
+class _PersistentDetector(Detector):
+    """A pupil-apriltags Detector that is never freed.
+
+    The upstream ``__del__`` destroys the tag family before the detector, which
+    corrupts the heap (pupil-apriltags issues #34, #39, #52). Detectors here live in
+    a module-level cache for the life of the process; the OS reclaims the memory.
+    """
+
+    def __del__(self):  # noqa: D401 - deliberately does not free the C objects
+        pass
+
+
+_DETECTORS: dict[tuple, Detector] = {}
+_DETECTORS_LOCK = threading.Lock()
+
+
+def get_detector(family: str = "tag25h9", quad_decimate: float = 2.0, quad_sigma: float = 0.0,
+                 refine_edges: bool = True, decode_sharpening: float = 0.25,
+                 nthreads: int = 1) -> Detector:
+    """This thread's Detector for these parameters (created on first use, never freed).
+
+    Parameters
+    ----------
+    family : str
+        AprilTag family, one of :data:`KNOWN_FAMILIES`.
+    quad_decimate : float
+        Decimation of the image for quad finding (edges are refined at full
+        resolution when ``refine_edges``).
+    quad_sigma : float
+        Gaussian blur (px) of the segmentation image.
+    refine_edges : bool
+        Snap quad edges to strong gradients of the full-resolution image.
+    decode_sharpening : float
+        Sharpening of the sampled tag bits. The binding writes
+        ``int(decode_sharpening)`` into the C struct, so its default 0.25 acts as 0;
+        the value given here is written into the struct directly, unrounded.
+    nthreads : int
+        libapriltag worker threads.
+
+    Returns
+    -------
+    pupil_apriltags.Detector
+    """
+    if family not in KNOWN_FAMILIES:
+        raise ValueError(f"unknown AprilTag family {family!r}; known: {', '.join(KNOWN_FAMILIES)}")
+    # A Detector is not thread-safe (two camera tasks sharing one in a thread pool crashed
+    # the process): one per thread, still never freed.
+    key = (threading.get_ident(), family, float(quad_decimate), float(quad_sigma), bool(refine_edges),
+           float(decode_sharpening), int(nthreads))
+    with _DETECTORS_LOCK:
+        det = _DETECTORS.get(key)
+    if det is None:
+        det = _PersistentDetector(families=family, nthreads=int(nthreads),
+                                  quad_decimate=float(quad_decimate), quad_sigma=float(quad_sigma),
+                                  refine_edges=int(bool(refine_edges)), decode_sharpening=0.0)
+        # bypass the binding's int() truncation
+        det.tag_detector_ptr.contents.decode_sharpening = float(decode_sharpening)
+        with _DETECTORS_LOCK:
+            _DETECTORS[key] = det
+        log.debug("created pupil-apriltags Detector %s", key)
+    return det
+
+
+@dataclass
+class DetectorConfig:
+    """Parameters of detection and of the tracking strategy of :func:`detect_video`.
+
+    Attributes
+    ----------
+    family : str
+        AprilTag family.
+    quad_decimate_full : float
+        ``quad_decimate`` for full-frame scans (2.0: 4x faster than 1.0, same
+        detections on sharp tags, more tolerant of motion blur).
+    quad_decimate_crop : float
+        ``quad_decimate`` for crops around predicted positions.
+    crop_retry_decimate : float or None
+        When a tag predicted inside a crop is not found there, the crop is
+        scanned again with this ``quad_decimate`` (None: no retry).
+    quad_sigma : float
+        Segmentation blur, px.
+    refine_edges : bool
+        Edge refinement at full resolution.
+    decode_sharpening : float
+        Bit sharpening, written unrounded into the C struct.
+    nthreads : int
+        libapriltag threads (no speed-up measured on 2 cores).
+    min_decision_margin : float
+        Reject detections with a smaller decision margin (sharp real tags ~100-200,
+        background false positives 3-6).
+    max_hamming : int
+        Reject detections with more corrected bits.
+    min_side_px : float
+        Reject quads with a side shorter than this, px.
+    max_side_ratio : float
+        Reject quads whose longest/shortest side exceeds this.
+    size_tolerance : float
+        Reject a detection whose mean side differs from its track's by more than
+        this fraction.
+    strategy : str
+        "track": full frames where needed, crops elsewhere; "full": a full-frame
+        scan of every frame (the baseline).
+    full_frame_every : int
+        Periodic full-frame scan interval, frames (finds tags that appear).
+    coast_frames : int
+        A tag missed for up to this many frames is searched around its
+        extrapolated position; after that its prediction counts as unreliable.
+    min_full_gap_frames : int
+        Full scans triggered by lost tags are at least this many frames apart.
+    lost_full_scans : int
+        A lost tag triggers at most this many full scans (then it is searched in
+        crops over the range of positions it has been seen at, and by the
+        periodic scans).
+    search_scans : int
+        While expected tags have never been seen, every frame gets a full scan
+        until this many in a row found no new tag (then only the periodic ones).
+    lost_grow_max : float
+        A lost tag's search box is its seen range grown by its fastest observed
+        speed times the gap, at most this many tag half-extents.
+    history_len : int
+        Detections kept per track for extrapolation (3 = constant acceleration).
+    crop_half_px : float
+        Minimum half-size of a crop, px.
+    crop_scale : float
+        Crop half-size in units of the tag's half-extent (room for the quiet zone
+        and for size changes).
+    crop_pad_px : float
+        Added to every crop half-size, px.
+    max_crop_area_frac : float
+        When the crops cover more than this fraction of the frame, scan the full
+        frame instead.
+    """
+
+    family: str = "tag25h9"
+    quad_decimate_full: float = 2.0
+    quad_decimate_crop: float = 2.0
+    crop_retry_decimate: float | None = 1.0
+    quad_sigma: float = 0.0
+    refine_edges: bool = True
+    decode_sharpening: float = 0.25
+    nthreads: int = 1
+    min_decision_margin: float = 25.0
+    max_hamming: int = 1
+    min_side_px: float = 8.0
+    max_side_ratio: float = 3.0
+    size_tolerance: float = 0.35
+    strategy: str = "track"
+    full_frame_every: int = 30
+    coast_frames: int = 3
+    min_full_gap_frames: int = 6
+    lost_full_scans: int = 3
+    lost_grow_max: float = 6.0
+    search_scans: int = 4
+    history_len: int = 3
+    crop_half_px: float = 24.0
+    crop_scale: float = 1.7
+    crop_pad_px: float = 6.0
+    max_crop_area_frac: float = 0.5
+
+    def __post_init__(self):
+        if self.family not in KNOWN_FAMILIES:
+            raise ValueError(f"unknown AprilTag family {self.family!r}")
+        if self.strategy not in ("track", "full"):
+            raise ValueError(f"strategy must be 'track' or 'full', got {self.strategy!r}")
+        if self.full_frame_every < 1:
+            raise ValueError("full_frame_every must be >= 1")
+        if self.history_len < 1:
+            raise ValueError("history_len must be >= 1")
+
+
+@dataclass
+class TagObservation:
+    """One tag detected in one image.
+
+    Attributes
+    ----------
+    tag_id : int
+    u, v : float
+        Centre = mean of the corners, px, OpenCV convention, full-frame coordinates.
+    corners : np.ndarray
+        (4, 2) float64 [u, v] px, aruco order [TL, TR, BR, BL].
+    decision_margin : float
+    hamming : int
+    """
+
+    tag_id: int
+    u: float
+    v: float
+    corners: np.ndarray
+    decision_margin: float
+    hamming: int
+
+    @property
+    def mean_side_px(self) -> float:
+        """Mean side length of the quad, px."""
+        return float(np.mean(np.linalg.norm(self.corners - np.roll(self.corners, -1, axis=0), axis=1)))
+
+
+def quad_is_plausible(corners: np.ndarray, min_side_px: float, max_side_ratio: float) -> bool:
+    """Whether a quad is a convex, non-degenerate, not too elongated quadrilateral.
+
+    Parameters
+    ----------
+    corners : np.ndarray
+        (4, 2) px, in order around the quad.
+    min_side_px : float
+        Shortest acceptable side, px.
+    max_side_ratio : float
+        Largest acceptable longest/shortest side ratio.
+    """
+    edges = np.roll(corners, -1, axis=0) - corners  # (4, 2)
+    sides = np.linalg.norm(edges, axis=1)
+    if sides.min() < min_side_px or sides.max() > max_side_ratio * sides.min():
+        return False
+    nxt = np.roll(edges, -1, axis=0)
+    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
+    return bool(np.all(cross > 0) or np.all(cross < 0))
+
+
+def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, int, int, int] | None = None,
+                 quad_decimate: float | None = None) -> list[TagObservation]:
+    """Detect tags in a grayscale image or in a rectangular region of it.
+
+    Detections failing ``config.max_hamming``, ``config.min_decision_margin`` or
+    the quad plausibility test are dropped; ids are not filtered here.
+
+    Parameters
+    ----------
+    gray : np.ndarray
+        (H, W) uint8 image.
+    config : DetectorConfig
+    region : tuple of int, optional
+        (x0, y0, x1, y1) px, the crop ``gray[y0:y1, x0:x1]`` (clipped to the image).
+        Coordinates returned are full-image coordinates either way.
+    quad_decimate : float, optional
+        Override: default ``config.quad_decimate_crop`` for a region,
+        ``config.quad_decimate_full`` for the full image.
+
+    Returns
+    -------
+    list of TagObservation
+    """
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"gray must be a (H, W) uint8 image, got {gray.shape} {gray.dtype}")
+    x0 = y0 = 0
+    img = gray
+    if region is not None:
+        h, w = gray.shape
+        x0, y0 = max(int(region[0]), 0), max(int(region[1]), 0)
+        x1, y1 = min(int(region[2]), w), min(int(region[3]), h)
+        if x1 - x0 < 8 or y1 - y0 < 8:
+            return []
+        img = gray[y0:y1, x0:x1]
+    if quad_decimate is None:
+        quad_decimate = config.quad_decimate_crop if region is not None else config.quad_decimate_full
+    det = get_detector(config.family, quad_decimate, config.quad_sigma, config.refine_edges,
+                       config.decode_sharpening, config.nthreads)
+    out = []
+    for d in det.detect(img):
+        if d.hamming > config.max_hamming or d.decision_margin < config.min_decision_margin:
+            continue
+        corners = np.asarray(d.corners, dtype=np.float64)[_PUPIL_TO_ARUCO] - 0.5
+        corners[:, 0] += x0
+        corners[:, 1] += y0
+        if not quad_is_plausible(corners, config.min_side_px, config.max_side_ratio):
+            continue
+        centre = corners.mean(axis=0)
+        out.append(TagObservation(int(d.tag_id), float(centre[0]), float(centre[1]), corners,
+                                  float(d.decision_margin), int(d.hamming)))
+    return out
+
+
+@dataclass
+class _Track:
+    """Recent accepted detections of one tag."""
+
+    history_len: int
+    frames: deque = field(init=False)
+    centres: deque = field(init=False)
+    half_extent_px: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) last bbox half size
+    sides_px: deque = field(default_factory=lambda: deque(maxlen=5))
+    lo_px: np.ndarray = field(default_factory=lambda: np.full(2, np.inf))  # (2,) min centre seen
+    hi_px: np.ndarray = field(default_factory=lambda: np.full(2, -np.inf))  # (2,) max centre seen
+    max_speed_px: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) px/frame, u and v
+    last_frame: int = -1
+    full_scans_while_lost: int = 0  # full scans that missed the tag since it was lost
+
+    def __post_init__(self):
+        self.frames = deque(maxlen=self.history_len)
+        self.centres = deque(maxlen=self.history_len)
+
+    def add(self, k: int, obs: TagObservation) -> None:
+        c = np.array([obs.u, obs.v])
+        if self.frames:
+            self.max_speed_px = np.maximum(self.max_speed_px, np.abs(c - self.centres[-1]) / (k - self.frames[-1]))
+        self.frames.append(k)
+        self.centres.append(c)
+        self.half_extent_px = (obs.corners.max(axis=0) - obs.corners.min(axis=0)) / 2
+        self.sides_px.append(obs.mean_side_px)
+        self.lo_px = np.minimum(self.lo_px, c)
+        self.hi_px = np.maximum(self.hi_px, c)
+        self.last_frame = k
+        self.full_scans_while_lost = 0
+
+    @property
+    def side_px(self) -> float:
+        return float(np.median(self.sides_px))
+
+    def predict(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Extrapolated centre at frame k and its motion margin.
+
+        Lagrange extrapolation through the last 1-3 detections (constant position,
+        velocity or acceleration).
+
+        Returns
+        -------
+        centre_px : np.ndarray
+            (2,) predicted [u, v], px.
+        margin_px : np.ndarray
+            (2,) half-size to add to the crop for the prediction's uncertainty, px.
+        """
+        t = np.asarray(self.frames, dtype=np.float64)
+        y = np.asarray(self.centres)  # (n, 2)
+        n = len(t)
+        weights = np.ones(n)
+        for i in range(n):
+            for j in range(n):
+                if j != i:
+                    weights[i] *= (k - t[j]) / (t[i] - t[j])
+        pred = weights @ y
+        gap = k - t[-1]
+        step = np.abs(pred - y[-1])
+        margin = 0.5 * step + 1.0 * gap
+        if n >= 2:  # velocity uncertainty grows with the gap
+            vel = np.abs(y[-1] - y[-2]) / (t[-1] - t[-2])
+            margin += 0.25 * vel * gap
+        return pred, margin
+
+
+def _merge_rects(rects: list[list[float]]) -> list[list[float]]:
+    """Union overlapping rectangles [x0, y0, x1, y1] until none overlap."""
+    rects = [list(r) for r in rects]
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(rects)):
+            for j in range(i + 1, len(rects)):
+                a, b = rects[i], rects[j]
+                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                    rects[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+                    del rects[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return rects
+
+
+class _TagTracker:
+    """Per-video state of the tracking strategy."""
+
+    def __init__(self, expected_ids: set[int], config: DetectorConfig, width: int, height: int):
+        self.expected_ids = set(int(i) for i in expected_ids)
+        self.config = config
+        self.width, self.height = width, height
+        self.tracks: dict[int, _Track] = {}
+        self.last_full = None
+        self.fruitless_full = 0  # consecutive full scans that found no new tag
+        self.stats = {"frames": 0, "full_scans": 0, "crops": 0, "crop_retries": 0,
+                      "crop_px": 0, "rejected_size": 0}
+
+    # ---- decisions -------------------------------------------------------------------
+    def _needs_full(self, k: int) -> bool:
+        cfg = self.config
+        if cfg.strategy == "full" or self.last_full is None:
+            return True
+        since = k - self.last_full
+        if since >= cfg.full_frame_every:
+            return True
+        if self.fruitless_full < cfg.search_scans and not self.expected_ids <= self.tracks.keys():
+            return True  # expected tags never seen yet: keep looking, a few frames in a row
+        if since < cfg.min_full_gap_frames:
+            return False
+        for tr in self.tracks.values():
+            if k - tr.last_frame > cfg.coast_frames and tr.full_scans_while_lost < cfg.lost_full_scans:
+                return True  # lost: its prediction is unreliable
+        return False
+
+    def _crop_for(self, tr: _Track, k: int) -> tuple[list[float], np.ndarray | None]:
+        """Crop rectangle [x0, y0, x1, y1] for a tracked tag and its predicted centre."""
+        cfg = self.config
+        ext = tr.half_extent_px * cfg.crop_scale + cfg.crop_pad_px
+        ext = np.maximum(ext, cfg.crop_half_px)
+        gap = k - tr.last_frame
+        if gap <= cfg.coast_frames:
+            pred, margin = tr.predict(k)
+            lo, hi = pred - ext - margin, pred + ext + margin
+        else:  # prediction unreliable: the range the tag has been seen in, grown by
+            # how far its fastest observed motion takes it in the gap (capped)
+            pred = None
+            grow = np.minimum(tr.max_speed_px * gap, cfg.lost_grow_max * tr.half_extent_px)
+            lo, hi = tr.lo_px - ext - grow, tr.hi_px + ext + grow
+        return [lo[0], lo[1], hi[0] + 1, hi[1] + 1], pred
+
+    # ---- acceptance -----------------------------------------------------------------
+    def _accept(self, obs: TagObservation) -> bool:
+        if obs.tag_id not in self.expected_ids:
+            return False
+        tr = self.tracks.get(obs.tag_id)
+        if tr is not None and tr.sides_px:
+            if abs(obs.mean_side_px / tr.side_px - 1.0) > self.config.size_tolerance:
+                self.stats["rejected_size"] += 1
+                return False
+        return True
+
+    @staticmethod
+    def _keep_best(best: dict[int, TagObservation], observations: list[TagObservation]) -> None:
+        for obs in observations:
+            cur = best.get(obs.tag_id)
+            if cur is None or obs.decision_margin > cur.decision_margin:
+                best[obs.tag_id] = obs
+
+    # ---- one frame -------------------------------------------------------------------
+    def process(self, k: int, gray: np.ndarray) -> list[TagObservation]:
+        cfg = self.config
+        self.stats["frames"] += 1
+        best: dict[int, TagObservation] = {}
+        if self._needs_full(k):
+            self._keep_best(best, [o for o in detect_frame(gray, cfg) if self._accept(o)])
+            self.last_full = k
+            self.stats["full_scans"] += 1
+            for tid, tr in self.tracks.items():
+                if tid not in best and k - tr.last_frame > cfg.coast_frames:
+                    tr.full_scans_while_lost += 1
+            new = best.keys() - self.tracks.keys()
+            self.fruitless_full = 0 if new else self.fruitless_full + 1
+        if cfg.strategy == "track":
+            # crops for tracked tags not found yet in this frame
+            wanted = {tid: self._crop_for(tr, k) for tid, tr in self.tracks.items()
+                      if tid not in best}
+            if wanted:
+                rects = [r for r, _ in wanted.values()]
+                rects = [[max(r[0], 0), max(r[1], 0), min(r[2], self.width), min(r[3], self.height)]
+                         for r in _merge_rects(rects)]
+                # even origins: a quad_decimate 2 scan of a crop samples the same grid
+                # as one of the full frame
+                rects = [[2 * int(r[0] // 2), 2 * int(r[1] // 2), int(np.ceil(r[2])), int(np.ceil(r[3]))]
+                         for r in rects if r[2] > r[0] and r[3] > r[1]]
+                area = sum((r[2] - r[0]) * (r[3] - r[1]) for r in rects)
+                if area > cfg.max_crop_area_frac * self.width * self.height and self.last_full != k:
+                    self._keep_best(best, [o for o in detect_frame(gray, cfg) if self._accept(o)])
+                    self.last_full = k
+                    self.stats["full_scans"] += 1
+                else:
+                    for rect in rects:
+                        self.stats["crops"] += 1
+                        self.stats["crop_px"] += (rect[2] - rect[0]) * (rect[3] - rect[1])
+                        found = [o for o in detect_frame(gray, cfg, region=tuple(rect)) if self._accept(o)]
+                        self._keep_best(best, found)
+                        if cfg.crop_retry_decimate is not None and cfg.crop_retry_decimate != cfg.quad_decimate_crop:
+                            missing = [tid for tid in wanted if tid not in best
+                                       and _rect_contains(rect, wanted[tid][0])]
+                            if missing:
+                                self.stats["crop_retries"] += 1
+                                found = [o for o in detect_frame(gray, cfg, region=tuple(rect),
+                                                                 quad_decimate=cfg.crop_retry_decimate)
+                                         if self._accept(o)]
+                                self._keep_best(best, found)
+        for tid, obs in best.items():
+            tr = self.tracks.get(tid)
+            if tr is None:
+                tr = self.tracks[tid] = _Track(cfg.history_len)
+            tr.add(k, obs)
+        return list(best.values())
+
+
+def _rect_contains(outer: list[int], inner: list[float]) -> bool:
+    """Whether the centre of rectangle ``inner`` lies in ``outer`` (both [x0, y0, x1, y1])."""
+    cx, cy = (inner[0] + inner[2]) / 2, (inner[1] + inner[3]) / 2
+    return outer[0] <= cx < outer[2] and outer[1] <= cy < outer[3]
+
+
+def observations_to_frame(rows: list[tuple[int, TagObservation]], source: str = "raw") -> pd.DataFrame:
+    """Detections -> the detections table (see :func:`detect_video` for the columns)."""
+    if not rows:
+        df = pd.DataFrame({c: pd.Series(dtype=t) for c, t in [
+            ("frame", "int64"), ("tag_id", "int64"), ("u", "float64"), ("v", "float64"),
+            ("corners", "object"), ("decision_margin", "float64"), ("hamming", "int64"),
+            ("source", "object")]})
+        return df
+    df = pd.DataFrame({
+        "frame": np.array([k for k, _ in rows], dtype=np.int64),
+        "tag_id": np.array([o.tag_id for _, o in rows], dtype=np.int64),
+        "u": np.array([o.u for _, o in rows], dtype=np.float64),
+        "v": np.array([o.v for _, o in rows], dtype=np.float64),
+        "corners": [o.corners.tolist() for _, o in rows],
+        "decision_margin": np.array([o.decision_margin for _, o in rows], dtype=np.float64),
+        "hamming": np.array([o.hamming for _, o in rows], dtype=np.int64),
+        "source": source,
+    })
+    return df.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
+
+
+def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfig | None = None,
+                 progress: bool = True, desc: str | None = None, start_frame: int = 0,
+                 stop_frame: int | None = None) -> pd.DataFrame:
+    """Detect the expected tags in every frame of a video.
+
+    With ``config.strategy == "track"``: a full-frame scan at the first frame,
+    every ``config.full_frame_every`` frames, and when a tag has been missed for
+    more than ``config.coast_frames`` frames (at most every
+    ``config.min_full_gap_frames``); in the other frames, crops around each tracked
+    tag's extrapolated position (or, once its prediction is unreliable, around the
+    range of positions it has been seen at), merged where they overlap. On
+    full-scan frames, tracked tags the full scan missed are searched in crops as
+    well. ``strategy == "full"`` scans every full frame (the baseline).
+
+    Parameters
+    ----------
+    path : str or Path
+        Video file.
+    expected_ids : set of int
+        Tag ids that may appear; any other id is a false positive.
+    config : DetectorConfig, optional
+    progress : bool
+        Show a tqdm progress bar.
+    desc : str, optional
+        Progress bar label (default: the file name).
+    start_frame, stop_frame : int
+        Frame range (see :func:`shakecam.video.iter_gray_frames`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per (frame, tag) found, sorted by frame, tag_id:
+        frame (int64), tag_id (int64), u, v (float64, px, centre = mean of the
+        corners, OpenCV convention), corners (object: a list of 4 [u, v] lists,
+        [TL, TR, BR, BL]; pyarrow writes list<list<double>>), decision_margin
+        (float64), hamming (int64), source (str, "raw").
+        ``df.attrs["detect_stats"]`` counts full scans, crops and rejections.
+
+    Raises
+    ------
+    VideoError
+        Unreadable video (see :mod:`shakecam.video`).
+    """
+    path = Path(path)
+    config = config or DetectorConfig()
+    if not expected_ids:
+        raise VideoError(path, "expected_ids", "no tag ids to look for")
+    info = probe_video(path)
+    if config.strategy == "track" and config.quad_decimate_full > 1.0:
+        config = choose_full_frame_decimate(path, set(expected_ids), config, start_frame)
+    tracker = _TagTracker(set(expected_ids), config, info.width, info.height)
+    rows: list[tuple[int, TagObservation]] = []
+    stop = info.n_frames if stop_frame is None else min(stop_frame, info.n_frames)
+    with tqdm(total=max(stop - start_frame, 0), desc=desc or path.name, unit="frame",
+              disable=not progress, leave=False) as bar:
+        for k, gray in iter_gray_frames(path, start_frame, stop_frame):
+            for obs in tracker.process(k, gray):
+                rows.append((k, obs))
+            bar.update(1)
+    df = observations_to_frame(rows)
+    df.attrs["detect_stats"] = dict(tracker.stats)
+    df.attrs["detect_config"] = asdict(config)
+    log.info("%s: %d detections in %d frames (%s)", path.name, len(df), tracker.stats["frames"],
+             ", ".join(f"{k}={v}" for k, v in tracker.stats.items()))
+    return df
+
+
+def choose_full_frame_decimate(path: Path, expected_ids: set[int], config: DetectorConfig,
+                               frame: int = 0) -> DetectorConfig:
+    """Full-frame decimation for this video: the configured one unless it loses tags.
+
+    Decimation 2 is 4x faster and finds the same tags when they are large enough in the
+    image; small tags (about < 25 px, e.g. 640x360 video) are lost by it. Both are tried
+    on the first frame; if the decimated scan finds fewer expected tags, full scans of
+    this video run at decimation 1.
+    """
+    from dataclasses import replace
+
+    for _, gray in iter_gray_frames(path, frame, frame + 1):
+        coarse = {o.tag_id for o in detect_frame(gray, config) if o.tag_id in expected_ids}
+        fine = {o.tag_id for o in detect_frame(gray, config, quad_decimate=1.0) if o.tag_id in expected_ids}
+        if len(fine - coarse) > 0:
+            log.info("%s: quad_decimate %.1f misses %d of %d tags on frame %d; full scans at 1.0",
+                     path.name, config.quad_decimate_full, len(fine - coarse), len(fine), frame)
+            return replace(config, quad_decimate_full=1.0)
+    return config

@@ -1,0 +1,192 @@
+"""shakecam.detect on synthetic H.264 videos with exact truth (tests/synth_tags.py)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from shakecam.detect import DetectorConfig, detect_frame, detect_video, get_detector
+from shakecam.errors import VideoError
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synth_tags import SynthScene, SynthTag, _render_tag, _tag_fine, background, write_video  # noqa: E402
+
+EXPECTED = {0, 3, 7, 12, 21, 30}
+STRANGER = 17  # present in the video, not expected: must never be reported
+
+
+def _scene(exposure_s: float = 0.0, amp_px: float = 7.0, freq_hz: float = 1.5, n_frames: int = 36):
+    tags = []
+    rng = np.random.default_rng(3)
+    for i, tid in enumerate(sorted(EXPECTED) + [STRANGER]):
+        r, c = divmod(i, 4)
+        tags.append(SynthTag(tid, 70 + 110 * c + rng.uniform(0, 1), 70 + 120 * r + rng.uniform(0, 1),
+                             cell_px=6 + i % 3, amp_u_px=amp_px, amp_v_px=0.3 * amp_px,
+                             freq_hz=freq_hz, phase_rad=i))
+    return SynthScene(width=480, height=300, n_frames=n_frames, tags=tags, exposure_s=exposure_s,
+                      n_sub=12, seed=5)
+
+
+@pytest.fixture(scope="module")
+def sharp_clip(tmp_path_factory):
+    path = tmp_path_factory.mktemp("detect") / "sharp.mp4"
+    truth = write_video(_scene(), path)
+    return path, truth[truth.tag_id != STRANGER].reset_index(drop=True)
+
+
+@pytest.fixture(scope="module")
+def sharp_results(sharp_clip):
+    path, _ = sharp_clip
+    return {s: detect_video(path, EXPECTED, DetectorConfig(strategy=s, full_frame_every=15), progress=False)
+            for s in ("full", "track")}
+
+
+def _match(df: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
+    return truth.merge(df, on=["frame", "tag_id"], how="left", suffixes=("_true", ""))
+
+
+@pytest.mark.parametrize("strategy", ["full", "track"])
+def test_sharp_recall_accuracy_no_false_positives(sharp_clip, sharp_results, strategy):
+    _, truth = sharp_clip
+    df = sharp_results[strategy]
+    assert list(df.columns) == ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source"]
+    assert df["frame"].dtype == np.int64 and df["tag_id"].dtype == np.int64 and df["hamming"].dtype == np.int64
+    assert set(df["tag_id"]) == EXPECTED  # ids right; the unexpected tag never reported
+    assert not df.duplicated(["frame", "tag_id"]).any()
+    m = _match(df, truth)
+    assert m["u"].notna().all(), "recall must be 100% on sharp frames"
+    assert len(df) == len(truth), "no detection without a true tag behind it"
+    du, dv = m["u"] - m["u_true"], m["v"] - m["v_true"]
+    # pupil's edge refinement leaves a ~-0.1 px bias on both axes (docs/detection.md)
+    for d in (du, dv):
+        assert np.sqrt(np.mean(d**2)) < 0.15
+        assert abs(d.mean()) < 0.15
+        assert d.abs().max() < 0.35
+    corners = np.array(df["corners"].tolist())  # (N, 4, 2)
+    np.testing.assert_allclose(corners.mean(axis=1), df[["u", "v"]].to_numpy(), atol=1e-9)
+    assert (df["source"] == "raw").all() and (df["decision_margin"] > 100).all()
+
+
+def test_tracking_matches_full_frame_baseline(sharp_results):
+    full, track = sharp_results["full"], sharp_results["track"]
+    assert track.attrs["detect_stats"]["full_scans"] < full.attrs["detect_stats"]["full_scans"] / 4
+    pairs = full[["frame", "tag_id"]].merge(track, on=["frame", "tag_id"], how="outer", indicator=True)
+    assert (pairs["_merge"] == "both").all()
+    m = full.merge(track, on=["frame", "tag_id"], suffixes=("_full", "_track"))
+    assert np.abs(m["u_full"] - m["u_track"]).max() < 0.3
+    assert np.abs(m["v_full"] - m["v_track"]).max() < 0.3
+
+
+def test_tracking_at_least_as_good_under_blur(tmp_path):
+    """1/60 s exposure, 44 px at 3 Hz: streaks up to ~16 px, past the blur cliff (~2 cells)."""
+    path = tmp_path / "blur.mp4"
+    truth = write_video(_scene(exposure_s=1 / 60, amp_px=44.0, freq_hz=3.0, n_frames=48), path)
+    truth = truth[truth.tag_id != STRANGER]
+    assert truth["blur_px"].max() > 14
+    recall = {}
+    for strategy in ("full", "track"):
+        df = detect_video(path, EXPECTED, DetectorConfig(strategy=strategy), progress=False)
+        m = _match(df, truth)
+        recall[strategy] = m["u"].notna().mean()
+        assert len(df) == m["u"].notna().sum()  # no false positives
+        sharp = m[m["blur_px"] < 6]
+        assert sharp["u"].notna().all()  # mildly blurred frames: all found
+    assert recall["track"] >= recall["full"] > 0.75
+
+
+def _single_tag_image(tag_id: int, u: float, v: float, rotation_k: int = 0) -> np.ndarray:
+    fine = np.ascontiguousarray(np.rot90(_tag_fine(tag_id, 8, 2), rotation_k))
+    frame = np.full((200, 240), 180.0, np.float32)
+    _render_tag(frame, fine, SynthTag(tag_id, u, v, cell_px=8), np.array([u]), np.array([v]), 2)
+    return np.rint(frame).astype(np.uint8)
+
+
+def test_corner_convention_and_order():
+    u, v, half = 120.25, 95.5, 28.0  # 56 px tag
+    gray = _single_tag_image(5, u, v)
+    (obs,) = detect_frame(gray, DetectorConfig())
+    assert obs.tag_id == 5 and obs.hamming == 0
+    expected = np.array([[u - half, v - half], [u + half, v - half], [u + half, v + half], [u - half, v + half]])
+    np.testing.assert_allclose(obs.corners, expected, atol=0.25)  # [TL, TR, BR, BL], OpenCV pixels
+    assert obs.u == pytest.approx(u, abs=0.2) and obs.v == pytest.approx(v, abs=0.2)
+    # same corners, same order as OpenCV aruco (the reference convention), also rotated
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    aruco = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_25h9), params)
+    for rot in range(4):
+        gray = _single_tag_image(5, u, v, rot)
+        (obs,) = detect_frame(gray, DetectorConfig())
+        corners, ids, _ = aruco.detectMarkers(gray)
+        assert np.asarray(ids).reshape(-1).tolist() == [5]  # OpenCV 5: ids shape (N,)
+        # aruco's own sub-pixel corners are off by up to ~0.3 px here; 1 px checks the order
+        np.testing.assert_allclose(obs.corners, corners[0].reshape(4, 2), atol=1.0)
+    # a crop returns full-frame coordinates
+    (crop_obs,) = detect_frame(gray, DetectorConfig(), region=(60, 40, 190, 160), quad_decimate=2.0)
+    np.testing.assert_allclose(crop_obs.corners, obs.corners, atol=0.05)
+
+
+def test_no_false_positives_from_texture():
+    rng = np.random.default_rng(11)
+    cfg = DetectorConfig()
+    for _ in range(3):
+        bg = background(640, 360, rng) + rng.normal(0, 2, (360, 640))
+        gray = np.clip(np.rint(bg), 0, 255).astype(np.uint8)
+        assert detect_frame(gray, cfg) == []
+        assert detect_frame(gray, cfg, quad_decimate=1.0) == []
+
+
+def test_detector_cache_and_decode_sharpening():
+    a = get_detector("tag25h9", 2.0, decode_sharpening=0.25)
+    assert get_detector("tag25h9", 2.0, decode_sharpening=0.25) is a
+    assert a.tag_detector_ptr.contents.decode_sharpening == pytest.approx(0.25)  # not int(0.25) == 0
+    with pytest.raises(ValueError, match="unknown AprilTag family"):
+        get_detector("tag99h1")
+
+
+def test_many_detectors_exit_cleanly():
+    """pupil's Detector.__del__ corrupts the heap; ours are never freed: exit code 0, no malloc abort."""
+    code = textwrap.dedent("""
+        import gc
+        import numpy as np
+        from shakecam.detect import DetectorConfig, detect_frame, get_detector
+        img = np.full((120, 160), 200, np.uint8)
+        for i in range(12):
+            cfg = DetectorConfig(family=["tag25h9", "tag36h11", "tag16h5"][i % 3],
+                                 quad_decimate_full=1.0 + (i % 4) / 2)
+            detect_frame(img, cfg)
+            detect_frame(img, cfg, region=(10, 10, 90, 90))
+            get_detector(cfg.family, 3.0 + i)
+            gc.collect()
+        print("ok")
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert "malloc" not in proc.stderr and "ok" in proc.stdout
+
+
+def test_parquet_schema(sharp_results, tmp_path):
+    df = sharp_results["track"]
+    path = tmp_path / "cam.parquet"
+    df.to_parquet(path, index=False)
+    schema = pq.read_schema(path)
+    assert schema.field("corners").type == pa.list_(pa.list_(pa.float64()))
+    back = pd.read_parquet(path)
+    assert np.array(back["corners"].map(lambda c: np.stack(c)).tolist()).shape == (len(df), 4, 2)
+
+
+def test_detect_video_errors(tmp_path):
+    with pytest.raises(VideoError, match="missing.mp4: file not found"):
+        detect_video(tmp_path / "missing.mp4", {1}, progress=False)
+    with pytest.raises(VideoError, match="expected_ids"):
+        detect_video(tmp_path / "missing.mp4", set(), progress=False)
+    with pytest.raises(ValueError, match="strategy"):
+        DetectorConfig(strategy="magic")

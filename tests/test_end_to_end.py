@@ -1,0 +1,111 @@
+"""End to end through the command line, as a lab user runs it.
+
+- the simulator's smoke campaign: sync against truth, base RMSE, Table-2 metrics;
+- an independent simulator's campaign (tests/data/tiny-independent, made by a simulator
+  that is not ours): catches misreadings of the contract that our simulator would share;
+- bad input: one line naming the file and the field, exit code 2, nothing written.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from conftest import DATA, run_cli
+from shakecam.io import read_json
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def smoke_results(smoke_campaign, tmp_path_factory):
+    out = tmp_path_factory.mktemp("results") / "smoke"
+    r = run_cli("run", str(smoke_campaign), "--out", str(out), "--evaluate", "--no-progress")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    return out, r.stdout
+
+
+def test_smoke_run_writes_the_contract(smoke_results, smoke_campaign):
+    out, stdout = smoke_results
+    cams = yaml.safe_load((smoke_campaign / "campaign.yaml").read_text())["cameras"]
+    for cam in cams:
+        det = pd.read_parquet(out / "detections" / f"{cam}.parquet")
+        assert {"frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "source"} <= set(det.columns)
+        assert set(det["source"]) == {"raw"}
+        assert np.all(np.diff(det["frame"].to_numpy()) >= 0)
+    sync = read_json(out / "sync.json")
+    assert set(sync) == set(cams)
+    for s in sync.values():
+        assert {"offset_s", "drift_ppm", "confidence"} <= set(s)
+    disp = pd.read_parquet(out / "displacement.parquet")
+    assert {"time_s", "tag_id", "view", "x_mm", "y_mm", "z_mm", "source"} <= set(disp.columns)
+    assert {"all", *cams} <= set(disp["view"])
+    assert "Table 2" in stdout and "mis" in stdout
+
+
+def test_smoke_sync_and_displacement_against_truth(smoke_results):
+    out, _ = smoke_results
+    m = read_json(out / "metrics.json")
+    for cam, e in m["truth"]["sync_error"].items():
+        assert abs(e["offset_error_ms"]) < 0.5, (cam, e)
+        assert abs(e["drift_error_ppm"]) < 30, (cam, e)
+    base = m["truth"]["base_multiview"]
+    assert base["rmse_x_mm"] < 0.5, base
+    assert base["coverage_min"] > 0.95, base
+    for cam, p in m["poses"].items():
+        assert p["reprojection_rms_px"] < 1.0, (cam, p)
+
+
+def test_smoke_rerun_of_a_step_is_byte_identical(smoke_results, smoke_campaign):
+    out, _ = smoke_results
+    before = (out / "displacement.parquet").read_bytes()
+    r = run_cli("measure", str(smoke_campaign), "--out", str(out))
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (out / "displacement.parquet").read_bytes() == before
+
+
+def test_independent_campaign(tmp_path):
+    """A campaign from a simulator that is not ours: clocks, signs, units and conventions."""
+    campaign = tmp_path / "tiny"
+    shutil.copytree(DATA / "tiny-independent", campaign)
+    out = tmp_path / "res"
+    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    m = read_json(out / "metrics.json")
+    err = m["truth"]["sync_error"]["cam2"]
+    assert abs(err["offset_error_ms"]) < 1.0, err
+    for cam, p in m["poses"].items():
+        assert p["reprojection_rms_px"] < 1.0, (cam, p)
+    base = m["truth"]["base_multiview"]
+    assert base["rmse_x_mm"] < 0.6, base
+    assert m["lvdt"]["rmse_mm"] < 0.8, m["lvdt"]
+    assert abs(m["lvdt"]["offset_s"] - (-0.2)) < 0.005, m["lvdt"]
+
+
+def test_bad_input_is_one_line_naming_file_and_field(tmp_path):
+    campaign = tmp_path / "tiny"
+    shutil.copytree(DATA / "tiny-independent", campaign)
+    doc = yaml.safe_load((campaign / "campaign.yaml").read_text())
+    doc["tag_family"] = "tag99h1"
+    (campaign / "campaign.yaml").write_text(yaml.safe_dump(doc))
+    out = tmp_path / "res"
+    r = run_cli("run", str(campaign), "--out", str(out))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "campaign.yaml: tag_family" in lines[0], r.stderr
+    assert not out.exists()
+
+    doc["tag_family"] = "tag25h9"
+    (campaign / "campaign.yaml").write_text(yaml.safe_dump(doc))
+    (campaign / "videos" / "cam2.mp4").write_bytes(b"not a video at all")
+    r = run_cli("run", str(campaign), "--out", str(out))
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cam2.mp4" in lines[0], r.stderr
+    assert "Traceback" not in r.stderr
+    assert not out.exists()
