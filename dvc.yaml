@@ -1,66 +1,121 @@
 # The demo campaign, end to end. `dvc repro` reruns exactly the stages whose
 # dependencies (data, code, params) changed, and what follows them.
+# Each stage calls one `shakecam` step; each step reads and writes files of the
+# results folder (docs/architecture.md, "Results folder layout").
+vars:
+  - campaign: data/campaigns/demo
+  - results: data/results/demo
+
 stages:
   simulate:
-    cmd: shakecam simulate --scenario ${simulate.scenario} --seed ${simulate.seed} --out data/campaigns/demo --no-progress
+    cmd: shakecam simulate --scenario ${simulate.scenario} --seed ${simulate.seed} --out ${campaign} --no-progress
     deps:
       - shakecam/simulate
     params:
       - simulate
     outs:
-      - data/campaigns/demo
+      - ${campaign}
+
   detect:
-    cmd: shakecam detect data/campaigns/demo --out data/results/demo --no-progress
+    cmd: shakecam detect ${campaign} --out ${results} --no-progress
     deps:
-      - data/campaigns/demo/campaign.yaml
-      - data/campaigns/demo/videos
+      - ${campaign}/campaign.yaml
+      - ${campaign}/videos
       - shakecam/detect.py
       - shakecam/video.py
       - shakecam/clocks.py
     params:
       - detect
     outs:
-      - data/results/demo/stages/detect
+      - ${results}/stages/detect
+
   sync:
-    cmd: shakecam sync data/campaigns/demo --out data/results/demo
+    cmd: shakecam sync ${campaign} --out ${results}
     deps:
-      - data/campaigns/demo/campaign.yaml
-      - data/campaigns/demo/videos
-      - data/results/demo/stages/detect
+      - ${campaign}/campaign.yaml
+      - ${campaign}/videos
+      - ${results}/stages/detect
       - shakecam/sync.py
       - shakecam/geometry.py
       - shakecam/measure.py
     params:
       - sync
     outs:
-      - data/results/demo/sync.json
-      - data/results/demo/poses.json
-  measure:
-    cmd: shakecam measure data/campaigns/demo --out data/results/demo
+      - ${results}/sync.json
+      - ${results}/poses.json
+
+  restore:
+    cmd: shakecam restore ${campaign} --out ${results}
     deps:
-      - data/campaigns/demo/campaign.yaml
-      - data/results/demo/stages/detect
-      - data/results/demo/sync.json
-      - data/results/demo/poses.json
+      - ${campaign}/campaign.yaml
+      - ${campaign}/videos
+      - ${results}/stages/detect
+      - ${results}/sync.json
+      - ${results}/poses.json
+      - shakecam/restore.py
+    params:
+      - restore
+    outs:
+      - ${results}/stages/restore
+
+  measure:
+    cmd: shakecam measure ${campaign} --out ${results}
+    deps:
+      - ${campaign}/campaign.yaml
+      - ${results}/stages/detect
+      - ${results}/stages/restore
+      - ${results}/sync.json
+      - ${results}/poses.json
       - shakecam/measure.py
       - shakecam/geometry.py
     params:
       - measure
     outs:
-      - data/results/demo/detections
-      - data/results/demo/displacement.parquet
-  evaluate:
-    cmd: shakecam evaluate data/campaigns/demo data/results/demo
+      - ${results}/detections
+      - ${results}/stages/measure
+
+  smooth:
+    cmd: shakecam smooth ${campaign} --out ${results}
     deps:
-      - data/campaigns/demo
-      - data/results/demo/detections
-      - data/results/demo/displacement.parquet
-      - data/results/demo/sync.json
-      - data/results/demo/poses.json
+      - ${campaign}/campaign.yaml
+      - ${results}/stages/detect
+      - ${results}/stages/measure
+      - shakecam/fill.py
+      - shakecam/smooth.py
+    params:
+      - smooth
+    outs:
+      - ${results}/displacement.parquet
+      - ${results}/stages/smooth
+
+  sysid:
+    cmd: shakecam sysid ${campaign} --out ${results}
+    deps:
+      - ${campaign}/campaign.yaml
+      - ${results}/displacement.parquet
+      - shakecam/modal.py
+      - shakecam/sysid.py
+    params:
+      - sysid
+    outs:
+      - ${results}/modal.json
+      - ${results}/stages/sysid
+
+  evaluate:
+    cmd: shakecam evaluate ${campaign} ${results}
+    deps:
+      - ${campaign}
+      - ${results}/detections
+      - ${results}/displacement.parquet
+      - ${results}/modal.json
+      - ${results}/sync.json
+      - ${results}/poses.json
       - shakecam/metrics.py
       - shakecam/evaluate.py
+      - shakecam/report.py
     params:
       - metrics
     metrics:
-      - data/results/demo/metrics.json:
-          cache: false
+      - ${results}/metrics.json
+    outs:
+      - ${results}/report.html

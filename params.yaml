@@ -19,5 +19,49 @@ sync:
 measure:
   max_interp_gap_frames: 1
   min_views: 2
+smooth:
+  views: [all, single]
+  single_views: gaps
+  model: auto
+  candidates: [wna, wnj, oscillators]
+  modal_frequencies_hz: null
+  n_modes: 1
+  damping_ratio: 0.02
+  fit_modal: false
+  offset: false
+  heldout_fraction: 0.1
+  heldout_near_gaps_s: 0.5
+  seed: 0
+  maxiter: 40
+  em_iterations: 5
+  min_r_mm2: 1.0e-4
 metrics:
   windows: auto
+sysid:
+  segment: free
+  n_modes: 3
+  methods: [fdd, sobi, ssi]
+  f_range_hz: null
+  fdd_segment_s: null
+  free_threshold: 0.05
+  envelope_window_s: 0.2
+  free_guard_s: 0.05
+  min_free_s: 2.0
+restore:
+  enabled: true
+  methods: [deconv]
+  tags: tracked
+  wiener_k: [0.01, 0.03]
+  length_factors: [1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12]
+  quad_decimates: [2.0, 1.0]
+  all_lengths: false
+  max_gap_frames: 15
+  cross_camera: true
+  n_sigma: 3.0
+  position_floor_px: 2.0
+  max_position_error_px: 15.0
+  max_position_side_frac: 0.5
+  size_tolerance: 0.25
+  min_blur_px: 2.0
+  max_blur_px: 80.0
+  output_encoding: linear

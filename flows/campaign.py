@@ -1,6 +1,6 @@
-"""Flows for one campaign: simulate, detect (cameras in parallel), sync, measure, metrics.
+"""Flows for one campaign: simulate, detect (cameras in parallel), then the merge steps.
 
-The same flow runs on the default local task runner (threads) or on a Dask cluster:
+The same flows run on the default local task runner (threads) or on a Dask cluster:
 ``task_runner_for(dask_address)`` picks the runner; nothing else changes.
 """
 
@@ -10,6 +10,15 @@ from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
 from tasks import steps
+
+#: the merge steps after detection, in pipeline order (each one reads the previous ones' files)
+MERGE_STEPS = {
+    "sync": steps.synchronise,
+    "restore": steps.restore,
+    "measure": steps.measure,
+    "smooth": steps.smooth,
+    "sysid": steps.identify,
+}
 
 
 def task_runner_for(dask_address: str | None, max_workers: int | None = None):
@@ -21,7 +30,7 @@ def task_runner_for(dask_address: str | None, max_workers: int | None = None):
     return ThreadPoolTaskRunner(max_workers=max_workers)
 
 
-@flow(name="simulate-campaign", log_prints=False)
+@flow(name="simulate-campaign")
 def simulate_flow(scenario: str, out_dir: str, seed: int = 0, progress: bool = True) -> str:
     return steps.simulate(scenario, out_dir, seed, progress)
 
@@ -34,28 +43,35 @@ def detect_flow(campaign_dir: str, results_dir: str, params: dict, progress: boo
     return [f.result() for f in futures]
 
 
-@flow(name="sync-campaign")
-def sync_flow(campaign_dir: str, results_dir: str, params: dict) -> str:
-    return steps.synchronise(campaign_dir, results_dir, params)
-
-
-@flow(name="measure-campaign")
-def measure_flow(campaign_dir: str, results_dir: str, params: dict) -> str:
-    return steps.measure(campaign_dir, results_dir, params)
+@flow(name="campaign-step", flow_run_name="{step}")
+def step_flow(step: str, campaign_dir: str, results_dir: str, params: dict):
+    """One merge step alone (what a dvc.yaml stage runs)."""
+    return MERGE_STEPS[step](campaign_dir, results_dir, params)
 
 
 @flow(name="evaluate-campaign")
 def evaluate_flow(campaign_dir: str, results_dir: str, params: dict, with_truth: bool = True) -> tuple[str, str]:
-    return steps.metrics(campaign_dir, results_dir, params, with_truth)
+    """metrics.json (with the errors against truth/ when present) and report.html."""
+    out = steps.metrics(campaign_dir, results_dir, params, with_truth)
+    steps.report(results_dir, campaign_dir)
+    return out
 
 
 @flow(name="process-campaign")
 def process_campaign(campaign_dir: str, results_dir: str, params: dict, evaluate: bool = False,
                      progress: bool = True) -> tuple[str, str]:
-    """The whole campaign: detect (parallel per camera) -> sync -> measure -> metrics."""
+    """The whole campaign: detect (parallel per camera) -> sync -> restore -> measure -> smooth
+    -> sysid -> metrics -> report."""
     cameras = steps.validate(campaign_dir)
     futures = [steps.detect_camera.submit(campaign_dir, results_dir, cam, params, progress) for cam in cameras]
     [f.result() for f in futures]
-    steps.synchronise(campaign_dir, results_dir, params)
-    steps.measure(campaign_dir, results_dir, params)
-    return steps.metrics(campaign_dir, results_dir, params, evaluate)
+    for task in MERGE_STEPS.values():
+        task(campaign_dir, results_dir, params)
+    out = steps.metrics(campaign_dir, results_dir, params, evaluate)
+    steps.report(results_dir, campaign_dir)
+    return out
+
+
+@flow(name="build-report")
+def report_flow(results_dir: str, campaign_dir: str | None = None) -> str:
+    return steps.report(results_dir, campaign_dir)

@@ -80,17 +80,18 @@ def cmd_detect(args) -> int:
     return 0
 
 
-def cmd_sync(args) -> int:
-    from flows.campaign import sync_flow
+def cmd_step(args) -> int:
+    from flows.campaign import step_flow
 
-    print(sync_flow(str(args.campaign), str(args.out), _params(args.params)))
+    out = step_flow(args.command, str(args.campaign), str(args.out), _params(args.params))
+    print("\n".join(out) if isinstance(out, list) else out)
     return 0
 
 
-def cmd_measure(args) -> int:
-    from flows.campaign import measure_flow
+def cmd_report(args) -> int:
+    from flows.campaign import report_flow
 
-    print(measure_flow(str(args.campaign), str(args.out), _params(args.params)))
+    print(report_flow(str(args.results), str(args.campaign) if args.campaign else None))
     return 0
 
 
@@ -138,8 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, func, helptext in (("run", cmd_run, "the whole pipeline for one campaign"),
                                  ("detect", cmd_detect, "detect tags in every camera (parallel)"),
-                                 ("sync", cmd_sync, "audio + motion sync and camera poses"),
-                                 ("measure", cmd_measure, "displacements (single view, pairs, all)")):
+                                 ("sync", cmd_step, "audio + motion sync and camera poses"),
+                                 ("restore", cmd_step, "restore tags lost to motion blur"),
+                                 ("measure", cmd_step, "displacements (single view, pairs, all)"),
+                                 ("smooth", cmd_step, "Kalman/RTS smoothing and gap filling"),
+                                 ("sysid", cmd_step, "modal identification (FDD, SOBI, SSI)")):
         s = sub.add_parser(name, help=helptext)
         s.add_argument("campaign", type=Path)
         s.add_argument("--out", required=True, type=Path, help="results folder of this campaign")
@@ -150,6 +154,11 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "run":
             s.add_argument("--evaluate", action="store_true", help="also compare with truth/ when present")
         s.set_defaults(func=func)
+
+    s = sub.add_parser("report", help="rebuild report.html from a results folder")
+    s.add_argument("results", type=Path)
+    s.add_argument("--campaign", type=Path, default=None, help="campaign folder (labels, truth)")
+    s.set_defaults(func=cmd_report)
 
     s = sub.add_parser("evaluate", help="metrics.json incl. errors against a synthetic campaign's truth/")
     s.add_argument("campaign", type=Path)

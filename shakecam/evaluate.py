@@ -67,6 +67,16 @@ def displacement_errors(disp: pd.DataFrame, truth: dict[int, tuple[np.ndarray, n
             rec["coverage"] = float(ok.sum() / n_reference_frames)
         key = view if source == "measured" else f"{view}:{source}"
         out.setdefault(key, {})[str(int(tid))] = rec
+        if source == "measured" and "detection_source" in g.columns:
+            # single views: the error of restored detections apart from the raw ones
+            ds = g["detection_source"].to_numpy()[inside][ok]
+            for src in sorted(set(ds) - {"raw"}):
+                es = e[ds == src]
+                if len(es) == 0:
+                    continue
+                out.setdefault(f"{view}:{src}", {})[str(int(tid))] = {
+                    "rmse_x_mm": float(np.sqrt(np.mean(es[:, 0] ** 2))),
+                    "max_abs_x_mm": float(np.max(np.abs(es[:, 0]))), "n": int(len(es))}
     return out
 
 
@@ -79,7 +89,10 @@ def evaluate_results(campaign, results_dir: Path, n_reference_frames: int) -> di
     out: dict = {}
     if (truth_dir / "sync.json").is_file():
         out["sync_error"] = sync_errors(read_json(results_dir / "sync.json"), read_json(truth_dir / "sync.json"))
-    disp = read_parquet(results_dir / "displacement.parquet")
+    disp_path = results_dir / "displacement.parquet"
+    if not disp_path.is_file():
+        disp_path = results_dir / "stages" / "measure" / "displacement.parquet"
+    disp = read_parquet(disp_path)
     truth = load_truth_motion(truth_dir)
     errs = displacement_errors(disp, truth, n_reference_frames)
     out["displacement_error"] = errs

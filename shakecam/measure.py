@@ -123,6 +123,8 @@ def single_view_displacement(det: pd.DataFrame, camera: CameraModel, view: str, 
     out = pd.DataFrame({"time_s": t, "tag_id": tag.astype("int64"), "view": view,
                         "x_mm": d[:, 0], "y_mm": d[:, 1], "z_mm": d[:, 2], "source": "measured",
                         "n_views": np.int64(1)})
+    if "source" in det.columns:  # which detection method found the tag (raw, deconv, ...)
+        out["detection_source"] = det["source"].to_numpy()
     return out.dropna(subset=["x_mm"]).reset_index(drop=True)
 
 

@@ -24,20 +24,33 @@ __all__ = ["auto_windows", "hit_miss_table", "format_hit_miss_table", "lvdt_comp
 def auto_windows(disp: pd.DataFrame, tracked_levels: dict[int, int], t_span: tuple[float, float]) -> dict:
     """The paper's mild / medium / severe windows: the three seconds before resonance.
 
-    Resonance = the time of the largest measured |x| of the uppermost tracked level (best
-    multi-view, else any view). Also returns "all" = the whole record.
+    In the paper (and in a lab's sweep through the first mode) the chirp passes resonance
+    as the excitation ends: the windows are the three 1-s windows before the end of the
+    excitation, found from the table base's measured motion (always detected: the base
+    barely blurs). Without a base level, the peak |x| of the uppermost level is used
+    (biased early when the top tags are lost at the peak). Also returns "all".
     """
+    from .modal import detect_free_vibration
+
     windows = {}
-    top = max(tracked_levels.values())
-    top_ids = [t for t, lv in tracked_levels.items() if lv == top]
-    d = disp[disp["tag_id"].isin(top_ids) & (disp["source"] == "measured")]
-    if "all" in set(d["view"]):
-        d = d[d["view"] == "all"]
-    if len(d):
-        i = int(np.nanargmax(np.abs(d["x_mm"].to_numpy())))
-        t_res = float(d["time_s"].iloc[i])
-        windows = {"mild": [t_res - 3.0, t_res - 2.0], "medium": [t_res - 2.0, t_res - 1.0],
-                   "severe": [t_res - 1.0, t_res]}
+    end = None
+    base_ids = [t for t, lv in tracked_levels.items() if lv == 0]
+    if base_ids:
+        tb, xb = base_displacement(disp, base_ids)
+        if len(tb) > 100:
+            dt = float(np.median(np.diff(tb)))
+            grid = np.arange(tb[0], tb[-1], dt)
+            end = detect_free_vibration(grid, np.interp(grid, tb, xb))["excitation_end_s"]
+    if end is None:
+        top = max(tracked_levels.values())
+        top_ids = [t for t, lv in tracked_levels.items() if lv == top]
+        d = disp[disp["tag_id"].isin(top_ids) & (disp["source"] == "measured")]
+        if "all" in set(d["view"]):
+            d = d[d["view"] == "all"]
+        if len(d):
+            end = float(d["time_s"].iloc[int(np.nanargmax(np.abs(d["x_mm"].to_numpy())))])
+    if end is not None:
+        windows = {"mild": [end - 3.0, end - 2.0], "medium": [end - 2.0, end - 1.0], "severe": [end - 1.0, end]}
     windows["all"] = [float(t_span[0]), float(t_span[1])]
     return windows
 
@@ -61,11 +74,7 @@ def hit_miss_table(campaign, detections: dict[str, pd.DataFrame], infos: dict[st
     tracked = campaign.tracked_tags
     ids = list(tracked)
     if sources_cumulative is None:
-        present = sorted({s for d in detections.values() for s in d["source"].unique()})
-        order = ["raw"] + [s for s in present if s != "raw"]
-        sources_cumulative = [(order[0], [order[0]])]
-        for i, s in enumerate(order[1:], start=1):
-            sources_cumulative.append((s, order[: i + 1]))
+        sources_cumulative = ablation_methods({s for d in detections.values() for s in d["source"].unique()})
     ref = campaign.sync_reference
     frame_t = {c: _frame_times(infos[c], campaign.cameras[c], sync[c]) for c in campaign.cameras}
     out: dict = {}
@@ -122,6 +131,18 @@ def hit_miss_table(campaign, detections: dict[str, pd.DataFrame], infos: dict[st
             out[method][wname] = row
             per_level[method][wname] = lv_row
     return {"windows": windows, "table": out, "misses_per_level": per_level}
+
+
+#: restoration methods in the order of the paper's ablation (Table 2): raw, +GDD, +GLDD, then ours
+ABLATION_ORDER = ("raw", "gdd", "ldd", "deconv")
+ABLATION_NAMES = {"raw": "raw", "gdd": "GDD", "ldd": "GLDD", "deconv": "+deconv"}
+
+
+def ablation_methods(sources: set[str]) -> list[tuple[str, list[str]]]:
+    """Cumulative method rows of the ablation: [("raw", ["raw"]), ("GDD", ["raw", "gdd"]), ...]."""
+    order = [s for s in ABLATION_ORDER if s in sources or s == "raw"]
+    order += sorted(s for s in sources if s not in ABLATION_ORDER)
+    return [(ABLATION_NAMES.get(s, "+" + s), order[: i + 1]) for i, s in enumerate(order)]
 
 
 def format_hit_miss_table(table: dict) -> str:

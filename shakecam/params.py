@@ -41,10 +41,75 @@ DEFAULT_PARAMS: dict = {
         "max_interp_gap_frames": 1,
         "min_views": 2,
     },
+    "restore": {
+        # restoration of tags lost to motion blur (shakecam/restore.py, docs/restoration.md)
+        "enabled": True,
+        # tried in order per missing tag: "deconv" (Wiener with the predicted blur), "ldd" (learned)
+        "methods": ["deconv"],
+        "tags": "tracked",
+        # Wiener noise-to-signal ratios (linear light) and blur-length factors, tried nearest-first
+        "wiener_k": [0.01, 0.03],
+        "length_factors": [1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12],
+        "quad_decimates": [2.0, 1.0],
+        "all_lengths": False,
+        "max_gap_frames": 15,
+        "cross_camera": True,
+        # validation: position within n_sigma * sigma + floor, capped (px and tag sides); size
+        "n_sigma": 3.0,
+        "position_floor_px": 2.0,
+        "max_position_error_px": 15.0,
+        "max_position_side_frac": 0.5,
+        "size_tolerance": 0.25,
+        "min_blur_px": 2.0,
+        "max_blur_px": 80.0,
+        "output_encoding": "linear",
+    },
+    "smooth": {
+        # docs/smoothing.md, "In the pipeline". Views fused as measurements with their own noise:
+        # multi-view names ("all", "cam1+cam2") and/or camera names; "single" = every camera
+        "views": ["all", "single"],
+        # "gaps": a single-camera sample only where no multi-view row exists (its pixels are
+        # already in the triangulation); "always": every sample (counts pixels twice)
+        "single_views": "gaps",
+        # "auto" (held-out predictive likelihood among candidates) | paper_cv | wna | wnj | oscillators
+        "model": "auto",
+        "candidates": ["wna", "wnj", "oscillators"],
+        # oscillator bank: null = Lomb-Scargle peaks of the most moving series, once per campaign
+        "modal_frequencies_hz": None,
+        "n_modes": 1,
+        "damping_ratio": 0.02,
+        # also fit f and zeta by ML (about 4x slower)
+        "fit_modal": False,
+        "offset": False,
+        # model selection: held-out runs as long as the record's gaps, starting near them
+        # (preference decaying over this many seconds; 0 = anywhere)
+        "heldout_fraction": 0.1,
+        "heldout_near_gaps_s": 0.5,
+        "seed": 0,
+        "maxiter": 40,
+        # EM iterations for the per-view noise variances, and their floor (mm^2)
+        "em_iterations": 5,
+        "min_r_mm2": 1.0e-4,
+    },
     "metrics": {
         # "auto": three 1-s windows before the peak response of the uppermost level (the paper's
         # mild / medium / severe seconds before resonance), or a list of [name, start_s, end_s]
         "windows": "auto",
+    },
+    "sysid": {
+        # identification segment: "free" (the free vibration after the excitation, detected from
+        # the base level's velocity envelope: shakecam/modal.py), "all" or [t0_s, t1_s]
+        "segment": "free",
+        "n_modes": 3,  # capped at the number of levels above the base
+        "methods": ["fdd", "sobi", "ssi"],
+        "f_range_hz": None,  # [lo, hi] searched by every method; None: 2 cycles per record .. 0.45 fs
+        "fdd_segment_s": None,  # FDD Welch segment; None: from the record length (docs/sysid.md)
+        # free-vibration detection: the excitation ends where the base |velocity| envelope (centred
+        # moving RMS over envelope_window_s) last exceeds max(free_threshold * peak, 3 * noise floor)
+        "free_threshold": 0.05,
+        "envelope_window_s": 0.2,
+        "free_guard_s": 0.05,
+        "min_free_s": 2.0,  # shorter free vibration: the whole record is used (logged, input.json)
     },
 }
 

@@ -9,6 +9,7 @@ a notebook can call them directly.
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 
 import numpy as np
@@ -40,15 +41,23 @@ class StagePaths:
         self.detect_dir = self.root / "stages" / "detect"
         self.sync = self.root / "sync.json"
         self.poses = self.root / "poses.json"
+        self.restore_dir = self.root / "stages" / "restore"
         self.detections_dir = self.root / "detections"
+        # measure writes the measured rows here; smooth adds smoothed/filled rows -> displacement
+        self.measured = self.root / "stages" / "measure" / "displacement.parquet"
         self.displacement = self.root / "displacement.parquet"
+        self.modal = self.root / "modal.json"
         self.metrics = self.root / "metrics.json"
+        self.report = self.root / "report.html"
 
     def raw_detections(self, camera: str) -> Path:
         return self.detect_dir / f"{camera}.parquet"
 
     def video_info(self, camera: str) -> Path:
         return self.detect_dir / f"{camera}.json"
+
+    def restored_detections(self, camera: str) -> Path:
+        return self.restore_dir / f"{camera}.parquet"
 
 
 def stage_paths(results_dir) -> StagePaths:
@@ -85,13 +94,18 @@ def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: 
     cam = campaign.cameras[camera]
     info = probe_video(cam.video)
     config = DetectorConfig(family=campaign.tag_family, **params["detect"])
+    t0 = time.perf_counter()
     df = detect_video(cam.video, campaign.expected_ids, config, progress=progress, desc=f"detect {camera}")
+    wall_s = time.perf_counter() - t0
     df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), info.fps,
                                             cam.exposure_s, cam.rolling_shutter_readout_s, info.height)
     paths = StagePaths(results_dir)
     write_json({"camera": camera, "fps": info.fps, "fps_fraction": str(info.fps_fraction),
                 "n_frames": info.n_frames, "width": info.width, "height": info.height,
                 "duration_s": info.duration_s}, paths.video_info(camera))
+    # timing apart from the results, which must be identical for identical inputs
+    write_json({"wall_s": wall_s, "n_frames": info.n_frames, "frames_per_s": info.n_frames / max(wall_s, 1e-9),
+                "stats": df.attrs.get("detect_stats", {})}, paths.detect_dir / f"{camera}.timing.json")
     return write_parquet(df, paths.raw_detections(camera))
 
 
@@ -137,9 +151,12 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             if name == ref:
                 continue
             audio = read_audio(cam.video)
+            # drift needs several windows: on a short record, shorter windows (>= 1 s)
+            shortest_s = min(len(ref_audio.samples) / ref_audio.rate_hz, len(audio.samples) / audio.rate_hz)
+            window_s = float(min(sp["audio_window_s"], max(1.0, shortest_s / 6.0)))
             est = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s,
                                       audio.samples, audio.rate_hz, audio.start_s,
-                                      max_offset_s=sp["max_offset_s"], window_s=sp["audio_window_s"])
+                                      max_offset_s=sp["max_offset_s"], window_s=window_s)
             sync[name] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
                           "confidence": float(est.confidence)}
             details[name]["audio"] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
@@ -214,7 +231,9 @@ DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision
 
 
 def measure_step(campaign_dir, results_dir, params: dict) -> Path:
-    """Contract detections (time on the reference clock) and displacement.parquet."""
+    """Contract detections (time on the reference clock, raw + restored) and the measured
+    displacements (stages/measure/displacement.parquet; the smooth step completes them into
+    displacement.parquet)."""
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
     dets, infos = _load_raw(campaign, paths)
@@ -227,6 +246,9 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     parts = []
     for name in campaign.cameras:
         d = dets[name].copy()
+        restored = paths.restored_detections(name)
+        if restored.is_file():  # restoration of tags lost to blur (stage "restore"), when it ran
+            d = pd.concat([d, read_parquet(restored)], ignore_index=True)
         s = sync[name]
         d["time_s"] = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
         d = d.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
@@ -241,7 +263,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
                                          max_gap_frames=mp["max_interp_gap_frames"], min_views=mp["min_views"]))
     disp = pd.concat([p for p in parts if len(p)], ignore_index=True)
     disp = disp.sort_values(["view", "tag_id", "time_s"], kind="stable").reset_index(drop=True)
-    return write_parquet(disp, paths.displacement)
+    return write_parquet(disp, paths.measured)
 
 
 def reference_grid(campaign: Campaign, tracks: dict[str, pd.DataFrame], infos: dict[str, dict]) -> pd.DataFrame:
@@ -287,7 +309,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     _, infos = _load_raw(campaign, paths)
     sync = read_json(paths.sync)
     poses = read_json(paths.poses)
-    disp = read_parquet(paths.displacement)
+    disp = read_parquet(paths.displacement if paths.displacement.is_file() else paths.measured)
     dets = {c: read_parquet(paths.detections_dir / f"{c}.parquet") for c in campaign.cameras}
 
     levels = {t: tag.level for t, tag in campaign.tracked_tags.items()}
@@ -318,8 +340,25 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     if lv is not None and base_ids:
         tb, xb = base_displacement(disp, base_ids)
         metrics["lvdt"] = lvdt_comparison(tb, xb, lv[0], lv[1], campaign.rest_window_s)
+    if (disp["source"] != "measured").any():
+        from .fill import fill_metrics
+
+        truth = None
+        if with_truth and campaign.truth_dir is not None:
+            from .evaluate import load_truth_motion
+
+            truth = load_truth_motion(campaign.truth_dir)
+        metrics["gap_filling"] = fill_metrics(disp, truth)
+    if paths.modal.is_file():
+        metrics["modal"] = {m: {"frequencies_hz": r.get("frequencies_hz"), "damping_ratios": r.get("damping_ratios")}
+                            for m, r in read_json(paths.modal).items()}
     if with_truth and campaign.truth_dir is not None:
+        from .modal import modal_truth_metrics
+
         metrics["truth"] = evaluate_results(campaign, paths.root, metrics["n_multiview_frames"])
+        modal_truth = modal_truth_metrics(campaign, paths.root)
+        if modal_truth:
+            metrics["truth"]["modal"] = modal_truth
     write_json(metrics, paths.metrics)
     return paths.metrics, text
 

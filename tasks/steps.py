@@ -35,9 +35,37 @@ def synchronise(campaign_dir: str, results_dir: str, params: dict) -> str:
     return str(sync_path)
 
 
+@task(name="restore-detections")
+def restore(campaign_dir: str, results_dir: str, params: dict) -> list[str]:
+    from shakecam.restore import restore_step
+
+    return [str(p) for p in restore_step(campaign_dir, results_dir, params)]
+
+
 @task(name="measure-displacement")
 def measure(campaign_dir: str, results_dir: str, params: dict) -> str:
     return str(pipeline.measure_step(campaign_dir, results_dir, params))
+
+
+@task(name="smooth-displacement")
+def smooth(campaign_dir: str, results_dir: str, params: dict) -> str:
+    from shakecam.fill import smooth_step
+
+    return str(smooth_step(campaign_dir, results_dir, params))
+
+
+@task(name="identify-modes")
+def identify(campaign_dir: str, results_dir: str, params: dict) -> str:
+    from shakecam.modal import sysid_step
+
+    return str(sysid_step(campaign_dir, results_dir, params))
+
+
+@task(name="build-report")
+def report(results_dir: str, campaign_dir: str | None = None) -> str:
+    from shakecam.report import build_report
+
+    return str(build_report(results_dir, campaign_dir))
 
 
 @task(name="compute-metrics")

@@ -1,0 +1,483 @@
+"""The pipeline's ``sysid`` step: level displacements -> modal.json (docs/sysid.md).
+
+From the results folder's displacement table this module builds the record the
+identification methods need, runs :func:`shakecam.sysid.identify` on a segment,
+and writes
+
+- ``results/modal.json``: one entry per method (``"fdd"``, ``"sobi"``, ``"ssi"``)
+  with the contract keys (frequencies_hz, damping_ratios, mode_shapes, levels)
+  plus ``segment_s`` ([t0, t1] on the reference clock), ``filled_fraction``
+  (share of the segment's tag samples that were not measured but filled by the
+  smoother or interpolated here), ``n_samples``, ``fs_hz``, and ``error`` (a
+  message, with empty lists) when a method could not run;
+- ``results/stages/sysid/stabilisation.json``: the SSI stabilisation diagram
+  (every physical pole over model orders, stable flags, selected clusters) and
+  the FDD first singular value spectrum with its picked peaks, for the report;
+- ``results/stages/sysid/input.json``: how the record was made (rows used,
+  grid, segment detection, filled fractions per level).
+
+The record
+----------
+X displacement (the excitation axis) of the tracked tags, averaged over the
+tags of each level; levels above 0 are identified, relative to the base
+(level 0, the table) when the base is tracked: a shear frame's modes live in
+relative coordinates (the truth's shapes are relative too). Rows:
+
+1. the smoother's ``view == "fused"`` rows (source ``"smoothed"`` / ``"filled"``)
+   when present: already uniform and gap-free; ``"filled"`` rows count as filled;
+2. otherwise the multi-view ``view == "all"`` measured rows (else the best other
+   view, multi-view first), linearly interpolated onto a uniform grid (the
+   median sample interval) over the span every used tag covers; a grid point
+   farther than 0.75 sample intervals from every measurement of a tag is a
+   filled sample of that tag. Nothing is ever passed on as NaN.
+
+Segment
+-------
+``params["sysid"]["segment"]``:
+
+- ``"free"`` (default): the free vibration after the excitation. The base
+  level's X velocity (central differences of the base record) is turned into an
+  envelope by a centred moving RMS over ``envelope_window_s`` (0.2 s); the
+  excitation ends at the last time this envelope exceeds
+  ``max(free_threshold * peak, 3 * floor)``, where ``free_threshold`` is 0.05 and
+  the floor is the envelope's 10th percentile (measurement noise while the table
+  is at rest). The segment runs from that time plus ``free_guard_s`` (0.05 s) to
+  the end of the record. Only the *last* exceedance matters, so the envelope need only
+  smooth the measurement noise (dips at the velocity zero crossings of a slow motion do not
+  matter); a short window keeps the start of the decay, where the fast-decaying high modes
+  live (mode 3 of the demo frame loses 1/e in ~0.3 s). Without a base level, or when less than
+  ``min_free_s`` (2 s) of free vibration is left, the whole record is used and
+  ``input.json`` says why.
+- ``"all"``: the whole record.
+- ``[t0, t1]``: an explicit window on the reference clock (s).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from . import sysid
+from .campaign import Campaign, load_campaign
+from .errors import CampaignError
+from .io import read_json, read_parquet, write_json
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "DEFAULT_SYSID_PARAMS",
+    "LevelRecord",
+    "detect_free_vibration",
+    "level_record",
+    "load_modal_results",
+    "modal_truth_metrics",
+    "sysid_paths",
+    "sysid_step",
+]
+
+#: the defaults of the params.yaml "sysid" section (mirrored in shakecam.params.DEFAULT_PARAMS)
+DEFAULT_SYSID_PARAMS: dict = {
+    "segment": "free",
+    "n_modes": 3,
+    "methods": ["fdd", "sobi", "ssi"],
+    "f_range_hz": None,
+    "fdd_segment_s": None,
+    "free_threshold": 0.05,
+    "envelope_window_s": 0.2,
+    "free_guard_s": 0.05,
+    "min_free_s": 2.0,
+}
+
+#: views to fall back to, best first, when there are no fused rows
+_VIEW_PREFERENCE = ("all",)
+
+
+class SysidPaths:
+    """Where the sysid step writes under a results folder."""
+
+    def __init__(self, results_dir: str | Path):
+        self.root = Path(results_dir)
+        self.modal = self.root / "modal.json"
+        self.stage_dir = self.root / "stages" / "sysid"
+        self.stabilisation = self.stage_dir / "stabilisation.json"
+        self.input = self.stage_dir / "input.json"
+        self.displacement = self.root / "displacement.parquet"
+        self.measured = self.root / "stages" / "measure" / "displacement.parquet"
+
+
+def sysid_paths(results_dir) -> SysidPaths:
+    return SysidPaths(results_dir)
+
+
+def read_displacement(results_dir: str | Path) -> tuple[pd.DataFrame, Path]:
+    """The results' displacement table: displacement.parquet (after smoothing) or the measured stage."""
+    p = SysidPaths(results_dir)
+    for path in (p.displacement, p.measured):
+        if path.is_file():
+            return read_parquet(path), path
+    raise CampaignError(p.root, "displacement.parquet",
+                        "no displacement table (displacement.parquet or stages/measure/): run the measure step first")
+
+
+# ------------------------------------------------------------------------------------- the record
+class LevelRecord:
+    """Uniformly sampled X displacement per level.
+
+    Attributes
+    ----------
+    t_s : (N,) uniform grid, reference clock (s)
+    y_mm : (N, L) level displacement (mean of its tags), relative to the base when ``relative``
+    levels : the L levels (> 0) of the columns
+    filled : (N, L) float in [0, 1]: share of the level's tags whose sample is filled, not measured
+    base_mm : (N,) base (level 0) absolute X displacement, or None
+    base_filled : (N,) like ``filled`` for the base, or None
+    relative : whether ``y_mm`` is relative to the base
+    view, source : which rows were used ("fused", "smoothed/filled") or ("all", "measured, interpolated")
+    tags : level -> tag ids averaged
+    """
+
+    def __init__(self, t_s, y_mm, levels, filled, base_mm, base_filled, relative, view, source, tags):
+        self.t_s = np.asarray(t_s, float)
+        self.y_mm = np.asarray(y_mm, float)
+        self.levels = [int(v) for v in levels]
+        self.filled = np.asarray(filled, float)
+        self.base_mm = None if base_mm is None else np.asarray(base_mm, float)
+        self.base_filled = None if base_filled is None else np.asarray(base_filled, float)
+        self.relative = bool(relative)
+        self.view = view
+        self.source = source
+        self.tags = tags
+
+    @property
+    def fs_hz(self) -> float:
+        return float(1.0 / np.median(np.diff(self.t_s)))
+
+    def filled_fraction(self, window_s: Sequence[float] | None = None) -> tuple[float, dict[int, float]]:
+        """Share of filled tag samples in the window: overall (levels and, when relative, the base)
+        and per level."""
+        sel = np.ones(len(self.t_s), bool) if window_s is None else \
+            (self.t_s >= window_s[0]) & (self.t_s <= window_s[1])
+        per = {lv: float(self.filled[sel, k].mean()) if sel.any() else 0.0 for k, lv in enumerate(self.levels)}
+        cols = [self.filled[sel]]
+        if self.relative and self.base_filled is not None:
+            per[0] = float(self.base_filled[sel].mean()) if sel.any() else 0.0
+            cols.append(self.base_filled[sel, None])
+        allf = np.concatenate(cols, axis=1) if sel.any() else np.zeros((0, 1))
+        return (float(allf.mean()) if allf.size else 0.0), per
+
+
+def _tag_levels(campaign: Campaign | Mapping[int, int]) -> dict[int, int]:
+    if isinstance(campaign, Campaign):
+        return {int(t): int(tag.level) for t, tag in campaign.tracked_tags.items()}
+    return {int(t): int(lv) for t, lv in campaign.items()}
+
+
+def _fused_rows(disp: pd.DataFrame) -> pd.DataFrame:
+    return disp[(disp["view"] == "fused") & disp["source"].isin(["smoothed", "filled"])]
+
+
+def _choose_measured_view(disp: pd.DataFrame, tag_ids: Sequence[int]) -> str | None:
+    d = disp[(disp["source"] == "measured") & disp["tag_id"].isin(tag_ids)]
+    views = list(dict.fromkeys(d["view"]))
+    if not views:
+        return None
+    for v in _VIEW_PREFERENCE:
+        if v in views:
+            return v
+    # multi-view combinations first (more cameras first), then the single view with most samples
+    counts = d.groupby("view")["x_mm"].apply(lambda s: int(np.isfinite(s.to_numpy(float)).sum()))
+    return sorted(views, key=lambda v: (-v.count("+"), -counts.get(v, 0), v))[0]
+
+
+def _uniform_grid(times: list[np.ndarray]) -> np.ndarray:
+    """Uniform grid over the span every series covers, at their median sample interval."""
+    dts = np.concatenate([np.diff(t) for t in times if len(t) > 1])
+    dts = dts[dts > 0]
+    if dts.size == 0:
+        raise ValueError("too few samples for a time grid")
+    dt = float(np.median(dts))
+    t0 = max(t[0] for t in times)
+    t1 = min(t[-1] for t in times)
+    if t1 - t0 < 2 * dt:
+        raise ValueError(f"the tags' records do not overlap ({t0:.3f}..{t1:.3f} s)")
+    # the grid lies on the first series' phase so measured samples are hit, not straddled
+    n = int(np.floor((t1 - t0) / dt + 1e-6)) + 1
+    return t0 + dt * np.arange(n)
+
+
+def _interp_tag(t: np.ndarray, x: np.ndarray, grid: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """x on the grid (linear) and the filled flag (grid point > 0.75 dt from any measurement)."""
+    ok = np.isfinite(x)
+    t, x = t[ok], x[ok]
+    xi = np.interp(grid, t, x)
+    j = np.clip(np.searchsorted(t, grid), 1, len(t) - 1)
+    near = np.minimum(np.abs(t[j] - grid), np.abs(t[j - 1] - grid))
+    return xi, near > 0.75 * dt
+
+
+def level_record(disp: pd.DataFrame, tag_levels: Campaign | Mapping[int, int]) -> LevelRecord:
+    """The uniform, gap-free X record per level (see the module docstring for the rules).
+
+    Raises
+    ------
+    ValueError
+        No rows for any tracked tag above level 0.
+    """
+    levels_of = _tag_levels(tag_levels)
+    fused = _fused_rows(disp)
+    fused = fused[fused["tag_id"].isin(list(levels_of))]
+    use_fused = len(fused) > 0 and any(levels_of.get(int(t), 0) > 0 for t in fused["tag_id"].unique())
+    if use_fused:
+        rows, view, source = fused, "fused", "smoothed/filled"
+    else:
+        view = _choose_measured_view(disp, list(levels_of))
+        if view is None:
+            raise ValueError("no measured displacement rows for the tracked tags")
+        rows = disp[(disp["view"] == view) & (disp["source"] == "measured") & disp["tag_id"].isin(list(levels_of))]
+        source = "measured, interpolated onto a uniform grid"
+    series: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray | None]] = {}
+    for tid, g in rows.groupby("tag_id"):
+        g = g.sort_values("time_s")
+        t = g["time_s"].to_numpy(float)
+        x = g["x_mm"].to_numpy(float)
+        ok = np.isfinite(t) & np.isfinite(x)
+        if ok.sum() < 2:
+            continue
+        filled = (g["source"].to_numpy() == "filled")[ok] if use_fused else None
+        series[int(tid)] = (t[ok], x[ok], filled)
+    levels = sorted({levels_of[t] for t in series if levels_of[t] > 0})
+    if not levels:
+        raise ValueError(f"no usable rows (view {view!r}) for a tracked tag above level 0")
+    grid = _uniform_grid([s[0] for s in series.values()])
+    dt = float(grid[1] - grid[0])
+    on_grid: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for tid, (t, x, filled) in series.items():
+        xi, gap = _interp_tag(t, x, grid, dt)
+        if filled is not None:
+            # fused rows: filled where the nearest row is a "filled" one (or where the grid has a hole)
+            j = np.clip(np.searchsorted(t, grid), 1, len(t) - 1)
+            nearest = np.where(np.abs(t[j] - grid) < np.abs(t[j - 1] - grid), j, j - 1)
+            gap = gap | filled[nearest]
+        on_grid[tid] = (xi, gap.astype(float))
+
+    def level_mean(lv):
+        ids = [t for t in on_grid if levels_of[t] == lv]
+        return (np.mean([on_grid[t][0] for t in ids], axis=0), np.mean([on_grid[t][1] for t in ids], axis=0), ids)
+
+    base_mm = base_filled = None
+    tags = {}
+    if any(levels_of[t] == 0 for t in on_grid):
+        base_mm, base_filled, tags[0] = level_mean(0)
+    cols, fcols = [], []
+    for lv in levels:
+        y, f, tags[lv] = level_mean(lv)
+        cols.append(y)
+        fcols.append(f)
+    y = np.column_stack(cols)
+    relative = base_mm is not None
+    if relative:
+        y = y - base_mm[:, None]
+    return LevelRecord(grid, y, levels, np.column_stack(fcols), base_mm, base_filled, relative, view, source, tags)
+
+
+def detect_free_vibration(t_s: np.ndarray, base_mm: np.ndarray, threshold: float = 0.05,
+                          window_s: float = 0.2, guard_s: float = 0.05) -> dict[str, Any]:
+    """Where the base's motion dies out: the start of the free vibration.
+
+    Parameters
+    ----------
+    t_s : (N,) uniform grid (s)
+    base_mm : (N,) base X displacement (mm)
+    threshold : fraction of the velocity envelope's peak that counts as still excited
+    window_s : centred moving-RMS window of the envelope (s)
+    guard_s : added after the last exceedance (s)
+
+    Returns
+    -------
+    dict
+        ``excitation_end_s`` (last time the envelope exceeds the threshold), ``free_start_s``
+        (``excitation_end_s + guard_s``), ``peak_velocity_mm_s``, ``floor_velocity_mm_s``,
+        ``threshold_mm_s``.
+    """
+    t = np.asarray(t_s, float)
+    x = np.asarray(base_mm, float)
+    dt = float(np.median(np.diff(t)))
+    v = np.gradient(x, dt)
+    w = max(1, int(round(window_s / dt)))
+    kernel = np.ones(w) / w
+    env = np.sqrt(np.convolve(v ** 2, kernel, mode="same"))
+    peak = float(env.max())
+    floor = float(np.percentile(env, 10))
+    thr = max(threshold * peak, 3.0 * floor)
+    above = np.flatnonzero(env > thr)
+    end = float(t[above[-1]]) if above.size else float(t[0])
+    return {"excitation_end_s": end, "free_start_s": min(end + guard_s, float(t[-1])),
+            "peak_velocity_mm_s": peak, "floor_velocity_mm_s": floor, "threshold_mm_s": float(thr)}
+
+
+def choose_segment(rec: LevelRecord, sp: Mapping[str, Any]) -> tuple[tuple[float, float], dict[str, Any]]:
+    """The identification window [t0, t1] and how it was chosen (for input.json)."""
+    seg = sp.get("segment", "free")
+    t_first, t_last = float(rec.t_s[0]), float(rec.t_s[-1])
+    info: dict[str, Any] = {"requested": seg}
+    if isinstance(seg, (list, tuple)):
+        if len(seg) != 2 or not all(isinstance(v, (int, float)) for v in seg) or not seg[1] > seg[0]:
+            raise CampaignError("params", "sysid.segment", f"expected 'free', 'all' or [t0, t1] with t1 > t0, got {seg!r}")
+        t0, t1 = max(float(seg[0]), t_first), min(float(seg[1]), t_last)
+        if t1 <= t0:
+            raise CampaignError("params", "sysid.segment",
+                                f"{list(seg)} s lies outside the record {t_first:.3f}..{t_last:.3f} s")
+        info["mode"] = "window"
+        return (t0, t1), info
+    if seg == "all":
+        info["mode"] = "all"
+        return (t_first, t_last), info
+    if seg != "free":
+        raise CampaignError("params", "sysid.segment", f"expected 'free', 'all' or [t0, t1], got {seg!r}")
+    if rec.base_mm is None:
+        log.warning("sysid: no base level (0) tracked: cannot detect the free vibration, using the whole record")
+        info.update(mode="all", reason="no base level (0) among the tracked tags")
+        return (t_first, t_last), info
+    det = detect_free_vibration(rec.t_s, rec.base_mm, float(sp.get("free_threshold", 0.05)),
+                                float(sp.get("envelope_window_s", 0.2)), float(sp.get("free_guard_s", 0.05)))
+    info.update(det)
+    t0 = det["free_start_s"]
+    if t_last - t0 < float(sp.get("min_free_s", 2.0)):
+        log.warning("sysid: only %.2f s of free vibration after %.2f s: using the whole record", t_last - t0, t0)
+        info.update(mode="all", reason=f"only {t_last - t0:.2f} s of free vibration (min_free_s "
+                                       f"{sp.get('min_free_s', 2.0)})")
+        return (t_first, t_last), info
+    info["mode"] = "free"
+    log.info("sysid: excitation ends at %.2f s (base |v| envelope < %.1f mm/s of peak %.1f): free vibration "
+             "%.2f..%.2f s", det["excitation_end_s"], det["threshold_mm_s"], det["peak_velocity_mm_s"], t0, t_last)
+    return (t0, t_last), info
+
+
+# ------------------------------------------------------------------------------------------ step
+def _sysid_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
+    sp = dict(DEFAULT_SYSID_PARAMS)
+    sp.update((params or {}).get("sysid") or {})
+    unknown = [m for m in sp["methods"] if m not in sysid.METHODS]
+    if unknown:
+        raise CampaignError("params", "sysid.methods", f"unknown method(s) {unknown}; choose from {list(sysid.METHODS)}")
+    if not isinstance(sp["n_modes"], int) or sp["n_modes"] < 1:
+        raise CampaignError("params", "sysid.n_modes", f"expected an integer >= 1, got {sp['n_modes']!r}")
+    return sp
+
+
+def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
+    """Identify the modes from the tracked levels' displacement -> results/modal.json.
+
+    Also writes stages/sysid/stabilisation.json (SSI diagram, FDD spectrum) and
+    stages/sysid/input.json (record and segment provenance). A method that cannot run on
+    the record (too short, ...) gets an ``error`` message and empty lists in modal.json;
+    the step itself fails only when there is no record at all.
+    """
+    campaign = load_campaign(campaign_dir)
+    paths = SysidPaths(results_dir)
+    sp = _sysid_params(params)
+    disp, disp_path = read_displacement(paths.root)
+    try:
+        rec = level_record(disp, campaign)
+    except ValueError as exc:
+        raise CampaignError(disp_path, None, f"cannot build the level record for identification: {exc}") from None
+    (t0, t1), seg_info = choose_segment(rec, sp)
+    filled, filled_per_level = rec.filled_fraction((t0, t1))
+    sel = (rec.t_s >= t0) & (rec.t_s <= t1)
+    n_modes = int(sp["n_modes"])
+    if n_modes > len(rec.levels):
+        log.info("sysid: %d modes asked, %d levels measured: identifying %d (a shear frame has one mode per level)",
+                 n_modes, len(rec.levels), len(rec.levels))
+        n_modes = len(rec.levels)
+    if filled > 0:
+        log.warning("sysid: %.1f %% of the segment's tag samples are filled, not measured (per level %s)",
+                    100 * filled, {k: round(100 * v, 1) for k, v in filled_per_level.items()})
+    log.info("sysid: %s rows (%s), levels %s%s, %d samples at %.3f Hz in %.2f..%.2f s", rec.view, rec.source,
+             rec.levels, " relative to the base" if rec.relative else " (absolute: no base level)", int(sel.sum()),
+             rec.fs_hz, t0, t1)
+
+    common = {"segment_s": [float(t0), float(t1)], "filled_fraction": filled, "n_samples": int(sel.sum()),
+              "fs_hz": rec.fs_hz}
+    modal: dict[str, Any] = {}
+    stab: dict[str, Any] = {}
+    for m in sp["methods"]:
+        try:
+            res = sysid.identify(rec.t_s, rec.y_mm, rec.levels, methods=(m,), n_modes=n_modes,
+                                 segment_s=sp.get("fdd_segment_s"), f_range_hz=sp.get("f_range_hz"),
+                                 time_window_s=(t0, t1))[m]
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            log.warning("sysid %s failed: %s", m, exc)
+            modal[m] = {"frequencies_hz": [], "damping_ratios": [], "mode_shapes": [], "levels": rec.levels,
+                        **common, "error": str(exc)}
+            continue
+        modal[m] = {**res.to_json_dict(), **common}
+        log.info("sysid %s: f = %s Hz, damping = %s %%", m, np.round(res.frequencies_hz, 3).tolist(),
+                 np.round(100 * res.damping_ratios, 2).tolist())
+        if m == "ssi" and "stabilisation" in res.extra:
+            stab["ssi"] = {**res.extra["stabilisation"].to_json_dict(),
+                           "selected_frequencies_hz": res.frequencies_hz.tolist(),
+                           "cluster_sizes": np.asarray(res.extra.get("cluster_sizes", []), int).tolist(),
+                           "max_order": int(res.extra.get("max_order", 0)),
+                           "n_block_rows": int(res.extra.get("n_block_rows", 0))}
+        if m == "fdd":
+            f_grid = np.asarray(res.extra["frequency_grid_hz"], float)
+            s = np.asarray(res.extra["singular_values"], float)
+            s1 = s[:, 0] if s.ndim == 2 else s
+            stab["fdd"] = {"frequency_hz": f_grid.tolist(), "first_singular_value": s1.tolist(),
+                           "peak_frequencies_hz": res.frequencies_hz.tolist(),
+                           "f_range_hz": list(res.extra.get("f_range_hz", (f_grid[0], f_grid[-1])))}
+    write_json(stab, paths.stabilisation)
+    write_json({"displacement_file": str(disp_path.relative_to(paths.root)), "view": rec.view, "source": rec.source,
+                "levels": rec.levels, "relative_to_base": rec.relative,
+                "tags_per_level": {str(k): v for k, v in rec.tags.items()}, "fs_hz": rec.fs_hz,
+                "record_s": [float(rec.t_s[0]), float(rec.t_s[-1])], "segment": seg_info,
+                "segment_s": [float(t0), float(t1)], "n_modes": n_modes, "methods": list(sp["methods"]),
+                "filled_fraction": filled, "filled_fraction_per_level": {str(k): v for k, v in filled_per_level.items()}},
+               paths.input)
+    return write_json(modal, paths.modal)
+
+
+# ----------------------------------------------------------------------------------- comparisons
+def load_modal_results(modal: Mapping[str, Any] | str | Path) -> dict[str, sysid.ModalResult]:
+    """modal.json (a path or its content) -> {method: ModalResult}; methods with an error or no mode skipped."""
+    if not isinstance(modal, Mapping):
+        modal = read_json(modal)
+    out = {}
+    for m, r in modal.items():
+        if not isinstance(r, Mapping) or "frequencies_hz" not in r or not r["frequencies_hz"]:
+            continue
+        z = np.array([np.nan if v is None else v for v in r.get("damping_ratios", [])], float)
+        out[m] = sysid.ModalResult(m, np.asarray(r["frequencies_hz"], float), z,
+                                   np.atleast_2d(np.asarray(r["mode_shapes"], float)), list(r["levels"]))
+    return out
+
+
+def modal_truth_metrics(campaign_dir, results_dir) -> dict | None:
+    """Frequency errors (%) and MAC per method and mode against truth/modal.json.
+
+    Returns ``{method: {"frequency_error_pct", "mac", "damping_error_pct", "frequencies_hz",
+    "truth_frequencies_hz"}}`` (one entry per truth mode, None where unmatched; see
+    :func:`shakecam.sysid.compare_with_truth`), or None without truth/modal.json or modal.json.
+    """
+    campaign = campaign_dir if isinstance(campaign_dir, Campaign) else load_campaign(campaign_dir)
+    paths = SysidPaths(results_dir)
+    truth_dir = campaign.truth_dir
+    if truth_dir is None or not (truth_dir / "modal.json").is_file():
+        return None
+    if not paths.modal.is_file():
+        log.warning("modal_truth_metrics: %s not found (run the sysid step)", paths.modal)
+        return None
+    results = load_modal_results(paths.modal)
+    if not results:
+        return {}
+    truth = read_json(truth_dir / "modal.json")
+    out = sysid.compare_with_truth(results, truth)
+    for m, r in out.items():
+        log.info("modal vs truth %s: f err %s %%, MAC %s", m,
+                 [None if v is None else round(v, 3) for v in r["frequency_error_pct"]],
+                 [None if v is None else round(v, 4) for v in r["mac"]])
+    return out

@@ -1,0 +1,1242 @@
+"""Restoration of tags lost to motion blur (issue 3): prediction, deconvolution, validation.
+
+A tag that the raw detector missed in a frame (``stages/detect/<camera>.parquet``)
+is looked for again in a crop around where it must be:
+
+1. **Prediction** (:func:`predict_missing`): its image position and velocity at the
+   frame's mid-exposure, from its own detections before and after the gap (a local
+   sinusoid + trend or cubic fit, chosen by leave-one-out error) and, where other
+   cameras saw the tag at that instant, from them through the poses (triangulated,
+   or intersected with the motion plane, then projected into this camera). Both come
+   with a 1-sigma uncertainty; they are combined by inverse variance.
+2. **Physics-informed restoration** ("deconv", :func:`deconvolve_crop`): the blur vector
+   is the image velocity times the exposure time. The crop is linearised (inverse
+   BT.709 transfer curve), deconvolved by a Wiener filter with an anti-aliased line PSF
+   of that length and direction, re-encoded and detected with pupil-apriltags; a few
+   lengths around the predicted one are tried and the best decision margin is kept.
+   Deconvolution with a centred PSF puts the tag at the streak midpoint: the
+   mid-exposure position for a constant velocity.
+3. **Learned deblurring** ("ldd"): any ``deblur_fn(crop_uint8) -> crop_uint8`` (a GAN
+   later) is tried on the same crop when listed in ``RestoreConfig.methods``.
+4. **Validation** (:func:`validate_detection`): only the expected id, within a
+   position bound derived from the prediction's uncertainty (capped by the tag size),
+   with a quad size consistent with the tag's neighbours in time. Every rejection is
+   counted by reason.
+
+Pixels are in OpenCV's convention (centre of the top-left pixel = (0, 0)), times on
+the camera's own clock (``tau_s``, mid-exposure of the tag's rows) unless a name says
+otherwise. See docs/restoration.md for the measured figures.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+import scipy.fft
+
+from . import clocks
+from .detect import DetectorConfig, TagObservation, detect_frame, observations_to_frame
+from .geometry import CameraModel, project_points, ray_plane_intersection, triangulate_dlt
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "RestoreConfig",
+    "Prediction",
+    "TrackModel",
+    "OtherView",
+    "RestoreOutcome",
+    "RestoreStats",
+    "linearize",
+    "delinearize",
+    "line_psf",
+    "wiener_deconvolve",
+    "deconvolve_crop",
+    "find_missing",
+    "predict_missing",
+    "predict_from_views",
+    "validate_detection",
+    "restore_missing",
+    "restore_video",
+    "restore_step",
+    "RESTORED_COLUMNS",
+]
+
+#: Columns of a restored-detections table (same as the raw detections, plus tau_s).
+RESTORED_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
+
+DeblurFn = Callable[[np.ndarray], np.ndarray]
+
+
+# ------------------------------------------------------------------------------------------ config
+@dataclass
+class RestoreConfig:
+    """Parameters of the restoration (params.yaml section ``restore``).
+
+    Attributes
+    ----------
+    enabled : bool
+        Whether :func:`restore_step` restores anything (False: it writes empty tables).
+    methods : tuple of str
+        Methods tried in this order per missing tag; the first validated one wins.
+        "deconv" (Wiener deconvolution with the predicted blur), "ldd" (``deblur_fn``).
+    tags : str
+        "tracked" (the campaign's tracked tags) or "all" (reference tags too).
+    wiener_k : tuple of float
+        Noise-to-signal ratios of the Wiener filter (linear intensities in [0, 1]) tried
+        in this order (a scalar is one value).
+    length_factors : tuple of float
+        Blur lengths tried, as factors of the predicted length, in this order.
+    all_lengths : bool
+        Try every length and keep the best decision margin (True), or stop at the first
+        validated detection (False, cheaper).
+    quad_decimates : tuple of float
+        ``quad_decimate`` values tried on each restored crop (in order, until found).
+    min_blur_px, max_blur_px : float
+        Predicted streaks shorter than ``min_blur_px`` are not a blur problem (the miss
+        has another cause) and are skipped; longer than ``max_blur_px`` are skipped.
+    max_gap_frames : int
+        Only gaps of at most this many frames in a tag's own track are restored (beyond,
+        the track prediction is not trusted unless another camera predicts the tag).
+    n_neighbours : int
+        Own detections used on each side of the gap by the sinusoid fit (the cubic uses
+        at most 3 per side).
+    max_span_s : float
+        Neighbours farther than this from the missing instant are not used.
+    min_freq_hz, max_freq_hz : float
+        Frequency range of the local sinusoid fit (``max_freq_hz`` is also capped at
+        fps / 5: at least 5 samples per cycle).
+    n_freqs : int
+        Grid of the frequency search.
+    cross_camera : bool
+        Also predict from the other cameras through the poses.
+    cross_max_gap_s : float
+        Another camera's prediction is used only where that camera has detections of
+        the tag within this time on each side of the instant (it saw it nearly then).
+    sync_sigma_s : float
+        Clock uncertainty between cameras, s (turned into px by the tag's speed).
+    n_sigma : float
+        Position bound of the validation: ``n_sigma * sigma + position_floor_px``...
+    position_floor_px : float
+        ... plus this floor (detector noise under residual blur)...
+    max_position_error_px : float
+        ... capped at this, and at ``max_position_side_frac`` tag sides.
+    max_position_side_frac : float
+        A detection farther than this fraction of the tag's side from the prediction is
+        never accepted (another tag is at least a side away).
+    size_tolerance : float
+        Accepted relative difference of the quad's mean side from the neighbours'.
+    crop_scale : float
+        Crop half-size in tag half-sides (room for rotation and the quiet zone)...
+    crop_pad_px : float
+        ... plus half the blur streak, 2 sigma of the prediction and this padding.
+    min_crop_half_px : float
+        Smallest crop half-size, px.
+    min_decision_margin : float or None
+        Decision margin floor for restored detections (None: the detector config's).
+    transfer : str
+        The camera's transfer curve: "bt709", "srgb" or "linear".
+    video_range : str
+        "full" (decoded luma 0-255, what ``iter_gray_frames`` gives for limited-range
+        H.264) or "limited" (16-235).
+    output_encoding : str
+        How the deconvolved linear crop is turned into 8 bits for the detector: "linear"
+        (scaled by its white level; measured better: the gamma curve re-expands the
+        amplified noise in the dark cells) or "gamma" (the camera's curve again).
+    """
+
+    enabled: bool = True
+    methods: tuple[str, ...] = ("deconv",)
+    tags: str = "tracked"
+    wiener_k: tuple[float, ...] = (0.01, 0.03)
+    length_factors: tuple[float, ...] = (1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12)
+    all_lengths: bool = False
+    quad_decimates: tuple[float, ...] = (2.0, 1.0)
+    min_blur_px: float = 2.0
+    max_blur_px: float = 80.0
+    max_gap_frames: int = 15
+    n_neighbours: int = 8
+    max_span_s: float = 0.3
+    min_freq_hz: float = 0.5
+    max_freq_hz: float = 15.0
+    n_freqs: int = 60
+    cross_camera: bool = True
+    cross_max_gap_s: float = 0.02
+    sync_sigma_s: float = 2e-4
+    n_sigma: float = 3.0
+    position_floor_px: float = 2.0
+    max_position_error_px: float = 15.0
+    max_position_side_frac: float = 0.5
+    size_tolerance: float = 0.25
+    crop_scale: float = 1.6
+    crop_pad_px: float = 6.0
+    min_crop_half_px: float = 24.0
+    min_decision_margin: float | None = None
+    transfer: str = "bt709"
+    video_range: str = "full"
+    output_encoding: str = "linear"
+
+    def __post_init__(self):
+        self.methods = tuple(self.methods)
+        self.length_factors = tuple(float(f) for f in np.atleast_1d(self.length_factors))
+        self.wiener_k = tuple(float(k) for k in np.atleast_1d(self.wiener_k))
+        self.quad_decimates = tuple(float(q) for q in self.quad_decimates)
+        for m in self.methods:
+            if m not in ("deconv", "ldd"):
+                raise ValueError(f"restore.methods: unknown method {m!r} (known: deconv, ldd)")
+        if self.tags not in ("tracked", "all"):
+            raise ValueError(f"restore.tags must be 'tracked' or 'all', got {self.tags!r}")
+        if self.transfer not in ("bt709", "srgb", "linear"):
+            raise ValueError(f"restore.transfer must be bt709, srgb or linear, got {self.transfer!r}")
+        if self.video_range not in ("full", "limited"):
+            raise ValueError(f"restore.video_range must be full or limited, got {self.video_range!r}")
+        if not self.length_factors or min(self.length_factors) <= 0:
+            raise ValueError("restore.length_factors: need positive factors")
+        if self.output_encoding not in ("linear", "gamma"):
+            raise ValueError(f"restore.output_encoding must be linear or gamma, got {self.output_encoding!r}")
+        if not self.wiener_k or min(self.wiener_k) <= 0:
+            raise ValueError("restore.wiener_k must be > 0")
+
+    @classmethod
+    def from_params(cls, section: dict) -> "RestoreConfig":
+        """From a params.yaml ``restore`` section (lists become tuples)."""
+        known = set(cls.__dataclass_fields__)
+        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items() if k in known})
+
+
+# ------------------------------------------------------------------------------ transfer curves
+def _lut_to_linear(transfer: str, video_range: str) -> np.ndarray:
+    """(256,) float32: 8-bit code -> linear light in [0, 1]."""
+    code = np.arange(256, dtype=np.float64)
+    V = (code - 16.0) / 219.0 if video_range == "limited" else code / 255.0
+    V = np.clip(V, 0.0, 1.0)
+    if transfer == "bt709":
+        lin = np.where(V < 0.081, V / 4.5, np.power((V + 0.099) / 1.099, 1.0 / 0.45))
+    elif transfer == "srgb":
+        lin = np.where(V <= 0.04045, V / 12.92, np.power((V + 0.055) / 1.055, 2.4))
+    else:
+        lin = V
+    return lin.astype(np.float32)
+
+
+_LUTS: dict[tuple[str, str], np.ndarray] = {}
+
+
+def linearize(gray: np.ndarray, transfer: str = "bt709", video_range: str = "full") -> np.ndarray:
+    """8-bit gamma-encoded luma -> linear light.
+
+    Parameters
+    ----------
+    gray : np.ndarray
+        (H, W) uint8.
+    transfer : str
+        "bt709" (camera OETF), "srgb" or "linear".
+    video_range : str
+        "full" (0-255) or "limited" (16-235).
+
+    Returns
+    -------
+    np.ndarray
+        (H, W) float32 linear light in [0, 1].
+    """
+    key = (transfer, video_range)
+    if key not in _LUTS:
+        _LUTS[key] = _lut_to_linear(transfer, video_range)
+    return _LUTS[key][gray]
+
+
+def delinearize(lin: np.ndarray, transfer: str = "bt709", video_range: str = "full") -> np.ndarray:
+    """Inverse of :func:`linearize`: (H, W) linear light (clipped to [0, 1]) -> (H, W) uint8."""
+    L = np.clip(lin, 0.0, 1.0).astype(np.float32)
+    if transfer == "bt709":
+        V = np.where(L < 0.018, 4.5 * L, 1.099 * np.power(L, np.float32(0.45)) - 0.099)
+    elif transfer == "srgb":
+        V = np.where(L <= 0.0031308, 12.92 * L, 1.055 * np.power(L, np.float32(1 / 2.4)) - 0.055)
+    else:
+        V = L
+    code = 16.0 + 219.0 * V if video_range == "limited" else 255.0 * V
+    return np.clip(np.rint(code), 0, 255).astype(np.uint8)
+
+
+# ------------------------------------------------------------------------------- deconvolution
+def line_psf(length_px: float, angle_rad: float) -> np.ndarray:
+    """Anti-aliased, normalised line (uniform-motion) PSF, centred.
+
+    The streak of a point moving at constant velocity over the exposure: a segment of
+    ``length_px`` through the kernel centre, sampled at 4 points per px and splatted
+    bilinearly, so that sub-pixel lengths and any direction are represented.
+
+    Parameters
+    ----------
+    length_px : float
+        Streak length, px (< 0.5: a delta).
+    angle_rad : float
+        Direction of the streak, radians from the +u axis (towards +v).
+
+    Returns
+    -------
+    np.ndarray
+        (S, S) float64 kernel summing to 1, S odd; its centre pixel is the streak's midpoint.
+    """
+    L = float(abs(length_px))
+    half = int(np.ceil(L / 2.0)) + 1
+    S = 2 * half + 1
+    k = np.zeros((S, S))
+    if L < 0.5:
+        k[half, half] = 1.0
+        return k
+    n = max(2, int(np.ceil(4 * L)))
+    s = (np.arange(n) + 0.5) / n * L - L / 2.0
+    x = half + s * np.cos(angle_rad)
+    y = half + s * np.sin(angle_rad)
+    x0 = np.floor(x).astype(int)
+    y0 = np.floor(y).astype(int)
+    fx, fy = x - x0, y - y0
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)), (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        np.add.at(k, (y0 + dy, x0 + dx), w)
+    return k / k.sum()
+
+
+def wiener_deconvolve(img: np.ndarray, psf: np.ndarray, k: float, pad_px: int | None = None) -> np.ndarray:
+    """Wiener deconvolution ``conj(H) G / (|H|^2 + k)`` of an image by a centred PSF.
+
+    The image is padded by edge reflection (by the PSF size unless ``pad_px``) to
+    limit wrap-around ringing; the result has the input's shape and grid (a PSF
+    centred on its middle pixel does not shift the image).
+
+    Parameters
+    ----------
+    img : np.ndarray
+        (H, W) float, linear intensities.
+    psf : np.ndarray
+        (S, S) kernel, S odd, summing to 1.
+    k : float
+        Noise-to-signal power ratio (regularisation).
+    pad_px : int, optional
+
+    Returns
+    -------
+    np.ndarray
+        (H, W) float32.
+    """
+    H, W = img.shape
+    S = psf.shape[0]
+    pad = int(pad_px if pad_px is not None else S)
+    padded = np.pad(img.astype(np.float32), pad, mode="reflect" if min(H, W) > pad else "edge")
+    ph, pw = scipy.fft.next_fast_len(padded.shape[0], real=True), scipy.fft.next_fast_len(padded.shape[1], real=True)
+    big = np.zeros((ph, pw), np.float32)
+    big[: padded.shape[0], : padded.shape[1]] = padded
+    # fill the fast-length margin by edge replication (continuous wrap-around)
+    big[padded.shape[0]:, : padded.shape[1]] = padded[-1:, :]
+    big[:, padded.shape[1]:] = big[:, padded.shape[1] - 1: padded.shape[1]]
+    kern = np.zeros((ph, pw), np.float32)
+    c = S // 2
+    kern[:S, :S] = psf
+    kern = np.roll(kern, (-c, -c), axis=(0, 1))
+    Hf = scipy.fft.rfft2(kern)
+    G = scipy.fft.rfft2(big)
+    F = G * np.conj(Hf) / (np.abs(Hf) ** 2 + np.float32(k))
+    out = scipy.fft.irfft2(F, s=(ph, pw))
+    return out[pad: pad + H, pad: pad + W].astype(np.float32)
+
+
+def _white_level(lin: np.ndarray) -> float:
+    """The crop's white (tag quiet zone / paper) in linear light: its 98th percentile."""
+    return float(max(np.percentile(lin, 98.0), 0.05))
+
+
+def encode_restored(rest_lin: np.ndarray, white: float, config: RestoreConfig) -> np.ndarray:
+    """A deconvolved linear crop (H, W) -> (H, W) uint8 for the detector.
+
+    "linear": ``255 * lin / white`` (clipped); "gamma": the camera's transfer curve
+    (:func:`delinearize`).
+    """
+    if config.output_encoding == "gamma":
+        return delinearize(rest_lin, config.transfer, config.video_range)
+    return np.clip(np.rint(rest_lin * np.float32(255.0 / white)), 0, 255).astype(np.uint8)
+
+
+def deconvolve_crop(crop: np.ndarray, blur_px: np.ndarray, k: float, transfer: str = "bt709",
+                    video_range: str = "full", output_encoding: str = "linear") -> np.ndarray:
+    """Linearise, Wiener-deconvolve by the line PSF of ``blur_px``, re-encode.
+
+    Parameters
+    ----------
+    crop : np.ndarray
+        (H, W) uint8 gamma-encoded crop.
+    blur_px : np.ndarray
+        (2,) blur vector (du, dv) over the exposure, px.
+    k : float
+        Wiener regularisation.
+    output_encoding : str
+        "linear" (scaled by the crop's white level) or "gamma" (see :class:`RestoreConfig`).
+
+    Returns
+    -------
+    np.ndarray
+        (H, W) uint8 restored crop, same grid as ``crop``.
+    """
+    b = np.asarray(blur_px, dtype=float)
+    psf = line_psf(float(np.hypot(*b)), float(np.arctan2(b[1], b[0])))
+    lin = linearize(crop, transfer, video_range)
+    rest = wiener_deconvolve(lin, psf, k)
+    if output_encoding == "gamma":
+        return delinearize(rest, transfer, video_range)
+    return np.clip(np.rint(rest * np.float32(255.0 / _white_level(lin))), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------- prediction
+@dataclass
+class Prediction:
+    """Where a missing tag must be in one frame, with 1-sigma uncertainties.
+
+    Attributes
+    ----------
+    u, v : float
+        Centre, px (mid-exposure of the tag's rows).
+    vu, vv : float
+        Image velocity, px/s (camera clock).
+    sigma_px : float
+        Position uncertainty (per axis, 1 sigma), px.
+    sigma_v_px_s : float
+        Velocity uncertainty (per axis), px/s.
+    side_px : float
+        The tag's mean quad side in its neighbouring detections, px.
+    source : str
+        "track", "views" or "track+views".
+    """
+
+    u: float
+    v: float
+    vu: float
+    vv: float
+    sigma_px: float
+    sigma_v_px_s: float
+    side_px: float
+    source: str = "track"
+
+
+def _lstsq_loo(X: np.ndarray, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Least squares ``X b = Y`` with leave-one-out error.
+
+    X (n, p), Y (n, 2) -> (coefficients (p, 2), (X^T X)^-1 (p, p), residual rms per axis,
+    leave-one-out rms per axis).
+    """
+    n, p = X.shape
+    XtX_inv = np.linalg.pinv(X.T @ X)
+    B = XtX_inv @ X.T @ Y
+    r = Y - X @ B
+    h = np.einsum("ij,jk,ik->i", X, XtX_inv, X)
+    loo = r / np.maximum(1.0 - h, 1e-3)[:, None]
+    dof = max(n - p, 1)
+    rms = float(np.sqrt(np.sum(r ** 2) / (2 * dof)))
+    loo_rms = float(np.sqrt(np.mean(loo ** 2))) if n > p else np.inf
+    return B, XtX_inv, rms, loo_rms
+
+
+class TrackModel:
+    """One tag's image track in one camera, for interpolation across gaps.
+
+    Parameters
+    ----------
+    tau_s : np.ndarray
+        (N,) camera-clock times of the detections (mid-exposure), s.
+    uv_px : np.ndarray
+        (N, 2) centres, px.
+    side_px : np.ndarray
+        (N,) mean quad sides, px.
+    fps : float
+        The camera's frame rate (caps the sinusoid frequency).
+    config : RestoreConfig
+    """
+
+    def __init__(self, tau_s: np.ndarray, uv_px: np.ndarray, side_px: np.ndarray, fps: float,
+                 config: RestoreConfig):
+        order = np.argsort(tau_s, kind="stable")
+        self.tau = np.asarray(tau_s, float)[order]
+        self.uv = np.asarray(uv_px, float)[order]
+        self.side = np.asarray(side_px, float)[order]
+        self.fps = float(fps)
+        self.cfg = config
+        fmax = min(config.max_freq_hz, self.fps / 5.0)
+        self.omegas = 2 * np.pi * np.linspace(config.min_freq_hz, max(fmax, config.min_freq_hz), config.n_freqs)
+        self.noise_px = 0.1  # floor of the centre noise of a sharp detection
+
+    @classmethod
+    def from_detections(cls, det: pd.DataFrame, fps: float, config: RestoreConfig) -> "TrackModel":
+        """From one tag's rows of a detections table (tau_s, u, v, corners)."""
+        # lists of [u, v] lists, or (after a Parquet round trip) object arrays of arrays
+        corners = np.array([np.stack([np.asarray(p, float) for p in c]) for c in det["corners"]],
+                           dtype=float).reshape(-1, 4, 2)
+        side = np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2), axis=1)
+        return cls(det["tau_s"].to_numpy(float), det[["u", "v"]].to_numpy(float), side, fps, config)
+
+    def __len__(self) -> int:
+        return len(self.tau)
+
+    def bracket(self, tau_q: float) -> tuple[float, float]:
+        """Time from the last detection before ``tau_q`` and to the first after, s (inf if none)."""
+        i = int(np.searchsorted(self.tau, tau_q))
+        before = tau_q - self.tau[i - 1] if i > 0 else np.inf
+        after = self.tau[i] - tau_q if i < len(self.tau) else np.inf
+        return float(before), float(after)
+
+    def side_near(self, tau_q: float, n: int = 6) -> float:
+        """Median quad side of the ``n`` detections nearest in time, px."""
+        if len(self.tau) == 0:
+            return float("nan")
+        idx = np.argsort(np.abs(self.tau - tau_q))[:n]
+        return float(np.median(self.side[idx]))
+
+    def _best_omega(self, t: np.ndarray, Y: np.ndarray) -> float:
+        """Angular frequency (rad/s) of the grid whose sinusoid + trend fit of (t (n,), Y (n, 2))
+        has the smallest leave-one-out error (all grid values solved at once)."""
+        W = self.omegas[:, None] * t[None, :]  # (F, n)
+        X = np.stack([np.ones_like(W), np.broadcast_to(t, W.shape), np.sin(W), np.cos(W)], axis=2)  # (F, n, 4)
+        XtX = np.einsum("fni,fnj->fij", X, X) + 1e-12 * np.eye(4)
+        cond_ok = np.linalg.cond(XtX) < 1e12
+        Ci = np.linalg.pinv(XtX)  # (F, 4, 4)
+        B = Ci @ np.einsum("fni,nk->fik", X, Y)  # (F, 4, 2)
+        r = Y[None] - X @ B  # (F, n, 2)
+        h = np.einsum("fni,fij,fnj->fn", X, Ci, X)
+        loo = np.mean((r / np.maximum(1.0 - h, 1e-3)[..., None]) ** 2, axis=(1, 2))
+        loo[~cond_ok] = np.inf
+        return float(self.omegas[int(np.argmin(loo))])
+
+    def predict(self, tau_q: float) -> Prediction | None:
+        """Position and velocity at ``tau_q`` by interpolation across the gap.
+
+        Two local models are fitted on the neighbours (times centred on ``tau_q``): a
+        cubic on at most 3 detections per side, and ``a + b t + c sin(wt) + d cos(wt)``
+        (w from a grid search, shared by u and v) on up to ``n_neighbours`` per side.
+        The one with the smaller leave-one-out error is used; its predictive standard
+        deviation (residual rms x leverage at ``tau_q``, floored) is the uncertainty.
+
+        Returns None without at least one detection on each side within ``max_span_s``.
+        """
+        cfg = self.cfg
+        i = int(np.searchsorted(self.tau, tau_q))
+        lo = max(0, i - cfg.n_neighbours)
+        hi = min(len(self.tau), i + cfg.n_neighbours)
+        sel = np.arange(lo, hi)
+        sel = sel[np.abs(self.tau[sel] - tau_q) <= cfg.max_span_s]
+        nb = int(np.sum(sel < i))
+        na = int(np.sum(sel >= i))
+        if nb < 1 or na < 1:
+            return None
+        t = self.tau[sel] - tau_q
+        Y = self.uv[sel]
+        side = self.side_near(tau_q)
+        candidates = []
+        # cubic (or lower) on the nearest 3 per side
+        near = np.concatenate([np.where(sel < i)[0][-3:], np.where(sel >= i)[0][:3]])
+        tn, Yn = t[near], Y[near]
+        deg = min(3, len(tn) - 1)
+        scale = max(float(np.max(np.abs(tn))), 1e-6)
+        Xp = np.vander(tn / scale, deg + 1, increasing=True)
+        B, Ci, rms, loo = _lstsq_loo(Xp, Yn)
+        x0 = np.zeros(deg + 1)
+        x0[0] = 1.0
+        d0 = np.zeros(deg + 1)
+        if deg >= 1:
+            d0[1] = 1.0 / scale
+        candidates.append(("poly", loo, rms, x0 @ B, d0 @ B, x0 @ Ci @ x0, d0 @ Ci @ d0, len(tn), deg + 1))
+        # sinusoid + trend on all neighbours
+        if len(t) >= 6 and nb >= 2 and na >= 2:
+            w = self._best_omega(t, Y)
+            Xs = np.column_stack([np.ones_like(t), t, np.sin(w * t), np.cos(w * t)])
+            Bs, Cs, rs, ls = _lstsq_loo(Xs, Y)
+            x0 = np.array([1.0, 0.0, 0.0, 1.0])
+            d0 = np.array([0.0, 1.0, w, 0.0])
+            candidates.append(("sine", ls, rs, x0 @ Bs, d0 @ Bs, x0 @ Cs @ x0, d0 @ Cs @ d0, len(t), 5))
+        name, loo, rms, pos, vel, h0, hv, n, p = min(candidates, key=lambda c: c[1])
+        s = max(rms, self.noise_px)
+        # a gap of one frame between two detections is still an interpolation; the
+        # leave-one-out error is the honest scale of the model's error across the gap
+        s_pos = max(s * np.sqrt(1.0 + h0), min(loo, 1e3) if np.isfinite(loo) else s)
+        s_v = max(s, min(loo, 1e3)) if np.isfinite(loo) else s
+        sigma_v = s_v * np.sqrt(max(hv, 0.0))
+        return Prediction(float(pos[0]), float(pos[1]), float(vel[0]), float(vel[1]), float(s_pos),
+                          float(sigma_v), side, "track")
+
+
+@dataclass
+class OtherView:
+    """Another camera of the campaign, for cross-camera prediction.
+
+    Attributes
+    ----------
+    name : str
+    camera : CameraModel
+        Its pose and intrinsics.
+    offset_s, drift_ppm : float
+        Its clock (docs/campaign-format.md, Clocks).
+    tracks : dict
+        tag id -> :class:`TrackModel` of its raw detections (its own clock).
+    """
+
+    name: str
+    camera: CameraModel
+    offset_s: float
+    drift_ppm: float
+    tracks: dict[int, TrackModel] = field(default_factory=dict)
+
+
+def predict_from_views(tag_id: int, t_ref_s: float, camera: CameraModel, views: Sequence[OtherView],
+                       config: RestoreConfig, plane_point=None, plane_normal=None,
+                       dt_s: float = 1e-3) -> Prediction | None:
+    """Predict a tag in ``camera`` at reference time ``t_ref_s`` from other cameras' tracks.
+
+    Each other camera whose own track has detections within ``config.cross_max_gap_s``
+    on both sides of the instant gives the tag's image position at ``t_ref_s - dt_s``,
+    ``t_ref_s``, ``t_ref_s + dt_s`` (its :meth:`TrackModel.predict`); with two or more
+    such views the world points are triangulated (DLT), with one the ray meets the
+    motion plane (when given). They are projected into ``camera``; the velocity is the
+    central difference.
+
+    Parameters
+    ----------
+    tag_id : int
+    t_ref_s : float
+        Reference-clock time.
+    camera : CameraModel
+        The camera to predict in.
+    views : sequence of OtherView
+    config : RestoreConfig
+    plane_point, plane_normal : array_like (3,), optional
+        Motion plane (world mm), for the single-view case.
+    dt_s : float
+        Half step of the velocity's finite difference, s.
+
+    Returns
+    -------
+    Prediction or None
+        Velocity in px per second of the reference clock (equal to the camera clock's
+        within the drift, ppm). ``side_px`` is NaN (the caller knows its own track).
+    """
+    used, uvs, sig_px = [], [], []
+    times = t_ref_s + np.array([-dt_s, 0.0, dt_s])
+    for view in views:
+        tr = view.tracks.get(int(tag_id))
+        if tr is None or len(tr) < 2:
+            continue
+        tau_o = clocks.to_camera_s(times, view.offset_s, view.drift_ppm)
+        before, after = tr.bracket(float(tau_o[1]))
+        if before > config.cross_max_gap_s or after > config.cross_max_gap_s:
+            continue
+        preds = [tr.predict(float(x)) for x in tau_o]
+        if any(p is None for p in preds):
+            continue
+        used.append(view)
+        uvs.append(np.array([[p.u, p.v] for p in preds]))  # (3, 2)
+        speed = float(np.hypot(preds[1].vu, preds[1].vv))
+        sig_px.append(float(np.hypot(preds[1].sigma_px, speed * config.sync_sigma_s)))
+    if not used:
+        return None
+    if len(used) >= 2:
+        xyz, _, rms = triangulate_dlt(np.stack(uvs), [v.camera for v in used])  # (3, 3)
+        extra_px = float(np.nanmax(rms)) if np.any(np.isfinite(rms)) else 0.0
+    elif plane_point is not None and plane_normal is not None:
+        xyz = ray_plane_intersection(uvs[0], used[0].camera, plane_point, plane_normal)
+        extra_px = 0.0
+    else:
+        return None
+    if not np.all(np.isfinite(xyz)):
+        return None
+    uv = project_points(xyz, camera)  # (3, 2)
+    if not np.all(np.isfinite(uv)):
+        return None
+    # px-per-mm ratio between this camera and the others (depth and focal length)
+    def px_per_mm(cam: CameraModel, X: np.ndarray) -> float:
+        z = float((cam.R @ X + cam.t)[2])
+        return 0.5 * (cam.K[0, 0] + cam.K[1, 1]) / max(z, 1e-6)
+
+    scale = px_per_mm(camera, xyz[1]) / np.mean([px_per_mm(v.camera, xyz[1]) for v in used])
+    # DLT from several views averages their errors; a single view's error passes through
+    sig_o = float(np.sqrt(np.mean(np.square(sig_px)) / len(used)))
+    sigma = float(np.hypot(scale * sig_o, extra_px))
+    vel = (uv[2] - uv[0]) / (2 * dt_s)
+    speed = float(np.hypot(*vel))
+    sigma = float(np.hypot(sigma, speed * config.sync_sigma_s))
+    sigma_v = float(scale * sig_o / dt_s * 0.05 + 0.05 * speed)
+    return Prediction(float(uv[1, 0]), float(uv[1, 1]), float(vel[0]), float(vel[1]), sigma, sigma_v,
+                      float("nan"), "views")
+
+
+def _combine(a: Prediction | None, b: Prediction | None) -> Prediction | None:
+    """Inverse-variance combination of two predictions; a disagreement beyond 3 sigma
+    keeps the more certain one with its uncertainty grown to cover the other."""
+    if a is None or b is None:
+        return a if a is not None else b
+    pa, pb = np.array([a.u, a.v]), np.array([b.u, b.v])
+    va, vb = np.array([a.vu, a.vv]), np.array([b.vu, b.vv])
+    side = a.side_px if np.isfinite(a.side_px) else b.side_px
+    d = float(np.linalg.norm(pa - pb))
+    if d > 3.0 * np.hypot(a.sigma_px, b.sigma_px):
+        best = a if a.sigma_px <= b.sigma_px else b
+        return replace(best, sigma_px=float(np.hypot(best.sigma_px, d / 3.0)), side_px=side,
+                       source=f"{best.source} (disagree {d:.1f} px)")
+    wa, wb = 1 / a.sigma_px ** 2, 1 / b.sigma_px ** 2
+    p = (wa * pa + wb * pb) / (wa + wb)
+    wva, wvb = 1 / max(a.sigma_v_px_s, 1e-6) ** 2, 1 / max(b.sigma_v_px_s, 1e-6) ** 2
+    v = (wva * va + wvb * vb) / (wva + wvb)
+    return Prediction(float(p[0]), float(p[1]), float(v[0]), float(v[1]), float(1 / np.sqrt(wa + wb)),
+                      float(1 / np.sqrt(wva + wvb)), side, "track+views")
+
+
+def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int, max_gap_frames: int) -> pd.DataFrame:
+    """(frame, tag_id, gap_frames) of every frame inside a tag's track where it was not detected.
+
+    Only frames between the tag's first and last detection, in gaps of at most
+    ``max_gap_frames`` frames, are listed (longer gaps: the tag left the view, or the
+    track cannot be trusted across them).
+
+    Parameters
+    ----------
+    raw : pd.DataFrame
+        Raw detections (frame, tag_id, ...).
+    tag_ids : sequence of int
+    n_frames : int
+        Frames in the video.
+    max_gap_frames : int
+    """
+    rows = []
+    for tid in tag_ids:
+        frames = np.unique(raw.loc[raw["tag_id"] == tid, "frame"].to_numpy(np.int64))
+        frames = frames[(frames >= 0) & (frames < n_frames)]
+        if len(frames) < 2:
+            continue
+        gaps = np.diff(frames) - 1
+        for f0, g in zip(frames[:-1], gaps):
+            if 0 < g <= max_gap_frames:
+                for k in range(f0 + 1, f0 + 1 + g):
+                    rows.append((int(k), int(tid), int(g)))
+    return pd.DataFrame(rows, columns=["frame", "tag_id", "gap_frames"]).astype("int64")
+
+
+def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height_px: int, exposure_s: float,
+                    readout_s: float, config: RestoreConfig, camera: CameraModel | None = None,
+                    offset_s: float = 0.0, drift_ppm: float = 0.0, views: Sequence[OtherView] = (),
+                    plane_point=None, plane_normal=None) -> pd.DataFrame:
+    """Predictions of every missing (frame, tag) of one camera.
+
+    Parameters
+    ----------
+    raw : pd.DataFrame
+        This camera's raw detections (frame, tag_id, u, v, corners, tau_s).
+    missing : pd.DataFrame
+        (frame, tag_id) to predict (:func:`find_missing`).
+    fps, height_px, exposure_s, readout_s : float
+        The camera (time stamps: docs/campaign-format.md, Clocks).
+    config : RestoreConfig
+    camera : CameraModel, optional
+        This camera's pose; with ``views``, cross-camera prediction.
+    offset_s, drift_ppm : float
+        This camera's clock.
+    views : sequence of OtherView
+        The other cameras.
+    plane_point, plane_normal : array_like (3,), optional
+        Motion plane of the tracked tags (single other view).
+
+    Returns
+    -------
+    pd.DataFrame
+        frame, tag_id, tau_s, u, v, vu_px_s, vv_px_s, sigma_px, sigma_v_px_s, side_px,
+        pred_source; rows without any prediction are dropped (counted in ``attrs["n_unpredicted"]``).
+    """
+    out = []
+    n_none = 0
+    tracks = {int(tid): TrackModel.from_detections(d, fps, config) for tid, d in raw.groupby("tag_id")}
+    for tid, group in missing.groupby("tag_id"):
+        tr = tracks.get(int(tid))
+        if tr is None or len(tr) < 2:
+            n_none += len(group)
+            continue
+        for k in group["frame"].to_numpy(np.int64):
+            # the row of the tag (rolling shutter) from the neighbours, then from the prediction
+            tau0 = float(clocks.exposure_mid_tau_s(k, np.interp(k / fps, tr.tau, tr.uv[:, 1]), fps, exposure_s,
+                                                   readout_s, height_px))
+            p = tr.predict(tau0)
+            if p is not None:
+                tau0 = float(clocks.exposure_mid_tau_s(k, p.v, fps, exposure_s, readout_s, height_px))
+                p = tr.predict(tau0)
+            pv = None
+            if config.cross_camera and camera is not None and views:
+                t_ref = float(clocks.to_reference_s(tau0, offset_s, drift_ppm))
+                pv = predict_from_views(int(tid), t_ref, camera, views, config, plane_point, plane_normal)
+                if pv is not None:
+                    pv = replace(pv, side_px=tr.side_near(tau0))
+            p = _combine(p, pv)
+            if p is None:
+                n_none += 1
+                continue
+            out.append({"frame": int(k), "tag_id": int(tid), "tau_s": tau0, "u": p.u, "v": p.v,
+                        "vu_px_s": p.vu, "vv_px_s": p.vv, "sigma_px": p.sigma_px,
+                        "sigma_v_px_s": p.sigma_v_px_s, "side_px": p.side_px, "pred_source": p.source})
+    cols = ["frame", "tag_id", "tau_s", "u", "v", "vu_px_s", "vv_px_s", "sigma_px", "sigma_v_px_s", "side_px",
+            "pred_source"]
+    df = pd.DataFrame(out, columns=cols)
+    df.attrs["n_unpredicted"] = n_none
+    return df
+
+
+# ---------------------------------------------------------------------------------- validation
+def position_bound_px(pred: Prediction, config: RestoreConfig) -> float:
+    """Largest accepted distance between a restored centre and its prediction, px."""
+    b = config.n_sigma * pred.sigma_px + config.position_floor_px
+    cap = config.max_position_error_px
+    if np.isfinite(pred.side_px):
+        cap = min(cap, config.max_position_side_frac * pred.side_px)
+    return float(min(b, cap))
+
+
+def validate_detection(obs: TagObservation, expected_id: int, pred: Prediction, config: RestoreConfig) -> str | None:
+    """Why a restored detection is not a true one, or None when it is accepted.
+
+    Reasons: "wrong_id" (not the expected id), "position" (farther from the prediction
+    than :func:`position_bound_px`), "size" (mean side off the neighbours' by more than
+    ``size_tolerance``).
+    """
+    if obs.tag_id != expected_id:
+        return "wrong_id"
+    if np.hypot(obs.u - pred.u, obs.v - pred.v) > position_bound_px(pred, config):
+        return "position"
+    if np.isfinite(pred.side_px) and abs(obs.mean_side_px / pred.side_px - 1.0) > config.size_tolerance:
+        return "size"
+    return None
+
+
+# --------------------------------------------------------------------------------- restoration
+@dataclass
+class RestoreOutcome:
+    """The result of restoring one missing tag in one frame.
+
+    Attributes
+    ----------
+    observation : TagObservation or None
+        Accepted detection (full-frame coordinates).
+    source : str or None
+        Method that restored it ("deconv", "ldd").
+    reason : str or None
+        Why nothing was accepted: "no_exposure", "blur_too_small", "blur_too_large",
+        "outside", "not_found", or the last validation rejection.
+    rejections : Counter
+        Validation rejections by reason over all tries.
+    n_crops : int
+        Crops processed (deconvolutions / deblurs).
+    seconds : float
+        Wall time of the processing.
+    blur_px : float
+        Predicted streak length, px.
+    """
+
+    observation: TagObservation | None = None
+    source: str | None = None
+    reason: str | None = None
+    rejections: Counter = field(default_factory=Counter)
+    n_crops: int = 0
+    seconds: float = 0.0
+    blur_px: float = float("nan")
+
+
+def crop_rect(pred: Prediction, blur_px: np.ndarray, shape: tuple[int, int], config: RestoreConfig
+              ) -> tuple[int, int, int, int] | None:
+    """(x0, y0, x1, y1) of the crop around a prediction, clipped to the image; None if it
+    lies outside. Half-sizes: ``crop_scale`` tag half-sides + half the streak + 2 sigma +
+    ``crop_pad_px`` per axis (at least ``min_crop_half_px``)."""
+    side = pred.side_px if np.isfinite(pred.side_px) else 2 * config.min_crop_half_px / config.crop_scale
+    base = config.crop_scale * side / 2 + 2 * pred.sigma_px + config.crop_pad_px
+    hx = max(base + abs(blur_px[0]) / 2, config.min_crop_half_px)
+    hy = max(base + abs(blur_px[1]) / 2, config.min_crop_half_px)
+    H, W = shape
+    x0, x1 = int(np.floor(pred.u - hx)), int(np.ceil(pred.u + hx)) + 1
+    y0, y1 = int(np.floor(pred.v - hy)), int(np.ceil(pred.v + hy)) + 1
+    x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, W), min(y1, H)
+    if x1 - x0 < 16 or y1 - y0 < 16 or not (0 <= pred.u < W and 0 <= pred.v < H):
+        return None
+    return x0, y0, x1, y1
+
+
+def _detect_in(img: np.ndarray, origin: tuple[int, int], expected_id: int, pred: Prediction,
+               det_config: DetectorConfig, config: RestoreConfig, rejections: Counter) -> TagObservation | None:
+    """Detect in a restored crop; map to full-frame coordinates; validate; best margin wins."""
+    best = None
+    for q in config.quad_decimates:
+        for obs in detect_frame(img, det_config, region=None, quad_decimate=q):
+            obs.corners = obs.corners + np.array(origin, float)
+            obs.u += origin[0]
+            obs.v += origin[1]
+            if obs.tag_id != expected_id:
+                # another tag in the crop is not a candidate for this one; a decode of the
+                # expected id at the wrong place is caught by the position check
+                rejections["other_id_in_crop"] += 1
+                continue
+            why = validate_detection(obs, expected_id, pred, config)
+            if why is not None:
+                rejections[why] += 1
+                continue
+            if best is None or obs.decision_margin > best.decision_margin:
+                best = obs
+        if best is not None:
+            break
+    return best
+
+
+def restore_missing(gray: np.ndarray, expected_id: int, pred: Prediction, exposure_s: float,
+                    config: RestoreConfig, det_config: DetectorConfig,
+                    deblur_fn: DeblurFn | None = None) -> RestoreOutcome:
+    """Try to restore one missing tag in one frame with the configured methods.
+
+    Parameters
+    ----------
+    gray : np.ndarray
+        (H, W) uint8 frame.
+    expected_id : int
+        The tag looked for.
+    pred : Prediction
+        Its predicted position/velocity (px, px/s) and uncertainty.
+    exposure_s : float
+        Shutter time, s (0: the blur cannot be predicted; "deconv" is skipped).
+    config : RestoreConfig
+    det_config : DetectorConfig
+        Detector parameters (family, margins); ``config.min_decision_margin`` overrides.
+    deblur_fn : callable, optional
+        ``(h, w) uint8 -> (h, w) uint8`` learned deblurring, used for method "ldd".
+
+    Returns
+    -------
+    RestoreOutcome
+    """
+    t0 = time.perf_counter()
+    out = RestoreOutcome()
+    if config.min_decision_margin is not None:
+        det_config = replace(det_config, min_decision_margin=float(config.min_decision_margin))
+    vel = np.array([pred.vu, pred.vv])
+    blur = vel * exposure_s
+    L = float(np.hypot(*blur))
+    out.blur_px = L if exposure_s > 0 else float("nan")
+    rect = crop_rect(pred, blur if exposure_s > 0 else np.zeros(2), gray.shape, config)
+    if rect is None:
+        out.reason = "outside"
+        return out
+    x0, y0, x1, y1 = rect
+    crop = gray[y0:y1, x0:x1]
+    for method in config.methods:
+        if method == "deconv":
+            if exposure_s <= 0:
+                out.reason = "no_exposure"
+                continue
+            if L < config.min_blur_px:
+                out.reason = "blur_too_small"
+                continue
+            if L > config.max_blur_px:
+                out.reason = "blur_too_large"
+                continue
+            lin = linearize(crop, config.transfer, config.video_range)
+            white = _white_level(lin)
+            angle = float(np.arctan2(blur[1], blur[0]))
+            best = None
+            for f in config.length_factors:
+                psf = line_psf(L * f, angle)
+                for kw in config.wiener_k:
+                    rest = wiener_deconvolve(lin, psf, kw)
+                    img = encode_restored(rest, white, config)
+                    out.n_crops += 1
+                    obs = _detect_in(img, (x0, y0), expected_id, pred, det_config, config, out.rejections)
+                    if obs is not None and (best is None or obs.decision_margin > best.decision_margin):
+                        best = obs
+                    if best is not None and not config.all_lengths:
+                        break
+                if best is not None and not config.all_lengths:
+                    break  # lengths are tried nearest-first: the first validated one is kept
+            if best is not None:
+                out.observation, out.source, out.reason = best, "deconv", None
+                break
+        elif method == "ldd":
+            if deblur_fn is None:
+                continue
+            img = np.asarray(deblur_fn(np.ascontiguousarray(crop)))
+            if img.shape != crop.shape or img.dtype != np.uint8:
+                raise ValueError(f"deblur_fn must return a {crop.shape} uint8 crop, got {img.shape} {img.dtype}")
+            out.n_crops += 1
+            obs = _detect_in(img, (x0, y0), expected_id, pred, det_config, config, out.rejections)
+            if obs is not None:
+                out.observation, out.source, out.reason = obs, "ldd", None
+                break
+    if out.observation is None and out.reason is None:
+        out.reason = "not_found"
+        rej = [r for r in out.rejections if r != "other_id_in_crop"]
+        if rej:
+            out.reason = "rejected"
+    out.seconds = time.perf_counter() - t0
+    return out
+
+
+@dataclass
+class RestoreStats:
+    """Counts and timings of one camera's restoration (summary.json)."""
+
+    missing: int = 0
+    unpredicted: int = 0
+    attempts: int = 0
+    restored: Counter = field(default_factory=Counter)
+    failed: Counter = field(default_factory=Counter)
+    rejections: Counter = field(default_factory=Counter)
+    n_crops: int = 0
+    seconds: float = 0.0
+    decode_seconds: float = 0.0
+    by_tag: dict = field(default_factory=dict)
+
+    def to_json(self) -> dict:
+        return {
+            "missing": self.missing, "unpredicted": self.unpredicted, "attempts": self.attempts,
+            "restored": dict(self.restored), "restored_total": int(sum(self.restored.values())),
+            "failed": dict(self.failed), "rejected": dict(self.rejections),
+            "rejected_total": int(sum(v for k, v in self.rejections.items() if k != "other_id_in_crop")),
+            "n_crops": self.n_crops,
+            "ms_per_crop": 1e3 * self.seconds / self.n_crops if self.n_crops else None,
+            "ms_per_attempt": 1e3 * self.seconds / self.attempts if self.attempts else None,
+            "restore_seconds": self.seconds, "decode_seconds": self.decode_seconds,
+            "by_tag": {str(k): v for k, v in sorted(self.by_tag.items())},
+        }
+
+
+def _iter_selected_frames(path: str | Path, wanted: set[int]) -> Iterator[tuple[int, np.ndarray]]:
+    """Decode a video and yield (k, gray (H, W) uint8) only for frames in ``wanted``.
+
+    Every frame must be decoded (H.264 references), but the conversion to a numpy
+    luma array, the costly part, is done only for the wanted ones. Frame counting and
+    errors as :func:`shakecam.video.iter_gray_frames`.
+    """
+    import av
+
+    from .errors import VideoError
+    from .video import _open, _video_stream
+
+    if not wanted:
+        return
+    path = Path(path)
+    last = max(wanted)
+    container = _open(path)
+    try:
+        stream = _video_stream(container, path)
+        stream.thread_type = "AUTO"
+        k = -1
+        try:
+            for frame in container.decode(stream):
+                k += 1
+                if k > last:
+                    break
+                if k in wanted:
+                    yield k, frame.to_ndarray(format="gray")
+        except av.error.FFmpegError as exc:
+            raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
+    finally:
+        container.close()
+
+
+def _pred_of(row) -> Prediction:
+    return Prediction(float(row.u), float(row.v), float(row.vu_px_s), float(row.vv_px_s), float(row.sigma_px),
+                      float(row.sigma_v_px_s), float(row.side_px), str(row.pred_source))
+
+
+def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[int], exposure_s: float,
+                  readout_s: float, config: RestoreConfig, det_config: DetectorConfig,
+                  predictions: pd.DataFrame | None = None, fps: float | None = None,
+                  height_px: int | None = None, n_frames: int | None = None,
+                  deblur_fn: DeblurFn | None = None) -> pd.DataFrame:
+    """Restore the raw misses of one camera's video.
+
+    Parameters
+    ----------
+    video_path : str or Path
+    raw : pd.DataFrame
+        Raw detections on the camera's clock (frame, tag_id, u, v, corners, tau_s, ...).
+    tag_ids : sequence of int
+        Tags to restore.
+    exposure_s, readout_s : float
+        Shutter and rolling-shutter readout times, s.
+    config : RestoreConfig
+    det_config : DetectorConfig
+    predictions : pd.DataFrame, optional
+        From :func:`predict_missing` (frame, tag_id, u, v, vu_px_s, vv_px_s, sigma_px,
+        sigma_v_px_s, side_px, pred_source); default: own-track predictions of
+        :func:`find_missing`'s frames.
+    fps, height_px, n_frames : optional
+        Video properties (probed when not given).
+    deblur_fn : callable, optional
+        Learned deblurring for method "ldd".
+
+    Returns
+    -------
+    pd.DataFrame
+        Restored detections, columns :data:`RESTORED_COLUMNS` (source "deconv" / "ldd",
+        tau_s mid-exposure of the detected row); ``attrs["restore_stats"]`` holds a
+        :class:`RestoreStats` and ``attrs["outcomes"]`` a per-attempt table
+        (frame, tag_id, source, reason, blur_px, sigma_px, ms).
+    """
+    from .video import probe_video
+
+    if fps is None or height_px is None or n_frames is None:
+        info = probe_video(video_path)
+        fps, height_px, n_frames = info.fps, info.height, info.n_frames
+    stats = RestoreStats()
+    if predictions is None:
+        missing = find_missing(raw, tag_ids, n_frames, config.max_gap_frames)
+        stats.missing = len(missing)
+        predictions = predict_missing(raw, missing, fps, height_px, exposure_s, readout_s, config)
+        stats.unpredicted = int(predictions.attrs.get("n_unpredicted", 0))
+    else:
+        stats.missing = len(predictions) + int(predictions.attrs.get("n_unpredicted", 0))
+        stats.unpredicted = int(predictions.attrs.get("n_unpredicted", 0))
+    predictions = predictions[predictions["tag_id"].isin(list(tag_ids))]
+    by_frame = {int(k): g for k, g in predictions.groupby("frame")}
+    rows: list[tuple[int, TagObservation]] = []
+    sources: list[str] = []
+    outcomes = []
+    t_dec = time.perf_counter()
+    t_restore = 0.0
+    for k, gray in _iter_selected_frames(video_path, set(by_frame)):
+        t1 = time.perf_counter()
+        for row in by_frame[k].itertuples(index=False):
+            pred = _pred_of(row)
+            res = restore_missing(gray, int(row.tag_id), pred, exposure_s, config, det_config, deblur_fn)
+            stats.attempts += 1
+            stats.n_crops += res.n_crops
+            stats.rejections.update(res.rejections)
+            tag_stat = stats.by_tag.setdefault(int(row.tag_id), {"attempts": 0, "restored": 0})
+            tag_stat["attempts"] += 1
+            if res.observation is not None:
+                stats.restored[res.source] += 1
+                tag_stat["restored"] += 1
+                rows.append((k, res.observation))
+                sources.append(res.source)
+            else:
+                stats.failed[res.reason] += 1
+            outcomes.append((k, int(row.tag_id), res.source, res.reason, res.blur_px, pred.sigma_px,
+                             1e3 * res.seconds, res.n_crops))
+        t_restore += time.perf_counter() - t1
+    stats.seconds = t_restore
+    stats.decode_seconds = time.perf_counter() - t_dec - t_restore
+    df = observations_to_frame(rows)
+    if len(df):
+        # observations_to_frame sorts by (frame, tag_id): carry the source along the same order
+        src = pd.Series(sources, index=pd.MultiIndex.from_tuples([(k, o.tag_id) for k, o in rows]))
+        df["source"] = [src.loc[(f, t)] for f, t in zip(df["frame"], df["tag_id"])]
+    df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), fps, exposure_s,
+                                            readout_s, height_px) if len(df) else pd.Series(dtype="float64")
+    df = df[RESTORED_COLUMNS]
+    df.attrs["restore_stats"] = stats
+    df.attrs["outcomes"] = pd.DataFrame(outcomes, columns=["frame", "tag_id", "source", "reason", "blur_px",
+                                                           "sigma_px", "ms", "n_crops"])
+    log.info("restore %s: %d missing, %d attempts, restored %s, failed %s, rejected %s, %.2f ms/crop",
+             Path(video_path).name, stats.missing, stats.attempts, dict(stats.restored), dict(stats.failed),
+             dict(stats.rejections), 1e3 * stats.seconds / max(stats.n_crops, 1))
+    return df
+
+
+# ----------------------------------------------------------------------------------- pipeline step
+def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | None = None,
+                 cameras: Sequence[str] | None = None) -> list[Path]:
+    """The pipeline's "restore" step (after sync): stages/restore/<camera>.parquet + summary.json.
+
+    Reads the raw detections, sync.json and poses.json; predicts every raw miss inside
+    a tracked tag's track from its own track and from the other cameras; restores it
+    in the video; writes the validated restorations (columns :data:`RESTORED_COLUMNS`)
+    and ``stages/restore/summary.json`` (per camera: missing, attempts, restored by
+    source, failures and rejections by reason, ms per crop; per level of the tracked
+    tags: missing and restored).
+
+    Parameters
+    ----------
+    campaign_dir, results_dir : path
+    params : dict
+        Merged pipeline parameters (sections "detect" and "restore").
+    deblur_fn : callable, optional
+        Learned deblurring used by method "ldd".
+    cameras : sequence of str, optional
+        Restrict to these cameras (default all).
+
+    Returns
+    -------
+    list of Path
+        The written files (one parquet per camera, then summary.json).
+    """
+    from .campaign import load_campaign
+    from .io import read_json, read_parquet, write_json, write_parquet
+    from .pipeline import StagePaths, load_poses
+
+    campaign = load_campaign(campaign_dir)
+    paths = StagePaths(results_dir)
+    cfg = RestoreConfig.from_params(params.get("restore", {}))
+    det_config = DetectorConfig(family=campaign.tag_family, **params.get("detect", {}))
+    sync = read_json(paths.sync)
+    poses = load_poses(paths) if paths.poses.is_file() else {}
+    names = list(cameras) if cameras is not None else list(campaign.cameras)
+    raws, infos = {}, {}
+    for name in campaign.cameras:
+        raws[name] = read_parquet(paths.raw_detections(name))
+        infos[name] = read_json(paths.video_info(name))
+    tag_ids = sorted(campaign.tracked_tags) if cfg.tags == "tracked" else sorted(campaign.expected_ids)
+    level_of = {tid: t.level for tid, t in campaign.tracked_tags.items()}
+    tracks = {name: {int(t): TrackModel.from_detections(d, infos[name]["fps"], cfg)
+                     for t, d in raws[name][raws[name]["tag_id"].isin(tag_ids)].groupby("tag_id")}
+              for name in campaign.cameras}
+    written: list[Path] = []
+    summary: dict = {"config": asdict(cfg), "cameras": {}}
+    for name in names:
+        cam = campaign.cameras[name]
+        info = infos[name]
+        raw = raws[name]
+        s = sync.get(name, {"offset_s": 0.0, "drift_ppm": 0.0})
+        views = []
+        if cfg.cross_camera and name in poses:
+            for other in campaign.cameras:
+                if other != name and other in poses and other in sync:
+                    views.append(OtherView(other, poses[other], float(sync[other]["offset_s"]),
+                                           float(sync[other]["drift_ppm"]), tracks[other]))
+        missing = find_missing(raw, tag_ids, int(info["n_frames"]), cfg.max_gap_frames)
+        if not cfg.enabled or len(missing) == 0:
+            df = pd.DataFrame({c: pd.Series(dtype=t) for c, t in [
+                ("frame", "int64"), ("tag_id", "int64"), ("u", "float64"), ("v", "float64"),
+                ("corners", "object"), ("decision_margin", "float64"), ("hamming", "int64"),
+                ("source", "object"), ("tau_s", "float64")]})
+            stats = RestoreStats(missing=len(missing))
+        else:
+            preds = predict_missing(raw, missing, info["fps"], int(info["height"]), cam.exposure_s,
+                                    cam.rolling_shutter_readout_s, cfg, camera=poses.get(name),
+                                    offset_s=float(s["offset_s"]), drift_ppm=float(s["drift_ppm"]), views=views,
+                                    plane_point=campaign.motion_plane_point,
+                                    plane_normal=campaign.motion_plane_normal)
+            if cam.exposure_s <= 0 and "ldd" not in cfg.methods:
+                log.warning("camera %s: exposure_s is 0, the blur cannot be predicted: no deconvolution", name)
+            df = restore_video(cam.video, raw, tag_ids, cam.exposure_s, cam.rolling_shutter_readout_s, cfg,
+                               det_config, predictions=preds, fps=info["fps"], height_px=int(info["height"]),
+                               n_frames=int(info["n_frames"]), deblur_fn=deblur_fn)
+            stats = df.attrs["restore_stats"]
+            stats.missing = len(missing)
+        entry = stats.to_json()
+        per_level: dict = {}
+        for tid, n_miss in missing.groupby("tag_id").size().items():
+            lv = str(level_of.get(int(tid), "reference"))
+            d = per_level.setdefault(lv, {"missing": 0, "restored": 0})
+            d["missing"] += int(n_miss)
+            d["restored"] += int(np.sum(df["tag_id"].to_numpy() == tid))
+        for d in per_level.values():
+            d["restored_share"] = d["restored"] / d["missing"] if d["missing"] else None
+        entry["by_level"] = per_level
+        entry["raw_detections"] = int(len(raw))
+        summary["cameras"][name] = entry
+        df.attrs = {}
+        written.append(write_parquet(df.reset_index(drop=True), paths.restored_detections(name)))
+        log.info("restore %s: restored %d of %d raw misses (%s)", name, entry["restored_total"], len(missing),
+                 {k: v["restored_share"] for k, v in per_level.items()})
+    written.append(write_json(summary, paths.restore_dir / "summary.json"))
+    return written

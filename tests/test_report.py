@@ -1,0 +1,85 @@
+"""report.html: built from a synthetic results folder, opened in a real headless Chromium."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from synth_results import make_results
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+EXPECTED_FIGURES = {
+    "fig-detection-timeline-cam1", "fig-detection-timeline-cam2",
+    "fig-displacement-level-0", "fig-displacement-level-1", "fig-displacement-level-2", "fig-displacement-level-3",
+    "fig-truth-rmse", "fig-poses", "fig-sysid-record", "fig-stabilisation", "fig-mode-shapes",
+}
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    from shakecam.modal import sysid_step
+    from shakecam.params import load_params
+    from shakecam.report import build_report
+
+    tmp = tmp_path_factory.mktemp("report")
+    campaign, results = make_results(tmp)
+    sysid_step(campaign, results, load_params(None))
+    return build_report(results, campaign), campaign, results
+
+
+def test_report_is_self_contained_with_every_section(report):
+    from shakecam.report import figure_ids
+
+    path, _, _ = report
+    text = path.read_text()
+    assert set(figure_ids(text)) == EXPECTED_FIGURES
+    assert "<script" not in text.lower()
+    # no external resources: every src/href is inline data or an in-page anchor
+    for ref in re.findall(r'(?:src|href)="([^"]*)"', text):
+        assert ref.startswith("data:image/png;base64,") or ref.startswith("#"), ref
+    for sid in ("summary", "detection-timeline", "hit-miss", "displacement", "errors", "sync", "poses", "modal"):
+        assert f'<section id="{sid}">' in text
+    assert 'class="error"' not in text  # no section failed
+    assert "MAC vs truth" in text and "GDD" in text  # Table 1 vs truth; Table 2 with the restored method
+
+
+def test_report_sections_say_what_is_missing(tmp_path):
+    from shakecam.report import build_report, figure_ids
+
+    _, results = make_results(tmp_path, fused=False, metrics=False)  # no modal.json, no metrics.json
+    text = build_report(results).read_text()  # results alone: no campaign folder
+    assert "No modal.json yet" in text and "No metrics.json yet" in text
+    assert 'class="error"' not in text
+    assert "fig-detection-timeline-cam1" in figure_ids(text) and "fig-poses" in figure_ids(text)
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="Debian's chromium is not installed (/usr/bin/chromium): "
+                    "apt-get install -y chromium")
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    path, _, results = report
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+             "--disable-background-networking", "--disable-component-update", "--disable-sync",
+             "--disable-dev-shm-usage", f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr", "--v=0"]
+    url = path.resolve().as_uri()
+    png = tmp_path / "report.png"
+    shot = subprocess.run([str(CHROMIUM), *flags, f"--screenshot={png}", "--window-size=1400,4000",
+                           "--hide-scrollbars", url], capture_output=True, text=True, timeout=120)
+    assert png.is_file(), shot.stderr[-2000:]
+    assert png.stat().st_size > 50_000  # a blank page is a few kB
+    dom = subprocess.run([str(CHROMIUM), *flags, "--dump-dom", url], capture_output=True, text=True, timeout=120)
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    for out in (shot.stderr, dom.stderr):
+        assert "Uncaught" not in out and "ERROR:CONSOLE" not in out, out[-2000:]
+    imgs = re.findall(r"<img [^>]*>", dom.stdout)
+    ids = {m for tag in imgs for m in re.findall(r'id="([^"]+)"', tag)}
+    assert EXPECTED_FIGURES <= ids
+    for tag in imgs:
+        m = re.search(r'src="data:image/png;base64,([^"]+)"', tag)
+        assert m and len(m.group(1)) > 1000, tag[:200]
+    # keep the screenshot beside the report for a person to look at
+    shutil.copy(png, results / "report-screenshot.png")
