@@ -190,3 +190,38 @@ def test_detect_video_errors(tmp_path):
         detect_video(tmp_path / "missing.mp4", set(), progress=False)
     with pytest.raises(ValueError, match="strategy"):
         DetectorConfig(strategy="magic")
+
+
+def test_detection_in_parallel_threads_does_not_crash(tmp_path):
+    """Camera tasks run in a thread pool: each thread must get its own Detector.
+
+    Sharing one pupil-apriltags Detector between two threads crashed the process
+    (segmentation fault) in the pipeline; the subprocess must exit cleanly.
+    """
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent('''
+        import threading
+        import cv2, numpy as np
+        from shakecam.detect import DetectorConfig, detect_frame
+        d = cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_APRILTAG_25h9)
+        img = np.full((480, 640), 255, np.uint8)
+        for i in range(6):
+            tag = cv2.aruco.generateImageMarker(d, i, 56)
+            img[40 + 70 * (i // 3) * 2: 96 + 70 * (i // 3) * 2, 40 + 180 * (i % 3): 96 + 180 * (i % 3)] = tag
+        cfg = DetectorConfig()
+        found = []
+        def work():
+            for _ in range(40):
+                found.append(len(detect_frame(img, cfg)))
+        threads = [threading.Thread(target=work) for _ in range(3)]
+        [t.start() for t in threads]
+        [t.join() for t in threads]
+        assert set(found) == {6}, set(found)
+        print("ok")
+    ''')
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
+    assert "malloc" not in r.stderr

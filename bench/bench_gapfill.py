@@ -1,0 +1,192 @@
+"""The paper's virtual gap-filling experiment (section 5.3) on the simulator's top floor.
+
+Usage::
+
+    .venv/bin/python bench/bench_gapfill.py [--noise-mm 0.05] [--seed 0] [--fast]
+
+The demo frame (``structure.aluminium_three_story()``, f1 = 5.5 Hz, 2 % damping) is
+driven by the demo excitation (``structure.demo_excitation()``: 15 s velocity-limited
+up-chirp from 2 s on the reference clock, 5 s free-vibration tail). The roof's absolute
+X displacement (what a camera sees) is sampled at 59.94 fps mid-exposure (1/165 s
+shutter) over the whole 22 s record and observed with 0.05 mm Gaussian noise. Inside
+the last 3 s of the excitation (14-17 s on the reference clock, the demo's
+mild/medium/severe blur windows, before the roof peaks at ~16.6 s) samples are masked:
+
+* the paper's thresholds as written, ``|d| > 10 mm`` and ``|d| > 15 mm``: our roof moves
+  up to ~60 mm, so these mask most of the window (not comparable with the paper);
+* thresholds chosen so that the paper's fractions of the window are masked (12.22 %
+  "medium", 38.89 % "severe"): the comparable test (/work/shared/notes/paper-replication.md).
+
+For each mask, every model is fitted on the unmasked noisy samples only (no truth) and
+its KF (causal) and RTS (smoothed) estimates are scored against the truth on the masked
+samples (:func:`shakecam.smooth.masked_experiment`). Models: linear interpolation
+(baseline), the paper's constant-velocity settings, WNA / WNJ with ML noise, the
+oscillator bank with Lomb-Scargle frequencies refined by ML and with f1 given (as
+system identification would), ``smooth_track(model="auto")`` (joint held-out
+likelihood on 1-8 sample runs) with the Lomb-Scargle frequency fixed and with ML-refined
+frequency and damping, and the smooth step's own selection
+(:func:`shakecam.fill.select_and_fit`: marginal held-out density on runs as long as the
+record's gaps, near them; Lomb-Scargle frequency fixed).
+Prints one table (paper: KF 4.72 / 13.81 mm, RTS 0.727 / 1.640 mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from shakecam import smooth  # noqa: E402
+from shakecam.fill import select_and_fit  # noqa: E402
+from shakecam.params import DEFAULT_PARAMS  # noqa: E402
+from shakecam.simulate import structure  # noqa: E402
+
+log = logging.getLogger("bench_gapfill")
+
+FPS_HZ = 60000.0 / 1001.0
+EXPOSURE_S = 1.0 / 165.0
+PAPER = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.640}}
+PAPER_FRACTIONS = {"medium": 0.1222, "severe": 0.3889}
+PAPER_THRESHOLDS_MM = {"medium": 10.0, "severe": 15.0}
+
+
+def roof_record(fps_hz: float = FPS_HZ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], float]:
+    """Demo frame, demo excitation: roof absolute X displacement on the camera clock.
+
+    Returns
+    -------
+    t_s : (N,)
+        Mid-exposure sample times (s), reference clock, 0-22 s.
+    d_mm : (N,)
+        Roof (level 3) absolute X displacement from rest (mm), exact.
+    window_s : (2,)
+        The last 3 s of the excitation (s).
+    f1_hz : float
+        The frame's first natural frequency (Hz), for the report only.
+    """
+    frame = structure.aluminium_three_story()
+    base = structure.demo_excitation()
+    motion = structure.simulate_response(frame, base)
+    t_end = float(base.t_s[-1])
+    t = np.arange(int(np.floor((t_end - EXPOSURE_S) * fps_hz))) / fps_hz + 0.5 * EXPOSURE_S
+    d = motion.displacement_mm(t)[:, frame.n_stories]
+    # the excitation: 2 s rest, 15 s chirp (demo_excitation defaults)
+    start, dur = 2.0, 15.0
+    return t, d, (start + dur - 3.0, start + dur), float(frame.modes().frequencies_hz[0])
+
+
+def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np.ndarray, str]]:
+    """Masks (N,) bool with a description: paper thresholds as written and paper fractions."""
+    inside = (t_s >= window_s[0]) & (t_s < window_s[1])
+    a = np.abs(d_mm)
+    out = {}
+    for sev, thr in PAPER_THRESHOLDS_MM.items():
+        out[f"{sev} |d|>{thr:g} mm (as written)"] = (inside & (a > thr), f"|d| > {thr:g} mm")
+    for sev, frac in PAPER_FRACTIONS.items():
+        thr = float(np.quantile(a[inside], 1.0 - frac))
+        out[f"{sev} {100 * frac:.2f} % (paper fraction)"] = (inside & (a > thr), f"|d| > {thr:.1f} mm")
+    return out
+
+
+def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, f_hz) -> dict:
+    """The smooth step's own choice (:func:`shakecam.fill.select_and_fit`, default parameters:
+    held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed), scored
+    like :func:`shakecam.smooth.masked_experiment` rows."""
+    sp = DEFAULT_PARAMS["smooth"]
+    (r,), (scores,) = select_and_fit(t_s, y_obs[None], list(sp["candidates"]), f_hz, sp)
+    e_kf = r.filtered_mean_mm[mask] - truth_mm[mask]
+    e = r.mean_mm[mask] - truth_mm[mask]
+    log.info("pipeline selection: %s (held-out %s)", r.model_name, {k: round(v, 3) for k, v in scores.items()})
+    return dict(model="pipeline selection (fill.py)", fitted=r.model_name, n_masked=int(mask.sum()),
+                masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
+                rts_rmse_mm=float(np.sqrt(np.mean(e ** 2))), rts_max_abs_mm=float(np.max(np.abs(e))),
+                coverage_2sigma=float(np.mean(np.abs(e) <= 2 * r.std_mm[mask])),
+                mean_std_mm=float(np.mean(r.std_mm[mask])), loglik=r.loglik)
+
+
+def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
+    t, d, window, f1 = roof_record()
+    log.info("roof: %d samples at %.2f fps, peak |d| %.1f mm, window %.1f-%.1f s, f1 %.3f Hz", t.size, FPS_HZ,
+             np.max(np.abs(d)), window[0], window[1], f1)
+    rows = []
+    for label, (mask, rule) in masks_for(t, d, window).items():
+        rng = np.random.default_rng(seed)
+        y_obs = d + noise_mm * rng.standard_normal(t.size)  # the same draw masked_experiment makes
+        y_obs[mask] = np.nan
+        f_ls = smooth.find_modal_frequencies(t, y_obs, n_modes=1)
+        models = {
+            "paper_cv": {"model": "paper_cv"},
+            "wna (ML)": {"model": "wna"},
+            "wnj (ML)": {"model": "wnj"},
+            "oscillator (LS f, ML f/zeta/q/r)": {"model": "oscillators", "fit_modal": True},
+            "oscillator (f1 given, ML q/r)": {"model": "oscillators", "modal_frequencies_hz": [f1],
+                                              "fit_modal": False},
+            "auto, smooth.py joint held-out (LS f fixed)": {"model": "auto", "modal_frequencies_hz": f_ls,
+                                                            "fit_modal": False},
+        }
+        if not fast:
+            models["auto (LS f, ML f/zeta)"] = {"model": "auto", "fit_modal": True}
+        t0 = time.perf_counter()
+        tab = smooth.masked_experiment(t, d, mask, models=models, noise_std_mm=noise_mm, seed=seed)
+        tab = pd.concat([tab, pd.DataFrame([pipeline_row(t, d, y_obs, mask, f_ls)])], ignore_index=True)
+        log.info("%s: %d masked samples, %.1f s", label, int(mask.sum()), time.perf_counter() - t0)
+        inside = (t >= window[0]) & (t < window[1])
+        tab.insert(0, "mask", label)
+        tab.insert(1, "rule", rule)
+        tab["window_fraction"] = float(mask.sum() / inside.sum())
+        tab["ls_f_hz"] = float(f_ls[0])
+        rows.append(tab)
+    return pd.concat(rows, ignore_index=True)
+
+
+def format_table(tab: pd.DataFrame) -> str:
+    """Markdown table: mask, model (fitted), KF / RTS RMSE over masked samples, coverage, mean std."""
+    lines = ["| mask (fraction of window) | model -> fitted | KF RMSE (mm) | RTS RMSE (mm) | RTS max (mm) "
+             "| +-2 std coverage | mean std (mm) |", "|---|---|---|---|---|---|---|"]
+    for mask, g in tab.groupby("mask", sort=False):
+        first = True
+        best = g.loc[g["model"] != "linear_interp", "rts_rmse_mm"].min()
+        for _, r in g.iterrows():
+            head = f"{mask}: {r['rule']}, {100 * r['window_fraction']:.2f} %, n={r['n_masked']}" if first else ""
+            first = False
+            kf = "-" if not np.isfinite(r["kf_rmse_mm"]) else f"{r['kf_rmse_mm']:.3f}"
+            rts = f"{r['rts_rmse_mm']:.3f}"
+            if r["model"] != "linear_interp" and r["rts_rmse_mm"] == best:
+                rts = f"**{rts}**"
+            cov = "-" if not np.isfinite(r["coverage_2sigma"]) else f"{r['coverage_2sigma']:.3f}"
+            ms = "-" if not np.isfinite(r["mean_std_mm"]) else f"{r['mean_std_mm']:.3f}"
+            fitted = r["model"] if r["fitted"] == r["model"] else f"{r['model']} -> {r['fitted']}"
+            lines.append(f"| {head} | {fitted} | {kf} | {rts} | {r['rts_max_abs_mm']:.3f} | {cov} | {ms} |")
+    lines.append("| paper (FE model) medium 12.22 % / severe 38.89 % | paper CV | 4.72 / 13.81 | 0.727 / 1.640 "
+                 "| - | - | - |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--noise-mm", type=float, default=0.05, help="measurement noise std (mm)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--fast", action="store_true", help="skip the slowest model (auto with ML frequencies)")
+    ap.add_argument("--csv", type=Path, default=None, help="also write the full table as CSV")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("shakecam.smooth").setLevel(logging.WARNING)
+    t0 = time.perf_counter()
+    tab = run(args.noise_mm, args.seed, args.fast)
+    print(format_table(tab))
+    if args.csv:
+        tab.to_csv(args.csv, index=False)
+    print(f"\n({time.perf_counter() - t0:.0f} s; noise {args.noise_mm} mm, seed {args.seed})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,793 @@
+"""The pipeline's smooth step: multi-view fusion and gap filling on the reference camera's frames.
+
+The measure step writes one displacement track per view (``cam1``, ``cam2``, ...
+single-camera ray/plane intersections at each camera's own time stamps; ``cam1+cam2``,
+..., ``all`` triangulations on the reference camera's time stamps). This step turns
+them, per tracked tag and axis, into one estimate with a standard deviation at every
+frame of the reference camera (docs/smoothing.md, "In the pipeline"):
+
+1. **Association.** The reference grid (:func:`shakecam.pipeline.reference_grid`: the
+   reference camera's mid-exposure time of the tag's row, every frame) is the output
+   clock. Multi-view rows lie on it. A single-view sample belongs to the grid instant
+   nearest to it (within half a reference frame period); the grid instant counts as
+   *measured* when at least one used view has a sample there (``source = "smoothed"``),
+   else it is *filled*.
+2. **Views as measurements.** Each used view is one observation column with its own
+   noise variance ``r_v``. By default (``single_views: gaps``) a single-camera sample is
+   used only at instants where no multi-view row exists, because the triangulation
+   already contains that camera's pixels (fusing both would count the same pixels twice
+   and make the bands too narrow). Single-view samples keep their own time stamps (no
+   interpolation): the state-space clock of a tag is the union of its grid instants and
+   those stamps, with the exact per-step ``dt``. A single view measures in the motion
+   plane, so its component along the plane normal is the plane assumption, not a
+   measurement: it is used for an axis only where the normal's component on that axis
+   is below 0.5 (for the usual normal [0, 1, 0]: x and z, not y), unless the campaign
+   has no multi-view track (one camera): then the plane constraint is all there is.
+3. **Model and process noise** (batched :func:`shakecam.smooth.smooth_tracks` calls for
+   all tags x axes): per series a *fit column* on the reference frames (the first
+   listed multi-view present at the instant, else the single views, other cameras'
+   tracks interpolated to the instant between two of their consecutive frames) on the
+   nominal frame clock ``k / fps`` (the models are time invariant; rolling-shutter
+   variations of ``dt`` are microseconds). ``model: auto`` picks the kind per series by
+   held-out likelihood (:func:`select_and_fit`): runs as long as the record's own gaps
+   and near them are held out, and the score is the marginal predictive density of the
+   held-out samples (what a filled sample's mean and std claim); noise by exact ML.
+   Modal frequencies for the oscillator bank are found once per campaign (Lomb-Scargle
+   of the most moving series) unless given.
+4. **Per-view noise** by EM (closed-form ``r_v`` update, the process model held fixed)
+   on the exact union clock, each ``r_v`` floored at that view's noise in the rest
+   window (``(1.4826 MAD)^2``), then the final Kalman filter + RTS smoother pass; the
+   fused row's ``x_std_mm`` ... is ``sqrt(h P^s h^T)``, the posterior standard deviation
+   of the true displacement (measurement noise excluded).
+
+``results/displacement.parquet`` = the measured rows unchanged + the ``view = "fused"``
+rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source "smoothed" | "filled", n_views
+(cameras contributing at the instant, 0 where filled), x_std_mm, y_std_mm, z_std_mm);
+``results/stages/smooth/summary.json`` holds the models, parameters and filled
+fractions. :func:`fill_metrics` scores the fused rows against truth for the metrics step.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import smooth
+from .campaign import Campaign, load_campaign
+from .errors import CampaignError
+from .io import read_json, read_parquet, write_json, write_parquet
+from .measure import interpolate_track
+
+log = logging.getLogger(__name__)
+
+__all__ = ["FUSED_VIEW", "AXES", "smooth_step", "fuse_and_fill", "fill_metrics", "resolve_views",
+           "smooth_summary_path", "gap_matched_heldout", "select_and_fit"]
+
+FUSED_VIEW = "fused"
+AXES = ("x", "y", "z")
+_MIN_OBS = 8  # smooth_tracks needs at least this many observed samples per series
+_MIN_EM_OBS = 5  # fewer samples of a view than this: its r is not re-estimated
+
+
+def smooth_summary_path(results_dir: str | Path) -> Path:
+    """results/stages/smooth/summary.json."""
+    return Path(results_dir) / "stages" / "smooth" / "summary.json"
+
+
+# ------------------------------------------------------------------------------------ views
+def resolve_views(requested, campaign: Campaign, available) -> tuple[list[str], list[str]]:
+    """Split the ``views`` parameter into (multi-view names, single-camera names) present in the data.
+
+    Parameters
+    ----------
+    requested : list of str
+        View names; ``"single"`` stands for every camera of the campaign (in campaign
+        order); other names are views of displacement.parquet (``"all"``, ``"cam1+cam2"``,
+        ``"cam2"``).
+    campaign : Campaign
+    available : iterable of str
+        Views present in the measured rows.
+
+    Returns
+    -------
+    multi, single : list of str
+        Used multi-view names (in the requested order, the first is the primary) and
+        camera names.
+    """
+    available = set(available)
+    multi, single = [], []
+    for name in requested:
+        if name == "single":
+            names = list(campaign.cameras)
+        else:
+            names = [name]
+        for v in names:
+            target = single if v in campaign.cameras else multi
+            if v in available and v not in target:
+                target.append(v)
+            elif v not in available and name != "single":
+                log.info("smooth: view %s not in the measured rows; skipped", v)
+    return multi, single
+
+
+# ------------------------------------------------------------------------------ association
+@dataclass
+class _TagData:
+    """One tag's observations, associated to its reference grid.
+
+    Attributes
+    ----------
+    grid_t : (N,) float
+        Reference-clock time of each reference frame (s).
+    stamps : (S,) float
+        State-space clock: the grid instants and the used single-view stamps, increasing (s).
+    grid_pos : (N,) int
+        Index of each grid instant in ``stamps``.
+    y : (S, V, 3) float
+        Observations (mm) per stamp, view column and axis; NaN = missing.
+    fit : (N, 3) float
+        Fit column on the grid (mm), NaN where nothing observed.
+    measured : (N,) bool
+        Some used view has a sample at the grid instant.
+    n_views : (N,) int
+        Cameras contributing at the grid instant.
+    n_obs : (V,) int
+        Used samples per view column.
+    """
+
+    grid_t: np.ndarray
+    stamps: np.ndarray
+    grid_pos: np.ndarray
+    y: np.ndarray
+    fit: np.ndarray
+    measured: np.ndarray
+    n_views: np.ndarray
+    n_obs: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+
+
+def _nearest(grid_t: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index (M,) of the nearest grid instant to each t (M,) and |t - grid| (M,) (s)."""
+    j = np.clip(np.searchsorted(grid_t, t), 1, len(grid_t) - 1)
+    left = np.abs(t - grid_t[j - 1]) <= np.abs(grid_t[j] - t)
+    k = np.where(left, j - 1, j)
+    return k, np.abs(t - grid_t[k])
+
+
+def _frame_numbers(t: np.ndarray) -> np.ndarray:
+    """Frame numbers (M,) of one camera's samples from their times (M,), s, for gap lengths."""
+    if t.size < 2:
+        return np.zeros(t.size, dtype=int)
+    period = float(np.median(np.diff(t)))
+    return np.round((t - t[0]) / period).astype(int)
+
+
+def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: list[str], single: list[str],
+               single_axes: np.ndarray, single_mode: str) -> _TagData:
+    """Observations of one tag on its grid and union clock (see the module docstring)."""
+    N = grid_t.size
+    period = float(np.median(np.diff(grid_t))) if N > 1 else 1.0
+    tol_same = 1e-6  # s: a single-view stamp this close to a grid instant is that instant
+    V = len(multi) + len(single)
+    d = measured[measured["tag_id"] == tag_id]
+    cols = ["x_mm", "y_mm", "z_mm"]
+
+    multi_obs = np.full((N, len(multi), 3), np.nan)
+    multi_nv = np.zeros((N, len(multi)), dtype=int)
+    for i, v in enumerate(multi):
+        g = d[d["view"] == v].sort_values("time_s", kind="stable")
+        if len(g) == 0:
+            continue
+        k, dist = _nearest(grid_t, g["time_s"].to_numpy(float))
+        ok = dist <= 0.25 * period
+        multi_obs[k[ok], i] = g[cols].to_numpy(float, copy=True)[ok]
+        nv = g["n_views"].to_numpy() if "n_views" in g else np.full(len(g), 2)
+        multi_nv[k[ok], i] = nv[ok]
+    has_multi = np.any(np.isfinite(multi_obs[:, :, 0]), axis=1)
+
+    fit = np.full((N, 3), np.nan)
+    for i in range(len(multi)):  # first listed multi-view present at the instant
+        m = np.isnan(fit) & np.isfinite(multi_obs[:, i])
+        fit[m] = multi_obs[:, i][m]
+
+    extra_t, extra_v, extra_y = [], [], []  # single-view samples on their own stamps
+    on_grid = np.full((N, len(single), 3), np.nan)
+    single_at = np.zeros((N, len(single)), dtype=bool)
+    interp_fill = np.full((N, 3), np.nan)
+    exact_fill = np.full((N, 3), np.nan)
+    for j, cam in enumerate(single):
+        g = d[d["view"] == cam].sort_values("time_s", kind="stable")
+        g = g[np.isfinite(g["x_mm"].to_numpy(float))]
+        if len(g) == 0:
+            continue
+        t = g["time_s"].to_numpy(float)
+        xyz = g[cols].to_numpy(float, copy=True)
+        xyz[:, ~single_axes] = np.nan
+        k, dist = _nearest(grid_t, t)
+        assoc = dist <= 0.5 * period
+        single_at[k[assoc], j] = True
+        keep = assoc.copy()
+        if single_mode == "gaps":
+            keep &= ~has_multi[k]
+        same = keep & (dist <= tol_same)
+        ks, vs = k[same], xyz[same]
+        on_grid[ks, j] = vs
+        exact_fill[ks] = np.where(np.isnan(exact_fill[ks]), vs, exact_fill[ks])
+        own = keep & ~same
+        extra_t.append(t[own])
+        extra_v.append(np.full(int(own.sum()), len(multi) + j))
+        extra_y.append(xyz[own])
+        if np.any(dist[assoc] <= tol_same):
+            continue  # this camera's samples lie on the grid (the reference camera)
+        # fit column: another camera's track interpolated to the grid instants between two of its
+        # consecutive frames (as the measure step associates pixels), never across its own gaps
+        frames = _frame_numbers(t)
+        qx = interpolate_track(t, frames, xyz[:, :2], grid_t, 0)
+        qz = interpolate_track(t, frames, np.column_stack([xyz[:, 2], xyz[:, 2]]), grid_t, 0)
+        q = np.column_stack([qx, qz[:, 0]])
+        m = np.isnan(interp_fill) & np.isfinite(q)
+        interp_fill[m] = q[m]
+    for src in (exact_fill, interp_fill):
+        m = np.isnan(fit) & np.isfinite(src)
+        fit[m] = src[m]
+
+    et = np.concatenate(extra_t) if extra_t else np.zeros(0)
+    ev = np.concatenate(extra_v).astype(int) if extra_v else np.zeros(0, int)
+    ey = np.concatenate(extra_y) if extra_y else np.zeros((0, 3))
+    stamps, inv = np.unique(np.concatenate([grid_t, et]), return_inverse=True)
+    grid_pos, extra_pos = inv[:N], inv[N:]
+    y = np.full((stamps.size, V, 3), np.nan)
+    y[grid_pos, :len(multi)] = multi_obs
+    y[grid_pos, len(multi):] = on_grid
+    y[extra_pos, ev] = ey
+
+    if single_mode == "gaps":
+        single_used = single_at & ~has_multi[:, None]
+    else:
+        single_used = single_at
+    measured_k = has_multi | single_used.any(axis=1)
+    n_views = np.where(has_multi, multi_nv.max(axis=1) if multi else 0, single_used.sum(axis=1)).astype("int64")
+    n_obs = np.sum(np.isfinite(y[:, :, 0]) | np.isfinite(y[:, :, 2]), axis=0)
+    return _TagData(grid_t=grid_t, stamps=stamps, grid_pos=grid_pos, y=y, fit=fit, measured=measured_k,
+                    n_views=n_views, n_obs=n_obs)
+
+
+def _rest_noise_mm2(measured: pd.DataFrame, tag_id: int, views: list[str], rest_window_s) -> np.ndarray:
+    """Measurement noise variance (V, 3) of each view and axis from the rest window (mm^2), NaN if unknown.
+
+    While the structure is at rest the displacement is zero, so the spread of a view's
+    samples there is its measurement noise (at rest: no blur, a lower bound for the
+    noise in motion). Robust: ``(1.4826 MAD)^2`` over at least 5 samples.
+    """
+    out = np.full((len(views), 3), np.nan)
+    d = measured[(measured["tag_id"] == tag_id) & (measured["time_s"] >= rest_window_s[0])
+                 & (measured["time_s"] <= rest_window_s[1])]
+    for i, v in enumerate(views):
+        xyz = d.loc[d["view"] == v, ["x_mm", "y_mm", "z_mm"]].to_numpy(float)
+        xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
+        if len(xyz) >= 5:
+            mad = np.median(np.abs(xyz - np.median(xyz, axis=0)), axis=0)
+            out[i] = (1.4826 * mad) ** 2
+    return out
+
+
+# ------------------------------------------------------------------------- model selection
+def _runs(mask: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of True in a 1-D bool array."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return edges[1::2] - edges[0::2]
+
+
+def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
+                        near_gaps_samples: float = 0.0) -> np.ndarray:
+    """Held-out runs of observed steps like the record's own gaps: their lengths, and near them.
+
+    :func:`shakecam.smooth.heldout_mask` holds out runs of 1-8 samples anywhere; a model
+    that wins on those (a polynomial, in the slow parts of a record) can lose badly
+    across the record's real gaps, which happen where the motion is fastest (blur near
+    resonance) and last a good part of a period there. Here run lengths are drawn from
+    the lengths of the record's interior gaps, length-biased (a missing sample lies in a
+    gap of length ``L`` with probability ~ ``L x count(L)``, so the held-out samples are
+    weighted like the samples that will be filled), and with ``near_gaps_samples > 0``
+    a run starts at step ``k`` with probability ~ ``exp(-distance(k, nearest real gap) /
+    near_gaps_samples)``. With no interior gap: 1-8 samples, anywhere. Each run lies inside
+    an observed stretch with an observed, not held-out neighbour on both sides (it does
+    not lengthen a real gap).
+
+    Parameters
+    ----------
+    observed : (N,) bool
+        Steps with an observation.
+    fraction : float
+        Target fraction of the observed steps to hold out.
+    seed : int
+        Seed for ``numpy.random.default_rng``.
+    near_gaps_samples : float
+        Decay length (samples) of the preference for starts near real gaps; 0 = uniform.
+
+    Returns
+    -------
+    (N,) bool
+        Held-out steps (a subset of ``observed``).
+    """
+    obs = np.asarray(observed, bool)
+    held = np.zeros(obs.size, bool)
+    idx = np.flatnonzero(obs)
+    if idx.size < 3:
+        return held
+    first, last = int(idx[0]), int(idx[-1])
+    lengths = _runs(~obs[first:last + 1])
+    starts = np.arange(first + 1, last)
+    if lengths.size == 0:
+        lengths = np.arange(1, 9)
+        w = np.ones(starts.size)
+    elif near_gaps_samples > 0:
+        miss = first + np.flatnonzero(~obs[first:last + 1])
+        j = np.clip(np.searchsorted(miss, starts), 1, miss.size) if miss.size > 1 else np.ones(starts.size, int)
+        dist = np.minimum(np.abs(starts - miss[j - 1]), np.abs(miss[np.minimum(j, miss.size - 1)] - starts))
+        w = np.exp(-dist / float(near_gaps_samples))
+    else:
+        w = np.ones(starts.size)
+    w = w / w.sum()
+    weights = lengths / lengths.sum()
+    rng = np.random.default_rng(seed)
+    target = int(round(fraction * obs.sum()))
+    for _ in range(50 * max(target, 1)):
+        if held.sum() >= target:
+            break
+        L = int(rng.choice(lengths, p=weights))
+        start = int(rng.choice(starts, p=w))
+        win = slice(start - 1, start + L + 1)
+        if start + L <= last and obs[win].all() and not held[win].any():
+            held[start:start + L] = True
+    return held
+
+
+def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, sp: dict
+                   ) -> tuple[list[smooth.SmoothResult], list[dict]]:
+    """Model kind per series by held-out predictive likelihood on gap-like runs, then ML on all data.
+
+    Every candidate is fitted (batched :func:`shakecam.smooth.smooth_tracks`) on the record
+    minus the runs of :func:`gap_matched_heldout`; its score is the mean *marginal*
+    predictive log-density of the held-out samples given the training samples,
+    ``log N(y_k; m^s_k, (s^s_k)^2 + r)`` with the RTS mean and std of the training fit:
+    the distribution the step reports for a filled sample. (The joint density
+    ``log p(y_held | y_train)`` that ``smooth_tracks(model="auto")`` scores factorises
+    along each held-out run into one-step-ahead terms that every smooth model predicts
+    well, so across gaps of ~10 frames near resonance it preferred a polynomial model
+    whose gap fill was 10 mm off over the oscillator's 0.1 mm.) The best kind of each
+    series is refitted on all its observed samples. Never by truth.
+
+    Parameters
+    ----------
+    t_s : (N,)
+        Clock (s).
+    y_mm : (B, N)
+        Series (mm), NaN = missing; each with at least 8 observed samples.
+    kinds : list of str
+        Candidate kinds (one: no selection).
+    freqs : (M,) or None
+        Oscillator frequencies (Hz).
+    sp : dict
+        The ``smooth`` parameters.
+
+    Returns
+    -------
+    results : list of B SmoothResult
+        Fits on all data (V = 1).
+    heldout : list of B dict
+        Held-out score per candidate (empty without selection).
+    """
+    kw = dict(modal_frequencies_hz=freqs, damping_ratios=float(sp["damping_ratio"]), n_modes=int(sp["n_modes"]),
+              offset=bool(sp["offset"]), fit_modal=bool(sp["fit_modal"]), seed=int(sp["seed"]),
+              maxiter=int(sp["maxiter"]))
+    B = y_mm.shape[0]
+    if len(kinds) == 1:
+        return smooth.smooth_tracks(t_s, y_mm, model=kinds[0], **kw), [{} for _ in range(B)]
+    obs = np.isfinite(y_mm)
+    near = float(sp["heldout_near_gaps_s"]) / float(np.median(np.diff(t_s)))
+    held = np.array([gap_matched_heldout(obs[b], float(sp["heldout_fraction"]), int(sp["seed"]) + b, near)
+                     for b in range(B)])
+    y_train = np.where(held, np.nan, y_mm)
+    n_held = held.sum(axis=1)
+    scores = {}
+    for k in kinds:
+        fits = smooth.smooth_tracks(t_s, y_train, model=k, **kw)
+        sc = np.zeros(B)
+        for b, f in enumerate(fits):
+            if n_held[b] == 0:
+                sc[b] = 0.0 if k == kinds[0] else -np.inf  # nothing held out: the first kind
+                continue
+            var = f.std_mm[held[b]] ** 2 + float(np.mean(f.model.params["r_mm2"]))
+            e = y_mm[b, held[b]] - f.mean_mm[held[b]]
+            sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
+        scores[k] = sc
+        log.info("smooth: held-out marginal log-density %s: %s nats/sample", k, np.round(sc, 3).tolist())
+    best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
+    results: list = [None] * B
+    for k in kinds:
+        sel = np.flatnonzero(best == k)
+        if sel.size:
+            for b, r in zip(sel, smooth.smooth_tracks(t_s, y_mm[sel], model=k, **kw)):
+                results[b] = r
+    return results, [{k: float(scores[k][b]) for k in kinds} for b in range(B)]
+
+
+# ------------------------------------------------------------------------- exact-clock pass
+def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], y: list[np.ndarray],
+                r0: np.ndarray, em_iterations: int, min_r_mm2: np.ndarray):
+    """EM for the per-view noise and the final KF + RTS pass of series sharing a model structure.
+
+    Parameters
+    ----------
+    models : list of B StateSpaceModel
+        One kind / number of modes / offset; process parameters fixed.
+    stamps : list of B (S_b,) arrays
+        Each series' clock (s), increasing.
+    y : list of B (S_b, V) arrays
+        Observations (mm), NaN = missing.
+    r0 : (B, V)
+        Starting noise variances (mm^2).
+    em_iterations : int
+        EM iterations for ``r`` (0: keep ``r0``).
+    min_r_mm2 : (B, V)
+        Floor of every ``r_v`` (mm^2).
+
+    Returns
+    -------
+    mean, std : list of B (S_b,) arrays
+        RTS smoothed displacement and its standard deviation (mm).
+    r : (B, V)
+        Noise variances used in the final pass (mm^2).
+    loglik : (B, em_iterations + 1)
+        Log-likelihood of each series at every pass (nats): non-decreasing under EM.
+    """
+    B = len(models)
+    V = y[0].shape[1]
+    S = max(s.size for s in stamps)
+    n = models[0].n_state
+    h = models[0].h_row()
+    A = np.broadcast_to(np.eye(n), (B, S, n, n)).copy()  # padding steps: identity, no noise
+    Q = np.zeros((B, S, n, n))
+    Y = np.full((B, S, V), np.nan)
+    for b, (mdl, t, yb) in enumerate(zip(models, stamps, y)):
+        if t.size > 1:
+            Ab, Qb = smooth.discretize(mdl, np.diff(t))
+            A[b, 1:t.size], Q[b, 1:t.size] = Ab, Qb
+        Y[b, :t.size] = yb
+    p = {k: np.stack([m.params[k] for m in models]) for k in models[0].params}
+    # the library's priors (docs/smoothing.md, "Priors at the first stamp")
+    center, scale = smooth._data_scale(Y)
+    m0, P0 = smooth._prior_batch(models[0].kind, models[0].offset, p, center, scale)
+    H = np.broadcast_to(h, (V, n))
+    idx = np.arange(S)
+    obs = np.isfinite(Y)
+    cnt = obs.sum(axis=1)  # (B, V)
+    floor = np.asarray(min_r_mm2, float)
+    r = np.maximum(np.asarray(r0, float), floor)
+    lls = []
+    for it in range(em_iterations + 1):
+        kf = smooth.kalman_filter(Y, A, Q, H, r, m0, P0, idx=idx, store=True)
+        smooth.rts_smoother(kf, A, idx=idx)
+        lls.append(kf.loglik)
+        if it == em_iterations:
+            break
+        hm = kf.m_smooth @ h  # (B, S)
+        hph = np.einsum("i,bsij,j->bs", h, kf.P_smooth, h)
+        e2 = np.where(obs, (np.nan_to_num(Y) - hm[:, :, None]) ** 2 + hph[:, :, None], 0.0)
+        r_new = e2.sum(axis=1) / np.maximum(cnt, 1)
+        r = np.where(cnt >= _MIN_EM_OBS, np.maximum(r_new, floor), r)
+    hm = kf.m_smooth @ h
+    sd = np.sqrt(np.maximum(np.einsum("i,bsij,j->bs", h, kf.P_smooth, h), 0.0))
+    mean = [hm[b, :stamps[b].size] for b in range(B)]
+    std = [sd[b, :stamps[b].size] for b in range(B)]
+    return mean, std, r, np.array(lls).T
+
+
+# ------------------------------------------------------------------------------------- core
+def _reference_tracks(campaign: Campaign, results_dir: Path) -> tuple[pd.DataFrame, dict]:
+    """The reference camera's detections (tag_id, frame, v) and video info (stages/detect/<ref>.json)."""
+    root = Path(results_dir)
+    ref = campaign.sync_reference
+    info_path = root / "stages" / "detect" / f"{ref}.json"
+    if not info_path.is_file():
+        raise CampaignError(info_path, None, f"video info of the reference camera {ref} not found: "
+                                             "run the detect step first")
+    info = read_json(info_path)
+    for p in (root / "detections" / f"{ref}.parquet", root / "stages" / "detect" / f"{ref}.parquet"):
+        if p.is_file():
+            d = read_parquet(p)
+            return d[d["tag_id"].isin(list(campaign.tracked_tags))][["tag_id", "frame", "v"]], info
+    log.warning("smooth: no detections of %s found; grid times use the image's middle row", ref)
+    return pd.DataFrame({"tag_id": pd.Series(dtype="int64"), "frame": pd.Series(dtype="int64"),
+                         "v": pd.Series(dtype=float)}), info
+
+
+def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame, fps: float,
+                  sp: dict) -> tuple[pd.DataFrame, dict]:
+    """Fused, gap-filled displacement of every tracked tag at every reference frame.
+
+    Parameters
+    ----------
+    campaign : Campaign
+    measured : DataFrame
+        The measure step's rows (time_s, tag_id, view, x_mm, y_mm, z_mm, n_views, ...).
+    grid : DataFrame
+        (tag_id, frame, time_s): the reference grid (:func:`shakecam.pipeline.reference_grid`).
+    fps : float
+        Reference camera frame rate (Hz), for the nominal fitting clock.
+    sp : dict
+        The ``smooth`` parameters (shakecam.params.DEFAULT_PARAMS["smooth"]).
+
+    Returns
+    -------
+    fused : DataFrame
+        One row per tracked tag and reference frame: time_s, tag_id, view ("fused"),
+        x_mm, y_mm, z_mm, source ("smoothed" | "filled"), n_views, x_std_mm, y_std_mm,
+        z_std_mm (mm; NaN for a tag/axis without enough observations).
+    summary : dict
+        Models, parameters, per-view noise and filled fractions per tag (JSON-ready).
+    """
+    t_start = time.perf_counter()
+    multi, single = resolve_views(sp["views"], campaign, measured["view"].unique())
+    if not multi and not single:
+        raise CampaignError("params", "smooth.views", f"none of {sp['views']} in the measured rows "
+                                                       f"(views: {sorted(measured['view'].unique())})")
+    if sp["single_views"] not in ("gaps", "always"):
+        raise CampaignError("params", "smooth.single_views", "expected 'gaps' or 'always'")
+    normal = np.abs(np.asarray(campaign.motion_plane_normal, float))
+    single_axes = normal < 0.5
+    view_cols = multi + single
+    tags = sorted(campaign.tracked_tags)
+
+    if not multi and not single_axes.all():
+        # nothing but single views observes the axis along the plane normal: use their plane constraint
+        log.info("smooth: no multi-view track; axis %s from the single views' plane constraint",
+                 ",".join(AXES[i] for i in range(3) if not single_axes[i]))
+        single_axes = np.ones(3, bool)
+    data: dict[int, _TagData] = {}
+    for tid in tags:
+        g = grid[grid["tag_id"] == tid].sort_values("frame", kind="stable")
+        data[tid] = _associate(measured, tid, g["time_s"].to_numpy(float), multi, single, single_axes,
+                               sp["single_views"])
+    rest_r = {tid: _rest_noise_mm2(measured, tid, view_cols, campaign.rest_window_s) for tid in tags}
+
+    # ---- model selection + process noise: batched smooth_tracks calls on the nominal frame clock
+    n_frames = max((data[t].grid_t.size for t in tags), default=0)
+    t_nom = np.arange(n_frames) / float(fps)
+    series, fit_cols = [], []
+    for tid in tags:
+        for a in range(3):
+            col = data[tid].fit[:, a]
+            if data[tid].grid_t.size == n_frames and np.sum(np.isfinite(col)) >= _MIN_OBS:
+                series.append((tid, a))
+                fit_cols.append(col)
+            else:
+                log.warning("smooth: tag %d axis %s has %d observed frames: not estimated", tid, AXES[a],
+                            int(np.sum(np.isfinite(col))))
+    kinds = list(sp["candidates"]) if sp["model"] == "auto" else [sp["model"]]
+    freqs = sp["modal_frequencies_hz"]
+    if freqs is None and "oscillators" in kinds and series:
+        # once per campaign: the periodogram of the series that moves most (x of the top floor)
+        with np.errstate(all="ignore"):
+            spread = [np.nanstd(c) for c in fit_cols]
+        ib = int(np.nanargmax(spread))
+        freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=int(sp["n_modes"]))
+        log.info("smooth: modal frequencies %s Hz (Lomb-Scargle of tag %d axis %s)", np.round(freqs, 3).tolist(),
+                 series[ib][0], AXES[series[ib][1]])
+    results: list[smooth.SmoothResult] = []
+    heldout: list[dict] = []
+    if series:
+        results, heldout = select_and_fit(t_nom, np.stack(fit_cols), kinds, freqs, sp)
+    t_fit = time.perf_counter() - t_start
+
+    # ---- per-view noise (EM) and the final pass on each tag's exact clock, batched by structure
+    V = len(view_cols)
+    groups: dict[tuple, list[int]] = {}
+    models = []
+    for i, res in enumerate(results):
+        r1 = float(res.model.params["r_mm2"][0])
+        mv = res.model.with_params(r_mm2=np.full(V, r1))
+        models.append(mv)
+        groups.setdefault((mv.kind, mv.n_modes, mv.offset), []).append(i)
+    est_mean = {s: None for s in series}
+    est_std = {s: None for s in series}
+    r_used: dict[tuple, np.ndarray] = {}
+    em_ll: dict[tuple, list] = {}
+    for key, members in sorted(groups.items(), key=lambda kv: kv[1][0]):
+        st = [data[series[i][0]].stamps for i in members]
+        ys = [data[series[i][0]].y[:, :, series[i][1]] for i in members]
+        r0 = np.stack([models[i].params["r_mm2"] for i in members])
+        # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
+        # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
+        floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], float(sp["min_r_mm2"])) for i in members])
+        mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, int(sp["em_iterations"]), floor)
+        for j, i in enumerate(members):
+            s = series[i]
+            gp = data[s[0]].grid_pos
+            est_mean[s], est_std[s] = mean[j][gp], std[j][gp]
+            r_used[s] = r[j]
+            em_ll[s] = ll[j].tolist()
+    t_all = time.perf_counter() - t_start
+
+    # ---- rows and summary
+    rows = []
+    summary_tags: dict = {}
+    by_series = {s: results[i] for i, s in enumerate(series)}
+    for tid in tags:
+        td = data[tid]
+        N = td.grid_t.size
+        vals = np.full((N, 3), np.nan)
+        sds = np.full((N, 3), np.nan)
+        axes_doc = {}
+        for a in range(3):
+            s = (tid, a)
+            if s not in by_series:
+                axes_doc[AXES[a]] = {"model": None, "reason": "fewer than 8 observed frames"}
+                continue
+            vals[:, a], sds[:, a] = est_mean[s], est_std[s]
+            res = by_series[s]
+            prm = models[series.index(s)].with_params(r_mm2=r_used[s]).to_dict()
+            axes_doc[AXES[a]] = {
+                "model": res.model_name, "params": prm,
+                "heldout_nats_per_sample": heldout[series.index(s)],
+                "fit_loglik": res.loglik, "em_loglik": em_ll[s],
+                "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},
+                "rest_r_mm2_per_view": {v: (None if np.isnan(rest_r[tid][j, a]) else float(rest_r[tid][j, a]))
+                                        for j, v in enumerate(view_cols)},
+                "mean_std_filled_mm": float(np.mean(est_std[s][~td.measured])) if (~td.measured).any() else None,
+                "mean_std_smoothed_mm": float(np.mean(est_std[s][td.measured])) if td.measured.any() else None,
+            }
+        tag = campaign.tracked_tags[tid]
+        summary_tags[str(tid)] = {
+            "label": tag.label, "level": tag.level, "n_frames": int(N),
+            "n_measured": int(td.measured.sum()), "filled_fraction": float(np.mean(~td.measured)) if N else None,
+            "n_samples_per_view": {v: int(td.n_obs[j]) for j, v in enumerate(view_cols)},
+            "axes": axes_doc,
+        }
+        rows.append(pd.DataFrame({
+            "time_s": td.grid_t, "tag_id": np.full(N, tid, dtype="int64"), "view": FUSED_VIEW,
+            "x_mm": vals[:, 0], "y_mm": vals[:, 1], "z_mm": vals[:, 2],
+            "source": np.where(td.measured, "smoothed", "filled"), "n_views": td.n_views.astype("int64"),
+            "x_std_mm": sds[:, 0], "y_std_mm": sds[:, 1], "z_std_mm": sds[:, 2]}))
+    fused = pd.concat(rows, ignore_index=True) if rows else pd.DataFrame()
+    log.info("smooth: %d tags x 3 axes, %d series fitted in %.1f s (model + noise) + %.1f s (EM, final pass)",
+             len(tags), len(series), t_fit, t_all - t_fit)
+    summary = {
+        "campaign": campaign.name,
+        "views": {"multi": multi, "single": single, "single_views": sp["single_views"],
+                  "single_view_axes": [AXES[a] for a in range(3) if single_axes[a]]},
+        "model": sp["model"], "candidates": kinds,
+        "modal_frequencies_hz": None if freqs is None else [float(f) for f in np.atleast_1d(freqs)],
+        "n_reference_frames": int(n_frames),
+        "filled_fraction": float(np.mean(fused["source"] == "filled")) if len(fused) else None,
+        "tags": summary_tags,
+    }
+    return fused, summary
+
+
+def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
+    """The pipeline's smooth step: measured rows + fused, gap-filled rows -> displacement.parquet.
+
+    Reads ``results/stages/measure/displacement.parquet`` (the measure step),
+    ``results/stages/detect/<reference>.json`` (frame count, fps, height) and the
+    reference camera's detections (for the rolling-shutter row of each tag), writes
+    ``results/displacement.parquet`` (the measured rows unchanged, then one
+    ``view = "fused"`` row per tracked tag and reference frame with ``source``
+    "smoothed" / "filled" and ``x_std_mm``, ``y_std_mm``, ``z_std_mm``) and
+    ``results/stages/smooth/summary.json``, both atomically.
+
+    Parameters
+    ----------
+    campaign_dir : path
+        The campaign folder (campaign.yaml).
+    results_dir : path
+        The campaign's results folder.
+    params : dict
+        Pipeline parameters; uses ``params["smooth"]``.
+
+    Returns
+    -------
+    Path
+        results/displacement.parquet.
+    """
+    from .params import DEFAULT_PARAMS
+    from .pipeline import StagePaths, reference_grid
+
+    campaign = load_campaign(campaign_dir)
+    paths = StagePaths(results_dir)
+    sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
+    if not paths.measured.is_file():
+        raise CampaignError(paths.measured, None, "measured displacements not found: run the measure step first")
+    measured = read_parquet(paths.measured)
+    tracks, info = _reference_tracks(campaign, paths.root)
+    ref = campaign.sync_reference
+    grid = reference_grid(campaign, {ref: tracks}, {ref: info})
+    fused, summary = fuse_and_fill(campaign, measured, grid, float(info["fps"]), sp)
+    std_cols = ["x_std_mm", "y_std_mm", "z_std_mm"]
+    cols = list(measured.columns) + [c for c in std_cols if c not in measured.columns]
+    out = pd.concat([measured, fused], ignore_index=True)[cols]
+    if "n_views" in out:
+        out["n_views"] = out["n_views"].fillna(0).astype("int64")
+    write_json(summary, smooth_summary_path(paths.root))
+    return write_parquet(out, paths.displacement)
+
+
+# ---------------------------------------------------------------------------------- metrics
+def fill_metrics(displacement: pd.DataFrame, truth: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+                 view: str = FUSED_VIEW) -> dict:
+    """Scores of the fused rows for metrics.json, per tag (and pooled over tags).
+
+    Parameters
+    ----------
+    displacement : DataFrame
+        displacement.parquet (rows of ``view`` with source "smoothed" / "filled" and
+        the std columns).
+    truth : dict tag_id -> (time_s (M,), xyz_mm (M, 3)), optional
+        :func:`shakecam.evaluate.load_truth_motion`; interpolated linearly to the rows' times.
+    view : str
+        The fused view name.
+
+    Returns
+    -------
+    dict
+        ``{"tags": {tag: {"n_frames", "n_filled", "filled_fraction", ...}}, "all": {...}}``.
+        With truth, per tag and for "filled" and "smoothed" samples: ``n``,
+        ``rmse_x_mm``, ``rmse_y_mm``, ``rmse_z_mm``, ``rmse_3d_mm``, ``max_abs_x_mm``,
+        ``coverage_2sigma_x`` (fraction with ``|error_x| <= 2 x_std_mm``) and
+        ``coverage_2sigma`` (all three axes pooled), ``mean_std_x_mm``. Samples
+        outside the truth's time span or with NaN estimates are left out.
+    """
+    d = displacement[displacement["view"] == view]
+    cols = ["x_mm", "y_mm", "z_mm"]
+    std_cols = ["x_std_mm", "y_std_mm", "z_std_mm"]
+    out: dict = {"tags": {}}
+    pooled: dict[str, list] = {"filled": [], "smoothed": []}
+    for tid, g in d.groupby("tag_id", sort=True):
+        filled = (g["source"] == "filled").to_numpy()
+        rec: dict = {"n_frames": int(len(g)), "n_filled": int(filled.sum()),
+                     "filled_fraction": float(filled.mean()) if len(g) else None}
+        if truth is not None and int(tid) in truth:
+            tt, xyz = truth[int(tid)]
+            t = g["time_s"].to_numpy(float)
+            inside = (t >= tt[0]) & (t <= tt[-1])
+            true = np.column_stack([np.interp(t, tt, xyz[:, k]) for k in range(3)])
+            e = g[cols].to_numpy(float) - true
+            sd = g[std_cols].to_numpy(float)
+            ok = inside & np.all(np.isfinite(e), axis=1)
+            for src, m in (("filled", filled), ("smoothed", ~filled)):
+                sel = ok & m
+                rec[src] = _error_stats(e[sel], sd[sel])
+                pooled[src].append((e[sel], sd[sel]))
+        out["tags"][str(int(tid))] = rec
+    n = sum(r["n_frames"] for r in out["tags"].values())
+    nf = sum(r["n_filled"] for r in out["tags"].values())
+    out["all"] = {"n_frames": int(n), "n_filled": int(nf), "filled_fraction": float(nf / n) if n else None}
+    if truth is not None:
+        for src, parts in pooled.items():
+            if parts:
+                out["all"][src] = _error_stats(np.concatenate([p[0] for p in parts]),
+                                               np.concatenate([p[1] for p in parts]))
+    return out
+
+
+def _error_stats(e: np.ndarray, sd: np.ndarray) -> dict:
+    """RMSE per axis and 3-D, max |x|, +-2 std coverage of errors e (M, 3) with stds sd (M, 3), mm."""
+    if e.shape[0] == 0:
+        return {"n": 0}
+    with np.errstate(invalid="ignore"):
+        cover = np.abs(e) <= 2.0 * sd
+    return {"n": int(e.shape[0]),
+            "rmse_x_mm": float(np.sqrt(np.mean(e[:, 0] ** 2))),
+            "rmse_y_mm": float(np.sqrt(np.mean(e[:, 1] ** 2))),
+            "rmse_z_mm": float(np.sqrt(np.mean(e[:, 2] ** 2))),
+            "rmse_3d_mm": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
+            "max_abs_x_mm": float(np.max(np.abs(e[:, 0]))),
+            "coverage_2sigma_x": float(np.mean(cover[:, 0])),
+            "coverage_2sigma": float(np.mean(cover)),
+            "mean_std_x_mm": float(np.mean(sd[:, 0]))}

@@ -1,0 +1,271 @@
+"""The smooth step (shakecam/fill.py) on a small synthetic results folder.
+
+The folder is built here, without videos or detection: campaign.yaml (two cameras,
+a rolling shutter on the reference camera), stages/detect/cam1.json, the reference
+camera's detections (rows of the tracked tags, for the grid's mid-exposure times) and
+stages/measure/displacement.parquet with single-view ("cam1", "cam2", on each camera's
+own clock) and multi-view ("all", on the reference grid) rows of an analytic damped
+sinusoid, with blur-like gaps near the velocity peaks and one gap of every view.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from shakecam import clocks
+from shakecam.fill import FUSED_VIEW, fill_metrics, smooth_step, smooth_summary_path
+from shakecam.io import read_json, read_parquet, write_json, write_parquet
+from shakecam.params import merge_params
+
+FPS = 30.0
+EXPOSURE_S = 1.0 / 120.0
+READOUT_S = 0.02  # cam1 rolling shutter: per-tag, slowly varying grid times
+HEIGHT = 720
+CAM_OFFSETS_S = {"cam2": 0.0123, "cam3": -0.0071}  # other cameras' frames start between cam1's
+NOISE_SINGLE_MM = 0.05
+NOISE_MULTI_MM = 0.03
+
+
+def damped_sine(amplitude_mm: float, f_hz: float, zeta: float, t0_s: float):
+    """Free vibration from rest at t0 (impulse): (M,) times (s) -> (M, 3) xyz displacement (mm).
+
+    x = A exp(-zeta w t) sin(w_d t), y = 0, z = 0.02 x (a little vertical sway).
+    """
+    w = 2 * np.pi * f_hz
+    wd = w * np.sqrt(1 - zeta ** 2)
+
+    def fn(t):
+        tt = np.clip(np.asarray(t, float) - t0_s, 0.0, None)
+        x = amplitude_mm * np.exp(-zeta * w * tt) * np.sin(wd * tt)
+        return np.column_stack([x, np.zeros_like(x), 0.02 * x])
+
+    return fn
+
+
+def write_synthetic_results(root: Path, truth_fns: dict, n_frames: int, seed: int = 0, fps: float = FPS,
+                            gap_s: tuple[float, float] = (4.0, 4.3), miss_speed_mm_s: float = 120.0,
+                            miss_prob: float = 0.6, n_cameras: int = 2) -> tuple[Path, Path, dict]:
+    """A campaign folder and a results folder up to the measure step.
+
+    Parameters
+    ----------
+    root : Path
+        Parent folder; creates ``campaign/`` and ``results/``.
+    truth_fns : dict tag_id -> (level, fn)
+        ``fn(t (M,) s) -> (M, 3)`` displacement (mm) of the tag.
+    n_frames : int
+        Reference camera frames (cam2 records the same number).
+    gap_s : (2,)
+        Interval (reference clock, s) in which no camera sees any tag.
+    miss_speed_mm_s, miss_prob : float
+        A camera misses a tag with probability ``miss_prob`` where |dx/dt| exceeds
+        ``miss_speed_mm_s`` (motion blur).
+    n_cameras : int
+        2 or 3 (cam1 = reference, rolling shutter; the others global shutter, offset clocks).
+
+    Returns
+    -------
+    campaign_dir, results_dir : Path
+    info : dict
+        ``grid``: tag -> (N,) true mid-exposure times of the tag on cam1; ``measured``:
+        tag -> (N,) bool, frames with a sample of any view associated; ``cam1_seen``: tag ->
+        (N,) bool; ``truth``: tag -> (t (M,), xyz (M, 3)).
+    """
+    rng = np.random.default_rng(seed)
+    camp, res = root / "campaign", root / "results"
+    (camp / "videos").mkdir(parents=True)
+    cams = {}
+    names = ["cam1", "cam2", "cam3"][:n_cameras]
+    for c in names:
+        readout = READOUT_S if c == "cam1" else 0.0
+        (camp / "videos" / f"{c}.mp4").write_bytes(b"")  # campaign.yaml needs the file, not its content
+        cams[c] = {"video": f"videos/{c}.mp4", "exposure_s": EXPOSURE_S, "rolling_shutter_readout_s": readout,
+                   "intrinsics": {"fx": 900.0, "fy": 900.0, "cx": 640.0, "cy": 360.0}}
+    doc = {"name": "synthetic-fill", "tag_family": "tag25h9", "tag_size_mm": 30.0, "cameras": cams,
+           "sync": {"reference": "cam1", "method": "none"}, "rest_window_s": [0.0, 0.8],
+           "reference_tags": {"10": [-150.0, -80.0, 0.0], "11": [150.0, -80.0, 0.0], "12": [-150.0, 80.0, 0.0],
+                              "13": [150.0, 80.0, 0.0]},
+           "tracked_tags": {str(t): {"label": f"L{lv}-{t}", "level": lv} for t, (lv, _) in truth_fns.items()},
+           "motion_plane": {"point": [0.0, -100.0, 0.0], "normal": [0.0, 1.0, 0.0]}}
+    (camp / "campaign.yaml").write_text(yaml.safe_dump(doc, sort_keys=False))
+    write_json({"camera": "cam1", "fps": fps, "n_frames": n_frames, "width": 1280, "height": HEIGHT,
+                "duration_s": n_frames / fps}, res / "stages" / "detect" / "cam1.json")
+
+    frames = np.arange(n_frames)
+    rows, dets = [], []
+    info = {"grid": {}, "measured": {}, "truth": {}, "cam1_seen": {}}
+    for tid, (level, fn) in truth_fns.items():
+        # the tag's image row moves with its vertical motion: rolling-shutter time stamps vary per frame
+        row = 200.0 + 120.0 * level + 2.0 * fn(frames / fps)[:, 2]
+        t1 = clocks.exposure_mid_tau_s(frames, row, fps, EXPOSURE_S, READOUT_S, HEIGHT)
+        times = {"cam1": t1}
+        for c in names[1:]:
+            times[c] = CAM_OFFSETS_S[c] + clocks.exposure_mid_tau_s(frames, np.full(n_frames, 300.0), fps,
+                                                                    EXPOSURE_S, 0.0, HEIGHT)
+        tf = np.arange(0.0, n_frames / fps + 0.1, 1e-3)
+        info["truth"][tid] = (tf, fn(tf))
+        seen = {}
+        for c, t in times.items():
+            h = 1e-4
+            speed = np.abs(fn(t + h)[:, 0] - fn(t - h)[:, 0]) / (2 * h)
+            miss = (speed > miss_speed_mm_s) & (rng.random(n_frames) < miss_prob)
+            miss |= (t >= gap_s[0]) & (t <= gap_s[1])
+            seen[c] = ~miss
+            xyz = fn(t) + NOISE_SINGLE_MM * rng.standard_normal((n_frames, 3))
+            xyz[:, 1] = 0.0  # single view: in the motion plane by construction
+            rows.append(pd.DataFrame({"time_s": t[~miss], "tag_id": np.int64(tid), "view": c,
+                                      "x_mm": xyz[~miss, 0], "y_mm": xyz[~miss, 1], "z_mm": xyz[~miss, 2],
+                                      "source": "measured", "n_views": np.int64(1)}))
+            if c == "cam1":
+                dets.append(pd.DataFrame({"frame": frames[~miss], "time_s": t[~miss], "tag_id": np.int64(tid),
+                                          "u": 640.0, "v": row[~miss]}))
+        # multi-view on the reference grid: cam1 at the frame and another camera on both sides of the instant
+        n_seen = seen["cam1"].astype(int)
+        measured = seen["cam1"].copy()
+        for c in names[1:]:
+            t2 = times[c]
+            j = np.searchsorted(t2, t1) - 1
+            jj = np.clip(j, 0, n_frames - 2)
+            n_seen += (j >= 0) & (j < n_frames - 1) & seen[c][jj] & seen[c][jj + 1]
+            # a frame of this camera belongs to the nearest reference frame
+            k2 = np.clip(np.round((t2 - t1[0]) * fps).astype(int), 0, n_frames - 1)
+            near = np.abs(t2 - t1[k2]) <= 0.5 / fps
+            measured[k2[seen[c] & near]] = True
+        both = seen["cam1"] & (n_seen >= 2)
+        xyz = fn(t1) + NOISE_MULTI_MM * rng.standard_normal((n_frames, 3))
+        rows.append(pd.DataFrame({"time_s": t1[both], "tag_id": np.int64(tid), "view": "all",
+                                  "x_mm": xyz[both, 0], "y_mm": xyz[both, 1], "z_mm": xyz[both, 2],
+                                  "source": "measured", "n_views": n_seen[both].astype("int64"),
+                                  "reprojection_px": 0.1 + 0.0 * t1[both]}))
+        measured |= both
+        info["grid"][tid] = t1
+        info["measured"][tid] = measured
+        info["cam1_seen"][tid] = seen["cam1"]
+    disp = pd.concat(rows, ignore_index=True).sort_values(["view", "tag_id", "time_s"], kind="stable")
+    write_parquet(disp.reset_index(drop=True), res / "stages" / "measure" / "displacement.parquet")
+    write_parquet(pd.concat(dets, ignore_index=True), res / "detections" / "cam1.parquet")
+    return camp, res, info
+
+
+TRUTH = {0: (2, damped_sine(20.0, 2.2, 0.02, 1.0)), 1: (1, damped_sine(9.0, 2.2, 0.02, 1.0))}
+N_FRAMES = 270  # 9 s at 30 fps
+
+
+@pytest.fixture(scope="module")
+def smoothed(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fill")
+    camp, res, info = write_synthetic_results(root, TRUTH, N_FRAMES)
+    params = merge_params(None)
+    out = smooth_step(camp, res, params)
+    return camp, res, info, params, out
+
+
+def test_every_tag_every_frame_sources_and_std(smoothed):
+    camp, res, info, params, out = smoothed
+    df = read_parquet(out)
+    fused = df[df["view"] == FUSED_VIEW]
+    assert set(fused["tag_id"]) == set(TRUTH)
+    for tid in TRUTH:
+        g = fused[fused["tag_id"] == tid].sort_values("time_s")
+        assert len(g) == N_FRAMES
+        # the grid is the reference camera's mid-exposure of the tag's row: its detected row where
+        # detected (exact), else interpolated from the track (within a few rows' readout)
+        np.testing.assert_allclose(g["time_s"].to_numpy()[info["cam1_seen"][tid]],
+                                   info["grid"][tid][info["cam1_seen"][tid]], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(g["time_s"].to_numpy(), info["grid"][tid], rtol=0, atol=READOUT_S * 10 / HEIGHT)
+        assert np.all(np.isfinite(g[["x_mm", "y_mm", "z_mm"]].to_numpy()))
+        sd = g[["x_std_mm", "y_std_mm", "z_std_mm"]].to_numpy()
+        assert np.all(np.isfinite(sd)) and np.all(sd > 0)
+        expect = np.where(info["measured"][tid], "smoothed", "filled")
+        assert (g["source"].to_numpy() == expect).all()
+        filled = expect == "filled"
+        assert filled.sum() >= 9  # the 0.3 s gap of every view, plus blur misses
+        assert (g["n_views"].to_numpy()[filled] == 0).all() and (g["n_views"].to_numpy()[~filled] >= 1).all()
+        # inside a gap the band is wider than on measured frames
+        assert np.median(sd[filled, 0]) > np.median(sd[~filled, 0])
+
+
+def test_filled_rmse_and_coverage(smoothed):
+    camp, res, info, params, out = smoothed
+    df = read_parquet(out)
+    m = fill_metrics(df, info["truth"])
+    for tid in TRUTH:
+        rec = m["tags"][str(tid)]
+        assert rec["filled"]["n"] == rec["n_filled"] > 0
+        # the tag moves +-20 / +-9 mm at 2.2 Hz; gaps of up to 9 frames (0.3 s)
+        assert rec["filled"]["rmse_x_mm"] < 0.5, rec
+        assert rec["smoothed"]["rmse_x_mm"] < 0.06, rec  # below the single-view noise (0.05 mm) + timing
+        assert rec["filled"]["coverage_2sigma_x"] >= 0.9, rec
+        assert rec["smoothed"]["coverage_2sigma"] >= 0.9, rec  # honest bands on measured frames too
+    assert m["all"]["filled"]["n"] == sum(m["tags"][str(t)]["n_filled"] for t in TRUTH)
+    no_truth = fill_metrics(df)
+    assert set(no_truth["tags"]["0"]) == {"n_frames", "n_filled", "filled_fraction"}
+    assert no_truth["tags"]["0"]["filled_fraction"] == pytest.approx(np.mean(~info["measured"][0]))
+
+
+def test_measured_rows_pass_through_unchanged(smoothed):
+    camp, res, info, params, out = smoothed
+    measured = read_parquet(res / "stages" / "measure" / "displacement.parquet")
+    df = read_parquet(out)
+    got = df[df["view"] != FUSED_VIEW][list(measured.columns)].reset_index(drop=True)
+    pd.testing.assert_frame_equal(got, measured, check_exact=True)
+    assert df[df["view"] != FUSED_VIEW][["x_std_mm", "y_std_mm", "z_std_mm"]].isna().all().all()
+    assert set(df["source"]) == {"measured", "smoothed", "filled"}
+
+
+def test_summary_json(smoothed):
+    camp, res, info, params, out = smoothed
+    s = read_json(smooth_summary_path(res))
+    assert s["views"]["multi"] == ["all"] and s["views"]["single"] == ["cam1", "cam2"]
+    assert s["views"]["single_view_axes"] == ["x", "z"]  # y is the plane normal
+    assert s["modal_frequencies_hz"][0] == pytest.approx(2.2, rel=0.03)
+    for tid in TRUTH:
+        t = s["tags"][str(tid)]
+        assert t["filled_fraction"] == pytest.approx(np.mean(~info["measured"][tid]))
+        for ax in ("x", "y", "z"):
+            a = t["axes"][ax]
+            assert a["model"] and set(a["r_mm2_per_view"]) == {"all", "cam1", "cam2"}
+            ll = np.array(a["em_loglik"])
+            assert np.all(np.diff(ll) >= -1e-6 * np.abs(ll[:-1]))  # EM never decreases the likelihood
+        assert t["axes"]["x"]["r_mm2_per_view"]["all"] == pytest.approx(NOISE_MULTI_MM ** 2, rel=0.5)
+    # per-view noise of x (tag 0, whose blur gaps leave enough single-view samples): the
+    # triangulation is the better view (0.03 vs 0.05 mm)
+    r = s["tags"]["0"]["axes"]["x"]["r_mm2_per_view"]
+    assert r["all"] < r["cam1"] and r["all"] < r["cam2"]
+
+
+def test_deterministic_bytes(smoothed, tmp_path):
+    camp, res, info, params, out = smoothed
+    camp2, res2, _ = write_synthetic_results(tmp_path, TRUTH, N_FRAMES)
+    out2 = smooth_step(camp2, res2, params)
+    digest = [hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in (out, out2)]
+    assert digest[0] == digest[1]
+    assert smooth_summary_path(res).read_text().replace(str(camp), "") == \
+        smooth_summary_path(res2).read_text().replace(str(camp2), "")
+
+
+def test_gap_matched_heldout_runs_like_the_gaps():
+    from shakecam.fill import _runs, gap_matched_heldout
+
+    obs = np.ones(600, bool)
+    for start, length in ((100, 9), (300, 9), (305 + 20, 2), (450, 1)):
+        obs[start:start + length] = False
+    held = gap_matched_heldout(obs, 0.1, seed=3, near_gaps_samples=30.0)
+    assert not (held & ~obs).any()
+    assert abs(held.sum() - 0.1 * obs.sum()) <= 9
+    assert set(_runs(held)) <= {1, 2, 9}  # the record's gap lengths only
+    # every run has observed, not held-out neighbours (it does not lengthen a real gap)
+    edges = np.flatnonzero(np.diff(np.r_[0, held.astype(int), 0]))
+    for a, b in zip(edges[::2], edges[1::2]):
+        assert obs[a - 1] and obs[b] and not held[a - 1] and not held[b]
+    # near the gaps: most held-out samples within 60 samples of a real gap
+    miss = np.flatnonzero(~obs)
+    dist = np.min(np.abs(np.flatnonzero(held)[:, None] - miss[None]), axis=1)
+    assert np.mean(dist <= 60) > 0.8
+    np.testing.assert_array_equal(held, gap_matched_heldout(obs, 0.1, seed=3, near_gaps_samples=30.0))
