@@ -79,6 +79,7 @@ stages:
     deps:
       - ${campaign}/campaign.yaml
       - ${results}/stages/detect
+      - ${results}/detections
       - ${results}/stages/measure
       - shakecam/fill.py
       - shakecam/smooth.py

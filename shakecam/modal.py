@@ -404,10 +404,15 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
               "fs_hz": rec.fs_hz}
     modal: dict[str, Any] = {}
     stab: dict[str, Any] = {}
+    f_range = sp.get("f_range_hz")
+    if f_range is None:
+        # a mode needs >= 2 cycles in the segment to be identified; below that lie drift and
+        # the residual of the table's motion, which FDD would otherwise pick as a peak
+        f_range = (2.0 / max(t1 - t0, 1e-9), 0.95 * rec.fs_hz / 2.0)
     for m in sp["methods"]:
         try:
             res = sysid.identify(rec.t_s, rec.y_mm, rec.levels, methods=(m,), n_modes=n_modes,
-                                 segment_s=sp.get("fdd_segment_s"), f_range_hz=sp.get("f_range_hz"),
+                                 segment_s=sp.get("fdd_segment_s"), f_range_hz=tuple(f_range),
                                  time_window_s=(t0, t1))[m]
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.warning("sysid %s failed: %s", m, exc)

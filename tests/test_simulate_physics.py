@@ -390,3 +390,26 @@ def test_lab_sound_deterministic_band_limited_and_correlates_sharply():
     # sharp: the peak stands well above the rest of the correlation
     side = np.abs(np.delete(xc, np.arange(np.argmax(xc) - 20, np.argmax(xc) + 21)))
     assert xc.max() > 3 * side.max()
+
+
+def test_impact_free_response_matches_lsim_from_initial_velocity():
+    """A tap = a velocity jump of one level; afterwards the frame rings freely (exact expm)."""
+    import scipy.signal
+
+    from shakecam.simulate import structure as S
+
+    fr = S.uniform_frame(2, 1.0, 4.0, 0.02)
+    base = S.sine(2.0, 1.0, 0.0, start_s=0.0, end_s=3.0)  # zero motion: the tap alone
+    m0 = S.simulate_response(fr, base)
+    m = S.add_impacts(fr, m0, [(1.0, 2, 250.0)])
+    A, B = S.state_space(fr)
+    B = np.asarray(B, float).reshape(4, -1)
+    k0 = int(np.searchsorted(m.t_s, 1.0))
+    t = m.t_s[k0:] - m.t_s[k0]
+    x0 = np.zeros(4)
+    x0[2 + 1] = 250.0
+    sys = scipy.signal.StateSpace(A, B, np.eye(4), np.zeros((4, B.shape[1])))
+    _, y, _ = scipy.signal.lsim(sys, np.zeros((len(t), B.shape[1])), t, X0=x0)
+    np.testing.assert_allclose(m.levels_mm[k0:, 1:], y[:, :2], atol=1e-6 * 250)
+    np.testing.assert_allclose(m.velocities_mm_s[k0:, 1:], y[:, 2:], atol=1e-5 * 250)
+    assert np.all(m.levels_mm[:k0] == m0.levels_mm[:k0])

@@ -63,6 +63,8 @@ class World:
         self.frame = sc.frame()
         self.base = sc.excitation()
         self.motion = structure.simulate_response(self.frame, self.base)
+        if sc.impacts:
+            self.motion = structure.add_impacts(self.frame, self.motion, sc.impacts)
         rng = np.random.default_rng(np.random.SeedSequence([sc.seed, 1]))
         self.cameras = [_camera_spec(p, sc, rng) for p in sc.cameras]
         self.scene = build_scene(sc.geometry, sc.tag_family, sc.tag_size_mm, self.cameras, seed=sc.seed, source_mm=sc.source_mm)
@@ -341,6 +343,7 @@ def _write_truth(out: Path, world: World, delays: dict, info_by_cam: dict, claps
         },
         "blur_window_peaks": peaks,
         "excitation": sc.excitation_info,
+        "impacts": [{"time_s": t, "level": lv, "delta_velocity_mm_s": dv} for t, lv, dv in sc.impacts],
         "structure": {
             "n_stories": world.frame.n_stories, "masses_kg": world.frame.masses_kg, "story_stiffness_n_per_m": world.frame.stiffnesses_n_per_m,
             "damping_ratio": world.frame.damping_ratio, "level_top_z_mm": [sc.geometry.level_top_z_mm(l) for l in range(scene.n_levels)],

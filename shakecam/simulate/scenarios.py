@@ -117,6 +117,9 @@ class Scenario:
     x264_options : dict
     intrinsics_error : dict
         Spread of the campaign.yaml intrinsics errors: ``fx_rel``, ``cx_px``.
+    impacts : list of (t_s, level, delta_velocity_mm_s)
+        Hammer taps on the frame (an impact test): they excite the higher modes in the
+        free vibration, which a chirp ending near f1 leaves almost at rest.
     """
 
     name: str
@@ -145,6 +148,7 @@ class Scenario:
     render: RenderSettings = field(default_factory=RenderSettings)
     x264_options: dict = field(default_factory=lambda: dict(X264_OPTIONS))
     intrinsics_error: dict = field(default_factory=lambda: {"fx_rel": 0.003, "cx_px": 2.0})
+    impacts: list = field(default_factory=list)
 
 
 FPS_5994 = Fraction(60000, 1001)
@@ -198,6 +202,8 @@ def demo(seed: int = 0) -> Scenario:
         tag_family="tag25h9",
         tag_size_mm=26.0,
         cameras=cams,
+        # the operator taps floor 1 as the table stops (0.6 m/s on ~1 kg): modes 2 and 3 ring
+        impacts=[(start_s + dur_s + 0.25, 1, 600.0)],
     )
 
 

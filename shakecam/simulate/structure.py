@@ -909,3 +909,40 @@ def simulate_response(frame: ShearFrame, base: BaseMotion) -> Motion:
     vel = np.column_stack([base.velocity_mm_s, base.velocity_mm_s[:, None] + du])
     acc = np.column_stack([ag, ag[:, None] + ddu])
     return Motion(t_s=np.asarray(base.t_s, dtype=float), levels_mm=levels, velocities_mm_s=vel, accelerations_mm_s2=acc)
+
+
+def add_impacts(frame: ShearFrame, motion: Motion, impacts: list[tuple[float, int, float]]) -> Motion:
+    """Add the free response to hammer taps (an impact test) to a motion, by superposition.
+
+    A tap on level ``i`` (1..n) at ``t_s`` changes that level's velocity by
+    ``delta_velocity_mm_s`` (an impulse of mass * dv); the linear frame then rings in
+    all its modes, which is how labs excite the higher modes for identification.
+    Exact: the tap's state is propagated with the matrix exponential on the grid.
+
+    impacts: [(t_s, level, delta_velocity_mm_s), ...]. The base is not affected.
+    """
+    n = frame.n_stories
+    A, _ = state_space(frame)
+    t = np.asarray(motion.t_s, dtype=float)
+    dt = float(t[1] - t[0])
+    Phi = scipy.linalg.expm(A * dt)
+    levels = motion.levels_mm.copy()
+    vel = motion.velocities_mm_s.copy()
+    acc = None if motion.accelerations_mm_s2 is None else motion.accelerations_mm_s2.copy()
+    for t_imp, level, dv in impacts:
+        if not 1 <= int(level) <= n:
+            raise ValueError(f"impact level must be 1..{n}, got {level}")
+        k0 = int(np.searchsorted(t, t_imp))
+        if k0 >= len(t):
+            continue
+        x = np.zeros(2 * n)
+        x[n + int(level) - 1] = float(dv)
+        states = np.empty((len(t) - k0, 2 * n))
+        for j in range(len(t) - k0):
+            states[j] = x
+            x = Phi @ x
+        levels[k0:, 1:] += states[:, :n]
+        vel[k0:, 1:] += states[:, n:]
+        if acc is not None:
+            acc[k0:, 1:] += states @ A[n:, :].T
+    return Motion(t_s=t, levels_mm=levels, velocities_mm_s=vel, accelerations_mm_s2=acc)
