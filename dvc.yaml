@@ -120,3 +120,42 @@ stages:
       - ${results}/metrics.json
     outs:
       - ${results}/report.html
+
+  # The deblurring model (issue: restore tags lost to blur). Not an ancestor of the demo:
+  # the shipped model lives in git (models/deblur/); `dvc repro train-deblur` retrains it.
+  dataset:
+    cmd: shakecam dataset --name ${deblur.dataset} --seed ${deblur.seed} --n-train ${deblur.n_train} --n-val ${deblur.n_val} --n-test ${deblur.n_test}
+    deps:
+      - shakecam/deblur/dataset.py
+      - shakecam/simulate/render.py
+    params:
+      - deblur.dataset
+      - deblur.seed
+      - deblur.n_train
+      - deblur.n_val
+      - deblur.n_test
+    outs:
+      - data/datasets/${deblur.dataset}
+
+  train-deblur:
+    cmd: shakecam train-deblur --dataset data/datasets/${deblur.dataset} --out models/deblur/ghost-v1.pt --minutes ${deblur.minutes} --seed ${deblur.seed}
+    deps:
+      - data/datasets/${deblur.dataset}
+      - shakecam/deblur/model.py
+      - shakecam/deblur/train.py
+    params:
+      - deblur.minutes
+    outs:
+      - models/deblur/ghost-v1.pt:
+          cache: false
+      - models/deblur/ghost-v1.json:
+          cache: false
+    plots:
+      - models/deblur/ghost-v1.train.jsonl:
+          cache: false
+
+artifacts:
+  ghost-deblur:
+    path: models/deblur/ghost-v1.pt
+    type: model
+    desc: Ghost-DeblurGAN-style generator for blurred AprilTag crops (docs/deblur.md)

@@ -50,6 +50,7 @@ sysid:
 restore:
   enabled: true
   methods: [deconv]
+  deblur_model: models/deblur/ghost-v1.pt
   tags: tracked
   wiener_k: [0.01, 0.03]
   length_factors: [1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12]
@@ -65,3 +66,12 @@ restore:
   min_blur_px: 2.0
   max_blur_px: 80.0
   output_encoding: linear
+# the deblurring model's dataset and training (dvc stages dataset / train-deblur;
+# not part of the demo's path: the shipped model is in models/deblur/)
+deblur:
+  dataset: tags-v1
+  seed: 0
+  n_train: 16000
+  n_val: 500
+  n_test: 1500
+  minutes: 19

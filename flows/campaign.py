@@ -75,3 +75,15 @@ def process_campaign(campaign_dir: str, results_dir: str, params: dict, evaluate
 @flow(name="build-report")
 def report_flow(results_dir: str, campaign_dir: str | None = None) -> str:
     return steps.report(results_dir, campaign_dir)
+
+
+@flow(name="make-dataset")
+def dataset_flow(name: str, out_root: str, seed: int, n_train: int, n_val: int, n_test: int) -> str:
+    """Paired blurry/sharp tag crops for the deblurring model (versioned by DVC)."""
+    return steps.make_dataset(name, out_root, seed, n_train, n_val, n_test)
+
+
+@flow(name="train-deblur")
+def train_flow(dataset_dir: str, out_path: str, minutes: float, seed: int = 0, max_steps: int | None = None) -> dict:
+    """Train the Ghost-DeblurGAN-style generator; writes the model and its model card."""
+    return steps.train_deblur(dataset_dir, out_path, minutes, seed, max_steps)

@@ -103,6 +103,23 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_dataset(args) -> int:
+    from flows.campaign import dataset_flow
+
+    print(dataset_flow(args.name, args.out_root, args.seed, args.n_train, args.n_val, args.n_test))
+    return 0
+
+
+def cmd_train_deblur(args) -> int:
+    from flows.campaign import train_flow
+
+    if not (Path(args.dataset) / "manifest.json").is_file():
+        raise _usage(f"{args.dataset}: no manifest.json (run `shakecam dataset` first)")
+    card = train_flow(args.dataset, args.out, args.minutes, args.seed, args.max_steps)
+    print(f"model written to {args.out}; test metrics: {card.get('test_metrics', card.get('metrics', {}))}")
+    return 0
+
+
 def _report(results_dir, metrics_path, table: str) -> None:
     from shakecam.metrics import summary_lines
 
@@ -165,6 +182,27 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("results", type=Path)
     s.add_argument("--params", default=None)
     s.set_defaults(func=cmd_evaluate)
+
+    s = sub.add_parser("dataset", help="render the deblurring training dataset (paired blurry/sharp crops)")
+    s.add_argument("--name", default="tags-v1")
+    s.add_argument("--out-root", default="data/datasets")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--n-train", type=int, default=16000)
+    s.add_argument("--n-val", type=int, default=500)
+    s.add_argument("--n-test", type=int, default=1500)
+    s.set_defaults(func=cmd_dataset)
+
+    s = sub.add_parser("train-deblur", help="train the deblurring model on CPU (or GPU when present)")
+    s.add_argument("--dataset", default="data/datasets/tags-v1")
+    s.add_argument("--out", default="models/deblur/ghost-v1.pt")
+    s.add_argument("--minutes", type=float, default=20.0)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--max-steps", type=int, default=None, help="stop after N steps (repeatable runs)")
+    s.set_defaults(func=cmd_train_deblur)
+
+    from flows import lab_cli  # run-all (many campaigns, Dask, resume) and compare
+
+    lab_cli.register(sub)
     return p
 
 

@@ -46,6 +46,8 @@ DEFAULT_PARAMS: dict = {
         "enabled": True,
         # tried in order per missing tag: "deconv" (Wiener with the predicted blur), "ldd" (learned)
         "methods": ["deconv"],
+        # the learned model used by "ldd" (trained by `shakecam train-deblur`)
+        "deblur_model": "models/deblur/ghost-v1.pt",
         "tags": "tracked",
         # Wiener noise-to-signal ratios (linear light) and blur-length factors, tried nearest-first
         "wiener_k": [0.01, 0.03],

@@ -42,6 +42,7 @@ import pandas as pd
 import scipy.fft
 
 from . import clocks
+from .errors import CampaignError
 from .detect import DetectorConfig, TagObservation, detect_frame, observations_to_frame
 from .geometry import CameraModel, project_points, ray_plane_intersection, triangulate_dlt
 
@@ -1176,6 +1177,14 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
     cfg = RestoreConfig.from_params(params.get("restore", {}))
+    if "ldd" in cfg.methods and deblur_fn is None:
+        # the project's own learned deblurring model (shakecam/deblur, docs/deblur.md)
+        from .deblur.train import load_deblur_fn
+
+        model = Path(params.get("restore", {}).get("deblur_model") or "models/deblur/ghost-v1.pt")
+        if not model.is_file():
+            raise CampaignError(model, "restore.deblur_model", "deblurring model not found")
+        deblur_fn = load_deblur_fn(model)
     det_config = DetectorConfig(family=campaign.tag_family, **params.get("detect", {}))
     sync = read_json(paths.sync)
     poses = load_poses(paths) if paths.poses.is_file() else {}

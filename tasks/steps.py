@@ -72,3 +72,17 @@ def report(results_dir: str, campaign_dir: str | None = None) -> str:
 def metrics(campaign_dir: str, results_dir: str, params: dict, with_truth: bool) -> tuple[str, str]:
     path, text = pipeline.metrics_step(campaign_dir, results_dir, params, with_truth=with_truth)
     return str(path), text
+
+
+@task(name="make-dataset")
+def make_dataset(name: str, out_root: str, seed: int, n_train: int, n_val: int, n_test: int) -> str:
+    from shakecam.deblur.dataset import make_dataset as make
+
+    return str(make(name, out_root, n_train=n_train, n_val=n_val, n_test=n_test, seed=seed))
+
+
+@task(name="train-deblur")
+def train_deblur(dataset_dir: str, out_path: str, minutes: float, seed: int, max_steps: int | None) -> dict:
+    from shakecam.deblur.train import train
+
+    return train(dataset_dir, out_path, minutes=minutes, seed=seed, max_steps=max_steps)

@@ -1,0 +1,1 @@
+"""Learned deblurring of AprilTag crops (issue 3): dataset, Ghost-DeblurGAN-style model, training."""

@@ -1,0 +1,312 @@
+"""Lab-wide processing (flows/lab.py, flows/lab_cli.py, docs/lab.md).
+
+- run-all over 2 smoke campaigns + 1 with a corrupt video: the two complete, the corrupt
+  one is reported (file named) in lab_summary.json, exit code 1;
+- resume: a run killed (SIGKILL) after one campaign's detection, rerun: finished cameras
+  are not redone and the results are byte-identical to an unbroken run;
+- slow: the same flow on a 2-worker dask LocalCluster against a real Prefect server on
+  loopback: identical results;
+- compare: one row per metrics file, provenance and the parameters that differ;
+- the resume manifests' logic, without Prefect.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from conftest import REPO
+from flows import lab
+from shakecam.errors import CampaignError
+from shakecam.io import read_json
+
+CONTRACT_FILES = ["displacement.parquet", "detections/cam1.parquet", "detections/cam2.parquet", "sync.json",
+                  "poses.json", "modal.json"]
+
+
+def run_lab_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
+    """`shakecam run-all|compare ...` in a subprocess (flows.lab_cli until flows/cli.py registers them)."""
+    return subprocess.run([sys.executable, "-m", "flows.lab_cli", *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
+
+
+@pytest.fixture(scope="module")
+def campaigns(smoke_campaign, tmp_path_factory) -> dict[str, Path]:
+    """s0, s1: smoke campaigns (seeds 0, 1); corrupt: s0 with cam2's video replaced by garbage."""
+    from shakecam.simulate import simulate_campaign
+
+    root = tmp_path_factory.mktemp("lab-campaigns")
+    s0 = root / "s0"
+    shutil.copytree(smoke_campaign, s0)
+    s1 = simulate_campaign("smoke", root / "s1", seed=1, progress=False)
+    corrupt = root / "corrupt"
+    shutil.copytree(smoke_campaign, corrupt)
+    (corrupt / "videos" / "cam2.mp4").write_bytes(os.urandom(300_000))
+    return {"s0": s0, "s1": Path(s1), "corrupt": corrupt}
+
+
+@pytest.fixture(scope="module")
+def local_run(campaigns, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lab-local")
+    t0 = time.perf_counter()
+    r = run_lab_cli("run-all", str(campaigns["s0"]), str(campaigns["s1"]), str(campaigns["corrupt"]),
+                    "--out", str(out), "--evaluate")
+    print(f"run-all, 3 campaigns, local threads: {time.perf_counter() - t0:.1f} s")
+    return out, r
+
+
+# ------------------------------------------------------------------------------------------ (a)
+def test_run_all_completes_good_campaigns_and_reports_the_corrupt_one(local_run):
+    out, r = local_run
+    assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-5000:]
+    summary = read_json(out / lab.SUMMARY_NAME)
+    assert summary["status"] == "partial" and summary["n_ok"] == 2 and summary["n_failed"] == 1
+    for name in ("s0", "s1"):
+        c = summary["campaigns"][name]
+        assert c["status"] == "ok" and c["error"] is None, c
+        assert Path(c["metrics"]).is_file()
+        assert set(c["cameras"].values()) == {"ran"}
+        for f in CONTRACT_FILES + ["metrics.json", "report.html"]:
+            assert (out / name / f).is_file(), f
+        m = read_json(out / name / "metrics.json")
+        assert m["provenance"]["params"]["detect"]["full_frame_every"] == 30
+        assert m["truth"]["base_multiview"]["rmse_x_mm"] < 0.5
+    bad = summary["campaigns"]["corrupt"]
+    assert bad["status"] == "failed" and bad["metrics"] is None
+    assert bad["failed_step"] == "validate" and bad["error_type"] == "VideoError"
+    assert "corrupt/videos/cam2.mp4" in bad["error"] and "not a readable video" in bad["error"]
+    assert "\n" not in bad["error"]
+    # the console table names it too
+    line = next(ln for ln in r.stdout.splitlines() if ln.startswith("corrupt"))
+    assert "failed" in line and "cam2.mp4" in line
+    assert "2 of 3 campaigns ok" in r.stdout
+
+
+# ------------------------------------------------------------------------------------------ (b)
+def _wait_then_kill(proc: subprocess.Popen, ready, timeout_s: float = 300) -> None:
+    t0 = time.monotonic()
+    while not ready():
+        assert proc.poll() is None, "run-all ended before the point where it was to be killed"
+        assert time.monotonic() - t0 < timeout_s, "run-all never reached the point to kill it"
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGKILL)  # the flow process and its temporary Prefect server
+    proc.wait(timeout=30)
+
+
+def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, tmp_path):
+    ref, _ = local_run
+    out = tmp_path / "lab"
+    args = ["run-all", str(campaigns["s0"]), str(campaigns["s1"]), "--out", str(out), "--evaluate"]
+    done = [out / "s0" / "stages" / "detect" / f"{cam}.done.json" for cam in ("cam1", "cam2")]
+    proc = subprocess.Popen([sys.executable, "-m", "flows.lab_cli", *args], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            start_new_session=True)
+    try:
+        _wait_then_kill(proc, lambda: all(p.is_file() for p in done))
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert read_json(out / lab.SUMMARY_NAME)["status"] == "running"  # killed mid-way
+    assert not (out / "s1" / "metrics.json").is_file()
+    kept = {p: p.stat().st_mtime_ns for p in (out / "s0" / "stages" / "detect").glob("*.parquet")}
+    assert len(kept) == 2
+
+    r = run_lab_cli(*args)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    summary = read_json(out / lab.SUMMARY_NAME)
+    assert summary["status"] == "ok"
+    assert summary["campaigns"]["s0"]["cameras"] == {"cam1": "skipped", "cam2": "skipped"}
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept  # not rewritten
+    for name in ("s0", "s1"):
+        for f in CONTRACT_FILES:
+            assert (out / name / f).read_bytes() == (ref / name / f).read_bytes(), (name, f)
+
+
+# ------------------------------------------------------------------------------------------ (d)
+def test_compare_prints_a_row_per_metrics_file(local_run, tmp_path, capsys):
+    from flows.lab_cli import compare_table, headline
+
+    ref, _ = local_run
+    other = json.loads((ref / "s0" / "metrics.json").read_text())
+    other["provenance"]["params"]["detect"]["min_decision_margin"] = 30.0
+    other["provenance"]["git_commit"] = "0123456789abcdef"
+    exp = tmp_path / "exp-margin30" / "metrics.json"
+    exp.parent.mkdir()
+    exp.write_text(json.dumps(other))
+    r = run_lab_cli("compare", str(ref), str(exp))
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = r.stdout.strip().splitlines()
+    assert len(lines) == 2 + 3, r.stdout  # header, rule, s0, s1 (results root), exp
+    header = lines[0]
+    for col in ("commit", "sync err ms", "base RMSE mm", "misses", "f Hz", "params vs first row"):
+        assert col in header
+    assert "synth-smoke-s0" in lines[2] and "synth-smoke-s1" in lines[3]
+    assert "01234567" in lines[4] and "detect.min_decision_margin=30.0" in lines[4]
+    h = headline(read_json(ref / "s0" / "metrics.json"))
+    assert h["base_rmse_mm"] is not None and h["sync_offset_error_ms"] is not None and h["modal_frequencies_hz"]
+    assert len(compare_table([ref / "s1"])) == 3
+    with pytest.raises(CampaignError, match="no metrics.json"):
+        compare_table([tmp_path / "nothing-here"])
+
+
+# ---------------------------------------------------------------------------- manifests, registry
+def test_manifest_keys_and_outputs(tmp_path, smoke_campaign):
+    from shakecam.params import merge_params
+
+    params = merge_params(None)
+    video = smoke_campaign / "videos" / "cam1.mp4"
+    k = lab.detect_key(smoke_campaign, "cam1", video, params)
+    assert k == lab.detect_key(smoke_campaign, "cam1", video, merge_params(None))
+    assert k != lab.detect_key(smoke_campaign, "cam1", video, merge_params({"detect": {"max_hamming": 0}}))
+    # a later step's parameters do not change detection's key, but do change that step's
+    assert k == lab.detect_key(smoke_campaign, "cam1", video, merge_params({"sysid": {"n_modes": 2}}))
+    fp = lab.campaign_fingerprint(smoke_campaign)
+    assert "videos/cam1.mp4" in fp and "campaign.yaml" in fp
+    a = lab.step_key("sysid", fp, [k], params)
+    assert a != lab.step_key("sysid", fp, [k], merge_params({"sysid": {"n_modes": 2}}))
+    assert a != lab.step_key("sysid", fp, ["other"], params)
+    assert lab.step_key("sync", fp, [k], params) == lab.step_key("sync", fp, [k], merge_params({"sysid": {"n_modes": 2}}))
+
+    # a video touched (new mtime) or changed: new key
+    copy = tmp_path / "c"
+    shutil.copytree(smoke_campaign, copy)
+    v = copy / "videos" / "cam1.mp4"
+    k1 = lab.detect_key(copy, "cam1", v, params)
+    os.utime(v, ns=(v.stat().st_atime_ns, v.stat().st_mtime_ns + 10**9))
+    assert lab.detect_key(copy, "cam1", v, params) != k1
+
+    # outputs recorded by hash: a changed or deleted output invalidates the manifest
+    res = tmp_path / "res"
+    (res / "stages" / "restore").mkdir(parents=True)
+    (res / "stages" / "restore" / "cam1.parquet").write_bytes(b"one")
+    (res / "stages" / "restore" / "cam1.timing.json").write_text("{}")
+    m = lab.step_manifest_path(res, "restore")
+    lab.write_manifest(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
+    assert list(read_json(m)["outputs"]) == ["stages/restore/cam1.parquet"]
+    assert lab.manifest_matches(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
+    assert not lab.manifest_matches(m, res, "OTHER", lab.STEP_OUTPUTS["restore"])
+    (res / "stages" / "restore" / "cam1.timing.json").write_text('{"wall_s": 3}')  # timings don't count
+    assert lab.manifest_matches(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
+    (res / "stages" / "restore" / "cam1.parquet").write_bytes(b"two")
+    assert not lab.manifest_matches(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
+    assert not lab.manifest_matches(res / "absent.done.json", res, "KEY", lab.STEP_OUTPUTS["restore"])
+
+
+def test_every_merge_step_has_declared_outputs_params_and_code():
+    from flows.campaign import MERGE_STEPS
+
+    assert lab.LAB_STEPS[:len(MERGE_STEPS)] == tuple(MERGE_STEPS)
+    for step in ("detect", *lab.LAB_STEPS):
+        assert step in lab.STEP_PARAMS and step in lab.STEP_CODE
+        assert len(lab.code_hash(step)) == 64
+    assert lab.code_hash("detect") != lab.code_hash("sysid")
+
+
+def test_registry_and_names(tmp_path):
+    for n in ("b", "a"):
+        (tmp_path / "reg" / n).mkdir(parents=True)
+        (tmp_path / "reg" / n / "campaign.yaml").write_text("name: x\n")
+    (tmp_path / "reg" / "not-a-campaign").mkdir()
+    assert [p.name for p in lab.discover_campaigns(tmp_path / "reg")] == ["a", "b"]
+    y = tmp_path / "lab.yaml"
+    y.write_text("campaigns:\n  - reg/a\n  - {path: reg/b}\n")
+    assert lab.discover_campaigns(y) == [tmp_path / "reg" / "a", tmp_path / "reg" / "b"]
+    p = tmp_path / "params.yaml"  # the registry dvc.yaml's foreach stages use
+    p.write_text("lab:\n  campaigns_root: reg\n  campaigns: [b, a]\ndetect: {}\n")
+    assert lab.discover_campaigns(p) == [tmp_path / "reg" / "b", tmp_path / "reg" / "a"]
+    y.write_text("campaigns: reg/a\n")
+    with pytest.raises(CampaignError, match="campaigns"):
+        lab.discover_campaigns(y)
+    with pytest.raises(CampaignError, match="not found"):
+        lab.discover_campaigns(tmp_path / "missing")
+    with pytest.raises(CampaignError, match="two campaigns named 'a'"):
+        lab.campaign_names([tmp_path / "reg" / "a", tmp_path / "other" / "a"])
+
+
+def test_run_all_bad_invocation_exits_2(tmp_path):
+    r = run_lab_cli("run-all", "--registry", str(tmp_path / "missing"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "campaign registry not found" in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+# ------------------------------------------------------------------------------------------ (c)
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def prefect_server(tmp_path):
+    """A real Prefect server on loopback, in its own PREFECT_HOME; yields its API URL."""
+    port = _free_port()
+    home = tmp_path / "prefect-server-home"
+    home.mkdir()
+    env = {**os.environ, "PREFECT_HOME": str(home), "PREFECT_SERVER_ANALYTICS_ENABLED": "false"}
+    env.pop("PREFECT_API_URL", None)
+    log = open(tmp_path / "prefect-server.log", "w")
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "prefect"), "server", "start", "--host", "127.0.0.1", "--port",
+                             str(port)], env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    url = f"http://127.0.0.1:{port}/api"
+    try:
+        t0 = time.monotonic()
+        while True:
+            assert proc.poll() is None, (tmp_path / "prefect-server.log").read_text()[-3000:]
+            try:
+                with urllib.request.urlopen(f"{url}/health", timeout=2) as resp:
+                    if resp.status == 200:
+                        break
+            except OSError:
+                pass
+            assert time.monotonic() - t0 < 180, "prefect server did not come up"
+            time.sleep(0.5)
+        yield url
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        log.close()
+
+
+@pytest.mark.slow
+def test_same_flow_on_a_dask_local_cluster_gives_identical_results(campaigns, local_run, prefect_server, tmp_path):
+    from distributed import LocalCluster
+
+    ref, _ = local_run
+    env = {"PREFECT_API_URL": prefect_server, "PYTHONPATH": str(REPO)}
+    out = tmp_path / "lab-dask"
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, env=env) as cluster:
+        t0 = time.perf_counter()
+        r = run_lab_cli("run-all", str(campaigns["s0"]), str(campaigns["s1"]), "--out", str(out), "--evaluate",
+                        "--dask-address", cluster.scheduler_address, env=env)
+        print(f"run-all, 2 campaigns, dask LocalCluster (2 workers): {time.perf_counter() - t0:.1f} s")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    assert "warning" not in r.stderr.lower() or "PREFECT_API_URL" not in r.stderr
+    summary = read_json(out / lab.SUMMARY_NAME)
+    assert summary["status"] == "ok"
+    for name in ("s0", "s1"):
+        for f in CONTRACT_FILES:
+            assert (out / name / f).read_bytes() == (ref / name / f).read_bytes(), (name, f)
+    # the task runs were recorded by the real server
+    expected = 2 * (1 + 2 + len(lab.LAB_STEPS))  # per campaign: validate, 2 cameras, the merge steps
+    t0, n = time.monotonic(), 0
+    while n < expected and time.monotonic() - t0 < 30:  # task runs reach the server as events
+        req = urllib.request.Request(f"{prefect_server}/task_runs/count", data=b"{}", method="POST",
+                                     headers={"Content-Type": "application/json"})
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            n = int(resp.read())
+        time.sleep(0.5)
+    assert n >= expected
