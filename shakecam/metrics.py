@@ -130,7 +130,9 @@ def hit_miss_table(campaign, detections: dict[str, pd.DataFrame], infos: dict[st
                 lv_row.setdefault(lv, {})["multi"] = m
             out[method][wname] = row
             per_level[method][wname] = lv_row
-    return {"windows": windows, "table": out, "misses_per_level": per_level}
+    # JSON is written with sorted keys: the reading order travels explicitly
+    order = {"windows": sorted(windows, key=lambda w: (w == "all", windows[w][0])), "methods": list(out)}
+    return {"windows": windows, "table": out, "misses_per_level": per_level, "order": order}
 
 
 #: restoration methods in the order of the paper's ablation (Table 2): raw, +GDD, +GLDD, then ours
@@ -148,11 +150,12 @@ def ablation_methods(sources: set[str]) -> list[tuple[str, list[str]]]:
 def format_hit_miss_table(table: dict) -> str:
     """The hit/miss table as text, in the layout of the paper's Table 2."""
     windows = table["windows"]
-    methods = list(table["table"])
+    order = table.get("order") or {}
+    methods = order.get("methods") or list(table["table"])
     if not methods:
         return "(no detections)"
     first = table["table"][methods[0]]
-    wnames = list(windows)
+    wnames = order.get("windows") or list(windows)
     cams = list(first[wnames[0]])
     head1 = f"{'method':<8}{'':<5}" + "".join(
         f"{(w + ' %.2f-%.2fs' % tuple(windows[w])):<{9 * len(cams)}}" for w in wnames)

@@ -376,7 +376,19 @@ def provenance(params: dict) -> dict:
                                 timeout=5).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         pass
-    return {"shakecam_version": __version__, "git_commit": commit, "params": params}
+    out = {"shakecam_version": __version__, "git_commit": commit, "params": params}
+    # the deblurring model and the dataset it was trained on (versions of the learned parts)
+    model = Path(params.get("restore", {}).get("deblur_model") or "models/deblur/ghost-v1.pt")
+    card = model.with_suffix(".json")
+    if model.is_file():
+        import hashlib
+
+        out["deblur_model"] = {"path": str(model), "sha256": hashlib.sha256(model.read_bytes()).hexdigest(),
+                               "used": "ldd" in params.get("restore", {}).get("methods", [])}
+        if card.is_file():
+            c = read_json(card)
+            out["deblur_model"]["dataset"] = c.get("dataset")
+    return out
 
 
 def recording_spans(campaign: Campaign, infos: dict[str, dict], sync: dict) -> dict[str, list[float]]:

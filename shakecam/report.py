@@ -318,8 +318,9 @@ def _section_hitmiss(ctx: _Context) -> str:
     if not det or not det.get("table"):
         return _missing("metrics.json has no detection table.")
     table, windows = det["table"], det.get("windows") or {}
-    methods = list(table)
-    wnames = list(windows) or list(table[methods[0]])
+    order = det.get("order") or {}
+    methods = [m for m in order.get("methods", []) if m in table] or list(table)
+    wnames = [w for w in order.get("windows", []) if w in windows] or list(windows) or list(table[methods[0]])
     cams = list(table[methods[0]][wnames[0]])
     h1 = [("method", 1), ("", 1)] + [(f"{_e(w)}<br>{windows[w][0]:.2f}&ndash;{windows[w][1]:.2f} s"
                                       if w in windows else _e(w), len(cams)) for w in wnames]
