@@ -109,3 +109,19 @@ def test_bad_input_is_one_line_naming_file_and_field(tmp_path):
     assert len(lines) == 1 and "cam2.mp4" in lines[0], r.stderr
     assert "Traceback" not in r.stderr
     assert not out.exists()
+
+
+def test_rolling_shutter_and_distortion_campaign(tmp_path):
+    """cam2 with a 24 ms rolling shutter and lens distortion: row-time stamps keep the sync
+    sub-frame (ignoring the readout puts it ~20 ms off) and the base measurement sub-mm."""
+    from shakecam.simulate import simulate_campaign
+
+    campaign = simulate_campaign("rolling", tmp_path / "rolling", seed=0, progress=False)
+    out = tmp_path / "res"
+    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    m = read_json(out / "metrics.json")
+    err = m["truth"]["sync_error"]["cam2"]
+    assert abs(err["offset_error_ms"]) < 0.3, err
+    base = m["truth"]["base_multiview"]
+    assert base["rmse_x_mm"] < 0.5 and base["coverage_min"] > 0.95, base

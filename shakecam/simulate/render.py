@@ -71,6 +71,8 @@ class RenderSettings:
         The same step for the columns (thin untextured quads, never measured).
     rolling_band_step_px : float
         Largest motion difference between the rows of one rolling-shutter band (px).
+    rolling_band_max_s : float
+        Longest readout time spanned by one rolling-shutter band (s).
     """
 
     supersample: int = 3
@@ -78,7 +80,8 @@ class RenderSettings:
     background_supersample: int = 2
     max_subframe_step_px: float = 0.5
     max_subframes: int = 128
-    rolling_band_step_px: float = 0.25
+    rolling_band_step_px: float = 0.05
+    rolling_band_max_s: float = 0.0002
     column_subframe_step_px: float = 1.5
 
 
@@ -428,7 +431,11 @@ class CameraRenderer:
         if ro <= 0 or speed_px_s <= 0:
             return [(y0, y1)]
         per_row_px = speed_px_s * ro / self.H
-        h = max(1, int(self.settings.rolling_band_step_px / per_row_px))
+        # a band is rendered at its centre row's time: bound both the motion across it and its
+        # duration (a tag inside takes the band's time: +-half a band of timing error, which the
+        # sub-frame sync measures; 0.25 px bands gave a 0.23 ms bias over 24 ms of readout)
+        h_time = self.settings.rolling_band_max_s * self.H / ro
+        h = max(1, int(min(self.settings.rolling_band_step_px / per_row_px, h_time)))
         return [(a, min(y1, a + h)) for a in range(y0, y1, h)]
 
     def _sub_times(self, k: int, n: int, row: float) -> np.ndarray:
