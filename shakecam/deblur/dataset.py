@@ -438,8 +438,9 @@ def make_dataset(name: str, out_root: str | Path = "data/datasets", n_train: int
         "pupil_family": {k: v[1] for k, v in FAMILIES.items()},
         "shards": shards,
         "content_hash": content_hash(shards),
-        "generation_s": round(time.perf_counter() - t0, 1),
     }
+    # the time is logged, not stored: identical inputs must give an identical folder (DVC hash)
+    log.info("dataset %s: %s samples in %.1f s", name, manifest["counts"], time.perf_counter() - t0)
     tmp = out / "manifest.json.tmp"
     tmp.write_text(json.dumps(manifest, indent=1))
     tmp.replace(out / "manifest.json")
