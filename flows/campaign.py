@@ -35,12 +35,17 @@ def simulate_flow(scenario: str, out_dir: str, seed: int = 0, progress: bool = T
     return steps.simulate(scenario, out_dir, seed, progress)
 
 
-@flow(name="detect-campaign")
-def detect_flow(campaign_dir: str, results_dir: str, params: dict, progress: bool = True) -> list[str]:
-    """Per camera, in parallel: decode, detect every tag on every frame -> stages/detect/<camera>.parquet."""
+def _detect_cameras(campaign_dir: str, results_dir: str, params: dict, progress: bool) -> list[str]:
+    """Validate, then detect every camera in parallel on the flow's task runner."""
     cameras = steps.validate(campaign_dir)
     futures = [steps.detect_camera.submit(campaign_dir, results_dir, cam, params, progress) for cam in cameras]
     return [f.result() for f in futures]
+
+
+@flow(name="detect-campaign")
+def detect_flow(campaign_dir: str, results_dir: str, params: dict, progress: bool = True) -> list[str]:
+    """Per camera, in parallel: decode, detect every tag on every frame -> stages/detect/<camera>.parquet."""
+    return _detect_cameras(campaign_dir, results_dir, params, progress)
 
 
 @flow(name="campaign-step", flow_run_name="{step}")
@@ -62,9 +67,7 @@ def process_campaign(campaign_dir: str, results_dir: str, params: dict, evaluate
                      progress: bool = True) -> tuple[str, str]:
     """The whole campaign: detect (parallel per camera) -> sync -> restore -> measure -> smooth
     -> sysid -> metrics -> report."""
-    cameras = steps.validate(campaign_dir)
-    futures = [steps.detect_camera.submit(campaign_dir, results_dir, cam, params, progress) for cam in cameras]
-    [f.result() for f in futures]
+    _detect_cameras(campaign_dir, results_dir, params, progress)
     for task in MERGE_STEPS.values():
         task(campaign_dir, results_dir, params)
     out = steps.metrics(campaign_dir, results_dir, params, evaluate)

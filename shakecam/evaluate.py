@@ -80,7 +80,7 @@ def displacement_errors(disp: pd.DataFrame, truth: dict[int, tuple[np.ndarray, n
     return out
 
 
-def evaluate_results(campaign, results_dir: Path, n_reference_frames: int) -> dict:
+def evaluate_results(campaign, results_dir: Path, disp: pd.DataFrame, n_reference_frames: int) -> dict:
     """Everything truth/ lets us check: sync, displacement RMSE per tag and view, coverage."""
     truth_dir = campaign.truth_dir
     if truth_dir is None:
@@ -89,10 +89,6 @@ def evaluate_results(campaign, results_dir: Path, n_reference_frames: int) -> di
     out: dict = {}
     if (truth_dir / "sync.json").is_file():
         out["sync_error"] = sync_errors(read_json(results_dir / "sync.json"), read_json(truth_dir / "sync.json"))
-    disp_path = results_dir / "displacement.parquet"
-    if not disp_path.is_file():
-        disp_path = results_dir / "stages" / "measure" / "displacement.parquet"
-    disp = read_parquet(disp_path)
     truth = load_truth_motion(truth_dir)
     errs = displacement_errors(disp, truth, n_reference_frames)
     out["displacement_error"] = errs

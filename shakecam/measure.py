@@ -184,7 +184,7 @@ def view_names(cameras: list[str]) -> list[tuple[str, tuple[str, ...]]]:
     return views
 
 
-def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel], reference: str,
+def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel],
                             grid: pd.DataFrame, rest_window_s, *, max_gap_frames: int = 1,
                             min_views: int = 2) -> pd.DataFrame:
     """DLT triangulation for every camera pair and for all cameras, on a common time grid.

@@ -64,7 +64,8 @@ import pandas as pd
 from . import sysid
 from .campaign import Campaign, load_campaign
 from .errors import CampaignError
-from .io import read_json, read_parquet, write_json
+from .io import read_json, write_json
+from .pipeline import StagePaths, read_displacement
 
 log = logging.getLogger(__name__)
 
@@ -96,31 +97,18 @@ DEFAULT_SYSID_PARAMS: dict = {
 _VIEW_PREFERENCE = ("all",)
 
 
-class SysidPaths:
-    """Where the sysid step writes under a results folder."""
+class SysidPaths(StagePaths):
+    """The results folder's paths (shakecam.pipeline.StagePaths) plus the sysid step's own files."""
 
     def __init__(self, results_dir: str | Path):
-        self.root = Path(results_dir)
-        self.modal = self.root / "modal.json"
+        super().__init__(results_dir)
         self.stage_dir = self.root / "stages" / "sysid"
         self.stabilisation = self.stage_dir / "stabilisation.json"
         self.input = self.stage_dir / "input.json"
-        self.displacement = self.root / "displacement.parquet"
-        self.measured = self.root / "stages" / "measure" / "displacement.parquet"
 
 
 def sysid_paths(results_dir) -> SysidPaths:
     return SysidPaths(results_dir)
-
-
-def read_displacement(results_dir: str | Path) -> tuple[pd.DataFrame, Path]:
-    """The results' displacement table: displacement.parquet (after smoothing) or the measured stage."""
-    p = SysidPaths(results_dir)
-    for path in (p.displacement, p.measured):
-        if path.is_file():
-            return read_parquet(path), path
-    raise CampaignError(p.root, "displacement.parquet",
-                        "no displacement table (displacement.parquet or stages/measure/): run the measure step first")
 
 
 # ------------------------------------------------------------------------------------- the record

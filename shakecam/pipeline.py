@@ -64,6 +64,17 @@ def stage_paths(results_dir) -> StagePaths:
     return StagePaths(results_dir)
 
 
+def read_displacement(results_dir) -> tuple[pd.DataFrame, Path]:
+    """The results' displacement table: displacement.parquet (after smoothing), else the measured
+    rows of stages/measure/ (a step run before smoothing); and the file it came from."""
+    paths = StagePaths(results_dir)
+    for path in (paths.displacement, paths.measured):
+        if path.is_file():
+            return read_parquet(path), path
+    raise CampaignError(paths.root, "displacement.parquet",
+                        "no displacement table (displacement.parquet or stages/measure/): run the measure step first")
+
+
 def validate_inputs(campaign_dir: str | Path) -> Campaign:
     """Validate campaign.yaml and every video (streams present, audio when sync.method is audio)."""
     from .video import probe_video
@@ -259,7 +270,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
                                               campaign.motion_plane_normal, campaign.rest_window_s))
 
     grid = reference_grid(campaign, tracks, infos)
-    parts.append(multi_view_displacement(tracks, cameras, campaign.sync_reference, grid, campaign.rest_window_s,
+    parts.append(multi_view_displacement(tracks, cameras, grid, campaign.rest_window_s,
                                          max_gap_frames=mp["max_interp_gap_frames"], min_views=mp["min_views"]))
     disp = pd.concat([p for p in parts if len(p)], ignore_index=True)
     disp = disp.sort_values(["view", "tag_id", "time_s"], kind="stable").reset_index(drop=True)
@@ -309,7 +320,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     _, infos = _load_raw(campaign, paths)
     sync = read_json(paths.sync)
     poses = read_json(paths.poses)
-    disp = read_parquet(paths.displacement if paths.displacement.is_file() else paths.measured)
+    disp, _ = read_displacement(paths.root)
     dets = {c: read_parquet(paths.detections_dir / f"{c}.parquet") for c in campaign.cameras}
 
     levels = {t: tag.level for t, tag in campaign.tracked_tags.items()}
@@ -355,7 +366,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     if with_truth and campaign.truth_dir is not None:
         from .modal import modal_truth_metrics
 
-        metrics["truth"] = evaluate_results(campaign, paths.root, metrics["n_multiview_frames"])
+        metrics["truth"] = evaluate_results(campaign, paths.root, disp, metrics["n_multiview_frames"])
         modal_truth = modal_truth_metrics(campaign, paths.root)
         if modal_truth:
             metrics["truth"]["modal"] = modal_truth

@@ -82,7 +82,7 @@ def test_multi_view_dlt_with_unsynchronised_cameras(offsets):
     tracks = {c: sample_camera(c, o, d) for c, o, d in zip(CAMS, offsets, drifts)}
     ref = tracks["cam1"]
     grid = ref[["tag_id", "frame", "time_s"]]
-    disp = multi_view_displacement(tracks, CAMS, "cam1", grid, (0.0, 0.4))
+    disp = multi_view_displacement(tracks, CAMS, grid, (0.0, 0.4))
     assert {v for v, _ in view_names(list(CAMS))} == set(disp["view"])
     for view, g in disp.groupby("view"):
         err = g["x_mm"].to_numpy() - truth_x(g["time_s"].to_numpy())
