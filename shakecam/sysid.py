@@ -510,22 +510,70 @@ def fdd(
     log_s1 = np.log10(np.maximum(s1, np.finfo(float).tiny))
     # peaks at least 2 native bins apart, ranked by prominence of the log spectrum
     distance = max(1, int(round(2 * bin_hz / df_hz)))
-    pk, props = signal.find_peaks(log_s1[band], distance=distance, prominence=0.0)
-    pk = band[pk]
-    prom = props["prominences"]
-    order = np.argsort(prom)[::-1][:n_modes]
-    peaks = np.sort(pk[order])
+    pk_all, props = signal.find_peaks(log_s1[band], distance=distance, prominence=0.0)
+    pk_all = band[pk_all]
+    single_segment = nperseg >= n
+    shape_nperseg = nperseg
+    f_hann = u_hann = None
+    if single_segment:
+        # One segment makes G rank one: its singular vector is the record's spectrum, in
+        # which a dominant mode's 1/f tail (the abrupt start of a free decay, not a window
+        # effect) swamps a weak mode: mode 1 at 50x mode 3 hides mode 3's peak and gives
+        # its shape MAC ~ 0. Peaks are therefore found, and shapes read, on a Hann Welch
+        # CSD of quarter-record segments (leakage falling as 1/f^3, 7 averages); each
+        # frequency is then refined on the fine single-segment spectrum where that has
+        # its own peak within one Hann bin, else on the Hann spectrum.
+        shape_nperseg = max(16, n // 4)
+        f_hann, g_hann = signal.csd(
+            yc.T[:, None, :], yc.T[None, :, :], fs=fs_hz, window="hann", nperseg=shape_nperseg,
+            noverlap=shape_nperseg // 2, nfft=int(2 ** np.ceil(np.log2(max(zero_pad, 1) * shape_nperseg))),
+            detrend="constant", scaling="density", axis=-1,
+        )
+        g_hann = np.moveaxis(g_hann, -1, 0)
+        u_hann, s_hann, _ = np.linalg.svd(0.5 * (g_hann + np.conj(np.swapaxes(g_hann, 1, 2))))
+        s1_hann = s_hann[:, 0]
+        band_h = np.nonzero((f_hann >= f_lo) & (f_hann <= f_hi))[0]
+        hann_bin_hz = fs_hz / shape_nperseg
+        log_h = np.log10(np.maximum(s1_hann, np.finfo(float).tiny))
+        dist_h = max(1, int(round(2 * hann_bin_hz / (f_hann[1] - f_hann[0]))))
+        pk_h, props_h = signal.find_peaks(log_h[band_h], distance=dist_h, prominence=0.0)
+        pk_h = band_h[pk_h]
+        order_h = np.argsort(props_h["prominences"])[::-1][:n_modes]
+        peaks_h = np.sort(pk_h[order_h])
+        f_coarse = np.array([_refined_spectral_peak(f_hann, s1_hann, int(k)) for k in peaks_h])
+        peaks = []
+        fine_ok = []
+        for fc in f_coarse:
+            near = pk_all[np.abs(f_grid[pk_all] - fc) <= hann_bin_hz]
+            if near.size:
+                peaks.append(int(near[np.argmax(s1[near])]))
+                fine_ok.append(True)
+            else:
+                peaks.append(int(np.argmin(np.abs(f_grid - fc))))
+                fine_ok.append(False)
+        peaks = np.asarray(peaks, dtype=int)
+        fine_ok = np.asarray(fine_ok, dtype=bool)
+        f_peak = np.where(fine_ok, [_refined_spectral_peak(f_grid, s1, int(k)) for k in peaks], f_coarse) \
+            if peaks.size else np.zeros(0)
+    else:
+        order = np.argsort(props["prominences"])[::-1][:n_modes]
+        peaks = np.sort(pk_all[order])
+        fine_ok = np.ones(peaks.size, dtype=bool)
+        f_peak = np.array([_refined_spectral_peak(f_grid, s1, int(k)) for k in peaks])
     if peaks.size < n_modes:
         logger.warning("fdd: found %d peaks in %.3g..%.3g Hz, %d requested", peaks.size, f_lo, f_hi, n_modes)
-    f_peak = np.array([_refined_spectral_peak(f_grid, s1, int(k)) for k in peaks])
     # EFDD on each bell
     f_efdd = np.full(peaks.size, np.nan)
     z_efdd = np.full(peaks.size, np.nan)
     shapes = np.empty((peaks.size, n_levels), dtype=complex)
+    shapes_single = np.empty((peaks.size, n_levels), dtype=complex)
     win_corr = _window_autocorrelation(win, nperseg, nfft) if nperseg < n else None
     for i, k in enumerate(peaks):
         phi = u[k, :, 0]
-        shapes[i] = phi
+        shapes_single[i] = phi
+        shapes[i] = u_hann[int(np.argmin(np.abs(f_hann - f_peak[i]))), :, 0] if single_segment else phi
+        if not fine_ok[i]:
+            continue  # no bell of its own on the fine spectrum: frequency from the Hann peak
         m = mac(u[:, :, 0], phi)[:, 0]
         lo = k
         while lo > 0 and m[lo - 1] >= bell_mac and s1[lo - 1] <= s1[lo] * 1.5:
@@ -569,6 +617,9 @@ def fdd(
             "nfft": nfft,
             "window": win,
             "f_range_hz": (f_lo, f_hi),
+            "shape_nperseg": shape_nperseg,
+            "fine_peak_found": fine_ok,
+            "mode_shapes_single_segment": normalise_shapes(shapes_single).reshape(peaks.size, n_levels),
         },
     )
 

@@ -168,6 +168,23 @@ def test_free_vibration_fdd_beats_its_own_grid(free_case):
     assert np.max(err_grid) > np.max(err_refined)
 
 
+def test_free_vibration_with_a_dominant_first_mode_fdd_still_finds_weak_modes():
+    """Mode 1 at ~50x mode 3 (a frame stopped at resonance, then tapped).
+
+    On the one-segment spectrum mode 1's 1/f tail hides mode 3: its rank-one
+    singular vector gives mode 3 a MAC near 0. FDD reads peaks and shapes off a
+    Hann Welch CSD of short segments, frequencies off the fine spectrum.
+    """
+    t, y, f, phi = free_vibration(top_rms_mm=50.0, tap_level1_m_s=0.3)
+    r = sysid.fdd(y, FS_HZ, n_modes=3)
+    cmp = sysid.compare_with_truth({"fdd": r}, truth_dict(f, phi))["fdd"]
+    assert np.max(np.abs(cmp["frequency_error_pct"])) < 1.0, cmp
+    assert min(cmp["mac"]) >= 0.95, cmp
+    single = sysid.ModalResult("fdd", r.frequencies_hz, r.damping_ratios,
+                               r.extra["mode_shapes_single_segment"], LEVELS)
+    assert sysid.compare_with_truth({"s": single}, truth_dict(f, phi))["s"]["mac"][2] < 0.5
+
+
 def test_free_vibration_sobi_reported_within_a_few_pct(free_case):
     _, _, f, phi, res = free_case
     r = res["sobi"]
