@@ -12,13 +12,15 @@ import torch
 
 from shakecam.deblur.dataset import (FAMILIES, FAMILY_NAMES, DatasetParams, content_hash, load_split, make_dataset,
                                      render_sample)
-from shakecam.deblur.model import ContentLoss, GeneratorConfig, GhostDeblurGenerator
-from shakecam.deblur.train import detect_crop, load_deblur_fn, save_generator, train_step
+from shakecam.deblur.model import (ContentLoss, GeneratorConfig, GeneratorConfigV1, GhostDeblurGenerator,
+                                   GhostDeblurGeneratorV1, HalfInstanceNorm)
+from shakecam.deblur.train import detect_crop, load_deblur_fn, load_generator, save_generator, train, train_step
 from synth_blur import render_blurred
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[1]
-SHIPPED = REPO / "models" / "deblur" / "ghost-v1.pt"
+SHIPPED = REPO / "models" / "deblur" / "ghost-v2.pt"
+V1 = REPO / "models" / "deblur" / "ghost-v1.pt"
 
 
 @pytest.fixture(scope="module")
@@ -66,19 +68,47 @@ def test_dataset_sharp_targets_decode_with_their_id(tiny_sets):
     assert n >= 15 and ok >= 0.9 * n
 
 
+def test_half_instance_norm_is_instance_norm_on_half():
+    torch.manual_seed(0)
+    m = HalfInstanceNorm(8)
+    with torch.no_grad():
+        m.norm.weight.uniform_(0.5, 2)
+        m.norm.bias.uniform_(-1, 1)
+    x = torch.randn(3, 8, 12, 10) * 3 + 1
+    ref = torch.cat([torch.nn.functional.instance_norm(x[:, :4], weight=m.norm.weight, bias=m.norm.bias), x[:, 4:]], 1)
+    assert torch.allclose(m(x), ref, atol=1e-5)
+    assert torch.allclose(m(x.to(memory_format=torch.channels_last)), ref, atol=1e-5)
+
+
 def test_generator_shape_range_identity_and_clamp():
     g = GhostDeblurGenerator(GeneratorConfig()).eval()
+    assert g.stride == 8
     x = torch.rand(2, 1, 48, 80) * 2 - 1
     with torch.no_grad():
         y = g(x)
     assert y.shape == x.shape
     assert torch.allclose(y, x, atol=1e-6)  # zero-initialised last conv: identity at init
     with torch.no_grad():
-        g.final[-1].bias.fill_(5.0)
+        g.out.bias.fill_(5.0)
         y = g(x)
     assert float(y.max()) <= 1.0 and float(y.min()) >= -1.0
     assert torch.allclose(y, torch.clamp(torch.tanh(torch.tensor(5.0)) + x, -1, 1), atol=1e-5)
     assert 0.3 < float((y == 1.0).float().mean()) < 0.7  # clamped wherever x > 1 - tanh(5)
+    # no convolution at full resolution, no transposed convolution
+    convs = [m for m in g.modules() if isinstance(m, torch.nn.modules.conv._ConvNd)]
+    assert convs and not any(isinstance(m, torch.nn.ConvTranspose2d) for m in convs)
+    assert g.stem[0].in_channels == 4  # space-to-depth input
+
+
+def test_ghost_v1_still_loads(tmp_path):
+    g = GhostDeblurGeneratorV1(GeneratorConfigV1())
+    p = save_generator(g, tmp_path / "v1.pt")
+    g2, meta = load_generator(p)
+    assert isinstance(g2, GhostDeblurGeneratorV1) and "arch" not in meta["config"]
+    if V1.exists():
+        fn = load_deblur_fn(V1)
+        assert isinstance(fn.generator, GhostDeblurGeneratorV1)
+        assert fn(np.full((40, 50), 128, np.uint8)).shape == (40, 50)
 
 
 def test_one_training_step_reduces_loss():
@@ -95,6 +125,25 @@ def test_one_training_step_reduces_loss():
         after = float(content(g(x), y)[0])
     assert logs["total"] == pytest.approx(before, rel=1e-4)
     assert after < before
+
+
+def test_training_is_repeatable(tiny_sets, tmp_path):
+    """Two tiny runs (same data, params, seed): identical weights and metrics; another seed differs."""
+    a = tiny_sets[0]
+    kw = dict(max_steps=6, steps_per_epoch=3, batch=4, adv_start=0.5, n_val_eval=6,
+              generator={"widths": [8, 16, 24], "fpn": 8, "smooth": 8})
+    c1 = train(a, tmp_path / "r1.pt", seed=5, **kw)
+    c2 = train(a, tmp_path / "r2.pt", seed=5, **kw)
+    c3 = train(a, tmp_path / "r3.pt", seed=6, **kw)
+    assert c1["training"]["steps"] == 6 and c1["training"]["repeatable"] and c1["training"]["stopped_by"] == "max_steps"
+    assert c1["weights_sha256"] == c2["weights_sha256"] != c3["weights_sha256"]
+    assert c1["test_metrics"] == c2["test_metrics"]
+    s1, s2 = (torch.load(tmp_path / f"r{i}.pt", weights_only=True)["state_dict"] for i in (1, 2))
+    assert all(torch.equal(s1[k], s2[k]) for k in s1)
+    log1, log2 = ((tmp_path / f"r{i}.train.jsonl").read_text().splitlines() for i in (1, 2))
+    strip = lambda line: {k: v for k, v in json.loads(line).items() if k not in ("elapsed_s", "epoch_s")}  # noqa: E731
+    assert [strip(x) for x in log1] == [strip(x) for x in log2] and len(log1) == 2
+    assert torch.get_num_threads() == 1 and not torch.are_deterministic_algorithms_enabled()  # settings restored
 
 
 def test_load_deblur_fn_round_trip_any_size(tmp_path):

@@ -36,14 +36,15 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["GeneratorConfig", "GhostModule", "GhostBottleneck", "HalfInstanceNorm", "GhostDeblurGenerator",
+__all__ = ["GeneratorConfig", "GeneratorConfigV1", "GhostModule", "GhostBottleneck", "HalfInstanceNorm",
+           "GhostDeblurGenerator", "GhostDeblurGeneratorV1", "ARCHS", "build_generator",
            "PatchDiscriminator", "DoubleScaleDiscriminator", "ContentLoss", "ragan_ls_d_loss",
            "ragan_ls_g_loss", "ssim", "count_params"]
 
 
 @dataclass
-class GeneratorConfig:
-    """Widths of the generator (stored with the weights)."""
+class GeneratorConfigV1:
+    """Widths of the ghost-v1 generator (:class:`GhostDeblurGeneratorV1`; stored with the weights)."""
 
     stem: int = 8
     widths: tuple = (16, 32, 48, 64)       # backbone channels at 1/2, 1/4, 1/8, 1/16
@@ -58,8 +59,8 @@ class GeneratorConfig:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "GeneratorConfig":
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    def from_dict(cls, d: dict) -> "GeneratorConfigV1":
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k != "arch"})
 
 
 class HalfInstanceNorm(nn.Module):
@@ -71,8 +72,10 @@ class HalfInstanceNorm(nn.Module):
         self.norm = nn.InstanceNorm2d(self.h, affine=True)
 
     def forward(self, x):
-        a, b = x[:, : self.h], x[:, self.h:]
-        return torch.cat([self.norm(a), b], dim=1)
+        # group_norm with one group per channel = instance norm (biased variance, same eps), but one
+        # kernel instead of instance_norm's reshape + batch_norm + copies (3-10x faster on one core)
+        a = F.group_norm(x[:, : self.h], self.h, self.norm.weight, self.norm.bias, self.norm.eps)
+        return torch.cat([a, x[:, self.h:]], dim=1)
 
 
 class GhostModule(nn.Module):
@@ -113,14 +116,18 @@ class GhostBottleneck(nn.Module):
         return self.g2(self.norm(self.dw(self.g1(x)))) + self.short(x)
 
 
-class GhostDeblurGenerator(nn.Module):
-    """Grayscale (N, 1, H, W) in [-1, 1] -> same shape in [-1, 1]; H, W multiples of 16."""
+class GhostDeblurGeneratorV1(nn.Module):
+    """ghost-v1 (kept to load models/deblur/ghost-v1.pt): full-resolution stem and final convs, 8-16 ms/crop.
+
+    Grayscale (N, 1, H, W) in [-1, 1] -> same shape in [-1, 1]; H, W multiples of 16.
+    """
 
     stride = 16
+    arch = "ghost-v1"
 
-    def __init__(self, config: GeneratorConfig | None = None):
+    def __init__(self, config: GeneratorConfigV1 | None = None):
         super().__init__()
-        c = config or GeneratorConfig()
+        c = config or GeneratorConfigV1()
         self.config = c
         self.stem = nn.Sequential(nn.Conv2d(1, c.stem, 3, 1, 1), nn.ReLU(inplace=True))
         stages = []
@@ -168,6 +175,104 @@ class GhostDeblurGenerator(nn.Module):
         y = F.interpolate(y, size=x.shape[-2:], mode="nearest")
         f = self.final(y + f0)
         return torch.clamp(torch.tanh(f) + x, -1.0, 1.0)
+
+
+@dataclass
+class GeneratorConfig:
+    """Widths of the ghost-v2 generator (:class:`GhostDeblurGenerator`; stored with the weights)."""
+
+    arch: str = "ghost-v2"
+    widths: tuple = (16, 32, 64)           # channels at 1/2 (stem), 1/4, 1/8
+    expand: float = 2.0                     # bottleneck hidden = expand * in channels
+    depth: tuple = (1, 1, 2)                # blocks per stage (stage 0: the stem conv; the first block strides)
+    fpn: int = 24                           # pyramid channels
+    head: int = 0                           # per-level Ghost head channels (0: no heads, the pyramid maps as they are)
+    smooth: int = 24
+    n_smooth: int = 1                       # Ghost modules after the concatenation
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GeneratorConfig":
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+class GhostDeblurGenerator(nn.Module):
+    """ghost-v2: grayscale (N, 1, H, W) in [-1, 1] -> same shape in [-1, 1]; H, W multiples of ``stride`` (8).
+
+    No convolution at full resolution: the input is space-to-depth'ed (``pixel_unshuffle``,
+    lossless: 2x2 pixels -> 4 channels at 1/2) into a 3x3 stem conv + half-instance norm,
+    GhostNet bottlenecks (with half-instance norm) down to 1/8, the FPN (1x1 laterals,
+    nearest upsampling + add, optional Ghost heads per level, nearest upsampling to 1/2,
+    concatenation, a Ghost module),
+    a zero-initialised 3x3 conv to 4 channels at 1/2 and depth-to-space
+    (``pixel_shuffle``) back to one full-resolution channel ``f``; output
+    ``clamp(tanh(f) + x, -1, 1)``. About 60 ops per call (v1: about 110); 24 k parameters.
+    """
+
+    arch = "ghost-v2"
+
+    def __init__(self, config: GeneratorConfig | None = None):
+        super().__init__()
+        c = config or GeneratorConfig()
+        self.config = c
+        self.stride = 2 ** len(c.widths)   # 1/2 (space-to-depth) then one stride-2 stage per further width
+        w0 = c.widths[0]
+        stem = [nn.Conv2d(4, w0, 3, 1, 1), HalfInstanceNorm(w0), nn.ReLU(inplace=True)]
+        stem += [GhostBottleneck(w0, int(w0 * c.expand), w0, stride=1) for _ in range(c.depth[0] - 1)]
+        self.stem = nn.Sequential(*stem)
+        stages = []
+        cin = w0
+        for w, d in zip(c.widths[1:], c.depth[1:]):
+            blocks = [GhostBottleneck(cin, int(cin * c.expand), w, stride=2)]
+            blocks += [GhostBottleneck(w, int(w * c.expand), w, stride=1) for _ in range(d - 1)]
+            stages.append(nn.Sequential(*blocks))
+            cin = w
+        self.stages = nn.ModuleList(stages)
+        self.lateral = nn.ModuleList([nn.Conv2d(w, c.fpn, 1) for w in c.widths])
+        if c.head:
+            self.heads = nn.ModuleList([GhostModule(c.fpn, c.head, k=1, dw=3) for _ in c.widths])
+        else:
+            self.heads = nn.ModuleList([nn.Identity() for _ in c.widths])
+        cat = len(c.widths) * (c.head or c.fpn)
+        self.smooth = nn.Sequential(*[GhostModule(cat if i == 0 else c.smooth, c.smooth, k=1, dw=3)
+                                      for i in range(c.n_smooth)])
+        self.out = nn.Conv2d(c.smooth if c.n_smooth else cat, 4, 3, 1, 1)   # 4 = 2x2 sub-pixels of the full-resolution output
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x):
+        h = self.stem(F.pixel_unshuffle(x, 2))
+        feats = [h]
+        for s in self.stages:
+            h = s(h)
+            feats.append(h)
+        p = self.lateral[-1](feats[-1])
+        pyr = [p]
+        for i in range(len(feats) - 2, -1, -1):
+            p = self.lateral[i](feats[i]) + F.interpolate(p, size=feats[i].shape[-2:], mode="nearest")
+            pyr.append(p)
+        pyr.reverse()
+        size = feats[0].shape[-2:]
+        maps = [self.heads[0](pyr[0])]
+        for i in range(1, len(pyr)):
+            maps.append(F.interpolate(self.heads[i](pyr[i]), size=size, mode="nearest"))
+        # contiguous: pixel_shuffle of a channels-last map is 4x slower than of a plain one
+        f = F.pixel_shuffle(self.out(self.smooth(torch.cat(maps, dim=1))).contiguous(), 2)
+        return torch.clamp(torch.tanh(f) + x, -1.0, 1.0)
+
+
+#: generator classes by ``config["arch"]`` of a checkpoint (no "arch": ghost-v1)
+ARCHS = {"ghost-v1": (GhostDeblurGeneratorV1, GeneratorConfigV1), "ghost-v2": (GhostDeblurGenerator, GeneratorConfig)}
+
+
+def build_generator(config: dict | None = None) -> nn.Module:
+    """The generator of a stored config dict (``arch`` "ghost-v2"; a dict without ``arch`` is ghost-v1)."""
+    if config is None:
+        return GhostDeblurGenerator()
+    cls, cfg = ARCHS[config.get("arch", "ghost-v1")]
+    return cls(cfg.from_dict(config))
 
 
 def count_params(m: nn.Module) -> int:

@@ -2,8 +2,8 @@
 
 ```python
 from shakecam.deblur.train import train, evaluate, load_deblur_fn, load_generator, time_generator
-card = train("data/datasets/tags-v1", "models/deblur/ghost-v1.pt", minutes=20, seed=0)
-fn = load_deblur_fn("models/deblur/ghost-v1.pt")      # fn(crop (h, w) uint8) -> (h, w) uint8
+card = train("data/datasets/tags-v1", "models/deblur/ghost-v2.pt", seed=0, max_steps=2400)  # repeatable
+fn = load_deblur_fn("models/deblur/ghost-v2.pt")      # fn(crop (h, w) uint8) -> (h, w) uint8
 ```
 
 ``train`` runs on CPU (one thread by default), logs one JSON line per epoch
@@ -38,8 +38,8 @@ import torch.nn.functional as F
 
 from ..detect import DetectorConfig, detect_frame
 from .dataset import FAMILIES, FAMILY_NAMES, load_split
-from .model import (ContentLoss, DoubleScaleDiscriminator, GeneratorConfig, GhostDeblurGenerator, count_params,
-                    ragan_ls_d_loss, ragan_ls_g_loss, ssim)
+from .model import (ContentLoss, DoubleScaleDiscriminator, GeneratorConfig, GhostDeblurGenerator, build_generator,
+                    count_params, ragan_ls_d_loss, ragan_ls_g_loss, ssim)
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +55,9 @@ DETECT_PAD_PX = 16
 class TrainParams:
     """Training parameters (stored in the model card)."""
 
-    minutes: float = 20.0
-    max_steps: int | None = None       # stop (and schedule the learning rate) by steps instead of time
+    max_steps: int | None = 2400       # the budget: optimisation steps (the learning-rate schedule follows them)
+    minutes: float | None = None       # optional wall-clock cap (interactive use; a run it cuts is not repeatable);
+                                       # with max_steps None: the legacy time budget (schedule by elapsed time)
     batch: int = 16
     lr: float = 2e-3
     lr_min: float = 2e-5
@@ -77,19 +78,33 @@ class TrainParams:
 # --------------------------------------------------------------------------- inference
 
 
-def load_generator(path: str | Path) -> tuple[GhostDeblurGenerator, dict]:
-    """The generator (eval mode) and the checkpoint's metadata."""
-    ck = torch.load(Path(path), map_location="cpu", weights_only=True)
-    g = GhostDeblurGenerator(GeneratorConfig.from_dict(ck["config"]))
-    g.load_state_dict(ck["state_dict"])
+def _prepare_inference(g: torch.nn.Module) -> torch.nn.Module:
+    """Eval mode, no grads, channels-last weights (the depthwise convs run 1.5-2x faster on one core).
+
+    A (N, 1, H, W) input is already channels-last contiguous; the convs' outputs follow the weights.
+    """
     g.eval()
-    return g, {k: v for k, v in ck.items() if k != "state_dict"}
+    for p in g.parameters():
+        p.requires_grad_(False)
+    return g.to(memory_format=torch.channels_last)
+
+
+def load_generator(path: str | Path) -> tuple[torch.nn.Module, dict]:
+    """The generator (eval mode, ready for inference) and the checkpoint's metadata.
+
+    ghost-v2 checkpoints (``config["arch"] == "ghost-v2"``) and the older ghost-v1 ones (no ``arch``).
+    """
+    ck = torch.load(Path(path), map_location="cpu", weights_only=True)
+    g = build_generator(ck["config"])
+    g.load_state_dict(ck["state_dict"])
+    return _prepare_inference(g), {k: v for k, v in ck.items() if k != "state_dict"}
 
 
 def save_generator(g: GhostDeblurGenerator, path: str | Path) -> Path:
     """Write ``{"state_dict", "config", "format"}`` to ``path`` atomically (what :func:`load_generator` reads)."""
     path = Path(path)
-    ck = {"state_dict": g.state_dict(), "config": g.config.to_dict(), "format": "shakecam-ghost-deblur/1"}
+    sd = {k: v.contiguous() for k, v in g.state_dict().items()}  # plain layout whatever the module's
+    ck = {"state_dict": sd, "config": g.config.to_dict(), "format": "shakecam-ghost-deblur/1"}
     tmp = path.with_suffix(path.suffix + ".tmp")
     torch.save(ck, tmp)
     tmp.replace(path)
@@ -218,8 +233,13 @@ def _ssim_np(a: np.ndarray, b: np.ndarray) -> float:
         return float(ssim(_to_tensor(a).add(1).div(2), _to_tensor(b).add(1).div(2)))
 
 
-def evaluate(g: GhostDeblurGenerator, data: dict, idx: np.ndarray | None = None, detection: bool = True) -> dict:
-    """Metrics of the generator on a split: PSNR / SSIM raw vs deblurred and detection by blur bin."""
+def evaluate(g: torch.nn.Module, data: dict, idx: np.ndarray | None = None, detection: bool = True,
+             raw_cache: dict | None = None) -> dict:
+    """Metrics of the generator on a split: PSNR / SSIM raw vs deblurred and detection by blur bin.
+
+    ``raw_cache``: a dict kept across calls on the same split and indices (the raw crops'
+    detections are computed once).
+    """
     idx = np.arange(len(data["blurry"])) if idx is None else np.asarray(idx)
     blurry, sharp = data["blurry"][idx], data["sharp"][idx]
     deb = _deblur_all(g, blurry)
@@ -235,7 +255,12 @@ def evaluate(g: GhostDeblurGenerator, data: dict, idx: np.ndarray | None = None,
     notag = fam < 0
     keep = decodable | notag
     sel = idx[keep]
-    raw = _detect_batch(blurry[keep], data, sel)
+    if raw_cache is not None and "raw" in raw_cache:
+        raw = raw_cache["raw"]
+    else:
+        raw = _detect_batch(blurry[keep], data, sel)
+        if raw_cache is not None:
+            raw_cache["raw"] = raw
     dbl = _detect_batch(deb[keep], data, sel)
     tags = decodable[keep]
     L = data["blur_px"][sel]
@@ -316,9 +341,32 @@ def train_step(g, d, opt_g, opt_d, content: ContentLoss, x, y, adv_weight: float
     return logs
 
 
-def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v1.pt", minutes: float = 20.0,
+def _set_determinism(threads: int, seed: int) -> dict:
+    """Fixed thread count, seeds and deterministic kernels; returns the previous settings."""
+    prev = {"threads": torch.get_num_threads(), "deterministic": torch.are_deterministic_algorithms_enabled(),
+            "mkldnn_deterministic": torch.backends.mkldnn.deterministic}
+    torch.set_num_threads(int(threads))
+    torch.use_deterministic_algorithms(True)
+    torch.backends.mkldnn.deterministic = True
+    torch.manual_seed(seed)
+    return prev
+
+
+def _restore_determinism(prev: dict) -> None:
+    torch.set_num_threads(prev["threads"])
+    torch.use_deterministic_algorithms(prev["deterministic"])
+    torch.backends.mkldnn.deterministic = prev["mkldnn_deterministic"]
+
+
+def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v2.pt", minutes: float | None = None,
           seed: int = 0, **params) -> dict:
     """Train the generator on a dataset made by :func:`shakecam.deblur.dataset.make_dataset`.
+
+    Repeatable: the budget is ``max_steps`` optimisation steps (default 2400), the
+    learning rate and the discriminator's start follow the step count, the batches come
+    from ``default_rng(seed)``, the weights from ``torch.manual_seed(seed)``, torch runs
+    ``threads`` (1) threads with deterministic algorithms; the same dataset, parameters
+    and seed give the same weights and test metrics (on the same machine / torch build).
 
     Parameters
     ----------
@@ -327,8 +375,11 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
     out_path : str or Path
         ``models/deblur/NAME.pt``; the card goes to ``NAME.json``, the log to
         ``NAME.train.jsonl``.
-    minutes : float
-        Wall-clock budget of the optimisation (evaluation excluded).
+    minutes : float, optional
+        Wall-clock cap of the optimisation (evaluation included); None or <= 0: none.
+        A run the cap stops is marked ``"stopped_by": "minutes"`` in the card (not
+        repeatable). With ``max_steps=None`` it is the legacy time budget (the schedule
+        follows elapsed time; not repeatable either).
     seed : int
     **params
         Overrides of :class:`TrainParams` fields.
@@ -338,13 +389,22 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
     dict
         The model card.
     """
-    tp = TrainParams(minutes=float(minutes), seed=int(seed), **params)
-    torch.set_num_threads(int(tp.threads))
-    torch.manual_seed(tp.seed)
+    minutes = float(minutes) if minutes is not None and float(minutes) > 0 else None
+    tp = TrainParams(minutes=minutes, seed=int(seed), **params)
+    if tp.max_steps is None and tp.minutes is None:
+        raise ValueError("train needs max_steps or minutes")
+    if tp.max_steps is None:
+        log.warning("time budget (%.1f min) without max_steps: the run is not repeatable", tp.minutes)
+    prev = _set_determinism(tp.threads, tp.seed)
+    try:
+        return _train(Path(dataset_dir), Path(out_path), tp)
+    finally:
+        _restore_determinism(prev)
+
+
+def _train(dataset_dir: Path, out_path: Path, tp: TrainParams) -> dict:
     rng = np.random.default_rng(tp.seed)
-    dataset_dir = Path(dataset_dir)
     manifest = json.loads((dataset_dir / "manifest.json").read_text())
-    out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     log_path = out_path.with_suffix(".train.jsonl")
     tr = load_split(dataset_dir, "train")
@@ -353,17 +413,26 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
     tb, ts = torch.from_numpy(tr["blurry"]), torch.from_numpy(tr["sharp"])
     val_idx = np.arange(min(tp.n_val_eval, len(va["blurry"])))
 
-    gcfg = GeneratorConfig.from_dict(tp.generator)
-    g = GhostDeblurGenerator(gcfg)
+    gen = dict(tp.generator)
+    if gen.get("arch", "ghost-v2") == "ghost-v2":  # overrides of the ghost-v2 defaults
+        gen = {**GeneratorConfig().to_dict(), **gen}
+    g = build_generator(gen)
+    gcfg = g.config
+    tp.generator = gcfg.to_dict()
     d = DoubleScaleDiscriminator()
+    # channels-last: the depthwise convs are 1.3x faster per training step on one core
+    g = g.to(memory_format=torch.channels_last)
+    d = d.to(memory_format=torch.channels_last)
     content = ContentLoss(tp.w_l1, tp.w_fft, tp.w_edge, tp.w_ssim)
     opt_g = torch.optim.Adam(g.parameters(), lr=tp.lr, betas=(0.9, 0.999))
     opt_d = torch.optim.Adam(d.parameters(), lr=tp.lr_d, betas=(0.5, 0.999))
+    raw_val: dict = {}
 
     best = {"score": -1.0, "state": None, "epoch": -1}
     t0 = time.perf_counter()
-    budget = tp.minutes * 60.0
+    budget = tp.minutes * 60.0 if tp.minutes else None
     step, epoch = 0, 0
+    stopped_by = "max_steps" if tp.max_steps else "minutes"
     log_path.write_text("")
     done = False
     while not done:
@@ -371,9 +440,12 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
         acc: dict[str, list] = {}
         te0 = time.perf_counter()
         for _ in range(tp.steps_per_epoch):
-            prog = (time.perf_counter() - t0) / budget
-            if tp.max_steps:
-                prog = step / tp.max_steps
+            elapsed = time.perf_counter() - t0
+            if budget is not None and elapsed >= budget:
+                stopped_by = "minutes"
+                done = True
+                break
+            prog = step / tp.max_steps if tp.max_steps else elapsed / budget
             if prog >= 1.0:
                 done = True
                 break
@@ -389,7 +461,7 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
         if not acc:
             break
         g.eval()
-        val = evaluate(g, va, val_idx, detection=True)
+        val = evaluate(g, va, val_idx, detection=True, raw_cache=raw_val)
         rec = {"epoch": epoch, "step": step, "elapsed_s": round(time.perf_counter() - t0, 1),
                "epoch_s": round(time.perf_counter() - te0, 1), "lr": lr,
                "train": {k: round(float(np.mean(v)), 5) for k, v in acc.items()},
@@ -407,21 +479,25 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
     g.load_state_dict(best["state"])
     g.eval()
     test = evaluate(g, te)
-    timing = time_generator(g, 128)
     save_generator(g, out_path)
+    timing = time_generator(load_generator(out_path)[0], 128)
     card = {
         "name": out_path.stem,
         "model_file": out_path.name,
         "format": "shakecam-ghost-deblur/1",
-        "architecture": "Ghost-DeblurGAN-style FPN generator (shakecam.deblur.model.GhostDeblurGenerator)",
+        "architecture": f"Ghost-DeblurGAN-style FPN generator {gcfg.arch if hasattr(gcfg, 'arch') else 'ghost-v1'} "
+                        f"(shakecam.deblur.model.{type(g).__name__})",
         "generator_config": gcfg.to_dict(),
         "n_params": count_params(g),
         "file_bytes": out_path.stat().st_size,
         "dataset": {"name": manifest["name"], "content_hash": manifest["content_hash"], "counts": manifest["counts"],
                     "seed": manifest["seed"]},
         "train_params": asdict(tp),
-        "training": {"steps": step, "epochs": epoch, "best_epoch": best["epoch"], "train_s": round(train_s, 1),
-                     "torch": torch.__version__, "threads": torch.get_num_threads()},
+        "training": {"steps": step, "epochs": epoch, "best_epoch": best["epoch"], "stopped_by": stopped_by,
+                     "repeatable": stopped_by == "max_steps", "train_s": round(train_s, 1),
+                     "torch": torch.__version__, "threads": torch.get_num_threads(),
+                     "deterministic_algorithms": torch.are_deterministic_algorithms_enabled()},
+        "weights_sha256": _state_sha256(g),
         "test_metrics": test,
         "timing_128": timing,
         "git_commit": _git_commit(),
@@ -434,16 +510,28 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
     return card
 
 
+def _state_sha256(g: torch.nn.Module) -> str:
+    """sha256 of the weights (names, shapes and float32 bytes in a plain layout): equal for identical runs."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in sorted(g.state_dict().items()):
+        h.update(k.encode())
+        h.update(str(tuple(v.shape)).encode())
+        h.update(v.detach().contiguous().cpu().numpy().tobytes())
+    return h.hexdigest()
+
+
 def main(argv=None) -> None:
-    """``python -m shakecam.deblur.train DATASET_DIR OUT.pt --minutes 20 --seed 0``"""
+    """``python -m shakecam.deblur.train DATASET_DIR OUT.pt --max-steps 2400 --seed 0 [--minutes CAP]``"""
     import argparse
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("dataset_dir")
     ap.add_argument("out_path")
-    ap.add_argument("--minutes", type=float, default=20.0)
+    ap.add_argument("--max-steps", type=int, default=TrainParams.max_steps)
+    ap.add_argument("--minutes", type=float, default=None, help="wall-clock cap (0 or none: no cap)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-steps", type=int, default=None)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     card = train(a.dataset_dir, a.out_path, a.minutes, a.seed, max_steps=a.max_steps)
