@@ -12,7 +12,7 @@ from .io import read_json, read_parquet
 
 log = logging.getLogger(__name__)
 
-__all__ = ["sync_errors", "displacement_errors", "load_truth_motion"]
+__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "restoration_identity_check"]
 
 
 def sync_errors(sync: dict, truth_sync: dict) -> dict:
@@ -80,6 +80,61 @@ def displacement_errors(disp: pd.DataFrame, truth: dict[int, tuple[np.ndarray, n
     return out
 
 
+def restoration_identity_check(ablation: pd.DataFrame, truth_dir: Path) -> dict:
+    """Every validated restoration of the ablation (stages/restore/ablation.parquet) against
+    the true image positions of the tags: is the nearest true tag the labelled one?
+
+    The true centre of each tag (truth/scene.json ``centre_mm`` + truth/motion.parquet
+    displacement at the restoration's instant, the true clock of its camera) is projected
+    with the true camera (truth/cameras.json). A restoration is a **wrong id** when another
+    tag's true centre is nearer than the labelled tag's, and **misplaced** when it lies
+    more than 10 px from the labelled tag's.
+
+    Returns
+    -------
+    dict
+        method -> {"n", "wrong_id", "misplaced", "err_px_median", "err_px_p95", "err_px_max"}.
+    """
+    from .geometry import CameraModel, project_points
+
+    truth_dir = Path(truth_dir)
+    scene = read_json(truth_dir / "scene.json")
+    cams = read_json(truth_dir / "cameras.json")
+    tsync = read_json(truth_dir / "sync.json")
+    motion = load_truth_motion(truth_dir)
+    centre = {int(t): np.asarray(d["centre_mm"], float) for t, d in scene["tags"].items()}
+    ids = sorted(set(centre) & set(motion))
+    ok = ablation[ablation["success"].astype(bool)]
+    err = np.full(len(ok), np.nan)
+    wrong = np.zeros(len(ok), bool)
+    for cam, g in ok.groupby("camera"):
+        model = CameraModel(cams[cam]["K"], cams[cam]["dist"], cams[cam]["R"], cams[cam]["t"])
+        s = tsync[cam]
+        t = s["offset_s"] + g["tau_s"].to_numpy(float) * (1.0 + s["drift_ppm"] * 1e-6)
+        uv_true = {}
+        for tid in ids:
+            tt, xyz = motion[tid]
+            X = centre[tid][None, :] + np.column_stack([np.interp(t, tt, xyz[:, k]) for k in range(3)])
+            uv_true[tid] = project_points(X, model)  # (n, 2)
+        uv = g[["u", "v"]].to_numpy(float)
+        d_all = np.stack([np.hypot(*(uv - uv_true[tid]).T) for tid in ids], axis=1)  # (n, n_ids)
+        lab = np.array([ids.index(int(t)) if int(t) in ids else -1 for t in g["tag_id"]])
+        pos = ok.index.get_indexer(g.index)
+        e = np.where(lab >= 0, d_all[np.arange(len(g)), np.maximum(lab, 0)], np.nan)
+        err[pos] = e
+        wrong[pos] = (lab < 0) | (np.argmin(d_all, axis=1) != lab)
+    out = {}
+    for m in dict.fromkeys(ablation["method"]):
+        sel = (ok["method"] == m).to_numpy()
+        e = err[sel]
+        out[str(m)] = {"n": int(sel.sum()), "wrong_id": int(wrong[sel].sum()),
+                       "misplaced": int(np.sum(e > 10.0)),
+                       "err_px_median": float(np.nanmedian(e)) if sel.any() else None,
+                       "err_px_p95": float(np.nanpercentile(e, 95)) if sel.any() else None,
+                       "err_px_max": float(np.nanmax(e)) if sel.any() else None}
+    return out
+
+
 def evaluate_results(campaign, results_dir: Path, disp: pd.DataFrame, n_reference_frames: int) -> dict:
     """Everything truth/ lets us check: sync, displacement RMSE per tag and view, coverage."""
     truth_dir = campaign.truth_dir
@@ -92,6 +147,11 @@ def evaluate_results(campaign, results_dir: Path, disp: pd.DataFrame, n_referenc
     truth = load_truth_motion(truth_dir)
     errs = displacement_errors(disp, truth, n_reference_frames)
     out["displacement_error"] = errs
+    ablation = results_dir / "stages" / "restore" / "ablation.parquet"
+    if ablation.is_file() and (truth_dir / "scene.json").is_file() and (truth_dir / "cameras.json").is_file():
+        abl = read_parquet(ablation)
+        if len(abl):
+            out["restoration"] = restoration_identity_check(abl, truth_dir)
     # headline: base level, multi-view
     base_ids = [str(t) for t, tag in campaign.tracked_tags.items() if tag.level == 0]
     allv = errs.get("all", {})

@@ -3,6 +3,10 @@
 - detection hit/miss counts per camera, per method (source) and per time window, in the
   layout of the paper's Table 2 (cam1 .. camN and "multi": a tag at a reference-camera
   frame counts as hit when any camera saw it within half a frame);
+- the restoration ablation (raw / +GDD / +GLDD / +deconv, the paper's Table 2) from one
+  restore run with ``restore.ablation`` (stages/restore/ablation.parquet): restored share
+  of the raw misses and misses left per window and camera, rejected candidates per
+  method, ms per frame / crop;
 - RMSE of the table-base displacement against an LVDT record, after aligning the LVDT's
   own clock.
 """
@@ -18,7 +22,8 @@ from . import clocks
 
 log = logging.getLogger(__name__)
 
-__all__ = ["auto_windows", "hit_miss_table", "format_hit_miss_table", "lvdt_comparison", "base_displacement"]
+__all__ = ["auto_windows", "hit_miss_table", "format_hit_miss_table", "lvdt_comparison", "base_displacement",
+           "ablation_methods", "ablation_table", "restoration_metrics", "format_ablation_table"]
 
 
 def auto_windows(disp: pd.DataFrame, tracked_levels: dict[int, int], t_span: tuple[float, float]) -> dict:
@@ -147,6 +152,161 @@ def ablation_methods(sources: set[str]) -> list[tuple[str, list[str]]]:
     return [(ABLATION_NAMES.get(s, "+" + s), order[: i + 1]) for i, s in enumerate(order)]
 
 
+#: independent rows of the ablation besides the cumulative ones: each method alone on the raw misses
+ABLATION_ALONE = {"ldd": "LDD alone", "deconv": "deconv alone"}
+
+
+def ablation_table(campaign, detections: dict[str, pd.DataFrame], ablation: pd.DataFrame, infos: dict[str, dict],
+                   sync: dict, windows: dict) -> dict:
+    """The paper's ablation (Table 2) from the per-method outcomes of one restore run.
+
+    Each method's validated restorations (``ablation``, stages/restore/ablation.parquet)
+    are added to the raw detections as detections of source = the method, and counted
+    by :func:`hit_miss_table`: the cumulative rows of :func:`ablation_methods` (raw, GDD,
+    GLDD = GDD then LDD, +deconv = all) and each crop method alone on the raw misses.
+
+    Parameters
+    ----------
+    campaign : Campaign
+    detections : dict
+        camera -> contract detections (frame, tag_id, time_s, source); only source "raw" is used.
+    ablation : pd.DataFrame
+        :data:`shakecam.restore.ABLATION_COLUMNS`.
+    infos, sync, windows : dict
+        As for :func:`hit_miss_table`.
+
+    Returns
+    -------
+    dict
+        ``hit_miss`` (the :func:`hit_miss_table` of those rows), ``restored_share``
+        {row: {window: {camera|"multi": share of the raw misses restored (None without
+        misses)}}}, ``misses_left`` {row: {window: {camera|"multi": n}}}, ``methods``
+        {method: {"attempts", "restored", "wrong_id_restorations", "rejected" by reason}},
+        ``order``.
+    """
+    ok = ablation[ablation["success"].astype(bool)]
+    methods = [m for m in dict.fromkeys(ablation["method"]) if isinstance(m, str)]
+    dets = {}
+    for c, d in detections.items():
+        raw = d[d["source"] == "raw"][["frame", "tag_id", "time_s", "source"]]
+        r = ok[ok["camera"] == c]
+        add = pd.DataFrame({"frame": r["frame"].to_numpy(np.int64), "tag_id": r["tag_id"].to_numpy(np.int64),
+                            "time_s": clocks.to_reference_s(r["tau_s"].to_numpy(float), sync[c]["offset_s"],
+                                                            sync[c]["drift_ppm"]),
+                            "source": r["method"].to_numpy(object)})
+        dets[c] = pd.concat([raw, add], ignore_index=True) if len(add) else raw
+    rows = ablation_methods(set(methods))
+    rows += [(name, ["raw", m]) for m, name in ABLATION_ALONE.items() if m in methods]
+    hm = hit_miss_table(campaign, dets, infos, sync, windows, rows)
+    base = hm["table"]["raw"]
+    share: dict = {}
+    left: dict = {}
+    for name, _ in rows[1:]:
+        share[name], left[name] = {}, {}
+        for w, row in hm["table"][name].items():
+            share[name][w] = {c: ((base[w][c]["mis"] - v["mis"]) / base[w][c]["mis"] if base[w][c]["mis"] else None)
+                              for c, v in row.items()}
+            left[name][w] = {c: int(v["mis"]) for c, v in row.items()}
+    per_method = {}
+    for m in methods:
+        a = ablation[ablation["method"] == m]
+        tried = a[~a["reason"].isin(["no_exposure", "blur_too_small", "blur_too_large", "outside", "no_model"])
+                  | a["success"].astype(bool)]
+        okm = a[a["success"].astype(bool)]
+        per_method[m] = {
+            "attempts": int(len(tried)), "restored": int(len(okm)),
+            # candidates refused by the validation, by reason (a detection of another id is
+            # never a candidate: other_id_in_crop); whether a restoration is truly of its id
+            # needs the truth: shakecam.evaluate.restoration_identity_check
+            "rejected": {"position": int(a["rej_position"].sum()), "size": int(a["rej_size"].sum()),
+                         "wrong_id": int(a["rej_wrong_id"].sum()),
+                         "other_id_in_crop": int(a["other_id_in_crop"].sum())},
+            "failed": {str(k): int(v) for k, v in a.loc[~a["success"].astype(bool), "reason"].value_counts().items()},
+        }
+    return {"hit_miss": hm, "restored_share": share, "misses_left": left, "methods": per_method,
+            "order": {"rows": [n for n, _ in rows], "windows": hm["order"]["windows"]}}
+
+
+def ablation_timing(ablation: pd.DataFrame) -> dict:
+    """ms per frame (gdd: deblur of the region's tiles + detection) and per crop (ldd,
+    deconv), from the per-method outcomes (``ms``, ``n_crops``); samples a method could not
+    try (no streak, outside, no model) left out."""
+    out = {}
+    skip = ["no_exposure", "blur_too_small", "blur_too_large", "outside", "no_model"]
+    for m, a in ablation.groupby("method", sort=False):
+        tried = a[~a["reason"].isin(skip) | a["success"].astype(bool)]
+        if not len(tried):
+            continue
+        d = {"ms_per_attempt": float(tried["ms"].mean()), "attempts": int(len(tried))}
+        if m == "gdd":
+            per_frame = a.groupby(["camera", "frame"])["ms"].sum()  # a frame's time is shared by its rows
+            keys = set(zip(tried["camera"], tried["frame"]))
+            per_frame = per_frame[[k in keys for k in per_frame.index]]
+            d.update(ms_per_frame=float(per_frame.mean()), ms_per_frame_median=float(per_frame.median()),
+                     frames=int(len(per_frame)))
+        else:
+            n = int(tried["n_crops"].sum())
+            d.update(ms_per_crop=float(tried["ms"].sum() / n) if n else None, crops=n)
+        out[str(m)] = d
+    return out
+
+
+def restoration_metrics(campaign, restore_dir, detections: dict[str, pd.DataFrame], infos: dict[str, dict],
+                        sync: dict, windows: dict) -> dict | None:
+    """metrics.json "restoration": ``ablation`` (:func:`ablation_table`) and ``timing_ms``
+    (:func:`ablation_timing`) from ``<restore_dir>/ablation.parquet``; None when the
+    restore step ran without ``restore.ablation``."""
+    from pathlib import Path
+
+    from .io import read_parquet
+
+    path = Path(restore_dir) / "ablation.parquet"
+    if not path.is_file():
+        return None
+    abl = read_parquet(path)
+    if not len(abl):
+        return None
+    return {"ablation": ablation_table(campaign, detections, abl, infos, sync, windows),
+            "timing_ms": ablation_timing(abl)}
+
+
+def format_ablation_table(restoration: dict, identity: dict | None = None) -> list[str]:
+    """The ablation as console lines: misses left and restored share of the raw misses
+    per window, camera and multi-view; ms per frame / crop; rejected candidates per
+    method; with ``identity`` (metrics.json truth.restoration) the wrong-id count against truth."""
+    ab = restoration["ablation"]
+    wnames = [w for w in ab["order"]["windows"] if w != "all"] or ab["order"]["windows"]
+    rows = ab["order"]["rows"]
+    raw = ab["hit_miss"]["table"]["raw"]
+    cams = list(raw[wnames[0]])
+    lines = ["Restoration ablation (paper Table 2): misses left, restored share of raw misses",
+             f"  {'':<13}" + "".join(f"{w:^{11 * len(cams)}}" for w in wnames),
+             f"  {'':<13}" + "".join("".join(f"{c:>11}" for c in cams) for _ in wnames)]
+    lines.append(f"  {'raw':<13}" + "".join("".join(f"{raw[w][c]['mis']:>11}" for c in cams) for w in wnames))
+    for r in rows[1:]:
+        cells = []
+        for w in wnames:
+            for c in cams:
+                sh = ab["restored_share"][r][w][c]
+                cells.append(f"{ab['misses_left'][r][w][c]:>4} {'' if sh is None else f'{100 * sh:.0f}%':>5}")
+        lines.append(f"  {r:<13}" + "".join(f"{x:>11}" for x in cells))
+    t = restoration.get("timing_ms") or {}
+    parts = []
+    for m in ("gdd", "ldd", "deconv"):
+        if m in t:
+            parts.append(f"{m} {t[m]['ms_per_frame']:.0f} ms/frame" if m == "gdd" else f"{m} {t[m]['ms_per_crop']:.1f} ms/crop")
+    if parts:
+        lines.append("  time: " + ", ".join(parts))
+    lines.append("  rejected candidates (position/size/wrong id; other ids seen): " + ", ".join(
+        f"{m} {d['rejected']['position']}/{d['rejected']['size']}/{d['rejected']['wrong_id']}; "
+        f"{d['rejected']['other_id_in_crop']}" for m, d in ab["methods"].items()))
+    if identity:
+        lines.append("  against truth: wrong-id restorations " + ", ".join(
+            f"{m} {v['wrong_id']}/{v['n']}" for m, v in identity.items()) + "; median error " + ", ".join(
+            f"{m} {v['err_px_median']:.2f} px" for m, v in identity.items() if v["err_px_median"] is not None))
+    return lines
+
+
 def format_hit_miss_table(table: dict) -> str:
     """The hit/miss table as text, in the layout of the paper's Table 2."""
     windows = table["windows"]
@@ -245,4 +405,6 @@ def summary_lines(metrics_path) -> list[str]:
         b = tr["base_multiview"]
         lines.append(f"  base level, multi-view: RMSE x {b['rmse_x_mm']:.3f} mm, 3-D {b['rmse_3d_mm']:.3f} mm, "
                      f"coverage >= {100 * b['coverage_min']:.1f}% of frames")
+    if m.get("restoration"):
+        lines += format_ablation_table(m["restoration"], tr.get("restoration"))
     return lines

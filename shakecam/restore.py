@@ -16,12 +16,20 @@ is looked for again in a crop around where it must be:
    lengths around the predicted one are tried and the best decision margin is kept.
    Deconvolution with a centred PSF puts the tag at the streak midpoint: the
    mid-exposure position for a constant velocity.
-3. **Learned deblurring** ("ldd"): any ``deblur_fn(crop_uint8) -> crop_uint8`` (a GAN
-   later) is tried on the same crop when listed in ``RestoreConfig.methods``.
+3. **Learned deblurring** ("ldd"): any ``deblur_fn(crop_uint8) -> crop_uint8`` (the GAN
+   of shakecam/deblur) is tried on the same crop when listed in ``RestoreConfig.methods``;
+   "gdd" (global deblurring, the paper's GDD) runs it in overlapping tiles over the region
+   of the frame that holds the frame's missing tags and detects there again
+   (:func:`restore_frame_gdd`, :func:`deblur_tiled`).
 4. **Validation** (:func:`validate_detection`): only the expected id, within a
    position bound derived from the prediction's uncertainty (capped by the tag size),
    with a quad size consistent with the tag's neighbours in time. Every rejection is
    counted by reason.
+
+With ``RestoreConfig.ablation`` every missing sample is also tried with every method
+independently (the paper's ablation, Table 2): :func:`restore_step` writes the
+per-method outcomes to ``stages/restore/ablation.parquet`` while the restored detections
+stay the pipeline's choice (``methods`` in order, the first validated one wins).
 
 Pixels are in OpenCV's convention (centre of the top-left pixel = (0, 0)), times on
 the camera's own clock (``tau_s``, mid-exposure of the tag's rows) unless a name says
@@ -65,13 +73,30 @@ __all__ = [
     "predict_from_views",
     "validate_detection",
     "restore_missing",
+    "deblur_tiled",
+    "gdd_region",
+    "restore_frame_gdd",
     "restore_video",
     "restore_step",
     "RESTORED_COLUMNS",
+    "ABLATION_COLUMNS",
+    "METHODS",
 ]
 
 #: Columns of a restored-detections table (same as the raw detections, plus tau_s).
 RESTORED_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
+
+#: Columns of stages/restore/ablation.parquet: one row per (camera, missing sample, method).
+ABLATION_COLUMNS = ["camera", "frame", "tag_id", "method", "success", "chosen", "reason", "u", "v", "tau_s",
+                    "decision_margin", "blur_px", "sigma_px", "ms", "n_crops", "rej_position", "rej_size",
+                    "rej_wrong_id", "other_id_in_crop"]
+
+#: Known restoration methods, in the order of the paper's ablation (Table 2) then ours.
+METHODS = ("gdd", "ldd", "deconv")
+#: Methods that need ``deblur_fn`` (the learned model).
+LEARNED_METHODS = ("gdd", "ldd")
+#: Outcome reasons that mean "this method could not be tried" (not a failed search).
+SKIP_REASONS = ("no_exposure", "blur_too_small", "blur_too_large", "outside", "no_model")
 
 DeblurFn = Callable[[np.ndarray], np.ndarray]
 
@@ -87,7 +112,19 @@ class RestoreConfig:
         Whether :func:`restore_step` restores anything (False: it writes empty tables).
     methods : tuple of str
         Methods tried in this order per missing tag; the first validated one wins.
-        "deconv" (Wiener deconvolution with the predicted blur), "ldd" (``deblur_fn``).
+        "deconv" (Wiener deconvolution with the predicted blur), "ldd" (``deblur_fn`` on
+        the tag's crop), "gdd" (``deblur_fn`` in tiles over the region of the frame's
+        missing tags, then detection there: :func:`restore_frame_gdd`).
+    ablation : bool
+        Also try every method of :data:`METHODS` independently on every missing sample
+        (learned ones only when a model is available) and record each outcome
+        (``attrs["ablation"]`` of :func:`restore_video`, stages/restore/ablation.parquet).
+        The restored detections are the same as without it.
+    gdd_tile_px, gdd_overlap_px : int
+        Tiles of the global deblurring (side and overlap, px); overlaps are blended with
+        linear ramps.
+    gdd_margin_px : float
+        Margin added around the union of the missing tags' crops to form the GDD region.
     tags : str
         "tracked" (the campaign's tracked tags) or "all" (reference tags too).
     wiener_k : tuple of float
@@ -155,6 +192,10 @@ class RestoreConfig:
 
     enabled: bool = True
     methods: tuple[str, ...] = ("deconv",)
+    ablation: bool = False
+    gdd_tile_px: int = 192
+    gdd_overlap_px: int = 32
+    gdd_margin_px: float = 16.0
     tags: str = "tracked"
     wiener_k: tuple[float, ...] = (0.01, 0.03)
     length_factors: tuple[float, ...] = (1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12)
@@ -190,8 +231,13 @@ class RestoreConfig:
         self.wiener_k = tuple(float(k) for k in np.atleast_1d(self.wiener_k))
         self.quad_decimates = tuple(float(q) for q in self.quad_decimates)
         for m in self.methods:
-            if m not in ("deconv", "ldd"):
-                raise ValueError(f"restore.methods: unknown method {m!r} (known: deconv, ldd)")
+            if m not in METHODS:
+                raise ValueError(f"restore.methods: unknown method {m!r} (known: {', '.join(METHODS)})")
+        if len(set(self.methods)) != len(self.methods):
+            raise ValueError(f"restore.methods: a method is listed twice: {list(self.methods)}")
+        self.gdd_tile_px, self.gdd_overlap_px = int(self.gdd_tile_px), int(self.gdd_overlap_px)
+        if self.gdd_tile_px < 32 or not 0 <= 2 * self.gdd_overlap_px < self.gdd_tile_px:
+            raise ValueError("restore.gdd_tile_px must be >= 32 and gdd_overlap_px in [0, tile / 2)")
         if self.tags not in ("tracked", "all"):
             raise ValueError(f"restore.tags must be 'tracked' or 'all', got {self.tags!r}")
         if self.transfer not in ("bt709", "srgb", "linear"):
@@ -824,14 +870,15 @@ class RestoreOutcome:
     observation : TagObservation or None
         Accepted detection (full-frame coordinates).
     source : str or None
-        Method that restored it ("deconv", "ldd").
+        Method that restored it ("deconv", "ldd", "gdd").
     reason : str or None
         Why nothing was accepted: "no_exposure", "blur_too_small", "blur_too_large",
-        "outside", "not_found", or the last validation rejection.
+        "outside", "no_model" (a learned method without ``deblur_fn``), "not_found", or
+        "rejected" (candidates of the expected id, all refused by the validation).
     rejections : Counter
         Validation rejections by reason over all tries.
     n_crops : int
-        Crops processed (deconvolutions / deblurs).
+        Crops processed (deconvolutions / deblurs; for "gdd" the tiles of the frame's region).
     seconds : float
         Wall time of the processing.
     blur_px : float
@@ -980,9 +1027,216 @@ def restore_missing(gray: np.ndarray, expected_id: int, pred: Prediction, exposu
     return out
 
 
+def _chain(outcomes: Sequence[RestoreOutcome]) -> RestoreOutcome:
+    """Methods' outcomes tried in order -> the pipeline's outcome: the first validated one
+    wins; counts and times add up to the winner; without one, the reason is the last
+    skip reason, else "rejected" (candidates of the expected id refused) or "not_found"
+    (as :func:`restore_missing` with several methods)."""
+    c = RestoreOutcome()
+    if outcomes:
+        c.blur_px = outcomes[0].blur_px
+    for o in outcomes:
+        c.rejections.update(o.rejections)
+        c.n_crops += o.n_crops
+        c.seconds += o.seconds
+        if o.observation is not None:
+            c.observation, c.source, c.reason = o.observation, o.source, None
+            return c
+        if o.reason in SKIP_REASONS:
+            c.reason = o.reason
+    if c.reason is None:
+        c.reason = "rejected" if any(r != "other_id_in_crop" for r in c.rejections) else "not_found"
+    return c
+
+
+# ------------------------------------------------------------------- global deblurring ("gdd")
+def _tile_starts(n: int, tile: int, step: int) -> list[int]:
+    """Starts of tiles of ``tile`` px covering [0, n) with a stride of ``step`` (the last
+    one flush with the end)."""
+    if n <= tile:
+        return [0]
+    return sorted(set(range(0, n - tile, step)) | {n - tile})
+
+
+def _ramp(n: int, overlap: int, first: bool, last: bool) -> np.ndarray:
+    """(n,) blending weight of a tile: 1 inside, a linear ramp over the overlap at the
+    sides shared with a neighbour (never 0, so every pixel has weight)."""
+    w = np.ones(n, np.float32)
+    m = min(overlap, n // 2)
+    if m > 0:
+        r = ((np.arange(m, dtype=np.float32) + 0.5) / m).astype(np.float32)
+        if not first:
+            w[:m] = np.minimum(w[:m], r)
+        if not last:
+            w[n - m:] = np.minimum(w[n - m:], r[::-1])
+    return w
+
+
+def deblur_tiled(img: np.ndarray, deblur_fn: DeblurFn, tile_px: int = 192, overlap_px: int = 32
+                 ) -> tuple[np.ndarray, int]:
+    """Run ``deblur_fn`` over an image in overlapping tiles and blend them.
+
+    Tiles of ``tile_px`` (smaller where the image is) at a stride of
+    ``tile_px - overlap_px``, the last row/column flush with the border; each tile's
+    output is weighted by linear ramps over the overlaps and the weighted sum is
+    normalised, so an identity ``deblur_fn`` returns the image unchanged and the output
+    is on the input's pixel grid (no shift: corners found in it are image coordinates).
+
+    Parameters
+    ----------
+    img : np.ndarray
+        (H, W) uint8.
+    deblur_fn : callable
+        ``(h, w) uint8 -> (h, w) uint8``.
+    tile_px, overlap_px : int
+
+    Returns
+    -------
+    (np.ndarray, int)
+        (H, W) uint8 deblurred image, number of tiles run.
+    """
+    if img.ndim != 2 or img.dtype != np.uint8:
+        raise ValueError(f"deblur_tiled needs a (H, W) uint8 image, got {img.shape} {img.dtype}")
+    H, W = img.shape
+    step = max(1, tile_px - overlap_px)
+    ys, xs = _tile_starts(H, tile_px, step), _tile_starts(W, tile_px, step)
+    acc = np.zeros((H, W), np.float32)
+    wsum = np.zeros((H, W), np.float32)
+    n = 0
+    for y in ys:
+        th = min(tile_px, H - y)
+        wy = _ramp(th, overlap_px, y == ys[0], y == ys[-1])
+        for x in xs:
+            tw = min(tile_px, W - x)
+            tile = np.ascontiguousarray(img[y: y + th, x: x + tw])
+            out = np.asarray(deblur_fn(tile))
+            if out.shape != tile.shape or out.dtype != np.uint8:
+                raise ValueError(f"deblur_fn must return a {tile.shape} uint8 tile, got {out.shape} {out.dtype}")
+            w = wy[:, None] * _ramp(tw, overlap_px, x == xs[0], x == xs[-1])[None, :]
+            acc[y: y + th, x: x + tw] += w * out
+            wsum[y: y + th, x: x + tw] += w
+            n += 1
+    return np.clip(np.rint(acc / wsum), 0, 255).astype(np.uint8), n
+
+
+def gdd_region(rects: Sequence[tuple[int, int, int, int]], shape: tuple[int, int], margin_px: float
+               ) -> tuple[int, int, int, int] | None:
+    """The GDD region: the bounding box of the missing tags' crops (:func:`crop_rect`)
+    grown by ``margin_px`` and clipped to the image, (x0, y0, x1, y1); None without crops."""
+    if not rects:
+        return None
+    r = np.array(rects, float)
+    m = float(margin_px)
+    H, W = shape
+    x0, y0 = max(int(np.floor(r[:, 0].min() - m)), 0), max(int(np.floor(r[:, 1].min() - m)), 0)
+    x1, y1 = min(int(np.ceil(r[:, 2].max() + m)), W), min(int(np.ceil(r[:, 3].max() + m)), H)
+    return x0, y0, x1, y1
+
+
+def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]], exposure_s: float,
+                      config: RestoreConfig, det_config: DetectorConfig, deblur_fn: DeblurFn | None
+                      ) -> tuple[dict[int, RestoreOutcome], dict]:
+    """Global deblurring ("gdd", the paper's GDD) of one frame for its missing tags.
+
+    The region of the frame holding the missing tags (:func:`gdd_region`: the bounding
+    box of their crops plus ``gdd_margin_px``; the paper deblurs the whole frame, but
+    outside this box there is no missing tag to find) is deblurred by ``deblur_fn`` in
+    overlapping tiles (:func:`deblur_tiled`) and detected (``quad_decimates`` in order,
+    until every target is found). A detection is a candidate only for a target of its
+    own id and is accepted through :func:`validate_detection` against that target's
+    prediction (position bound, size); the best decision margin wins. Detections of
+    other ids (tags seen raw, reference tags) are counted, never relabelled.
+
+    Parameters
+    ----------
+    gray : np.ndarray
+        (H, W) uint8 frame.
+    targets : sequence of (tag_id, Prediction)
+        The frame's missing tags.
+    exposure_s : float
+        Shutter time, s (sizes the crops by the predicted streak; 0: no streak).
+    config : RestoreConfig
+    det_config : DetectorConfig
+    deblur_fn : callable or None
+        ``(h, w) uint8 -> (h, w) uint8``; None: every target fails with "no_model".
+
+    Returns
+    -------
+    (dict, dict)
+        tag_id -> :class:`RestoreOutcome` (source "gdd"; ``seconds`` the frame's time
+        shared equally, ``n_crops`` 0), and the frame's record: ``ms`` (deblur + detect),
+        ``n_tiles``, ``region`` (x0, y0, x1, y1), ``region_px`` (its area),
+        ``other_id_in_crop`` (detections of other ids).
+    """
+    t0 = time.perf_counter()
+    if config.min_decision_margin is not None:
+        det_config = replace(det_config, min_decision_margin=float(config.min_decision_margin))
+    outs: dict[int, RestoreOutcome] = {}
+    preds: dict[int, Prediction] = {}
+    rects = []
+    for tid, pred in targets:
+        o = outs[int(tid)] = RestoreOutcome()
+        blur = np.array([pred.vu, pred.vv]) * exposure_s if exposure_s > 0 else np.zeros(2)
+        o.blur_px = float(np.hypot(*blur)) if exposure_s > 0 else float("nan")
+        rect = crop_rect(pred, blur, gray.shape, config)
+        if rect is None:
+            o.reason = "outside"
+            continue
+        if deblur_fn is None:
+            o.reason = "no_model"
+            continue
+        preds[int(tid)] = pred
+        rects.append(rect)
+    info = {"ms": 0.0, "n_tiles": 0, "region": None, "region_px": 0, "other_id_in_crop": 0}
+    region = gdd_region(rects, gray.shape, config.gdd_margin_px)
+    if region is not None:
+        x0, y0, x1, y1 = region
+        img, n_tiles = deblur_tiled(np.ascontiguousarray(gray[y0:y1, x0:x1]), deblur_fn, config.gdd_tile_px,
+                                    config.gdd_overlap_px)
+        info.update(n_tiles=n_tiles, region=[x0, y0, x1, y1], region_px=int((x1 - x0) * (y1 - y0)))
+        best: dict[int, TagObservation] = {}
+        for q in config.quad_decimates:
+            todo = set(preds) - set(best)
+            if not todo:
+                break
+            for obs in detect_frame(img, det_config, region=None, quad_decimate=q):
+                tid = int(obs.tag_id)
+                if tid not in todo:
+                    if tid not in best:
+                        info["other_id_in_crop"] += 1
+                    continue
+                obs.corners = obs.corners + np.array([x0, y0], float)
+                obs.u += x0
+                obs.v += y0
+                why = validate_detection(obs, tid, preds[tid], config)
+                if why is not None:
+                    outs[tid].rejections[why] += 1
+                    continue
+                if tid not in best or obs.decision_margin > best[tid].decision_margin:
+                    best[tid] = obs
+            # a target found at this decimation is not looked for again at the next
+        for tid in preds:
+            o = outs[tid]
+            if tid in best:
+                o.observation, o.source = best[tid], "gdd"
+            else:
+                o.reason = "rejected" if o.rejections else "not_found"
+    seconds = time.perf_counter() - t0
+    info["ms"] = 1e3 * seconds
+    for o in outs.values():
+        o.seconds = seconds / max(len(outs), 1)
+    return outs, info
+
+
 @dataclass
 class RestoreStats:
-    """Counts and timings of one camera's restoration (summary.json)."""
+    """Counts and timings of one camera's restoration (summary.json).
+
+    ``restored`` / ``failed`` / ``rejections`` / ``n_crops`` / ``chosen_seconds`` are those
+    of the pipeline's choice (``methods`` in order); ``method_*`` count every method's
+    own tries (with ``ablation``, every method on every sample); ``gdd_*`` the frames
+    deblurred globally.
+    """
 
     missing: int = 0
     unpredicted: int = 0
@@ -992,8 +1246,37 @@ class RestoreStats:
     rejections: Counter = field(default_factory=Counter)
     n_crops: int = 0
     seconds: float = 0.0
+    chosen_seconds: float = 0.0
     decode_seconds: float = 0.0
     by_tag: dict = field(default_factory=dict)
+    ablation: bool = False
+    method_attempts: Counter = field(default_factory=Counter)
+    method_restored: Counter = field(default_factory=Counter)
+    method_crops: Counter = field(default_factory=Counter)
+    method_seconds: Counter = field(default_factory=Counter)
+    method_rejections: dict = field(default_factory=dict)
+    gdd_frames: int = 0
+    gdd_tiles: int = 0
+    gdd_region_px: int = 0
+    gdd_other_ids: int = 0
+
+    def timing_json(self) -> dict:
+        """Per method: tries, restorations, ms per try / per crop (deconv, ldd) / per frame (gdd)."""
+        out = {}
+        for m in [m for m in METHODS if self.method_attempts.get(m)]:
+            n, sec = self.method_attempts[m], self.method_seconds[m]
+            d = {"attempts": int(n), "restored": int(self.method_restored[m]), "ms_per_attempt": 1e3 * sec / n,
+                 "rejected": dict(self.method_rejections.get(m, {}))}
+            if m == "gdd":
+                d.update(frames=self.gdd_frames, tiles=self.gdd_tiles,
+                         ms_per_frame=1e3 * sec / self.gdd_frames if self.gdd_frames else None,
+                         mean_region_px=self.gdd_region_px / self.gdd_frames if self.gdd_frames else None,
+                         other_id_in_region=self.gdd_other_ids)
+            else:
+                c = self.method_crops[m]
+                d.update(crops=int(c), ms_per_crop=1e3 * sec / c if c else None)
+            out[m] = d
+        return out
 
     def to_json(self) -> dict:
         return {
@@ -1002,10 +1285,11 @@ class RestoreStats:
             "failed": dict(self.failed), "rejected": dict(self.rejections),
             "rejected_total": int(sum(v for k, v in self.rejections.items() if k != "other_id_in_crop")),
             "n_crops": self.n_crops,
-            "ms_per_crop": 1e3 * self.seconds / self.n_crops if self.n_crops else None,
-            "ms_per_attempt": 1e3 * self.seconds / self.attempts if self.attempts else None,
+            "ms_per_crop": 1e3 * self.chosen_seconds / self.n_crops if self.n_crops else None,
+            "ms_per_attempt": 1e3 * self.chosen_seconds / self.attempts if self.attempts else None,
             "restore_seconds": self.seconds, "decode_seconds": self.decode_seconds,
             "by_tag": {str(k): v for k, v in sorted(self.by_tag.items())},
+            "ablation": self.ablation, "methods": self.timing_json(),
         }
 
 
@@ -1073,7 +1357,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
     fps, height_px, n_frames : optional
         Video properties (probed when not given).
     deblur_fn : callable, optional
-        Learned deblurring for method "ldd".
+        Learned deblurring for methods "ldd" and "gdd".
 
     Returns
     -------
@@ -1081,7 +1365,9 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         Restored detections, columns :data:`RESTORED_COLUMNS` (source "deconv" / "ldd",
         tau_s mid-exposure of the detected row); ``attrs["restore_stats"]`` holds a
         :class:`RestoreStats` and ``attrs["outcomes"]`` a per-attempt table
-        (frame, tag_id, source, reason, blur_px, sigma_px, ms).
+        (frame, tag_id, source, reason, blur_px, sigma_px, ms) of the pipeline's choice;
+        with ``config.ablation``, ``attrs["ablation"]`` one row per (sample, method)
+        (:data:`ABLATION_COLUMNS` without "camera").
     """
     from .video import probe_video
 
@@ -1099,20 +1385,54 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         stats.unpredicted = int(predictions.attrs.get("n_unpredicted", 0))
     predictions = predictions[predictions["tag_id"].isin(list(tag_ids))]
     by_frame = {int(k): g for k, g in predictions.groupby("frame")}
+    # methods run: the pipeline's, then (ablation) every other known one that can run
+    run = list(config.methods)
+    if config.ablation:
+        run += [m for m in METHODS if m not in run and (deblur_fn is not None or m not in LEARNED_METHODS)]
+    stats.ablation = bool(config.ablation)
+    one_cfg = {m: replace(config, methods=(m,)) for m in run if m != "gdd"}
     rows: list[tuple[int, TagObservation]] = []
     sources: list[str] = []
     outcomes = []
+    abl_rows = []
     t_dec = time.perf_counter()
     t_restore = 0.0
     for k, gray in _iter_selected_frames(video_path, set(by_frame)):
         t1 = time.perf_counter()
-        for row in by_frame[k].itertuples(index=False):
-            pred = _pred_of(row)
-            res = restore_missing(gray, int(row.tag_id), pred, exposure_s, config, det_config, deblur_fn)
+        preds = {int(row.tag_id): _pred_of(row) for row in by_frame[k].itertuples(index=False)}
+        tried: dict[int, dict[str, RestoreOutcome]] = {t: {} for t in preds}
+        for m in run:
+            pending = [t for t in preds
+                       if config.ablation or not any(o.observation is not None for o in tried[t].values())]
+            if not pending:
+                continue
+            if m == "gdd":
+                outs, info = restore_frame_gdd(gray, [(t, preds[t]) for t in pending], exposure_s, config,
+                                               det_config, deblur_fn)
+                if info["n_tiles"]:
+                    stats.gdd_frames += 1
+                    stats.gdd_tiles += info["n_tiles"]
+                    stats.gdd_region_px += info["region_px"]
+                    stats.gdd_other_ids += info["other_id_in_crop"]
+            else:
+                outs = {t: restore_missing(gray, t, preds[t], exposure_s, one_cfg[m], det_config, deblur_fn)
+                        for t in pending}
+            for t, o in outs.items():
+                tried[t][m] = o
+                if o.reason in SKIP_REASONS:
+                    continue  # not tried (no streak to undo, outside, no model)
+                stats.method_attempts[m] += 1
+                stats.method_seconds[m] += o.seconds
+                stats.method_crops[m] += o.n_crops
+                stats.method_restored[m] += o.observation is not None
+                stats.method_rejections.setdefault(m, Counter()).update(o.rejections)
+        for tid, pred in preds.items():
+            res = _chain([tried[tid][m] for m in config.methods if m in tried[tid]])
             stats.attempts += 1
             stats.n_crops += res.n_crops
+            stats.chosen_seconds += res.seconds
             stats.rejections.update(res.rejections)
-            tag_stat = stats.by_tag.setdefault(int(row.tag_id), {"attempts": 0, "restored": 0})
+            tag_stat = stats.by_tag.setdefault(tid, {"attempts": 0, "restored": 0})
             tag_stat["attempts"] += 1
             if res.observation is not None:
                 stats.restored[res.source] += 1
@@ -1121,8 +1441,16 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
                 sources.append(res.source)
             else:
                 stats.failed[res.reason] += 1
-            outcomes.append((k, int(row.tag_id), res.source, res.reason, res.blur_px, pred.sigma_px,
+            outcomes.append((k, tid, res.source, res.reason, res.blur_px, pred.sigma_px,
                              1e3 * res.seconds, res.n_crops))
+            if config.ablation:
+                for m, o in tried[tid].items():
+                    ob = o.observation
+                    abl_rows.append((k, tid, m, ob is not None, ob is not None and m == res.source, o.reason,
+                                     ob.u if ob else np.nan, ob.v if ob else np.nan, np.nan,
+                                     ob.decision_margin if ob else np.nan, o.blur_px, pred.sigma_px,
+                                     1e3 * o.seconds, o.n_crops, o.rejections["position"], o.rejections["size"],
+                                     o.rejections["wrong_id"], o.rejections["other_id_in_crop"]))
         t_restore += time.perf_counter() - t1
     stats.seconds = t_restore
     stats.decode_seconds = time.perf_counter() - t_dec - t_restore
@@ -1137,23 +1465,35 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
     df.attrs["restore_stats"] = stats
     df.attrs["outcomes"] = pd.DataFrame(outcomes, columns=["frame", "tag_id", "source", "reason", "blur_px",
                                                            "sigma_px", "ms", "n_crops"])
+    if config.ablation:
+        abl = pd.DataFrame(abl_rows, columns=ABLATION_COLUMNS[1:])
+        ok = abl["success"].to_numpy(bool)
+        if ok.any():  # mid-exposure of the restored row, as for the restored detections
+            abl.loc[ok, "tau_s"] = clocks.exposure_mid_tau_s(abl.loc[ok, "frame"].to_numpy(), abl.loc[ok, "v"].to_numpy(),
+                                                             fps, exposure_s, readout_s, height_px)
+        df.attrs["ablation"] = abl
     log.info("restore %s: %d missing, %d attempts, restored %s, failed %s, rejected %s, %.2f ms/crop",
              Path(video_path).name, stats.missing, stats.attempts, dict(stats.restored), dict(stats.failed),
-             dict(stats.rejections), 1e3 * stats.seconds / max(stats.n_crops, 1))
+             dict(stats.rejections), 1e3 * stats.chosen_seconds / max(stats.n_crops, 1))
     return df
 
 
 # ----------------------------------------------------------------------------------- pipeline step
 def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | None = None,
                  cameras: Sequence[str] | None = None) -> list[Path]:
-    """The pipeline's "restore" step (after sync): stages/restore/<camera>.parquet + summary.json.
+    """The pipeline's "restore" step (after sync): stages/restore/<camera>.parquet + summary.json
+    (+ ablation.parquet with ``restore.ablation``).
 
     Reads the raw detections, sync.json and poses.json; predicts every raw miss inside
     a tracked tag's track from its own track and from the other cameras; restores it
     in the video; writes the validated restorations (columns :data:`RESTORED_COLUMNS`)
     and ``stages/restore/summary.json`` (per camera: missing, attempts, restored by
-    source, failures and rejections by reason, ms per crop; per level of the tracked
-    tags: missing and restored).
+    source, failures and rejections by reason, ms per crop; per method its own tries,
+    restorations, rejections and ms per crop / frame; per level of the tracked tags:
+    missing and restored). With ``restore.ablation`` every method is also tried on every
+    sample and ``stages/restore/ablation.parquet`` (:data:`ABLATION_COLUMNS`) records
+    each outcome; the learned methods need ``restore.deblur_model`` (left out with a
+    warning when it is missing and no listed method needs it).
 
     Parameters
     ----------
@@ -1161,14 +1501,15 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     params : dict
         Merged pipeline parameters (sections "detect" and "restore").
     deblur_fn : callable, optional
-        Learned deblurring used by method "ldd".
+        Learned deblurring used by methods "ldd" and "gdd" (default: loaded from
+        ``restore.deblur_model`` when a listed method or the ablation needs it).
     cameras : sequence of str, optional
         Restrict to these cameras (default all).
 
     Returns
     -------
     list of Path
-        The written files (one parquet per camera, then summary.json).
+        The written files (one parquet per camera, [ablation.parquet,] summary.json).
     """
     from .campaign import load_campaign
     from .io import read_json, read_parquet, write_json, write_parquet
@@ -1177,14 +1518,18 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
     cfg = RestoreConfig.from_params(params.get("restore", {}))
-    if "ldd" in cfg.methods and deblur_fn is None:
+    learned = [m for m in cfg.methods if m in LEARNED_METHODS]
+    model = Path(params.get("restore", {}).get("deblur_model") or "models/deblur/ghost-v1.pt")
+    if (learned or cfg.ablation) and deblur_fn is None and cfg.enabled:
         # the project's own learned deblurring model (shakecam/deblur, docs/deblur.md)
-        from .deblur.train import load_deblur_fn
+        if model.is_file():
+            from .deblur.train import load_deblur_fn
 
-        model = Path(params.get("restore", {}).get("deblur_model") or "models/deblur/ghost-v1.pt")
-        if not model.is_file():
+            deblur_fn = load_deblur_fn(model)
+        elif learned:
             raise CampaignError(model, "restore.deblur_model", "deblurring model not found")
-        deblur_fn = load_deblur_fn(model)
+        else:
+            log.warning("restore.ablation: %s not found: the learned methods (gdd, ldd) are left out", model)
     det_config = DetectorConfig(family=campaign.tag_family, **params.get("detect", {}))
     sync = read_json(paths.sync)
     poses = load_poses(paths) if paths.poses.is_file() else {}
@@ -1200,6 +1545,10 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
               for name in campaign.cameras}
     written: list[Path] = []
     summary: dict = {"config": asdict(cfg), "cameras": {}}
+    if cfg.ablation:
+        summary["ablation"] = {"methods": [m for m in METHODS if deblur_fn is not None or m not in LEARNED_METHODS],
+                               "deblur_model": str(model) if deblur_fn is not None else None}
+    ablation_parts = []
     for name in names:
         cam = campaign.cameras[name]
         info = infos[name]
@@ -1231,6 +1580,8 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
                                n_frames=int(info["n_frames"]), deblur_fn=deblur_fn)
             stats = df.attrs["restore_stats"]
             stats.missing = len(missing)
+            if "ablation" in df.attrs:
+                ablation_parts.append(df.attrs["ablation"].assign(camera=name))
         entry = stats.to_json()
         per_level: dict = {}
         for tid, n_miss in missing.groupby("tag_id").size().items():
@@ -1247,5 +1598,14 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
         written.append(write_parquet(df.reset_index(drop=True), paths.restored_detections(name)))
         log.info("restore %s: restored %d of %d raw misses (%s)", name, entry["restored_total"], len(missing),
                  {k: v["restored_share"] for k, v in per_level.items()})
+    abl_path = paths.restore_dir / "ablation.parquet"
+    if cfg.ablation:
+        abl = pd.concat(ablation_parts, ignore_index=True) if ablation_parts else pd.DataFrame(
+            {c: pd.Series(dtype="object" if c in ("camera", "method", "reason") else "float64")
+             for c in ABLATION_COLUMNS})
+        abl = abl[ABLATION_COLUMNS].sort_values(["camera", "frame", "tag_id", "method"], kind="stable")
+        written.append(write_parquet(abl.reset_index(drop=True), abl_path))
+    elif abl_path.is_file():
+        abl_path.unlink()  # a stale ablation of an earlier run would be read as this run's
     written.append(write_json(summary, paths.restore_dir / "summary.json"))
     return written

@@ -23,6 +23,7 @@ from shakecam.geometry import CameraModel, project_points
 from shakecam.io import read_parquet, write_json, write_parquet
 from shakecam.params import DEFAULT_PARAMS, merge_params
 from shakecam.restore import (
+    ABLATION_COLUMNS,
     RESTORED_COLUMNS,
     OtherView,
     Prediction,
@@ -352,6 +353,47 @@ def test_restore_video_restores_raw_misses(blurred_clip):
     assert np.allclose(df["tau_s"], df["frame"] / 60 + CLIP_EXPOSURE_S / 2)
 
 
+def test_ablation_tries_every_method_and_keeps_the_pipelines_choice(blurred_clip):
+    """restore.ablation: every sample tried by gdd, ldd and deconv independently (a fake
+    model: identity); the restored detections are those of the run without ablation."""
+    path, raw, truth, _ = blurred_clip
+    calls = []
+
+    def ident(c):
+        calls.append(c.shape)
+        return c.copy()
+
+    plain = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, RestoreConfig(), DET, deblur_fn=ident)
+    assert not calls  # methods [deconv]: the model is not used
+    cfg = RestoreConfig(ablation=True, gdd_tile_px=128, gdd_overlap_px=32)
+    df = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, cfg, DET, deblur_fn=ident)
+    abl = df.attrs["ablation"]
+    pd.testing.assert_frame_equal(df.reset_index(drop=True), plain.reset_index(drop=True))
+    assert list(abl.columns) == ABLATION_COLUMNS[1:]
+    n = df.attrs["restore_stats"].attempts
+    assert abl.groupby("method").size().to_dict() == {"deconv": n, "gdd": n, "ldd": n}
+    assert calls and abl.loc[abl.method == "gdd", "n_crops"].eq(0).all()
+    chosen = abl[abl["chosen"]]
+    assert set(chosen["method"]) == {"deconv"} and len(chosen) == len(df)
+    ok = abl[abl["success"] & (abl.method == "deconv")]
+    assert np.allclose(np.sort(ok["tau_s"]), np.sort(df["tau_s"]))
+    st = df.attrs["restore_stats"].to_json()
+    assert st["ablation"] and st["methods"]["gdd"]["frames"] > 0 and st["methods"]["deconv"]["ms_per_crop"] > 0
+    # the identity "model" + detection over the region finds the least blurred tags (3-9 px
+    # near the turning points) that the raw pass missed: gdd restores them, raw detection
+    # in the region being what GDD amounts to with a model that does nothing
+    g = abl[(abl.method == "gdd") & abl.success].merge(truth, on="frame")
+    assert len(g) >= 1 and np.hypot(g.u_x - g.u_y, g.v_x - g.v_y).max() < 1.5 and g.blur_px_x.max() < 10
+    # methods [gdd, deconv]: gdd first, deconv for the rest; together the same samples
+    df2 = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, RestoreConfig(methods=("gdd", "deconv")), DET,
+                        deblur_fn=ident)
+    assert set(df2["source"]) == {"gdd", "deconv"}
+    assert set(df2.loc[df2.source == "gdd", "frame"]) == set(g["frame"])
+    assert set(zip(df2.frame, df2.tag_id)) == set(zip(plain.frame, plain.tag_id)) | set(zip(g.frame, g.tag_id))
+    d = df2[df2.source == "deconv"].merge(plain, on=["frame", "tag_id"])
+    assert np.allclose(d.u_x, d.u_y) and np.allclose(d.v_x, d.v_y)
+
+
 def test_restore_step_writes_tables_and_summary(blurred_clip):
     path, raw, truth, out_dir = blurred_clip
     camp = out_dir / "campaign"
@@ -377,5 +419,15 @@ def test_restore_step_writes_tables_and_summary(blurred_clip):
     assert list(df.columns) == RESTORED_COLUMNS and len(df) > 0
     summary = json.loads(paths[1].read_text())["cameras"]["cam1"]
     assert summary["restored"]["deconv"] == len(df)
+    # with the ablation (no model file: the learned methods are left out with a warning)
+    pa = merge_params({"restore": {"deblur_model": str(out_dir / "none.pt")}})
+    pa["restore"]["ablation"] = True
+    pp = restore_step(camp, res, pa)
+    assert [p.name for p in pp] == ["cam1.parquet", "ablation.parquet", "summary.json"]
+    abl = read_parquet(pp[1])
+    assert list(abl.columns) == ABLATION_COLUMNS and set(abl["method"]) == {"deconv"}
+    assert int(abl["success"].sum()) == len(read_parquet(pp[0])) == len(df)
+    restore_step(camp, res, params)
+    assert not (res / "stages" / "restore" / "ablation.parquet").exists()  # no stale ablation
     assert summary["by_level"]["1"]["restored"] == len(df)
     assert summary["ms_per_crop"] > 0
