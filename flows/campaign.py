@@ -90,3 +90,30 @@ def dataset_flow(name: str, out_root: str, seed: int, n_train: int, n_val: int, 
 def train_flow(dataset_dir: str, out_path: str, minutes: float, seed: int = 0, max_steps: int | None = None) -> dict:
     """Train the Ghost-DeblurGAN-style generator; writes the model and its model card."""
     return steps.train_deblur(dataset_dir, out_path, minutes, seed, max_steps)
+
+
+# ------------------------------------------------------------ deployment entrypoints (prefect.yaml)
+#: where a deployment run writes when no results folder is given (relative to the repository,
+#: which prefect.yaml's pull step makes the working directory; not data/results/demo, DVC's)
+DEPLOYMENT_RESULTS_ROOT = "data/results/lab"
+
+
+@flow(name="run-campaign")
+def run_campaign(campaign_dir: str, results_dir: str | None = None, params_file: str | None = "params.yaml",
+                 evaluate: bool = False, dask_address: str | None = None) -> str:
+    """`shakecam run` as a Prefect deployment (prefect.yaml, docs/lab.md): a deployment run gets
+    JSON parameters, so it names a params.yaml (None: the defaults) instead of the merged dict
+    ``process_campaign`` takes; ``results_dir`` defaults to ``data/results/lab/<campaign folder>``.
+    Runs ``process_campaign`` as a subflow; returns the metrics.json path."""
+    from pathlib import Path
+
+    from prefect import get_run_logger
+
+    from shakecam.params import load_params
+
+    params = load_params(params_file)
+    results_dir = results_dir or str(Path(DEPLOYMENT_RESULTS_ROOT) / Path(campaign_dir).resolve().name)
+    metrics_path, table = process_campaign.with_options(task_runner=task_runner_for(dask_address))(
+        campaign_dir, results_dir, params, evaluate, False)
+    get_run_logger().info("results: %s\n%s", Path(results_dir).resolve(), table)
+    return metrics_path

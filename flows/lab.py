@@ -497,3 +497,32 @@ def process_lab(campaign_dirs: list[str], results_root: str, params: dict, max_c
         for fut in done:
             on_done(fut)
     return write_summary(final=True)
+
+
+# ------------------------------------------------------------ deployment entrypoint (prefect.yaml)
+@flow(name="run-lab")
+def run_lab(campaigns: list[str] | None = None, registry: str = "data/campaigns",
+            results_root: str = "data/results/lab", params_file: str | None = "params.yaml",
+            max_concurrent_cameras: int = 2, evaluate: bool = False, resume: bool = True,
+            dask_address: str | None = None) -> dict:
+    """`shakecam run-all` as a Prefect deployment (prefect.yaml, docs/lab.md): the campaign folders
+    ``campaigns``, or when none are given every campaign of ``registry`` (the forms of
+    ``discover_campaigns``); a params.yaml by name (None: the defaults). Paths are relative to
+    the repository (the deployment's working directory). Runs ``process_lab`` as a subflow;
+    the run fails (after lab_summary.json is written) when a campaign failed, as run-all exits 1."""
+    from flows.campaign import task_runner_for
+    from shakecam.params import load_params
+
+    params = load_params(params_file)
+    dirs = [Path(d) for d in campaigns] if campaigns else discover_campaigns(registry)
+    if not dirs:
+        raise CampaignError(registry, None, "no campaigns (give campaigns, or a registry that lists some)")
+    summary = process_lab.with_options(task_runner=task_runner_for(dask_address))(
+        [str(d) for d in dirs], results_root, params, max_concurrent_cameras=max_concurrent_cameras,
+        evaluate=evaluate, progress=False, resume=resume)
+    failed = {n: c for n, c in summary["campaigns"].items() if c["status"] != "ok"}
+    if failed:
+        raise RuntimeError(f"{len(failed)} of {summary['n_campaigns']} campaigns failed ("
+                           + "; ".join(f"{n} at {c['failed_step']}: {c['error']}" for n, c in failed.items())
+                           + f"); see {Path(results_root) / SUMMARY_NAME}")
+    return summary
