@@ -336,7 +336,37 @@ def _section_hitmiss(ctx: _Context) -> str:
     note = ('<p class="note">Tracked tag-frames detected (det) and missed (mis) per time window and camera; '
             '"multi" counts a tag-frame of the reference camera as detected when any camera saw the tag within '
             'half a frame. Methods are cumulative (raw, then with each restoration method).</p>')
-    return _table([h1, h2], rows, left_cols=2) + note
+    return _table([h1, h2], rows, left_cols=2) + note + _ablation_table(m)
+
+
+def _ablation_table(m: dict) -> str:
+    """metrics.json "restoration" (restore.ablation): misses left and restored share of the raw
+    misses per window and camera for raw / GDD / GLDD / +deconv (and each method alone)."""
+    ab = (m.get("restoration") or {}).get("ablation")
+    if not ab:
+        return ""
+    rows_order = ab["order"]["rows"]
+    wnames = [w for w in ab["order"]["windows"] if w != "all"] or ab["order"]["windows"]
+    raw = ab["hit_miss"]["table"]["raw"]
+    cams = list(raw[wnames[0]])
+    h1 = [("method", 1)] + [(_e(w), len(cams)) for w in wnames]
+    h2 = [("", 1)] + [(_e(c), 1) for _ in wnames for c in cams]
+    rows = [["raw misses"] + [_fmt(raw[w][c]["mis"]) for w in wnames for c in cams]]
+    for r in rows_order[1:]:
+        cells = [_e(r)]
+        for w in wnames:
+            for c in cams:
+                sh = ab["restored_share"][r][w][c]
+                cells.append(f"{ab['misses_left'][r][w][c]} ({'' if sh is None else f'{100 * sh:.0f}%'})")
+        rows.append(cells)
+    t = m["restoration"].get("timing_ms") or {}
+    tm = ", ".join(f"{k} {v['ms_per_frame']:.0f} ms per frame" if k == "gdd" else f"{k} {v['ms_per_crop']:.1f} ms per crop"
+                   for k, v in t.items() if (v.get("ms_per_frame") if k == "gdd" else v.get("ms_per_crop")) is not None)
+    note = ('<p class="note">Restoration ablation (restore.ablation; the paper\'s Table 2): misses left after each '
+            'method row and, in brackets, the share of the raw misses it restored. GDD: the learned model over the '
+            'region of the frame\'s missing tags, GLDD: GDD then the model on each tag\'s crop, +deconv: then '
+            f'Wiener deconvolution with the predicted blur; "alone": one method on the raw misses. {_e(tm)}.</p>')
+    return "<h3>Restoration ablation</h3>" + _table([h1, h2], rows, left_cols=1) + note
 
 
 def _std_col(d: pd.DataFrame) -> str | None:

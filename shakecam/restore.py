@@ -1164,9 +1164,10 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
     -------
     (dict, dict)
         tag_id -> :class:`RestoreOutcome` (source "gdd"; ``seconds`` the frame's time
-        shared equally, ``n_crops`` 0), and the frame's record: ``ms`` (deblur + detect),
-        ``n_tiles``, ``region`` (x0, y0, x1, y1), ``region_px`` (its area),
-        ``other_id_in_crop`` (detections of other ids).
+        shared equally, ``n_crops`` 0; the region's detections of other ids are counted
+        as ``rejections["other_id_in_crop"]`` of the first target), and the frame's
+        record: ``ms`` (deblur + detect), ``n_tiles``, ``region`` (x0, y0, x1, y1),
+        ``region_px`` (its area), ``other_id_in_crop``.
     """
     t0 = time.perf_counter()
     if config.min_decision_margin is not None:
@@ -1221,6 +1222,9 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
                 o.observation, o.source = best[tid], "gdd"
             else:
                 o.reason = "rejected" if o.rejections else "not_found"
+        # the region's detections of other ids, counted once per frame (on its first target)
+        if info["other_id_in_crop"]:
+            outs[next(iter(preds))].rejections["other_id_in_crop"] += info["other_id_in_crop"]
     seconds = time.perf_counter() - t0
     info["ms"] = 1e3 * seconds
     for o in outs.values():

@@ -124,7 +124,7 @@ def test_gdd_validation_rejects_wrong_ids_and_far_detections():
                (4, Prediction(float(t4.mid[0]) + 9.0, float(t4.mid[1]), 0.0, 0.0, 0.5, 10.0, t4.side_px))]
     outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, RestoreConfig(), DET, lambda t: t.copy())
     assert outs[3].observation is None and outs[3].reason == "not_found"
-    assert info["other_id_in_crop"] >= 1
+    assert info["other_id_in_crop"] >= 1 and outs[3].rejections["other_id_in_crop"] == info["other_id_in_crop"]
     assert outs[4].observation is None and outs[4].reason == "rejected" and outs[4].rejections["position"] >= 1
     # no model: nothing tried
     outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, RestoreConfig(), DET, None)
@@ -216,3 +216,15 @@ def test_ablation_table_counts_a_constructed_case():
                                   {"gdd": {"n": 1, "wrong_id": 0, "err_px_median": 0.1}})
     assert any("GLDD" in ln for ln in lines) and any("ms/frame" in ln for ln in lines)
     assert any("wrong-id restorations gdd 0/1" in ln for ln in lines)
+
+
+def test_report_ablation_table_from_metrics():
+    from shakecam.report import _ablation_table
+
+    assert _ablation_table({}) == ""
+    ab = {"order": {"rows": ["raw", "GDD"], "windows": ["mild", "all"]},
+          "hit_miss": {"table": {"raw": {"mild": {"cam1": {"mis": 4}, "multi": {"mis": 2}}}}},
+          "restored_share": {"GDD": {"mild": {"cam1": 0.25, "multi": None}}},
+          "misses_left": {"GDD": {"mild": {"cam1": 3, "multi": 2}}}}
+    html = _ablation_table({"restoration": {"ablation": ab, "timing_ms": {"gdd": {"ms_per_frame": 120.0}}}})
+    assert "Restoration ablation" in html and "3 (25%)" in html and "gdd 120 ms per frame" in html
