@@ -35,8 +35,10 @@ smooth:
   maxiter: 40
   em_iterations: 5
   min_r_mm2: 1.0e-4
+  gap_std_scale_range: [0.05, 20.0]
 metrics:
   windows: auto
+  virtual_gaps: true
 sysid:
   segment: free
   n_modes: 3
@@ -50,6 +52,12 @@ sysid:
 restore:
   enabled: true
   methods: [deconv]
+  # the paper's ablation (raw / +GDD / +GLDD / +deconv) from this one run: every miss also tried
+  # by gdd, ldd and deconv independently (stages/restore/ablation.parquet; +~100 s on the demo)
+  ablation: true
+  gdd_tile_px: 192
+  gdd_overlap_px: 32
+  gdd_margin_px: 16.0
   deblur_model: models/deblur/ghost-v1.pt
   tags: tracked
   wiener_k: [0.01, 0.03]
@@ -74,4 +82,8 @@ deblur:
   n_train: 16000
   n_val: 500
   n_test: 1500
-  minutes: 19
+  # training budget in optimisation steps (batch 16): repeatable, unlike a wall-clock budget;
+  # 2800 steps = ~24 min on one core of the 2-core dev machine (docs/deblur.md)
+  max_steps: 2800
+  # wall-clock cap in minutes, 0 = none (a cap that stops a run makes it machine-dependent)
+  max_minutes: 0

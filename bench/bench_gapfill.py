@@ -108,8 +108,9 @@ def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask:
     return dict(model="pipeline selection (fill.py)", fitted=r.model_name, n_masked=int(mask.sum()),
                 masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
                 rts_rmse_mm=float(np.sqrt(np.mean(e ** 2))), rts_max_abs_mm=float(np.max(np.abs(e))),
-                coverage_2sigma=float(np.mean(np.abs(e) <= 2 * r.std_mm[mask])),
-                mean_std_mm=float(np.mean(r.std_mm[mask])), loglik=r.loglik)
+                coverage_2sigma=float(np.mean(np.abs(e) <= 2 * r.gap_std_scale * r.std_mm[mask])),
+                mean_std_mm=float(np.mean(r.gap_std_scale * r.std_mm[mask])), loglik=r.loglik,
+                gap_std_scale=r.gap_std_scale)
 
 
 def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:

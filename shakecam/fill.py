@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy import stats
 
 from . import smooth
 from .campaign import Campaign, load_campaign
@@ -396,6 +397,7 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     y_train = np.where(held, np.nan, y_mm)
     n_held = held.sum(axis=1)
     scores = {}
+    scales: dict[str, np.ndarray] = {}
     for k in kinds:
         fits = smooth.smooth_tracks(t_s, y_train, model=k, **kw)
         sc = np.zeros(B)
@@ -408,14 +410,63 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
             sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
         scores[k] = sc
         log.info("smooth: held-out marginal log-density %s: %s nats/sample", k, np.round(sc, 3).tolist())
+        scales[k] = np.array([gap_std_scale(y_mm[b], f, held[b], sp) for b, f in enumerate(fits)])
     best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
     results: list = [None] * B
     for k in kinds:
         sel = np.flatnonzero(best == k)
         if sel.size:
             for b, r in zip(sel, smooth.smooth_tracks(t_s, y_mm[sel], model=k, **kw)):
+                r.gap_std_scale = float(scales[k][b])
                 results[b] = r
+    log.info("smooth: std scale on filled steps (held-out calibration) %s",
+             np.round([r.gap_std_scale for r in results], 3).tolist())
     return results, [{k: float(scores[k][b]) for k in kinds} for b in range(B)]
+
+
+def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, sp: dict) -> float:
+    """Calibration factor for the std of filled samples, from held-out gap-like runs.
+
+    The model's smoother std on a gap assumes its process noise is white and stationary.
+    A forced response near resonance is neither (it is far more predictable across a
+    gap than white forcing of the same power): in the paper's virtual experiment on the
+    demo roof the +-2 sigma band covered 100 % of the truth with a std 3-7x the actual
+    error. On the held-out runs ``e = y - m`` has ``E[e^2] = c^2 s^2 + r`` (truth error
+    scaled by c, plus measurement noise), so ``c^2 = (sum e^2 - n r) / sum s^2``. Errors
+    within a run are correlated, so the evidence is about one degree of freedom per run:
+    the one-sided 95 % upper confidence bound of ``c^2`` is used (bands never narrower
+    than the runs support). Clipped to ``smooth.gap_std_scale_range``. Never by truth.
+    (Pooling the estimate over a campaign's series was tried: worse, because the quiet
+    axes' runs pull it down.)
+
+    Parameters
+    ----------
+    y_mm : (N,)
+        The series with the real gaps (NaN) and the held-out samples observed.
+    fit : SmoothResult
+        The fit on the series minus the held-out samples.
+    held : (N,) bool
+        Held-out steps.
+    sp : dict
+        The ``smooth`` parameters (``gap_std_scale_range``: (lo, hi); null = no calibration).
+
+    Returns
+    -------
+    float
+        The factor (1.0 when nothing was held out or calibration is off).
+    """
+    rng_c = sp.get("gap_std_scale_range")
+    if rng_c is None or not np.any(held):
+        return 1.0
+    e2 = (y_mm[held] - fit.mean_mm[held]) ** 2
+    s2 = fit.std_mm[held] ** 2
+    r = float(np.mean(fit.model.params["r_mm2"]))
+    if not (np.all(np.isfinite(e2)) and np.all(np.isfinite(s2))) or np.sum(s2) <= 0:
+        return 1.0
+    n_runs = max(int(_runs(held).size), 1)
+    c2 = (float(np.sum(e2)) - held.sum() * r) / float(np.sum(s2)) * n_runs / float(stats.chi2.ppf(0.05, n_runs))
+    lo, hi = float(rng_c[0]), float(rng_c[1])
+    return float(np.clip(np.sqrt(max(c2, 0.0)), lo, hi))
 
 
 # ------------------------------------------------------------------------- exact-clock pass
@@ -630,13 +681,15 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             if s not in by_series:
                 axes_doc[AXES[a]] = {"model": None, "reason": "fewer than 8 observed frames"}
                 continue
-            vals[:, a], sds[:, a] = est_mean[s], est_std[s]
             res = by_series[s]
+            # filled steps: the model's std times its held-out calibration (gap_std_scale)
+            est_std[s] = np.where(td.measured, est_std[s], est_std[s] * res.gap_std_scale)
+            vals[:, a], sds[:, a] = est_mean[s], est_std[s]
             prm = models[series.index(s)].with_params(r_mm2=r_used[s]).to_dict()
             axes_doc[AXES[a]] = {
                 "model": res.model_name, "params": prm,
                 "heldout_nats_per_sample": heldout[series.index(s)],
-                "fit_loglik": res.loglik, "em_loglik": em_ll[s],
+                "fit_loglik": res.loglik, "em_loglik": em_ll[s], "gap_std_scale": res.gap_std_scale,
                 "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},
                 "rest_r_mm2_per_view": {v: (None if np.isnan(rest_r[tid][j, a]) else float(rest_r[tid][j, a]))
                                         for j, v in enumerate(view_cols)},
@@ -791,3 +844,133 @@ def _error_stats(e: np.ndarray, sd: np.ndarray) -> dict:
             "coverage_2sigma_x": float(np.mean(cover[:, 0])),
             "coverage_2sigma": float(np.mean(cover)),
             "mean_std_x_mm": float(np.mean(sd[:, 0]))}
+
+
+# ------------------------------------------------------------------------- virtual gaps
+#: the paper's virtual experiment (section 5.3) masks |d| > 10 / 15 mm in the last 3 s of the
+#: excitation: 12.22 % / 38.89 % of its window. Thresholds by those fractions make the test
+#: comparable across structures of any amplitude (docs/smoothing.md).
+PAPER_MASK_FRACTIONS = {"medium": 0.1222, "severe": 0.3889}
+
+
+def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> tuple[np.ndarray, float]:
+    """The samples of ``window_s`` with the largest ``|d|``, ``fraction`` of the window's samples.
+
+    Parameters
+    ----------
+    t_s, d_mm : (N,)
+        Times (s) and displacement from rest (mm); NaN samples are never masked.
+    window_s : (t0, t1)
+        The window (s), half-open.
+    fraction : float
+        Share of the window's finite samples to mask.
+
+    Returns
+    -------
+    mask : (N,) bool
+    threshold_mm : float
+        The ``|d|`` above which samples are masked.
+    """
+    d = np.asarray(d_mm, float)
+    inside = (t_s >= window_s[0]) & (t_s < window_s[1]) & np.isfinite(d)
+    if not inside.any():
+        return np.zeros(d.size, bool), float("nan")
+    a = np.abs(d)
+    thr = float(np.quantile(a[inside], 1.0 - fraction))
+    return inside & (a > thr), thr
+
+
+def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, truth_mm: np.ndarray | None = None,
+                      freqs=None, fractions: dict | None = None) -> dict:
+    """The paper's virtual gap experiment on a measured series: mask its peaks, fill, score.
+
+    The smooth step's own selection and calibration (:func:`select_and_fit`) run on the
+    series with the masked samples removed; the filled mean and calibrated std are scored
+    against ``truth_mm`` where given, else against the masked measurements themselves
+    (then the error includes their noise). Rest is the median of the first second.
+
+    Parameters
+    ----------
+    t_s, y_mm : (N,)
+        A measured series (s, mm), NaN = not measured.
+    window_s : (t0, t1)
+        Where to mask (the last 3 s of the excitation).
+    sp : dict
+        The ``smooth`` parameters.
+    truth_mm : (N,), optional
+        True displacement at ``t_s`` (mm).
+    freqs : optional
+        Oscillator frequencies (Hz); default: Lomb-Scargle of the masked series.
+    fractions : dict name -> fraction, optional
+        Default :data:`PAPER_MASK_FRACTIONS`.
+
+    Returns
+    -------
+    dict
+        Per mask: ``threshold_mm``, ``n``, ``model``, ``rmse_mm``, ``max_abs_mm``,
+        ``coverage_2sigma``, ``mean_std_mm``, ``gap_std_scale``, ``reference``
+        ("truth" / "measured").
+    """
+    t = np.asarray(t_s, float)
+    y = np.asarray(y_mm, float)
+    rest = float(np.nanmedian(y[t < t[0] + 1.0])) if np.isfinite(y[t < t[0] + 1.0]).any() else 0.0
+    ref = y if truth_mm is None else np.asarray(truth_mm, float)
+    kinds = list(sp["candidates"]) if sp["model"] == "auto" else [sp["model"]]
+    out = {}
+    for name, frac in (fractions or PAPER_MASK_FRACTIONS).items():
+        mask, thr = peak_mask(t, y - rest, window_s, frac)
+        mask &= np.isfinite(ref)
+        if mask.sum() == 0:
+            out[name] = {"n": 0}
+            continue
+        ym = np.where(mask, np.nan, y)
+        f = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym, n_modes=int(sp["n_modes"]))
+        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp)
+        e = r.mean_mm[mask] - ref[mask]
+        sd = r.std_mm[mask] * r.gap_std_scale
+        out[name] = {"threshold_mm": thr, "n": int(mask.sum()), "model": r.model_name,
+                     "rmse_mm": float(np.sqrt(np.mean(e ** 2))), "max_abs_mm": float(np.max(np.abs(e))),
+                     "coverage_2sigma": float(np.mean(np.abs(e) <= 2 * sd)), "mean_std_mm": float(np.mean(sd)),
+                     "gap_std_scale": float(r.gap_std_scale),
+                     "reference": "measured" if truth_mm is None else "truth"}
+    return out
+
+
+def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict,
+                        truth: dict | None = None) -> dict:
+    """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
+
+    The series is the first tag of the uppermost level, its multi-view rows (view "all",
+    else the first non-fused view with most rows), on the axis that moves most. With
+    ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
+
+    Returns
+    -------
+    dict
+        ``{"tag_id", "view", "axis", "window_s", "medium": {...}, "severe": {...}}``, or
+        ``{}`` when there is no usable series.
+    """
+    if not campaign.tracked_tags or len(window_s) != 2:
+        return {}
+    top = max(tag.level for tag in campaign.tracked_tags.values())
+    tid = min(t for t, tag in campaign.tracked_tags.items() if tag.level == top)
+    d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
+    d = d[d["view"] != FUSED_VIEW]
+    if d.empty:
+        return {}
+    view = "all" if (d["view"] == "all").any() else str(d["view"].value_counts().idxmax())
+    d = d[d["view"] == view].sort_values("time_s", kind="stable")
+    cols = ["x_mm", "y_mm", "z_mm"]
+    a = int(np.nanargmax([np.nanstd(d[c].to_numpy(float)) if d[c].notna().sum() > 1 else -1.0 for c in cols]))
+    t = d["time_s"].to_numpy(float)
+    y = d[cols[a]].to_numpy(float)
+    if np.sum(np.isfinite(y)) < _MIN_OBS:
+        return {}
+    true = None
+    if truth is not None and int(tid) in truth:
+        tt, xyz = truth[int(tid)]
+        true = np.where((t >= tt[0]) & (t <= tt[-1]), np.interp(t, tt, xyz[:, a]), np.nan)
+    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true)
+    log.info("smooth: virtual gaps on tag %d %s (%s): %s", tid, AXES[a], view,
+             {k: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k, v in res.items()})
+    return {"tag_id": int(tid), "view": view, "axis": AXES[a], "window_s": [float(w) for w in window_s], **res}

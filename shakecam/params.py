@@ -44,8 +44,17 @@ DEFAULT_PARAMS: dict = {
     "restore": {
         # restoration of tags lost to motion blur (shakecam/restore.py, docs/restoration.md)
         "enabled": True,
-        # tried in order per missing tag: "deconv" (Wiener with the predicted blur), "ldd" (learned)
+        # tried in order per missing tag, the first validated one wins: "deconv" (Wiener with the
+        # predicted blur), "ldd" (learned, on the tag's crop), "gdd" (learned, tiles over the region
+        # of the frame's missing tags; the paper's GDD)
         "methods": ["deconv"],
+        # also try every method (gdd, ldd, deconv) on every miss, independently: the paper's ablation
+        # (stages/restore/ablation.parquet; the restored detections stay the methods' choice)
+        "ablation": False,
+        # gdd: tile side and overlap (blended), px; margin around the missing tags' crops, px
+        "gdd_tile_px": 192,
+        "gdd_overlap_px": 32,
+        "gdd_margin_px": 16.0,
         # the learned model used by "ldd" (trained by `shakecam train-deblur`)
         "deblur_model": "models/deblur/ghost-v1.pt",
         "tags": "tracked",
@@ -92,11 +101,17 @@ DEFAULT_PARAMS: dict = {
         # EM iterations for the per-view noise variances, and their floor (mm^2)
         "em_iterations": 5,
         "min_r_mm2": 1.0e-4,
+        # +-2 sigma calibration of filled samples on held-out gap-like runs (fill.gap_std_scale);
+        # null: the model's own std
+        "gap_std_scale_range": [0.05, 20.0],
     },
     "metrics": {
         # "auto": three 1-s windows before the peak response of the uppermost level (the paper's
         # mild / medium / severe seconds before resonance), or a list of [name, start_s, end_s]
         "windows": "auto",
+        # the paper's virtual gap experiment on the uppermost level's measured motion in those
+        # windows (shakecam.fill.virtual_gap_metrics; ~40 s): gap_filling.virtual_gaps
+        "virtual_gaps": True,
     },
     "sysid": {
         # identification segment: "free" (the free vibration after the excitation, detected from

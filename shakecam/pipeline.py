@@ -360,6 +360,20 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
 
             truth = load_truth_motion(campaign.truth_dir)
         metrics["gap_filling"] = fill_metrics(disp, truth)
+    if params["metrics"].get("virtual_gaps", True) and all(k in windows for k in ("mild", "severe")):
+        from .fill import virtual_gap_metrics
+
+        truth = None
+        if with_truth and campaign.truth_dir is not None:
+            from .evaluate import load_truth_motion
+
+            truth = load_truth_motion(campaign.truth_dir)
+        from .params import DEFAULT_PARAMS
+
+        sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
+        vg = virtual_gap_metrics(campaign, disp, [windows["mild"][0], windows["severe"][1]], sp, truth)
+        if vg:
+            metrics.setdefault("gap_filling", {})["virtual_gaps"] = vg
     if paths.modal.is_file():
         metrics["modal"] = {m: {"frequencies_hz": r.get("frequencies_hz"), "damping_ratios": r.get("damping_ratios")}
                             for m, r in read_json(paths.modal).items()}

@@ -1183,6 +1183,10 @@ class SmoothResult:
     heldout : dict of str -> float
         Held-out predictive log-density per candidate model (nats/sample), when the
         model was chosen automatically.
+    gap_std_scale : float
+        Factor for ``std_mm`` on filled (unobserved) steps, calibrated on held-out
+        gap-like runs by :func:`shakecam.fill.select_and_fit` (1.0: not calibrated).
+        ``std_mm`` itself is the model's value; the smooth step applies the factor.
     model : StateSpaceModel
         The fitted model.
     state_mean : (N, n)
@@ -1201,6 +1205,7 @@ class SmoothResult:
     model: StateSpaceModel
     state_mean: np.ndarray
     heldout: dict = field(default_factory=dict)
+    gap_std_scale: float = 1.0
 
 
 def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float | Sequence[float],

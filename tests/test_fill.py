@@ -201,7 +201,9 @@ def test_filled_rmse_and_coverage(smoothed):
         # the tag moves +-20 / +-9 mm at 2.2 Hz; gaps of up to 9 frames (0.3 s)
         assert rec["filled"]["rmse_x_mm"] < 0.5, rec
         assert rec["smoothed"]["rmse_x_mm"] < 0.06, rec  # below the single-view noise (0.05 mm) + timing
-        assert rec["filled"]["coverage_2sigma_x"] >= 0.9, rec
+        # calibrated bands (gap_std_scale): ~0.85-1.0 here (17/20 of tag 0's filled samples);
+        # uncalibrated they covered 100 % with a std 3-7x the error
+        assert rec["filled"]["coverage_2sigma_x"] >= 0.8, rec
         assert rec["smoothed"]["coverage_2sigma"] >= 0.9, rec  # honest bands on measured frames too
     assert m["all"]["filled"]["n"] == sum(m["tags"][str(t)]["n_filled"] for t in TRUTH)
     no_truth = fill_metrics(df)
@@ -269,3 +271,30 @@ def test_gap_matched_heldout_runs_like_the_gaps():
     dist = np.min(np.abs(np.flatnonzero(held)[:, None] - miss[None]), axis=1)
     assert np.mean(dist <= 60) > 0.8
     np.testing.assert_array_equal(held, gap_matched_heldout(obs, 0.1, seed=3, near_gaps_samples=30.0))
+
+
+def test_gap_std_scale_recovers_a_known_miscalibration():
+    """Held-out errors drawn with std c * s (+ noise r): the estimate is c times the 95 % run bound."""
+    from types import SimpleNamespace
+
+    from scipy import stats
+
+    from shakecam.fill import gap_std_scale
+
+    rng = np.random.default_rng(3)
+    n, c_true, r = 4000, 0.3, 0.01 ** 2
+    held = np.zeros(n, bool)
+    for start in range(10, n - 20, 40):  # 99 runs of 5 samples
+        held[start:start + 5] = True
+    std = rng.uniform(0.5, 2.0, n)
+    mean = np.zeros(n)
+    y = c_true * std * rng.standard_normal(n) + np.sqrt(r) * rng.standard_normal(n)
+    fit = SimpleNamespace(mean_mm=mean, std_mm=std, model=SimpleNamespace(params={"r_mm2": np.array([r])}))
+    sp = {"gap_std_scale_range": [0.05, 20.0]}
+    n_runs = 99
+    bound = np.sqrt(n_runs / stats.chi2.ppf(0.05, n_runs))
+    c = gap_std_scale(y, fit, held, sp)
+    assert c == pytest.approx(c_true * bound, rel=0.08)
+    assert gap_std_scale(y, fit, held, {"gap_std_scale_range": None}) == 1.0
+    assert gap_std_scale(y, fit, np.zeros(n, bool), sp) == 1.0
+    assert gap_std_scale(100 * y, fit, held, sp) == 20.0  # clipped
