@@ -53,6 +53,10 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/restore.py
+      # the learned model's code; the model file itself is named by restore.deblur_model (a new
+      # version is a new name), not a dep: that would make train-deblur an ancestor of the demo
+      - shakecam/deblur/model.py
+      - shakecam/deblur/train.py
     params:
       - restore
     outs:
@@ -107,6 +111,7 @@ stages:
     deps:
       - ${campaign}
       - ${results}/detections
+      - ${results}/stages/restore
       - ${results}/displacement.parquet
       - ${results}/modal.json
       - ${results}/sync.json
@@ -114,12 +119,153 @@ stages:
       - shakecam/metrics.py
       - shakecam/evaluate.py
       - shakecam/report.py
+      - shakecam/pipeline.py
+      - shakecam/fill.py
     params:
       - metrics
+      - smooth
     metrics:
       - ${results}/metrics.json
     outs:
       - ${results}/report.html
+
+  # ---- the lab's campaign registry (params.yaml `lab:`; docs/lab.md): the same steps per
+  # campaign through foreach stages, so `dvc repro` processes every listed campaign and reruns
+  # only what changed (a new campaign runs its own stages; a sysid: change reruns lab-sysid
+  # and lab-evaluate of every campaign, never detection).
+  lab-simulate:
+    foreach: ${lab.simulated}
+    do:
+      cmd: shakecam simulate --scenario ${item.scenario} --seed ${item.seed} --out data/campaigns/${key} --no-progress
+      deps:
+        - shakecam/simulate
+      outs:
+        - data/campaigns/${key}
+
+  lab-detect:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam detect data/campaigns/${item} --out data/results/${item} --no-progress
+      deps:
+        - data/campaigns/${item}/campaign.yaml
+        - data/campaigns/${item}/videos
+        - shakecam/detect.py
+        - shakecam/video.py
+        - shakecam/clocks.py
+      params:
+        - detect
+      outs:
+        - data/results/${item}/stages/detect
+
+  lab-sync:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam sync data/campaigns/${item} --out data/results/${item}
+      deps:
+        - data/campaigns/${item}/campaign.yaml
+        - data/campaigns/${item}/videos
+        - data/results/${item}/stages/detect
+        - shakecam/sync.py
+        - shakecam/geometry.py
+        - shakecam/measure.py
+      params:
+        - sync
+      outs:
+        - data/results/${item}/sync.json
+        - data/results/${item}/poses.json
+
+  lab-restore:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam restore data/campaigns/${item} --out data/results/${item}
+      deps:
+        - data/campaigns/${item}/campaign.yaml
+        - data/campaigns/${item}/videos
+        - data/results/${item}/stages/detect
+        - data/results/${item}/sync.json
+        - data/results/${item}/poses.json
+        - shakecam/restore.py
+        - shakecam/deblur/model.py
+        - shakecam/deblur/train.py
+      params:
+        - restore
+      outs:
+        - data/results/${item}/stages/restore
+
+  lab-measure:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam measure data/campaigns/${item} --out data/results/${item}
+      deps:
+        - data/campaigns/${item}/campaign.yaml
+        - data/results/${item}/stages/detect
+        - data/results/${item}/stages/restore
+        - data/results/${item}/sync.json
+        - data/results/${item}/poses.json
+        - shakecam/measure.py
+        - shakecam/geometry.py
+      params:
+        - measure
+      outs:
+        - data/results/${item}/detections
+        - data/results/${item}/stages/measure
+
+  lab-smooth:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam smooth data/campaigns/${item} --out data/results/${item}
+      deps:
+        - data/campaigns/${item}/campaign.yaml
+        - data/results/${item}/stages/detect
+        - data/results/${item}/detections
+        - data/results/${item}/stages/measure
+        - shakecam/fill.py
+        - shakecam/smooth.py
+      params:
+        - smooth
+      outs:
+        - data/results/${item}/displacement.parquet
+        - data/results/${item}/stages/smooth
+
+  lab-sysid:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam sysid data/campaigns/${item} --out data/results/${item}
+      deps:
+        - data/campaigns/${item}/campaign.yaml
+        - data/results/${item}/displacement.parquet
+        - shakecam/modal.py
+        - shakecam/sysid.py
+      params:
+        - sysid
+      outs:
+        - data/results/${item}/modal.json
+        - data/results/${item}/stages/sysid
+
+  lab-evaluate:
+    foreach: ${lab.campaigns}
+    do:
+      cmd: shakecam evaluate data/campaigns/${item} data/results/${item}
+      deps:
+        - data/campaigns/${item}
+        - data/results/${item}/detections
+        - data/results/${item}/stages/restore
+        - data/results/${item}/displacement.parquet
+        - data/results/${item}/modal.json
+        - data/results/${item}/sync.json
+        - data/results/${item}/poses.json
+        - shakecam/metrics.py
+        - shakecam/evaluate.py
+        - shakecam/report.py
+        - shakecam/pipeline.py
+        - shakecam/fill.py
+      params:
+        - metrics
+        - smooth
+      metrics:
+        - data/results/${item}/metrics.json
+      outs:
+        - data/results/${item}/report.html
 
   # The deblurring model (issue: restore tags lost to blur). Not an ancestor of the demo:
   # the shipped model lives in git (models/deblur/); `dvc repro train-deblur` retrains it.
@@ -138,24 +284,30 @@ stages:
       - data/datasets/${deblur.dataset}
 
   train-deblur:
-    cmd: shakecam train-deblur --dataset data/datasets/${deblur.dataset} --out models/deblur/ghost-v1.pt --minutes ${deblur.minutes} --seed ${deblur.seed}
+    # one torch thread, deterministic kernels, a step budget: a rerun gives the same weights
+    cmd: >-
+      OMP_NUM_THREADS=1 shakecam train-deblur --dataset data/datasets/${deblur.dataset}
+      --out models/deblur/ghost-v2.pt --max-steps ${deblur.max_steps} --minutes ${deblur.max_minutes}
+      --seed ${deblur.seed}
     deps:
       - data/datasets/${deblur.dataset}
       - shakecam/deblur/model.py
       - shakecam/deblur/train.py
     params:
-      - deblur.minutes
+      - deblur.seed
+      - deblur.max_steps
+      - deblur.max_minutes
     outs:
-      - models/deblur/ghost-v1.pt:
+      - models/deblur/ghost-v2.pt:
           cache: false
-      - models/deblur/ghost-v1.json:
+      - models/deblur/ghost-v2.json:
           cache: false
     plots:
-      - models/deblur/ghost-v1.train.jsonl:
+      - models/deblur/ghost-v2.train.jsonl:
           cache: false
 
 artifacts:
   ghost-deblur:
-    path: models/deblur/ghost-v1.pt
+    path: models/deblur/ghost-v2.pt
     type: model
     desc: Ghost-DeblurGAN-style generator for blurred AprilTag crops (docs/deblur.md)

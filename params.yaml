@@ -87,3 +87,11 @@ deblur:
   max_steps: 2800
   # wall-clock cap in minutes, 0 = none (a cap that stops a run makes it machine-dependent)
   max_minutes: 0
+# The lab's campaign registry (dvc.yaml lab-* foreach stages; `shakecam run-all --registry
+# params.yaml` reads the same list). `simulated`: campaigns the simulator makes; a real campaign
+# is added with `dvc add data/campaigns/NAME` and listed in `campaigns` only. Never `demo`.
+lab:
+  simulated:
+    smoke-s0: {scenario: smoke, seed: 0}
+    rolling-s0: {scenario: rolling, seed: 0}
+  campaigns: [smoke-s0, rolling-s0]

@@ -424,6 +424,45 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     return results, [{k: float(scores[k][b]) for k in kinds} for b in range(B)]
 
 
+def _local_rms(y: np.ndarray, half: int) -> np.ndarray:
+    """RMS about the median of the observed samples within +-half steps of each step (NaN-aware)."""
+    v = np.where(np.isfinite(y), y - np.nanmedian(y), 0.0)
+    w = np.isfinite(y).astype(float)
+    k = np.ones(2 * half + 1)
+    num = np.convolve(v * v, k, mode="same")
+    den = np.convolve(w, k, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(num / den)
+
+
+def _runs_moving_like_the_gaps(y_mm: np.ndarray, held: np.ndarray, half: int) -> np.ndarray:
+    """The held-out runs whose surroundings move at least half as much as the real gaps' do.
+
+    A run held out where the structure is at rest says nothing about a gap at resonance
+    (on a 4 s record with 40 % of its motion masked, such runs set the std 10x too small).
+    Motion level = RMS of the observed samples within +-``half`` steps. Without interior
+    gaps every run is kept.
+    """
+    obs = np.isfinite(y_mm) | held
+    y = np.where(held, np.nan, y_mm)
+    level = _local_rms(y, max(half, 1))
+    idx = np.flatnonzero(obs)
+    if idx.size == 0:
+        return held
+    gap = np.zeros(y.size, bool)
+    gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
+    if not gap.any():
+        return held
+    ref = float(np.nanmedian(level[gap]))
+    out = held.copy()
+    m = np.concatenate([[False], held, [False]])
+    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
+    for a, b in zip(edges[0::2], edges[1::2]):
+        if not np.nanmean(level[a:b]) >= 0.5 * ref:
+            out[a:b] = False
+    return out
+
+
 def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, sp: dict) -> float:
     """Calibration factor for the std of filled samples, from held-out gap-like runs.
 
@@ -458,6 +497,9 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
     rng_c = sp.get("gap_std_scale_range")
     if rng_c is None or not np.any(held):
         return 1.0
+    held = _runs_moving_like_the_gaps(y_mm, held, int(round(float(sp.get("calibration_window_samples", 15)))))
+    if _runs(held).size < 3:
+        return 1.0  # no held-out run where the structure moves as it does in the gaps: keep the model's std
     e2 = (y_mm[held] - fit.mean_mm[held]) ** 2
     s2 = fit.std_mm[held] ** 2
     r = float(np.mean(fit.model.params["r_mm2"]))

@@ -360,6 +360,12 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
 
             truth = load_truth_motion(campaign.truth_dir)
         metrics["gap_filling"] = fill_metrics(disp, truth)
+    from .metrics import restoration_metrics
+
+    # the restoration ablation (restore.ablation: stages/restore/ablation.parquet), when the restore step ran it
+    restoration = restoration_metrics(campaign, paths.restore_dir, dets, infos, sync, windows)
+    if restoration:
+        metrics["restoration"] = restoration
     if params["metrics"].get("virtual_gaps", True) and all(k in windows for k in ("mild", "severe")):
         from .fill import virtual_gap_metrics
 

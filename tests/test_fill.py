@@ -298,3 +298,25 @@ def test_gap_std_scale_recovers_a_known_miscalibration():
     assert gap_std_scale(y, fit, held, {"gap_std_scale_range": None}) == 1.0
     assert gap_std_scale(y, fit, np.zeros(n, bool), sp) == 1.0
     assert gap_std_scale(100 * y, fit, held, sp) == 20.0  # clipped
+
+
+def test_gap_std_scale_ignores_runs_held_out_at_rest():
+    """Gaps where the frame moves, held-out runs only where it rests: they cannot calibrate the gaps."""
+    from types import SimpleNamespace
+
+    from shakecam.fill import gap_std_scale
+
+    n = 600
+    t = np.arange(n) / 60.0
+    y = np.where(t > 5.0, 20.0 * np.sin(2 * np.pi * 2.0 * t), 0.0)
+    y[400:410] = np.nan  # a gap at resonance
+    held = np.zeros(n, bool)
+    for start in range(20, 250, 30):  # runs at rest
+        held[start:start + 5] = True
+    fit = SimpleNamespace(mean_mm=np.nan_to_num(y), std_mm=np.full(n, 1.0),
+                          model=SimpleNamespace(params={"r_mm2": np.array([1e-4])}))
+    sp = {"gap_std_scale_range": [0.05, 20.0]}
+    assert gap_std_scale(y, fit, held, sp) == 1.0
+    # the same runs where it moves: calibrated (errors 0 -> the lower clip)
+    held_moving = np.roll(held, 300)
+    assert gap_std_scale(y, fit, held_moving & np.isfinite(y), sp) == 0.05
