@@ -5,7 +5,8 @@
 - resume: a run killed (SIGKILL) after one campaign's detection, rerun: finished cameras
   are not redone and the results are byte-identical to an unbroken run;
 - slow: the same flow on a 2-worker dask LocalCluster against a real Prefect server on
-  loopback: identical results;
+  loopback: identical results; and with one worker SIGKILLed mid-run: still exit 0, identical
+  results, only the dead worker's tasks rerun (by Dask);
 - compare: one row per metrics file, provenance and the parameters that differ;
 - the resume manifests' logic, without Prefect.
 """
@@ -310,3 +311,113 @@ def test_same_flow_on_a_dask_local_cluster_gives_identical_results(campaigns, lo
             n = int(resp.read())
         time.sleep(0.5)
     assert n >= expected
+
+
+def _scheduler_victim(dask_scheduler):
+    """(address, keys it is processing) of a worker running a detection and holding no finished
+    result in memory (so that killing it loses only running work), or None. Runs on the scheduler."""
+    for ws in dask_scheduler.workers.values():
+        running = sorted(str(ts.key) for ts in ws.processing)
+        if any(k.startswith("detect_camera-") for k in running) and not ws.has_what:
+            return ws.address, running
+    return None
+
+
+def _scheduler_executions(dask_scheduler) -> dict[str, int]:
+    """key -> how many times the scheduler sent it to a worker (transition log). Runs on the scheduler."""
+    n: dict[str, int] = {}
+    for t in dask_scheduler.transition_log:
+        if t.finish == "processing":
+            n[str(t.key)] = n.get(str(t.key), 0) + 1
+    return n
+
+
+@pytest.mark.slow
+def test_a_dask_worker_killed_mid_run_loses_nothing(campaigns, local_run, prefect_server, tmp_path):
+    """A worker SIGKILLed while it runs a camera's detection: run-all still exits 0, both campaigns
+    complete and their results are byte-identical to the unbroken run.
+
+    What reruns is decided by Dask, not by the flow: the scheduler sees the worker's connection
+    drop and sends every task that was assigned to it (the one it was running, from the start,
+    and any it had been sent but not yet started; in the runs measured, a detection, in 2 of 3
+    also a campaign's sync) to a live worker; the nanny starts a new worker process in place of the dead one
+    (~4 s). Each such task counts one "suspicious" failure (distributed.scheduler.allowed-failures,
+    default 3, left as is: a task on 4 workers that die fails its campaign with KilledWorker). The
+    Prefect task run is the same one (same id) run again, so the server ends with every run
+    Completed.
+    A finished task whose result was still held by the dead worker and still referenced by the
+    flow would be recomputed too (Dask recomputes lost results that a client still wants); the
+    flow drops a future once it has written its manifest, and the kill is timed when the victim
+    holds no result, so the cameras finished before it are checked not to have been rewritten.
+    The manifests play no part within one run: they matter when the flow process itself dies.
+    """
+    from distributed import Client, LocalCluster
+
+    ref, _ = local_run
+    env = {"PREFECT_API_URL": prefect_server, "PYTHONPATH": str(REPO)}
+    out = tmp_path / "lab-dask-kill"
+    manifests = {(n, cam): out / n / "stages" / "detect" / f"{cam}.done.json" for n in ("s0", "s1")
+                 for cam in ("cam1", "cam2")}
+    log = open(tmp_path / "run-all.log", "w")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None, env=env) as cluster, Client(cluster.scheduler_address) as client:
+        pids = client.run(os.getpid)  # worker address -> worker process id (the nanny is its parent)
+        assert len(pids) == 2
+        t0 = time.perf_counter()
+        proc = subprocess.Popen([sys.executable, "-m", "flows.lab_cli", "run-all", str(campaigns["s0"]),
+                                 str(campaigns["s1"]), "--out", str(out), "--evaluate", "--dask-address",
+                                 cluster.scheduler_address], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
+                                env={**os.environ, **env}, start_new_session=True)
+        try:
+            victim = None
+            while victim is None:  # a camera done, and a worker busy with another one
+                assert proc.poll() is None, "run-all ended before a worker could be killed"
+                assert time.perf_counter() - t0 < 400, "run-all never got to a finished camera"
+                time.sleep(0.2)
+                if any(p.is_file() for p in manifests.values()):
+                    victim = client.run_on_scheduler(_scheduler_victim)
+            address, lost = victim
+            finished = {cam: out / cam[0] / "stages" / "detect" / f"{cam[1]}.parquet"
+                        for cam, p in manifests.items() if p.is_file()}
+            kept = {cam: p.stat().st_mtime_ns for cam, p in finished.items()}
+            os.kill(pids[address], signal.SIGKILL)
+            t_kill = time.perf_counter() - t0
+            rc = proc.wait(timeout=600)
+            wall = time.perf_counter() - t0
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+            log.close()
+        executions = client.run_on_scheduler(_scheduler_executions)
+        client.wait_for_workers(2, timeout=120)  # the nanny replaced the dead worker
+        new_pids = client.run(os.getpid)
+    print(f"run-all, 2 campaigns, dask LocalCluster (2 workers), one SIGKILLed at {t_kill:.1f} s while it ran "
+          f"{lost}: {wall:.1f} s; finished before the kill: {sorted(finished)}; "
+          f"sent to a worker more than once: {sorted(k for k, n in executions.items() if n > 1)}")
+    text = (tmp_path / "run-all.log").read_text()
+    assert rc == 0, text[-8000:]
+    assert pids[address] not in new_pids.values() and len(new_pids) == 2
+    summary = read_json(out / lab.SUMMARY_NAME)
+    assert summary["status"] == "ok" and summary["n_ok"] == 2, summary
+    for name in ("s0", "s1"):
+        assert summary["campaigns"][name]["cameras"] == {"cam1": "ran", "cam2": "ran"}
+        for f in CONTRACT_FILES:
+            assert (out / name / f).read_bytes() == (ref / name / f).read_bytes(), (name, f)
+    # what ran twice: the tasks that were on the dead worker; not the cameras already done
+    # (the scheduler may also move a queued task between workers, which the log counts too)
+    assert set(lost) <= {k for k, n in executions.items() if n > 1}, (lost, executions)
+    assert {cam: p.stat().st_mtime_ns for cam, p in finished.items()} == kept
+    # the server: every task run completed, none left "Running" by the dead worker (same run ids)
+    expected = 2 * (1 + 2 + len(lab.LAB_STEPS))
+    t1, counts = time.monotonic(), {}
+    while time.monotonic() - t1 < 30:  # task runs reach the server as events
+        for state in ("COMPLETED", "RUNNING"):
+            body = json.dumps({"task_runs": {"state": {"type": {"any_": [state]}}}}).encode()
+            req = urllib.request.Request(f"{prefect_server}/task_runs/count", data=body, method="POST",
+                                         headers={"Content-Type": "application/json"})
+            with urllib.request.urlopen(req, timeout=10) as resp:
+                counts[state] = int(resp.read())
+        if counts == {"COMPLETED": expected, "RUNNING": 0}:
+            break
+        time.sleep(0.5)
+    assert counts == {"COMPLETED": expected, "RUNNING": 0}, counts
