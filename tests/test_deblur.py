@@ -100,6 +100,28 @@ def test_generator_shape_range_identity_and_clamp():
     assert g.stem[0].in_channels == 4  # space-to-depth input
 
 
+def test_fused_inference_equals_the_trained_graph():
+    torch.manual_seed(1)
+    g = GhostDeblurGenerator(GeneratorConfig())
+    with torch.no_grad():
+        for p in g.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    g.eval()
+    x = torch.rand(2, 1, 48, 64) * 2 - 1
+    with torch.no_grad():
+        ref = g(x)
+        out = g.fuse()(x)
+        assert g._fused is not None and (ref - x).abs().mean() > 0.05
+        assert torch.allclose(out, ref, atol=1e-5)
+        g = g.to(memory_format=torch.channels_last)
+        g._fused = None
+        ref_cl = g(x)  # other kernels: other rounding
+        assert torch.allclose(ref_cl, ref, atol=1e-3)
+        assert torch.allclose(g.fuse()(x), ref_cl, atol=1e-5)
+    g.train()
+    assert g._fused is None  # training drops the folded weights
+
+
 def test_ghost_v1_still_loads(tmp_path):
     g = GhostDeblurGeneratorV1(GeneratorConfigV1())
     p = save_generator(g, tmp_path / "v1.pt")

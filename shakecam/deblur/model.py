@@ -242,12 +242,58 @@ class GhostDeblurGenerator(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
+    def train(self, mode: bool = True):
+        if mode:
+            self._fused = None  # the weights may change: drop the folded inference weights
+        return super().train(mode)
+
+    @torch.no_grad()
+    def fuse(self) -> "GhostDeblurGenerator":
+        """Fold the linear FPN into the first smoothing module's 1x1 conv (inference only; eval mode).
+
+        Without heads the pyramid is linear up to that conv: ``W [p1, up(p2), up(p3)] + b``
+        with ``p_k = L_k f_k + b_k + up(p_(k+1))`` equals ``z1 + c`` where
+        ``z_k = (sum_(j<=k) W_j) L_k f_k + up(z_(k+1))`` (nearest upsampling commutes with
+        1x1 convs and repeats constants). Three 1x1 convs to 12 channels replace three
+        laterals, the 24-channel upsamplings, the 72-channel concatenation and the 72->12
+        conv (same output up to float rounding). No-op with heads or without smoothing.
+        """
+        c = self.config
+        self._fused = None
+        if c.head or not c.n_smooth:
+            return self
+        conv = self.smooth[0].primary[0]
+        w = conv.weight[:, :, 0, 0]                       # (o, n_levels * fpn)
+        ws = w.split(c.fpn, dim=1)
+        acc = torch.zeros_like(ws[0])
+        fused = []
+        bias = conv.bias.clone()
+        for k, lat in enumerate(self.lateral):
+            acc = acc + ws[k]
+            a = acc @ lat.weight[:, :, 0, 0]              # (o, w_k)
+            bias = bias + acc @ lat.bias
+            fused.append(a[:, :, None, None].contiguous(memory_format=torch.channels_last))
+        self._fused = (fused, bias)
+        return self
+
     def forward(self, x):
         h = self.stem(F.pixel_unshuffle(x, 2))
         feats = [h]
         for s in self.stages:
             h = s(h)
             feats.append(h)
+        if getattr(self, "_fused", None) is not None and not self.training:
+            fused, bias = self._fused
+            z = F.conv2d(feats[-1], fused[-1])
+            for k in range(len(feats) - 2, -1, -1):
+                z = F.conv2d(feats[k], fused[k], bias if k == 0 else None) + F.interpolate(
+                    z, size=feats[k].shape[-2:], mode="nearest")
+            g0 = self.smooth[0]
+            y = g0.primary[1](z)                          # the module's activation
+            y = torch.cat([y, g0.cheap(y)], dim=1)[:, : g0.cout]
+            y = self.smooth[1:](y)
+            f = F.pixel_shuffle(self.out(y).contiguous(), 2)
+            return torch.clamp(torch.tanh(f) + x, -1.0, 1.0)
         p = self.lateral[-1](feats[-1])
         pyr = [p]
         for i in range(len(feats) - 2, -1, -1):

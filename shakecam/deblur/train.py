@@ -2,7 +2,7 @@
 
 ```python
 from shakecam.deblur.train import train, evaluate, load_deblur_fn, load_generator, time_generator
-card = train("data/datasets/tags-v1", "models/deblur/ghost-v2.pt", seed=0, max_steps=2400)  # repeatable
+card = train("data/datasets/tags-v1", "models/deblur/ghost-v2.pt", seed=0, max_steps=2800)  # repeatable
 fn = load_deblur_fn("models/deblur/ghost-v2.pt")      # fn(crop (h, w) uint8) -> (h, w) uint8
 ```
 
@@ -55,7 +55,7 @@ DETECT_PAD_PX = 16
 class TrainParams:
     """Training parameters (stored in the model card)."""
 
-    max_steps: int | None = 2400       # the budget: optimisation steps (the learning-rate schedule follows them)
+    max_steps: int | None = 2800       # the budget: optimisation steps (the learning-rate schedule follows them)
     minutes: float | None = None       # optional wall-clock cap (interactive use; a run it cuts is not repeatable);
                                        # with max_steps None: the legacy time budget (schedule by elapsed time)
     batch: int = 16
@@ -79,14 +79,17 @@ class TrainParams:
 
 
 def _prepare_inference(g: torch.nn.Module) -> torch.nn.Module:
-    """Eval mode, no grads, channels-last weights (the depthwise convs run 1.5-2x faster on one core).
+    """Eval mode, no grads, channels-last weights (the depthwise convs run 1.5-2x faster on one core), FPN folded.
 
     A (N, 1, H, W) input is already channels-last contiguous; the convs' outputs follow the weights.
     """
     g.eval()
     for p in g.parameters():
         p.requires_grad_(False)
-    return g.to(memory_format=torch.channels_last)
+    g = g.to(memory_format=torch.channels_last)
+    if hasattr(g, "fuse"):  # ghost-v2: the linear FPN folded into one conv per level (-25 % time)
+        g.fuse()
+    return g
 
 
 def load_generator(path: str | Path) -> tuple[torch.nn.Module, dict]:
@@ -362,7 +365,7 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
           seed: int = 0, **params) -> dict:
     """Train the generator on a dataset made by :func:`shakecam.deblur.dataset.make_dataset`.
 
-    Repeatable: the budget is ``max_steps`` optimisation steps (default 2400), the
+    Repeatable: the budget is ``max_steps`` optimisation steps (default 2800, as params.yaml), the
     learning rate and the discriminator's start follow the step count, the batches come
     from ``default_rng(seed)``, the weights from ``torch.manual_seed(seed)``, torch runs
     ``threads`` (1) threads with deterministic algorithms; the same dataset, parameters
@@ -523,7 +526,7 @@ def _state_sha256(g: torch.nn.Module) -> str:
 
 
 def main(argv=None) -> None:
-    """``python -m shakecam.deblur.train DATASET_DIR OUT.pt --max-steps 2400 --seed 0 [--minutes CAP]``"""
+    """``python -m shakecam.deblur.train DATASET_DIR OUT.pt --max-steps 2800 --seed 0 [--minutes CAP]``"""
     import argparse
 
     ap = argparse.ArgumentParser(description=main.__doc__)
