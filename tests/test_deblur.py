@@ -101,6 +101,7 @@ def test_generator_shape_range_identity_and_clamp():
 
 
 def test_fused_inference_equals_the_trained_graph():
+    """fuse(): FPN folded, channels-last; same output up to float rounding (other kernels, other sums)."""
     torch.manual_seed(1)
     g = GhostDeblurGenerator(GeneratorConfig())
     with torch.no_grad():
@@ -110,14 +111,11 @@ def test_fused_inference_equals_the_trained_graph():
     x = torch.rand(2, 1, 48, 64) * 2 - 1
     with torch.no_grad():
         ref = g(x)
-        out = g.fuse()(x)
-        assert g._fused is not None and (ref - x).abs().mean() > 0.05
-        assert torch.allclose(out, ref, atol=1e-5)
-        g = g.to(memory_format=torch.channels_last)
-        g._fused = None
-        ref_cl = g(x)  # other kernels: other rounding
-        assert torch.allclose(ref_cl, ref, atol=1e-3)
-        assert torch.allclose(g.fuse()(x), ref_cl, atol=1e-5)
+        for layout in (torch.contiguous_format, torch.channels_last):
+            out = g.to(memory_format=layout).fuse()(x)
+            assert g._fused is not None and (ref - x).abs().mean() > 0.05
+            d = (out - ref).abs()
+            assert float(d.max()) < 1e-3 and float(d.mean()) < 1e-4  # 1e-3 = 0.13 grey levels
     g.train()
     assert g._fused is None  # training drops the folded weights
 

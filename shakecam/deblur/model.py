@@ -274,15 +274,19 @@ class GhostDeblurGenerator(nn.Module):
             bias = bias + acc @ lat.bias
             fused.append(a[:, :, None, None].contiguous(memory_format=torch.channels_last))
         self._fused = (fused, bias)
+        self.stem[0].to(memory_format=torch.contiguous_format)
         return self
 
     def forward(self, x):
+        fast = getattr(self, "_fused", None) is not None and not self.training
         h = self.stem(F.pixel_unshuffle(x, 2))
+        if fast:  # plain-layout stem conv (4 input channels: 2.5x faster than channels-last), then channels-last
+            h = h.contiguous(memory_format=torch.channels_last)
         feats = [h]
         for s in self.stages:
             h = s(h)
             feats.append(h)
-        if getattr(self, "_fused", None) is not None and not self.training:
+        if fast:
             fused, bias = self._fused
             z = F.conv2d(feats[-1], fused[-1])
             for k in range(len(feats) - 2, -1, -1):
@@ -293,7 +297,7 @@ class GhostDeblurGenerator(nn.Module):
             y = torch.cat([y, g0.cheap(y)], dim=1)[:, : g0.cout]
             y = self.smooth[1:](y)
             f = F.pixel_shuffle(self.out(y).contiguous(), 2)
-            return torch.clamp(torch.tanh(f) + x, -1.0, 1.0)
+            return f.tanh_().add_(x).clamp_(-1.0, 1.0)
         p = self.lateral[-1](feats[-1])
         pyr = [p]
         for i in range(len(feats) - 2, -1, -1):
