@@ -58,7 +58,7 @@ restore:
   gdd_tile_px: 192
   gdd_overlap_px: 32
   gdd_margin_px: 16.0
-  deblur_model: models/deblur/ghost-v1.pt
+  deblur_model: models/deblur/ghost-v2.pt
   tags: tracked
   wiener_k: [0.01, 0.03]
   length_factors: [1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12]
@@ -83,7 +83,7 @@ deblur:
   n_val: 500
   n_test: 1500
   # training budget in optimisation steps (batch 16): repeatable, unlike a wall-clock budget;
-  # 2800 steps = ~24 min on one core of the 2-core dev machine (docs/deblur.md)
+  # 2800 steps: 28 CPU-min (47 min wall at load 3-6) on one core of the dev machine (docs/deblur.md)
   max_steps: 2800
   # wall-clock cap in minutes, 0 = none (a cap that stops a run makes it machine-dependent)
   max_minutes: 0

@@ -226,8 +226,8 @@ def test_shipped_model_raises_detection_without_wrong_ids():
     assert np.median(errs) < 1.5 and max(errs) < 10.0
 
 @pytest.mark.skipif(not SHIPPED.exists(), reason="no shipped model")
-@pytest.mark.xfail(reason="ghost-v1 (1200 CPU steps) does not restore 49 px tags at 2-3 cells of blur from "
-                          "tests/synth_blur.py (an independent renderer): 0 of 12, as raw", strict=True)  # an improved model must turn this into a real assertion
+@pytest.mark.xfail(reason="ghost-v2 (2800 CPU steps; ghost-v1 alike) does not restore 49 px tags at 2-3 cells of "
+                          "blur from tests/synth_blur.py (an independent renderer): 0 of 12, as raw", strict=True)  # an improved model must turn this into a real assertion
 def test_shipped_model_on_independent_renders():
     fn = load_deblur_fn(SHIPPED)
     raw = deb = 0

@@ -406,6 +406,7 @@ def train(dataset_dir: str | Path, out_path: str | Path = "models/deblur/ghost-v
 
 
 def _train(dataset_dir: Path, out_path: Path, tp: TrainParams) -> dict:
+    commit = _git_commit()  # the code the run starts with (commits made during a run must not be recorded)
     rng = np.random.default_rng(tp.seed)
     manifest = json.loads((dataset_dir / "manifest.json").read_text())
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -503,7 +504,7 @@ def _train(dataset_dir: Path, out_path: Path, tp: TrainParams) -> dict:
         "weights_sha256": _state_sha256(g),
         "test_metrics": test,
         "timing_128": timing,
-        "git_commit": _git_commit(),
+        "git_commit": commit,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "input": "(h, w) uint8 luma crop; scaled to [-1, 1]; output clamp(tanh(f) + x, -1, 1) back to uint8",
     }
