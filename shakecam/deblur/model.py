@@ -4,20 +4,26 @@ Generator (:class:`GhostDeblurGenerator`), after Ghost-DeblurGAN (Liu et al. 202
 DeblurGAN-v2's FPN generator with a GhostNet backbone, reduced for grayscale tag
 crops and one CPU core:
 
-- **Backbone**: a 3x3 stem at full resolution, then GhostNet bottlenecks
+- **Input**: space-to-depth (``pixel_unshuffle``, 2x2 pixels -> 4 channels at 1/2,
+  lossless); no convolution runs at full resolution (ghost-v2).
+- **Backbone**: a 3x3 stem conv + half-instance norm at 1/2, then GhostNet bottlenecks
   (:class:`GhostBottleneck`: a Ghost module = primary 1x1 conv + cheap 3x3 depthwise
   conv on its output, concatenated; a 3x3 depthwise stride-2 conv between the two
-  Ghost modules when downsampling; a residual shortcut) down to 1/16.
+  Ghost modules when downsampling; a residual shortcut) down to 1/8.
 - **Half-instance normalisation** (HINet): instance norm on half of the channels
   inside every bottleneck, the other half untouched.
-- **Feature pyramid**: 1x1 laterals, top-down nearest upsampling + add, one Ghost
-  head per level, all upsampled (nearest) to 1/2 and concatenated, smoothed by convs,
-  projected to the stem width, upsampled (nearest) to full resolution, added to the
-  stem features, two 3x3 convs to one channel. No transposed convolutions.
+- **Feature pyramid**: 1x1 laterals, top-down nearest upsampling + add, all levels
+  upsampled (nearest) to 1/2 and concatenated, a Ghost module, a 3x3 conv to 4
+  channels and depth-to-space (``pixel_shuffle``) to the full-resolution residual.
+  No transposed convolutions. :meth:`GhostDeblurGenerator.fuse` folds this linear part
+  into one 1x1 conv per level for inference.
 - **Output**: ``clamp(tanh(f) + x, -1, 1)`` on ``x`` scaled to [-1, 1]; the last conv
   is zero-initialised so the untrained network is the identity.
 
-Input sizes must be multiples of :attr:`GhostDeblurGenerator.stride` (16);
+:class:`GhostDeblurGeneratorV1` (models/deblur/ghost-v1.pt, loadable): full-resolution
+stem and final convs, 1/16, per-level Ghost heads.
+
+Input sizes must be multiples of the generator's ``stride`` (ghost-v2: 8, ghost-v1: 16);
 :func:`shakecam.deblur.train.load_deblur_fn` pads.
 
 Discriminator (:class:`DoubleScaleDiscriminator`): two PatchGAN discriminators, on
@@ -208,7 +214,7 @@ class GhostDeblurGenerator(nn.Module):
     concatenation, a Ghost module),
     a zero-initialised 3x3 conv to 4 channels at 1/2 and depth-to-space
     (``pixel_shuffle``) back to one full-resolution channel ``f``; output
-    ``clamp(tanh(f) + x, -1, 1)``. About 60 ops per call (v1: about 110); 24 k parameters.
+    ``clamp(tanh(f) + x, -1, 1)``. 24 convolutions and 11 concatenations per call after :meth:`fuse` (v1: 46 and 30); 24 k parameters.
     """
 
     arch = "ghost-v2"
