@@ -194,10 +194,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("train-deblur", help="train the deblurring model on CPU (or GPU when present)")
     s.add_argument("--dataset", default="data/datasets/tags-v1")
-    s.add_argument("--out", default="models/deblur/ghost-v1.pt")
-    s.add_argument("--minutes", type=float, default=20.0)
+    s.add_argument("--out", default="models/deblur/ghost-v2.pt")
+    s.add_argument("--minutes", type=float, default=0.0,
+                   help="wall-clock cap (0: none); a run it stops is not repeatable")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--max-steps", type=int, default=None, help="stop after N steps (repeatable runs)")
+    s.add_argument("--max-steps", type=int, default=2800, help="step budget (repeatable runs: params.yaml deblur)")
     s.set_defaults(func=cmd_train_deblur)
 
     from flows import lab_cli  # run-all (many campaigns, Dask, resume) and compare

@@ -56,7 +56,7 @@ DEFAULT_PARAMS: dict = {
         "gdd_overlap_px": 32,
         "gdd_margin_px": 16.0,
         # the learned model used by "ldd" (trained by `shakecam train-deblur`)
-        "deblur_model": "models/deblur/ghost-v1.pt",
+        "deblur_model": "models/deblur/ghost-v2.pt",
         "tags": "tracked",
         # Wiener noise-to-signal ratios (linear light) and blur-length factors, tried nearest-first
         "wiener_k": [0.01, 0.03],

@@ -409,7 +409,9 @@ def provenance(params: dict) -> dict:
         pass
     out = {"shakecam_version": __version__, "git_commit": commit, "params": params}
     # the deblurring model and the dataset it was trained on (versions of the learned parts)
-    model = Path(params.get("restore", {}).get("deblur_model") or "models/deblur/ghost-v1.pt")
+    from .params import DEFAULT_PARAMS
+
+    model = Path(params.get("restore", {}).get("deblur_model") or DEFAULT_PARAMS["restore"]["deblur_model"])
     card = model.with_suffix(".json")
     if model.is_file():
         import hashlib

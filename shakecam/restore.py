@@ -1523,7 +1523,9 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     paths = StagePaths(results_dir)
     cfg = RestoreConfig.from_params(params.get("restore", {}))
     learned = [m for m in cfg.methods if m in LEARNED_METHODS]
-    model = Path(params.get("restore", {}).get("deblur_model") or "models/deblur/ghost-v1.pt")
+    from .params import DEFAULT_PARAMS
+
+    model = Path(params.get("restore", {}).get("deblur_model") or DEFAULT_PARAMS["restore"]["deblur_model"])
     if (learned or cfg.ablation) and deblur_fn is None and cfg.enabled:
         # the project's own learned deblurring model (shakecam/deblur, docs/deblur.md)
         if model.is_file():
