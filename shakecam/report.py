@@ -684,6 +684,9 @@ def _section_modal(ctx: _Context) -> str:
             ax2.semilogy(fg[sel], s1[sel], color="#1f77b4", lw=0.8, alpha=0.7, label="FDD first singular value")
             for k, fp in enumerate(fsp.get("peak_frequencies_hz") or []):
                 ax2.axvline(fp, color="#1f77b4", lw=0.8, ls="-.", alpha=0.6, label="FDD peak" if k == 0 else None)
+            top = float(np.nanmax(s1[sel])) if sel.any() else 1.0
+            if top > 0:
+                ax2.set_ylim(top * 1e-6, top * 3)  # 60 dB: the mean-removed DC line would squash the peaks
             ax2.set_ylabel("FDD s1 (mm²/Hz)")
             ax2.legend(loc="upper right", fontsize=7)
             ax.set_xlim(0, max(hi * 1.1, 1e-9))
