@@ -351,31 +351,22 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     if lv is not None and base_ids:
         tb, xb = base_displacement(disp, base_ids)
         metrics["lvdt"] = lvdt_comparison(tb, xb, lv[0], lv[1], campaign.rest_window_s)
-    if (disp["source"] != "measured").any():
-        from .fill import fill_metrics
-
-        truth = None
-        if with_truth and campaign.truth_dir is not None:
-            from .evaluate import load_truth_motion
-
-            truth = load_truth_motion(campaign.truth_dir)
-        metrics["gap_filling"] = fill_metrics(disp, truth)
+    from .fill import fill_metrics, virtual_gap_metrics
     from .metrics import restoration_metrics
+    from .params import DEFAULT_PARAMS
 
+    truth = None
+    if with_truth and campaign.truth_dir is not None:
+        from .evaluate import load_truth_motion
+
+        truth = load_truth_motion(campaign.truth_dir)
+    if (disp["source"] != "measured").any():
+        metrics["gap_filling"] = fill_metrics(disp, truth)
     # the restoration ablation (restore.ablation: stages/restore/ablation.parquet), when the restore step ran it
     restoration = restoration_metrics(campaign, paths.restore_dir, dets, infos, sync, windows)
     if restoration:
         metrics["restoration"] = restoration
     if params["metrics"].get("virtual_gaps", True) and all(k in windows for k in ("mild", "severe")):
-        from .fill import virtual_gap_metrics
-
-        truth = None
-        if with_truth and campaign.truth_dir is not None:
-            from .evaluate import load_truth_motion
-
-            truth = load_truth_motion(campaign.truth_dir)
-        from .params import DEFAULT_PARAMS
-
         sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
         vg = virtual_gap_metrics(campaign, disp, [windows["mild"][0], windows["severe"][1]], sp, truth)
         if vg:
