@@ -37,7 +37,7 @@ from prefect.futures import wait
 
 from flows.campaign import MERGE_STEPS
 from shakecam.errors import CampaignError
-from shakecam.io import read_json, write_json
+from shakecam.io import read_json, sha256_file, write_json
 from shakecam.pipeline import StagePaths
 from tasks import steps
 
@@ -102,14 +102,6 @@ def _submit_step(step: str, campaign_dir: str, results_dir: str, params: dict, e
 # ------------------------------------------------------------------------- fingerprints, manifests
 def _sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
-
-
-def _sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def hash_json(obj) -> str:
@@ -253,7 +245,7 @@ def _output_files(results_dir: Path, outputs) -> dict[str, str]:
         for f in files:
             if f.name.startswith(".") or f.name.endswith((".timing.json", ".done.json")):
                 continue
-            out[str(f.relative_to(results_dir))] = _sha256_file(f)
+            out[str(f.relative_to(results_dir))] = sha256_file(f)
     return out
 
 

@@ -19,7 +19,7 @@ from . import clocks
 from .campaign import Campaign, load_campaign
 from .errors import CampaignError
 from .geometry import CameraModel
-from .io import read_json, read_parquet, write_json, write_parquet
+from .io import read_json, read_parquet, sha256_file, write_json, write_parquet
 from .measure import fit_pose, multi_view_displacement, single_view_displacement, table_motion
 
 log = logging.getLogger(__name__)
@@ -405,9 +405,7 @@ def provenance(params: dict) -> dict:
     model = Path(params.get("restore", {}).get("deblur_model") or DEFAULT_PARAMS["restore"]["deblur_model"])
     card = model.with_suffix(".json")
     if model.is_file():
-        import hashlib
-
-        out["deblur_model"] = {"path": str(model), "sha256": hashlib.sha256(model.read_bytes()).hexdigest(),
+        out["deblur_model"] = {"path": str(model), "sha256": sha256_file(model),
                                "used": "ldd" in params.get("restore", {}).get("methods", [])}
         if card.is_file():
             c = read_json(card)

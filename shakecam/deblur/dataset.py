@@ -53,6 +53,7 @@ import numpy as np
 
 from ..simulate.render import CameraRenderer, bt709_oetf
 from ..simulate.writer import X264_OPTIONS
+from ..io import sha256_file
 
 log = logging.getLogger(__name__)
 
@@ -366,14 +367,6 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp.replace(path)
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def content_hash(shards: dict[str, str]) -> str:
     """sha256 over the sorted ``name:sha256`` lines of the shards."""
     return hashlib.sha256("".join(f"{k}:{shards[k]}\n" for k in sorted(shards)).encode()).hexdigest()
@@ -420,7 +413,7 @@ def make_dataset(name: str, out_root: str | Path = "data/datasets", n_train: int
             arrays = generate_shard(p, seed, si, k, m)
             fname = f"{split}-{k:03d}.npz"
             _write_npz(out / fname, arrays)
-            shards[fname] = _sha256(out / fname)
+            shards[fname] = sha256_file(out / fname)
             log.info("dataset %s: %s (%d samples, %.1f s)", name, fname, m, time.perf_counter() - t0)
     manifest = {
         "name": name,
