@@ -45,7 +45,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shakecam import smooth  # noqa: E402
-from shakecam.fill import select_and_fit  # noqa: E402
+from shakecam.fill import PAPER_MASK_FRACTIONS, peak_mask, select_and_fit  # noqa: E402
 from shakecam.params import DEFAULT_PARAMS  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
@@ -54,7 +54,6 @@ log = logging.getLogger("bench_gapfill")
 FPS_HZ = 60000.0 / 1001.0
 EXPOSURE_S = 1.0 / 165.0
 PAPER = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.640}}
-PAPER_FRACTIONS = {"medium": 0.1222, "severe": 0.3889}
 PAPER_THRESHOLDS_MM = {"medium": 10.0, "severe": 15.0}
 
 
@@ -90,9 +89,9 @@ def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np
     out = {}
     for sev, thr in PAPER_THRESHOLDS_MM.items():
         out[f"{sev} |d|>{thr:g} mm (as written)"] = (inside & (a > thr), f"|d| > {thr:g} mm")
-    for sev, frac in PAPER_FRACTIONS.items():
-        thr = float(np.quantile(a[inside], 1.0 - frac))
-        out[f"{sev} {100 * frac:.2f} % (paper fraction)"] = (inside & (a > thr), f"|d| > {thr:.1f} mm")
+    for sev, frac in PAPER_MASK_FRACTIONS.items():
+        mask, thr = peak_mask(t_s, d_mm, window_s, frac)  # the pipeline's own virtual-gap mask
+        out[f"{sev} {100 * frac:.2f} % (paper fraction)"] = (mask, f"|d| > {thr:.1f} mm")
     return out
 
 
