@@ -31,11 +31,16 @@ smooth:
   offset: false
   heldout_fraction: 0.1
   heldout_near_gaps_s: 0.5
+  heldout_near_gaps_periods: 1.0
   seed: 0
   maxiter: 40
   em_iterations: 5
   min_r_mm2: 1.0e-4
   gap_std_scale_range: [0.05, 20.0]
+  calibration_phase_tolerance: 0.3
+  gap_std_scale_relative: true
+  gap_std_scale_method: conformal
+  gap_std_scale_quantile: 0.05
 metrics:
   windows: auto
   virtual_gaps: true

@@ -3,6 +3,7 @@
 Usage::
 
     .venv/bin/python bench/bench_gapfill.py [--noise-mm 0.05] [--seed 0] [--fast]
+    .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6   # calibration spread over noise seeds
 
 The demo frame (``structure.aluminium_three_story()``, f1 = 5.5 Hz, 2 % damping) is
 driven by the demo excitation (``structure.demo_excitation()``: 15 s velocity-limited
@@ -45,7 +46,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shakecam import smooth  # noqa: E402
-from shakecam.fill import PAPER_MASK_FRACTIONS, peak_mask, select_and_fit  # noqa: E402
+from shakecam.fill import PAPER_MASK_FRACTIONS, peak_mask, rest_noise_mm2, select_and_fit  # noqa: E402
 from shakecam.params import DEFAULT_PARAMS  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
@@ -100,7 +101,8 @@ def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask:
     held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed), scored
     like :func:`shakecam.smooth.masked_experiment` rows."""
     sp = DEFAULT_PARAMS["smooth"]
-    (r,), (scores,) = select_and_fit(t_s, y_obs[None], list(sp["candidates"]), f_hz, sp)
+    floor = rest_noise_mm2(y_obs[t_s < 1.0], sp)  # the first second is at rest, like the smooth step's
+    (r,), (scores,) = select_and_fit(t_s, y_obs[None], list(sp["candidates"]), f_hz, sp, r_floor_mm2=[floor])
     e_kf = r.filtered_mean_mm[mask] - truth_mm[mask]
     e = r.mean_mm[mask] - truth_mm[mask]
     log.info("pipeline selection: %s (held-out %s)", r.model_name, {k: round(v, 3) for k, v in scores.items()})
@@ -147,6 +149,25 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
     return pd.concat(rows, ignore_index=True)
 
 
+def coverage_over_seeds(noise_mm: float, n_seeds: int) -> pd.DataFrame:
+    """The smooth step's own selection and calibration on the paper-fraction masks, noise seeds 0..n-1:
+    RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread)."""
+    t, d, window, _ = roof_record()
+    rows = []
+    for seed in range(n_seeds):
+        rng = np.random.default_rng(seed)
+        y = d + noise_mm * rng.standard_normal(t.size)
+        for sev, frac in PAPER_MASK_FRACTIONS.items():
+            mask, _ = peak_mask(t, d, window, frac)
+            y_obs = np.where(mask, np.nan, y)
+            row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1))
+            rows.append(dict(seed=seed, mask=sev, n=row["n_masked"], model=row["fitted"],
+                             rts_rmse_mm=row["rts_rmse_mm"], coverage_2sigma=row["coverage_2sigma"],
+                             mean_std_mm=row["mean_std_mm"], gap_std_scale=row["gap_std_scale"]))
+            log.info("seed %d %s: %s", seed, sev, rows[-1])
+    return pd.DataFrame(rows)
+
+
 def format_table(tab: pd.DataFrame) -> str:
     """Markdown table: mask, model (fitted), KF / RTS RMSE over masked samples, coverage, mean std."""
     lines = ["| mask (fraction of window) | model -> fitted | KF RMSE (mm) | RTS RMSE (mm) | RTS max (mm) "
@@ -170,16 +191,35 @@ def format_table(tab: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def _has_tabulate() -> bool:
+    try:
+        import tabulate  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--noise-mm", type=float, default=0.05, help="measurement noise std (mm)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--fast", action="store_true", help="skip the slowest model (auto with ML frequencies)")
     ap.add_argument("--csv", type=Path, default=None, help="also write the full table as CSV")
+    ap.add_argument("--coverage-seeds", type=int, default=0, metavar="N",
+                    help="instead: the pipeline selection's RMSE and coverage over noise seeds 0..N-1")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("shakecam.smooth").setLevel(logging.WARNING)
+    logging.getLogger("shakecam.fill").setLevel(logging.WARNING)
     t0 = time.perf_counter()
+    if args.coverage_seeds:
+        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds)
+        print(tab.to_markdown(index=False, floatfmt=".3f") if _has_tabulate() else tab.to_string(index=False))
+        for sev, g in tab.groupby("mask", sort=False):
+            print(f"{sev}: RMSE mean {g['rts_rmse_mm'].mean():.3f} mm, coverage mean {g['coverage_2sigma'].mean():.3f} "
+                  f"(min {g['coverage_2sigma'].min():.3f}, max {g['coverage_2sigma'].max():.3f})")
+        print(f"\n({time.perf_counter() - t0:.0f} s; noise {args.noise_mm} mm)")
+        return 0
     tab = run(args.noise_mm, args.seed, args.fast)
     print(format_table(tab))
     if args.csv:

@@ -276,6 +276,17 @@ def _rest_noise_mm2(measured: pd.DataFrame, tag_id: int, views: list[str], rest_
     return out
 
 
+def rest_noise_mm2(y_rest: np.ndarray, sp: dict) -> float:
+    """Noise variance of a series at rest (mm^2): ``(1.4826 MAD)^2`` of its finite samples (at least 5),
+    floored at ``smooth.min_r_mm2``; the floor alone when there are too few."""
+    v = np.asarray(y_rest, float)
+    v = v[np.isfinite(v)]
+    floor = float(sp["min_r_mm2"])
+    if v.size < 5:
+        return floor
+    return max((1.4826 * float(np.median(np.abs(v - np.median(v))))) ** 2, floor)
+
+
 # ------------------------------------------------------------------------- model selection
 def _runs(mask: np.ndarray) -> np.ndarray:
     """Lengths of the runs of True in a 1-D bool array."""
@@ -285,7 +296,8 @@ def _runs(mask: np.ndarray) -> np.ndarray:
 
 
 def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
-                        near_gaps_samples: float = 0.0) -> np.ndarray:
+                        near_gaps_samples: float = 0.0, y_mm: np.ndarray | None = None,
+                        phase_tolerance: float = 0.0, half_window: int = 15) -> np.ndarray:
     """Held-out runs of observed steps like the record's own gaps: their lengths, and near them.
 
     :func:`shakecam.smooth.heldout_mask` holds out runs of 1-8 samples anywhere; a model
@@ -300,6 +312,16 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
     an observed stretch with an observed, not held-out neighbour on both sides (it does
     not lengthen a real gap).
 
+    With ``y_mm`` and ``phase_tolerance > 0`` each run mirrors one real gap (drawn
+    length-biased): its length, and where in the oscillation it sits. A gap over a peak
+    has both observed neighbours far out on the same side of the local mean; one over a
+    zero crossing has them near it, on opposite sides. With ``z`` the neighbours'
+    deviations from the local mean in units of the local RMS (``+-half_window`` steps),
+    the feature is ``(|z_before + z_after| / 2, |z_before - z_after| / 2)``, and a start
+    is weighted by ``exp(-|feature - gap's feature|^2 / (2 phase_tolerance^2))``. Runs
+    held out at other phases than the gaps are easier (or harder) to fill than the gaps
+    and bias the calibration of :func:`gap_std_scale`.
+
     Parameters
     ----------
     observed : (N,) bool
@@ -310,6 +332,12 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
         Seed for ``numpy.random.default_rng``.
     near_gaps_samples : float
         Decay length (samples) of the preference for starts near real gaps; 0 = uniform.
+    y_mm : (N,), optional
+        The series (NaN where not observed), for phase matching.
+    phase_tolerance : float
+        Width of the phase match (units of local RMS); 0 = no phase matching.
+    half_window : int
+        Half-width (steps) of the local mean and RMS.
 
     Returns
     -------
@@ -338,19 +366,62 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
     weights = lengths / lengths.sum()
     rng = np.random.default_rng(seed)
     target = int(round(fraction * obs.sum()))
+    phase = None
+    if y_mm is not None and phase_tolerance > 0 and lengths.size and int(np.sum(~obs[first:last + 1])) > 0:
+        z = _local_z(np.where(obs, np.asarray(y_mm, float), np.nan), max(int(half_window), 1))
+        m = np.concatenate([[False], ~obs[first:last + 1], [False]])
+        e = np.flatnonzero(np.diff(m.astype(np.int8)))
+        g_start, g_len = first + e[0::2], e[1::2] - e[0::2]
+        gap_feat = _phase_feature(z[g_start - 1], z[g_start + g_len])
+        ok = np.all(np.isfinite(gap_feat), axis=1)
+        if ok.any():
+            g_len, gap_feat = g_len[ok], gap_feat[ok]
+            cand = {}
+            for L in np.unique(g_len):
+                after = np.minimum(starts + L, obs.size - 1)
+                cand[int(L)] = _phase_feature(z[starts - 1], z[after])
+            phase = (g_len, gap_feat, g_len / g_len.sum(), cand)
     for _ in range(50 * max(target, 1)):
         if held.sum() >= target:
             break
-        L = int(rng.choice(lengths, p=weights))
-        start = int(rng.choice(starts, p=w))
+        if phase is None:
+            L = int(rng.choice(lengths, p=weights))
+            p = w
+        else:
+            g_len, gap_feat, g_w, cand = phase
+            g = int(rng.choice(g_len.size, p=g_w))
+            L = int(g_len[g])
+            d2 = np.sum((cand[L] - gap_feat[g]) ** 2, axis=1)
+            p = w * np.exp(-0.5 * np.where(np.isfinite(d2), d2, np.inf) / phase_tolerance ** 2)
+            if not p.sum() > 0:
+                continue
+            p = p / p.sum()
+        start = int(rng.choice(starts, p=p))
         win = slice(start - 1, start + L + 1)
         if start + L <= last and obs[win].all() and not held[win].any():
             held[start:start + L] = True
     return held
 
 
-def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, sp: dict
-                   ) -> tuple[list[smooth.SmoothResult], list[dict]]:
+def _local_z(y: np.ndarray, half: int) -> np.ndarray:
+    """Deviation from the local mean in units of the local RMS about it (+-half steps, NaN-aware)."""
+    fin = np.isfinite(y)
+    v = np.where(fin, y, 0.0)
+    k = np.ones(2 * half + 1)
+    n = np.convolve(fin.astype(float), k, mode="same")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.convolve(v, k, mode="same") / n
+        var = np.convolve(v * v, k, mode="same") / n - mean ** 2
+        return np.where(fin, (y - mean) / np.sqrt(np.maximum(var, 1e-300)), np.nan)
+
+
+def _phase_feature(z_before: np.ndarray, z_after: np.ndarray) -> np.ndarray:
+    """(|zb + za| / 2, |zb - za| / 2): over a peak (large, small), over a zero crossing (small, large)."""
+    return np.column_stack([np.abs(z_before + z_after) / 2, np.abs(z_before - z_after) / 2])
+
+
+def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, sp: dict,
+                   r_floor_mm2: np.ndarray | None = None) -> tuple[list[smooth.SmoothResult], list[dict]]:
     """Model kind per series by held-out predictive likelihood on gap-like runs, then ML on all data.
 
     Every candidate is fitted (batched :func:`shakecam.smooth.smooth_tracks`) on the record
@@ -376,6 +447,8 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
         Oscillator frequencies (Hz).
     sp : dict
         The ``smooth`` parameters.
+    r_floor_mm2 : (B,), optional
+        Lower bounds of each series' noise variance (mm^2), e.g. its noise at rest.
 
     Returns
     -------
@@ -388,51 +461,107 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
               offset=bool(sp["offset"]), fit_modal=bool(sp["fit_modal"]), seed=int(sp["seed"]),
               maxiter=int(sp["maxiter"]))
     B = y_mm.shape[0]
-    if len(kinds) == 1:
-        return smooth.smooth_tracks(t_s, y_mm, model=kinds[0], **kw), [{} for _ in range(B)]
+    floor = None if r_floor_mm2 is None else np.broadcast_to(np.asarray(r_floor_mm2, float), (B,))
     obs = np.isfinite(y_mm)
-    near = float(sp["heldout_near_gaps_s"]) / float(np.median(np.diff(t_s)))
-    held = np.array([gap_matched_heldout(obs[b], float(sp["heldout_fraction"]), int(sp["seed"]) + b, near)
-                     for b in range(B)])
-    y_train = np.where(held, np.nan, y_mm)
-    n_held = held.sum(axis=1)
-    scores = {}
-    scales: dict[str, np.ndarray] = {}
-    for k in kinds:
-        fits = smooth.smooth_tracks(t_s, y_train, model=k, **kw)
-        sc = np.zeros(B)
-        for b, f in enumerate(fits):
-            if n_held[b] == 0:
-                sc[b] = 0.0 if k == kinds[0] else -np.inf  # nothing held out: the first kind
-                continue
-            var = f.std_mm[held[b]] ** 2 + float(np.mean(f.model.params["r_mm2"]))
-            e = y_mm[b, held[b]] - f.mean_mm[held[b]]
-            sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
-        scores[k] = sc
-        log.info("smooth: held-out marginal log-density %s: %s nats/sample", k, np.round(sc, 3).tolist())
-        scales[k] = np.array([gap_std_scale(y_mm[b], f, held[b], sp) for b, f in enumerate(fits)])
-    best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
+    dt = float(np.median(np.diff(t_s)))
+    half = _motion_window(freqs, dt)
+    periods = sp.get("heldout_near_gaps_periods")
+    f_lo = np.asarray(freqs if freqs is not None else [], float).ravel()
+    f_lo = f_lo[np.isfinite(f_lo) & (f_lo > 0)]
+    if periods and f_lo.size:
+        near = float(periods) / (float(f_lo.min()) * dt)  # periods of the lowest oscillator frequency
+    else:
+        near = float(sp["heldout_near_gaps_s"]) / dt
+    frac, seed = float(sp["heldout_fraction"]), int(sp["seed"])
+    scores: dict[str, np.ndarray] = {}
+    sel_fits: dict[str, list] = {}
+    held = np.zeros_like(obs)
+    if len(kinds) > 1:
+        held = np.array([gap_matched_heldout(obs[b], frac, seed + b, near) for b in range(B)])
+        y_train = np.where(held, np.nan, y_mm)
+        n_held = held.sum(axis=1)
+        for k in kinds:
+            fits = smooth.smooth_tracks(t_s, y_train, model=k, r_floor_mm2=floor, **kw)
+            sc = np.zeros(B)
+            for b, f in enumerate(fits):
+                if n_held[b] == 0:
+                    sc[b] = 0.0 if k == kinds[0] else -np.inf  # nothing held out: the first kind
+                    continue
+                var = f.std_mm[held[b]] ** 2 + float(np.mean(f.model.params["r_mm2"]))
+                e = y_mm[b, held[b]] - f.mean_mm[held[b]]
+                sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
+            scores[k] = sc
+            sel_fits[k] = fits
+            log.info("smooth: held-out marginal log-density %s: %s nats/sample", k, np.round(sc, 3).tolist())
+        best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
+    else:
+        best = np.array([kinds[0]] * B)
+    # Calibration of the filled samples' std: on runs that mirror the gaps (length, phase), with
+    # the chosen kind fitted without them (the selection's runs when phase matching is off).
+    tol = float(sp.get("calibration_phase_tolerance", 0.0) or 0.0)
+    calibrate = sp.get("gap_std_scale_range") is not None
+    held_c = held
+    if calibrate and (tol > 0 or len(kinds) == 1):
+        held_c = np.array([gap_matched_heldout(obs[b], frac, seed + b, near, y_mm=y_mm[b], phase_tolerance=tol,
+                                               half_window=half) for b in range(B)])
     results: list = [None] * B
     for k in kinds:
         sel = np.flatnonzero(best == k)
-        if sel.size:
-            for b, r in zip(sel, smooth.smooth_tracks(t_s, y_mm[sel], model=k, **kw)):
-                r.gap_std_scale = float(scales[k][b])
-                results[b] = r
+        if not sel.size:
+            continue
+        fl = None if floor is None else floor[sel]
+        scale = np.ones(sel.size)
+        if calibrate:
+            if held_c is held and k in sel_fits:
+                cal = [sel_fits[k][b] for b in sel]
+            else:
+                cal = smooth.smooth_tracks(t_s, np.where(held_c[sel], np.nan, y_mm[sel]), model=k, r_floor_mm2=fl,
+                                           **kw)
+            scale = np.array([gap_std_scale(y_mm[b], f, held_c[b], sp, half_window=half) for b, f in zip(sel, cal)])
+        for j, (b, r) in enumerate(zip(sel, smooth.smooth_tracks(t_s, y_mm[sel], model=k, r_floor_mm2=fl, **kw))):
+            r.gap_std_scale = float(scale[j])
+            results[b] = r
     log.info("smooth: std scale on filled steps (held-out calibration) %s",
              np.round([r.gap_std_scale for r in results], 3).tolist())
-    return results, [{k: float(scores[k][b]) for k in kinds} for b in range(B)]
+    return results, [{k: float(scores[k][b]) for k in kinds} if scores else {} for b in range(B)]
 
 
-def _local_rms(y: np.ndarray, half: int) -> np.ndarray:
-    """RMS about the median of the observed samples within +-half steps of each step (NaN-aware)."""
-    v = np.where(np.isfinite(y), y - np.nanmedian(y), 0.0)
-    w = np.isfinite(y).astype(float)
+def _motion_window(freqs, dt_s: float) -> int:
+    """Half-width (steps) for the local motion level: one period of the lowest oscillator frequency, else 15."""
+    f = np.asarray(freqs if freqs is not None else [], float).ravel()
+    f = f[np.isfinite(f) & (f > 0)]
+    if f.size == 0 or not dt_s > 0:
+        return 15
+    return int(np.clip(round(1.0 / (float(f.min()) * dt_s)), 5, 300))
+
+
+def _local_level(y: np.ndarray, half: int) -> np.ndarray:
+    """Local motion level: std of the observed samples within +-half steps of each step (NaN-aware)."""
+    fin = np.isfinite(y)
+    v = np.where(fin, y, 0.0)
     k = np.ones(2 * half + 1)
-    num = np.convolve(v * v, k, mode="same")
-    den = np.convolve(w, k, mode="same")
+    n = np.convolve(fin.astype(float), k, mode="same")
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.sqrt(num / den)
+        mean = np.convolve(v, k, mode="same") / n
+        return np.sqrt(np.maximum(np.convolve(v * v, k, mode="same") / n - mean ** 2, 0.0))
+
+
+def _gap_level(y_mm: np.ndarray, held: np.ndarray, half: int) -> tuple[np.ndarray, float]:
+    """Local motion level with the held-out samples removed, and its median over the real interior gaps
+    (NaN without interior gaps)."""
+    obs = np.isfinite(y_mm) | held
+    level = _local_level(np.where(held, np.nan, y_mm), max(half, 1))
+    idx = np.flatnonzero(obs)
+    gap = np.zeros(obs.size, bool)
+    if idx.size:
+        gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
+    return level, (float(np.nanmedian(level[gap])) if gap.any() else float("nan"))
+
+
+def _run_slices(mask: np.ndarray) -> list[slice]:
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    e = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return [slice(int(a), int(b)) for a, b in zip(e[0::2], e[1::2])]
 
 
 def _runs_moving_like_the_gaps(y_mm: np.ndarray, held: np.ndarray, half: int) -> np.ndarray:
@@ -440,30 +569,21 @@ def _runs_moving_like_the_gaps(y_mm: np.ndarray, held: np.ndarray, half: int) ->
 
     A run held out where the structure is at rest says nothing about a gap at resonance
     (on a 4 s record with 40 % of its motion masked, such runs set the std 10x too small).
-    Motion level = RMS of the observed samples within +-``half`` steps. Without interior
+    Motion level = std of the observed samples within +-``half`` steps. Without interior
     gaps every run is kept.
     """
-    obs = np.isfinite(y_mm) | held
-    y = np.where(held, np.nan, y_mm)
-    level = _local_rms(y, max(half, 1))
-    idx = np.flatnonzero(obs)
-    if idx.size == 0:
+    level, ref = _gap_level(y_mm, held, half)
+    if not np.isfinite(ref):
         return held
-    gap = np.zeros(y.size, bool)
-    gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
-    if not gap.any():
-        return held
-    ref = float(np.nanmedian(level[gap]))
     out = held.copy()
-    m = np.concatenate([[False], held, [False]])
-    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
-    for a, b in zip(edges[0::2], edges[1::2]):
-        if not np.nanmean(level[a:b]) >= 0.5 * ref:
-            out[a:b] = False
+    for sl in _run_slices(held):
+        if not np.nanmean(level[sl]) >= 0.5 * ref:
+            out[sl] = False
     return out
 
 
-def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, sp: dict) -> float:
+def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, sp: dict,
+                  half_window: int | None = None) -> float:
     """Calibration factor for the std of filled samples, from held-out gap-like runs.
 
     The model's smoother std on a gap assumes its process noise is white and stationary.
@@ -471,12 +591,24 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
     gap than white forcing of the same power): in the paper's virtual experiment on the
     demo roof the +-2 sigma band covered 100 % of the truth with a std 3-7x the actual
     error. On the held-out runs ``e = y - m`` has ``E[e^2] = c^2 s^2 + r`` (truth error
-    scaled by c, plus measurement noise), so ``c^2 = (sum e^2 - n r) / sum s^2``. Errors
-    within a run are correlated, so the evidence is about one degree of freedom per run:
-    the one-sided 95 % upper confidence bound of ``c^2`` is used (bands never narrower
-    than the runs support). Clipped to ``smooth.gap_std_scale_range``. Never by truth.
-    (Pooling the estimate over a campaign's series was tried: worse, because the quiet
-    axes' runs pull it down.)
+    scaled by c, plus measurement noise), so ``c^2 = (sum e^2 - n r) / sum s^2``.
+
+    * ``smooth.gap_std_scale_relative``: the error of a fill across a gap grows with the
+      motion's amplitude there (an amplitude or phase error of the model is a share of
+      the motion), while held-out runs lie where it moves less than in the gaps (the
+      gaps are where it moves most). Each run's ``e^2 - r`` is scaled by
+      ``(gaps' level / run's level)^2`` (clipped to 1/4..4), level = local std.
+    * ``smooth.gap_std_scale_method``: ``"conformal"`` (default) takes ``c`` so that
+      ``+-2 c s`` covers 95.45 % of the held-out samples (split-conformal: the
+      ``ceil((n + 1) 0.9545)``-th smallest ``sqrt(e^2 - r) / s``). It aims at the coverage
+      itself, so heavy tails (a few runs over a peak filled badly) widen the band as
+      they should; the RMS estimate below does not see them. ``"chi2"``: ``c^2`` from the
+      RMS, taken at quantile ``smooth.gap_std_scale_quantile`` of its chi-square
+      confidence distribution with one degree of freedom per run (errors within a run
+      are correlated; 0.5: median-unbiased, 0.05: the one-sided 95 % upper bound).
+
+    Clipped to ``smooth.gap_std_scale_range``. Never by truth. (Pooling the estimate
+    over a campaign's series was tried: worse, because the quiet axes' runs pull it down.)
 
     Parameters
     ----------
@@ -488,6 +620,8 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
         Held-out steps.
     sp : dict
         The ``smooth`` parameters (``gap_std_scale_range``: (lo, hi); null = no calibration).
+    half_window : int, optional
+        Half-width (steps) of the local motion level (default 15).
 
     Returns
     -------
@@ -497,16 +631,32 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
     rng_c = sp.get("gap_std_scale_range")
     if rng_c is None or not np.any(held):
         return 1.0
-    held = _runs_moving_like_the_gaps(y_mm, held, int(round(float(sp.get("calibration_window_samples", 15)))))
-    if _runs(held).size < 3:
+    half = int(half_window) if half_window else 15
+    held = _runs_moving_like_the_gaps(y_mm, held, half)
+    runs = _run_slices(held)
+    if len(runs) < 3:
         return 1.0  # no held-out run where the structure moves as it does in the gaps: keep the model's std
-    e2 = (y_mm[held] - fit.mean_mm[held]) ** 2
-    s2 = fit.std_mm[held] ** 2
+    e2 = (y_mm - fit.mean_mm) ** 2
+    s2 = fit.std_mm ** 2
     r = float(np.mean(fit.model.params["r_mm2"]))
-    if not (np.all(np.isfinite(e2)) and np.all(np.isfinite(s2))) or np.sum(s2) <= 0:
+    if not (np.all(np.isfinite(e2[held])) and np.all(np.isfinite(s2[held]))) or np.sum(s2[held]) <= 0:
         return 1.0
-    n_runs = max(int(_runs(held).size), 1)
-    c2 = (float(np.sum(e2)) - held.sum() * r) / float(np.sum(s2)) * n_runs / float(stats.chi2.ppf(0.05, n_runs))
+    if sp.get("gap_std_scale_relative", False):
+        level, ref = _gap_level(y_mm, held, half)
+        gain = np.array([np.clip((ref / np.nanmean(level[sl])) ** 2, 0.25, 4.0) if np.isfinite(ref) else 1.0
+                         for sl in runs])
+    else:
+        gain = np.ones(len(runs))
+    if sp.get("gap_std_scale_method", "chi2") == "conformal":
+        # split-conformal: the factor that makes +-2 c s cover 95.4 % of the held-out samples
+        score = np.sort(np.concatenate([np.sqrt(g * np.maximum(e2[sl] - r, 0.0) / np.maximum(s2[sl], 1e-300))
+                                        for g, sl in zip(gain, runs)]))
+        k = min(int(np.ceil((score.size + 1) * 0.9545)), score.size) - 1
+        c2 = (score[k] / 2.0) ** 2
+    else:
+        num = sum(g * (float(np.sum(e2[sl])) - (sl.stop - sl.start) * r) for g, sl in zip(gain, runs))
+        q = float(sp.get("gap_std_scale_quantile", 0.05))
+        c2 = num / float(np.sum(s2[held])) * len(runs) / float(stats.chi2.ppf(q, len(runs)))
     lo, hi = float(rng_c[0]), float(rng_c[1])
     return float(np.clip(np.sqrt(max(c2, 0.0)), lo, hi))
 
@@ -676,7 +826,11 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     results: list[smooth.SmoothResult] = []
     heldout: list[dict] = []
     if series:
-        results, heldout = select_and_fit(t_nom, np.stack(fit_cols), kinds, freqs, sp)
+        # noise floor of each fitted series: its views' noise at rest (ML otherwise lets r -> 0)
+        r_floor = np.array([np.fmax(np.nanmin(np.append(rest_r[tid][:, a], np.inf)), float(sp["min_r_mm2"]))
+                            if np.isfinite(rest_r[tid][:, a]).any() else float(sp["min_r_mm2"])
+                            for tid, a in series])
+        results, heldout = select_and_fit(t_nom, np.stack(fit_cols), kinds, freqs, sp, r_floor_mm2=r_floor)
     t_fit = time.perf_counter() - t_start
 
     # ---- per-view noise (EM) and the final pass on each tag's exact clock, batched by structure
@@ -967,7 +1121,7 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
             continue
         ym = np.where(mask, np.nan, y)
         f = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym, n_modes=int(sp["n_modes"]))
-        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp)
+        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y[t < t[0] + 1.0], sp)])
         e = r.mean_mm[mask] - ref[mask]
         sd = r.std_mm[mask] * r.gap_std_scale
         out[name] = {"threshold_mm": thr, "n": int(mask.sum()), "model": r.model_name,

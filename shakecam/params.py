@@ -96,6 +96,9 @@ DEFAULT_PARAMS: dict = {
         # (preference decaying over this many seconds; 0 = anywhere)
         "heldout_fraction": 0.1,
         "heldout_near_gaps_s": 0.5,
+        # ... or over this many periods of the lowest oscillator frequency when one is known
+        # (null: heldout_near_gaps_s)
+        "heldout_near_gaps_periods": 1.0,
         "seed": 0,
         "maxiter": 40,
         # EM iterations for the per-view noise variances, and their floor (mm^2)
@@ -104,6 +107,13 @@ DEFAULT_PARAMS: dict = {
         # +-2 sigma calibration of filled samples on held-out gap-like runs (fill.gap_std_scale);
         # null: the model's own std
         "gap_std_scale_range": [0.05, 20.0],
+        # calibration runs mirror the gaps' phase in the oscillation within this tolerance
+        # (local RMS units; 0: the selection's runs), errors scaled to the gaps' motion level,
+        # "conformal" (95.45 % of held-out samples inside +-2 std) or "chi2" (RMS at a quantile)
+        "calibration_phase_tolerance": 0.3,
+        "gap_std_scale_relative": True,
+        "gap_std_scale_method": "conformal",
+        "gap_std_scale_quantile": 0.05,
     },
     "metrics": {
         # "auto": three 1-s windows before the peak response of the uppermost level (the paper's

@@ -831,7 +831,7 @@ def _initial_guess(kind: str, p: dict[str, np.ndarray], t_s: np.ndarray, y: np.n
 
 def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
                free: Sequence[str], init: bool = True, maxiter: int = 40, groups: np.ndarray | None = None,
-               xtol: float = 1e-4) -> tuple[dict[str, np.ndarray], np.ndarray]:
+               xtol: float = 1e-4, r_floor_mm2: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Exact ML of the ``free`` parameters of a batch of series (batched modified Newton).
 
     Works on the natural logs of the parameters. Series ``b`` has its own parameters,
@@ -842,7 +842,8 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     step is Newton's with the Hessian's eigenvalues made positive plus a
     Levenberg-Marquardt term that grows on rejected steps (steps capped at 2 in
     log-space, projected on the bounds). A group stops when its accepted step is below
-    ``xtol`` (log units, i.e. relative) or its damping saturates.
+    ``xtol`` (log units, i.e. relative) or its damping saturates. ``r_floor_mm2`` (B,) or
+    (B, V): lower bounds of the noise variances (a group takes its first series' bound).
 
     Returns
     -------
@@ -865,6 +866,13 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     theta = np.concatenate([np.log(p[name][first]) for name in free], axis=1)  # (G, npar)
     bnd = np.array([np.concatenate([np.array(_bounds_for(name, p[name][g])) for name in free]) for g in first])
     lo, hi = bnd[..., 0], bnd[..., 1]
+    if r_floor_mm2 is not None and "r_mm2" in free:
+        j = sum(sizes[:free.index("r_mm2")])
+        V = sizes[free.index("r_mm2")]
+        fl = np.broadcast_to(np.asarray(r_floor_mm2, float).reshape(B, -1), (B, V))[first]
+        fl = np.log(np.clip(np.where(np.isfinite(fl), fl, 1e-8), 1e-8, 1e4))
+        lo[:, j:j + V] = np.maximum(lo[:, j:j + V], fl)
+        hi[:, j:j + V] = np.maximum(hi[:, j:j + V], lo[:, j:j + V])
     theta = np.clip(theta, lo, hi)
     center, scale = _data_scale(y)
     h = 1e-3
@@ -1222,7 +1230,7 @@ def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float 
 
 
 def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None, damping, offset: bool,
-              fit_modal: bool, maxiter: int, start: list | None = None):
+              fit_modal: bool, maxiter: int, start: list | None = None, r_floor_mm2: np.ndarray | None = None):
     """Fit one model kind to a batch y (B, N, V); freqs (B, M) or None; ``start``: (B,) models
     to warm-start from (no data-driven initial guess). Returns (B,) models, (B,) loglik."""
     B, N, V = y.shape
@@ -1241,7 +1249,8 @@ def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None,
     if kind == "paper_cv":
         ll = _run_batch(kind, False, p, t, y, store=False).loglik
         return [tmpl] * B, ll
-    pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=start is None, maxiter=maxiter)
+    pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=start is None, maxiter=maxiter,
+                        r_floor_mm2=r_floor_mm2)
     models = [tmpl.with_params(**{k: v[b] for k, v in pf.items()}) for b in range(B)]
     return models, ll
 
@@ -1250,7 +1259,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
                   modal_frequencies_hz: Sequence[float] | None = None, damping_ratios: float | Sequence[float] = 0.02,
                   n_modes: int = 1, offset: bool = False, fit_modal: bool | None = None,
                   candidates: Sequence[str] = ("wna", "wnj", "oscillators"), heldout_fraction: float = 0.1,
-                  seed: int = 0, maxiter: int = 40) -> list[SmoothResult]:
+                  seed: int = 0, maxiter: int = 40, r_floor_mm2: Sequence[float] | np.ndarray | None = None
+                  ) -> list[SmoothResult]:
     """Fit, select and smooth many series on one clock in a single batched pass.
 
     Parameters
@@ -1283,6 +1293,10 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         Seed of the held-out mask.
     maxiter : int
         Newton iteration limit per fit.
+    r_floor_mm2 : (B,) or (B, V), optional
+        Lower bounds of the fitted noise variances (mm^2), e.g. the noise measured at rest:
+        a flexible process model otherwise explains the noise as motion (ML drives ``r`` to
+        ~0) and a fill across a gap then extrapolates the neighbours' noise.
 
     Returns
     -------
@@ -1296,6 +1310,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
     if y.ndim != 3 or y.shape[1] != t.size:
         raise ValueError(f"y_mm: expected (B, {t.size}) or (B, {t.size}, V), got {np.shape(y_mm)}")
     B, N, V = y.shape
+    floor = None if r_floor_mm2 is None else np.broadcast_to(
+        np.asarray(r_floor_mm2, float).reshape(B, -1), (B, V))
     observed = ~np.all(np.isnan(y), axis=2)  # (B, N)
     if np.any(observed.sum(axis=1) < 8):
         raise ValueError("y_mm: every series needs at least 8 observed samples")
@@ -1324,7 +1340,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         y_train[held] = np.nan
         n_held = np.maximum(np.sum(~np.isnan(y) & held[:, :, None], axis=(1, 2)), 1)
         for k in kinds:
-            models, ll_train = _fit_kind(k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter)
+            models, ll_train = _fit_kind(k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter,
+                                         r_floor_mm2=floor)
             train_fit[k] = models
             p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
             ll_all = _run_batch(k, models[0].offset, p, t, y, store=False).loglik
@@ -1341,7 +1358,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
             continue
         fk = freqs[sel] if freqs is not None else None
         start = [train_fit[k][b] for b in sel] if k in train_fit else None
-        models, ll = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter, start=start)
+        models, ll = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter, start=start,
+                               r_floor_mm2=None if floor is None else floor[sel])
         p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
         res = _run_batch(k, models[0].offset, p, t, y[sel])
         h = models[0].h_row()

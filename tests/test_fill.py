@@ -320,3 +320,79 @@ def test_gap_std_scale_ignores_runs_held_out_at_rest():
     # the same runs where it moves: calibrated (errors 0 -> the lower clip)
     held_moving = np.roll(held, 300)
     assert gap_std_scale(y, fit, held_moving & np.isfinite(y), sp) == 0.05
+
+
+def test_gap_matched_heldout_mirrors_the_gaps_phase():
+    """Gaps over the peaks of an oscillation: phase-matched runs sit over peaks too, unmatched ones anywhere."""
+    from shakecam.fill import _run_slices, gap_matched_heldout
+
+    t = np.arange(1200) / 60.0
+    y = 30.0 * np.sin(2 * np.pi * 5.0 * t)  # 12 samples per period
+    obs = np.ones(t.size, bool)
+    peaks = np.flatnonzero((np.abs(y) > 29.0) & (t > 8.0) & (t < 12.0))
+    obs[peaks] = False  # runs of 1-3 samples centred on the peaks
+    ym = np.where(obs, y, np.nan)
+
+    def peak_share(held):
+        mid = np.array([np.abs(y[sl]).max() for sl in _run_slices(held)])
+        return float(np.mean(mid > 25.0))
+
+    plain = gap_matched_heldout(obs, 0.1, seed=1, near_gaps_samples=60.0)
+    matched = gap_matched_heldout(obs, 0.1, seed=1, near_gaps_samples=60.0, y_mm=ym, phase_tolerance=0.3,
+                                  half_window=12)
+    assert not (matched & ~obs).any() and matched.sum() > 0.05 * obs.sum()
+    assert peak_share(matched) > 0.75 > 0.5 > peak_share(plain)  # measured 0.84 and 0.36
+    np.testing.assert_array_equal(matched, gap_matched_heldout(obs, 0.1, seed=1, near_gaps_samples=60.0, y_mm=ym,
+                                                               phase_tolerance=0.3, half_window=12))
+
+
+def test_gap_std_scale_conformal_and_motion_level():
+    """Conformal c: +-2 c s covers 95.45 % of held-out errors drawn with a known c (Student-t tails too);
+    with errors proportional to the motion and runs held out where it moves 3/5 as much, the level
+    scaling recovers the gaps' c."""
+    from types import SimpleNamespace
+
+    from shakecam.fill import gap_std_scale
+
+    rng = np.random.default_rng(5)
+    n, c_true, r = 6000, 0.3, 1e-6
+    t = np.arange(n) / 60.0
+    amp = np.where(t < 50.0, 12.0, 20.0)  # gaps in the second half, moving 5/3 as much
+    signal = amp * np.sin(2 * np.pi * 2.0 * t)
+    held = np.zeros(n, bool)
+    for start in range(20, 2900, 25):
+        held[start:start + 3] = True
+    gaps = np.zeros(n, bool)
+    for start in range(3100, 5900, 40):
+        gaps[start:start + 3] = True
+    std = np.full(n, 1.0)
+    for normal, dist in ((True, rng.standard_normal), (False, lambda size: rng.standard_t(5, size) / np.sqrt(5 / 3))):
+        err = c_true * (amp / 20.0) * dist(n)  # the error grows with the motion
+        y = np.where(gaps, np.nan, signal + err)
+        fit = SimpleNamespace(mean_mm=signal, std_mm=std, model=SimpleNamespace(params={"r_mm2": np.array([r])}))
+        sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal",
+              "gap_std_scale_relative": True}
+        c = gap_std_scale(y, fit, held, sp, half_window=30)
+        # 95.45 % of |e| / s below 2 c at the gaps' level: c = c_true for a normal, wider for t tails
+        q = np.quantile(np.abs(err[held] * 20.0 / 12.0), 0.9545) / 2.0
+        assert c == pytest.approx(q, rel=0.05)
+        if normal:
+            assert c == pytest.approx(c_true, rel=0.1)
+        else:  # same variance, heavier tails: a wider band
+            assert c > 1.1 * c_true
+        # without the level scaling the runs moving less say 3/5 of it
+        c_plain = gap_std_scale(y, fit, held, dict(sp, gap_std_scale_relative=False), half_window=30)
+        assert c_plain == pytest.approx(c * 0.6, rel=0.05)
+
+
+def test_smooth_tracks_noise_floor():
+    """A floor on r holds in the fit (ML on a flexible model otherwise drives r to ~0 on a chirp)."""
+    from shakecam import smooth
+
+    t = np.arange(600) / 60.0
+    rng = np.random.default_rng(2)
+    y = 20 * np.sin(2 * np.pi * (1.0 + 0.3 * t) * t) + 0.05 * rng.standard_normal(t.size)
+    (free,) = smooth.smooth_tracks(t, y[None], model="wna")
+    (floored,) = smooth.smooth_tracks(t, y[None], model="wna", r_floor_mm2=[0.01])
+    assert float(floored.model.params["r_mm2"][0]) >= 0.01 * (1 - 1e-9)
+    assert float(floored.model.params["r_mm2"][0]) > float(free.model.params["r_mm2"][0])
