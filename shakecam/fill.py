@@ -288,11 +288,16 @@ def rest_noise_mm2(y_rest: np.ndarray, sp: dict) -> float:
 
 
 # ------------------------------------------------------------------------- model selection
+def _run_slices(mask: np.ndarray) -> list[slice]:
+    """The runs of True in a 1-D bool array, as slices."""
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    e = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return [slice(int(a), int(b)) for a, b in zip(e[0::2], e[1::2])]
+
+
 def _runs(mask: np.ndarray) -> np.ndarray:
     """Lengths of the runs of True in a 1-D bool array."""
-    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
-    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
-    return edges[1::2] - edges[0::2]
+    return np.array([sl.stop - sl.start for sl in _run_slices(mask)], int)
 
 
 def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
@@ -369,9 +374,9 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
     phase = None
     if y_mm is not None and phase_tolerance > 0 and lengths.size and int(np.sum(~obs[first:last + 1])) > 0:
         z = _local_z(np.where(obs, np.asarray(y_mm, float), np.nan), max(int(half_window), 1))
-        m = np.concatenate([[False], ~obs[first:last + 1], [False]])
-        e = np.flatnonzero(np.diff(m.astype(np.int8)))
-        g_start, g_len = first + e[0::2], e[1::2] - e[0::2]
+        gaps = _run_slices(~obs[first:last + 1])
+        g_start = first + np.array([g.start for g in gaps])
+        g_len = np.array([g.stop - g.start for g in gaps])
         gap_feat = _phase_feature(z[g_start - 1], z[g_start + g_len])
         ok = np.all(np.isfinite(gap_feat), axis=1)
         if ok.any():
@@ -403,16 +408,22 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
     return held
 
 
-def _local_z(y: np.ndarray, half: int) -> np.ndarray:
-    """Deviation from the local mean in units of the local RMS about it (+-half steps, NaN-aware)."""
+def _local_mean_std(y: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the observed samples within +-half steps of each step (NaN-aware)."""
     fin = np.isfinite(y)
     v = np.where(fin, y, 0.0)
     k = np.ones(2 * half + 1)
     n = np.convolve(fin.astype(float), k, mode="same")
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.convolve(v, k, mode="same") / n
-        var = np.convolve(v * v, k, mode="same") / n - mean ** 2
-        return np.where(fin, (y - mean) / np.sqrt(np.maximum(var, 1e-300)), np.nan)
+        return mean, np.sqrt(np.maximum(np.convolve(v * v, k, mode="same") / n - mean ** 2, 0.0))
+
+
+def _local_z(y: np.ndarray, half: int) -> np.ndarray:
+    """Deviation from the local mean in units of the local std about it (+-half steps); NaN where not observed."""
+    mean, std = _local_mean_std(y, half)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(np.isfinite(y), (y - mean) / np.maximum(std, 1e-150), np.nan)
 
 
 def _phase_feature(z_before: np.ndarray, z_after: np.ndarray) -> np.ndarray:
@@ -466,10 +477,9 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     dt = float(np.median(np.diff(t_s)))
     half = _motion_window(freqs, dt)
     periods = sp.get("heldout_near_gaps_periods")
-    f_lo = np.asarray(freqs if freqs is not None else [], float).ravel()
-    f_lo = f_lo[np.isfinite(f_lo) & (f_lo > 0)]
-    if periods and f_lo.size:
-        near = float(periods) / (float(f_lo.min()) * dt)  # periods of the lowest oscillator frequency
+    f_lo = _lowest_frequency(freqs)
+    if periods and f_lo is not None:
+        near = float(periods) / (f_lo * dt)  # periods of the lowest oscillator frequency
     else:
         near = float(sp["heldout_near_gaps_s"]) / dt
     frac, seed = float(sp["heldout_fraction"]), int(sp["seed"])
@@ -528,40 +538,29 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
 
 def _motion_window(freqs, dt_s: float) -> int:
     """Half-width (steps) for the local motion level: one period of the lowest oscillator frequency, else 15."""
+    f = _lowest_frequency(freqs)
+    if f is None or not dt_s > 0:
+        return 15
+    return int(np.clip(round(1.0 / (f * dt_s)), 5, 300))
+
+
+def _lowest_frequency(freqs) -> float | None:
+    """The lowest positive finite frequency (Hz) of ``freqs``, None without one."""
     f = np.asarray(freqs if freqs is not None else [], float).ravel()
     f = f[np.isfinite(f) & (f > 0)]
-    if f.size == 0 or not dt_s > 0:
-        return 15
-    return int(np.clip(round(1.0 / (float(f.min()) * dt_s)), 5, 300))
-
-
-def _local_level(y: np.ndarray, half: int) -> np.ndarray:
-    """Local motion level: std of the observed samples within +-half steps of each step (NaN-aware)."""
-    fin = np.isfinite(y)
-    v = np.where(fin, y, 0.0)
-    k = np.ones(2 * half + 1)
-    n = np.convolve(fin.astype(float), k, mode="same")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.convolve(v, k, mode="same") / n
-        return np.sqrt(np.maximum(np.convolve(v * v, k, mode="same") / n - mean ** 2, 0.0))
+    return float(f.min()) if f.size else None
 
 
 def _gap_level(y_mm: np.ndarray, held: np.ndarray, half: int) -> tuple[np.ndarray, float]:
     """Local motion level with the held-out samples removed, and its median over the real interior gaps
     (NaN without interior gaps)."""
     obs = np.isfinite(y_mm) | held
-    level = _local_level(np.where(held, np.nan, y_mm), max(half, 1))
+    level = _local_mean_std(np.where(held, np.nan, y_mm), max(half, 1))[1]  # local motion level
     idx = np.flatnonzero(obs)
     gap = np.zeros(obs.size, bool)
     if idx.size:
         gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
     return level, (float(np.nanmedian(level[gap])) if gap.any() else float("nan"))
-
-
-def _run_slices(mask: np.ndarray) -> list[slice]:
-    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
-    e = np.flatnonzero(np.diff(m.astype(np.int8)))
-    return [slice(int(a), int(b)) for a, b in zip(e[0::2], e[1::2])]
 
 
 def _runs_moving_like_the_gaps(y_mm: np.ndarray, held: np.ndarray, half: int) -> np.ndarray:
