@@ -1104,7 +1104,9 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
     dict
         Per mask: ``threshold_mm``, ``n``, ``model``, ``rmse_mm``, ``max_abs_mm``,
         ``coverage_2sigma``, ``mean_std_mm``, ``gap_std_scale``, ``reference``
-        ("truth" / "measured").
+        ("truth" / "measured"); with ``truth_mm`` also ``rmse_vs_measured_mm`` (the fill
+        against the masked measurements) and ``measurement_rmse_mm`` (their error
+        against truth).
     """
     t = np.asarray(t_s, float)
     y = np.asarray(y_mm, float)
@@ -1128,6 +1130,11 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
                      "coverage_2sigma": float(np.mean(np.abs(e) <= 2 * sd)), "mean_std_mm": float(np.mean(sd)),
                      "gap_std_scale": float(r.gap_std_scale),
                      "reference": "measured" if truth_mm is None else "truth"}
+        if truth_mm is not None:
+            # the split of the error against truth: the fill against the masked measurements (what
+            # held-out runs can see), and the measurements' own error there (what they cannot)
+            out[name]["rmse_vs_measured_mm"] = float(np.sqrt(np.mean((r.mean_mm[mask] - y[mask]) ** 2)))
+            out[name]["measurement_rmse_mm"] = float(np.sqrt(np.mean((y[mask] - ref[mask]) ** 2)))
     return out
 
 

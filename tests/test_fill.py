@@ -396,3 +396,25 @@ def test_smooth_tracks_noise_floor():
     (floored,) = smooth.smooth_tracks(t, y[None], model="wna", r_floor_mm2=[0.01])
     assert float(floored.model.params["r_mm2"][0]) >= 0.01 * (1 - 1e-9)
     assert float(floored.model.params["r_mm2"][0]) > float(free.model.params["r_mm2"][0])
+
+
+def test_virtual_gap_check_splits_the_error_against_truth():
+    """A measurement 1 % too large: at the masked peaks its own error is ~1 % of |d| (known), the fill
+    follows the measurements (small error against them), and the error against truth holds both."""
+    from shakecam.fill import PAPER_MASK_FRACTIONS, virtual_gap_check
+
+    t = np.arange(1200) / 60.0
+    truth = np.where(t > 2.0, 20.0 * np.sin(2 * np.pi * 2.0 * t), 0.0)
+    rng = np.random.default_rng(4)
+    y = 1.01 * truth + 0.02 * rng.standard_normal(t.size)
+    sp = merge_params(None)["smooth"]
+    out = virtual_gap_check(t, y, (12.0, 15.0), sp, truth_mm=truth)
+    for name, frac in PAPER_MASK_FRACTIONS.items():
+        v = out[name]
+        assert v["n"] == pytest.approx(frac * 180, abs=2)
+        masked = np.abs(truth[(t >= 12.0) & (t < 15.0)])
+        peak_err = 0.01 * np.sqrt(np.mean(np.sort(masked)[-v["n"]:] ** 2))
+        assert v["measurement_rmse_mm"] == pytest.approx(peak_err, rel=0.2)
+        assert v["rmse_vs_measured_mm"] < 0.5 * v["measurement_rmse_mm"]
+        assert v["rmse_mm"] == pytest.approx(v["measurement_rmse_mm"], abs=v["rmse_vs_measured_mm"] + 0.02)
+        assert v["reference"] == "truth" and 0.0 <= v["coverage_2sigma"] <= 1.0
