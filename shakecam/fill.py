@@ -599,7 +599,9 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
       ``(gaps' level / run's level)^2`` (clipped to 1/4..4), level = local std.
     * ``smooth.gap_std_scale_method``: ``"conformal"`` (default) takes ``c`` so that
       ``+-2 c s`` covers 95.45 % of the held-out samples (split-conformal: the
-      ``ceil((n + 1) 0.9545)``-th smallest ``sqrt(e^2 - r) / s``). It aims at the coverage
+      ``ceil((n + 1) 0.9545)``-th smallest ``sqrt(e^2 - r) / s``; with fewer than 21
+      samples that rank is past the last, and the model's band is only ever widened,
+      to the largest score, never narrowed). It aims at the coverage
       itself, so heavy tails (a few runs over a peak filled badly) widen the band as
       they should; the RMS estimate below does not see them. ``"chi2"``: ``c^2`` from the
       RMS, taken at quantile ``smooth.gap_std_scale_quantile`` of its chi-square
@@ -650,8 +652,13 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
         # split-conformal: the factor that makes +-2 c s cover 95.4 % of the held-out samples
         score = np.sort(np.concatenate([np.sqrt(g * np.maximum(e2[sl] - r, 0.0) / np.maximum(s2[sl], 1e-300))
                                         for g, sl in zip(gain, runs)]))
-        k = min(int(np.ceil((score.size + 1) * 0.9545)), score.size) - 1
-        c2 = (score[k] / 2.0) ** 2
+        k = int(np.ceil((score.size + 1) * 0.9545)) - 1
+        if k >= score.size:
+            # under 21 samples the 95.45 % quantile is unbounded (the conformal rule's +inf):
+            # too little evidence to narrow the model's band, only to widen it
+            c2 = max(1.0, float(score[-1]) / 2.0) ** 2
+        else:
+            c2 = (score[k] / 2.0) ** 2
     else:
         num = sum(g * (float(np.sum(e2[sl])) - (sl.stop - sl.start) * r) for g, sl in zip(gain, runs))
         q = float(sp.get("gap_std_scale_quantile", 0.05))

@@ -418,3 +418,25 @@ def test_virtual_gap_check_splits_the_error_against_truth():
         assert v["rmse_vs_measured_mm"] < 0.5 * v["measurement_rmse_mm"]
         assert v["rmse_mm"] == pytest.approx(v["measurement_rmse_mm"], abs=v["rmse_vs_measured_mm"] + 0.02)
         assert v["reference"] == "truth" and 0.0 <= v["coverage_2sigma"] <= 1.0
+
+
+def test_gap_std_scale_conformal_needs_21_samples_to_narrow():
+    """Under 21 held-out samples the 95.45 % quantile is unbounded: the band may widen, never narrow."""
+    from types import SimpleNamespace
+
+    from shakecam.fill import gap_std_scale
+
+    n = 600
+    held = np.zeros(n, bool)
+    for start in (100, 200, 300, 400):  # 4 runs of 5 = 20 samples
+        held[start:start + 5] = True
+    gaps = np.zeros(n, bool)
+    gaps[500:505] = True
+    fit = SimpleNamespace(mean_mm=np.zeros(n), std_mm=np.ones(n), model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
+    sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal"}
+    small = np.where(gaps, np.nan, 0.3 * np.sin(np.arange(n)))
+    assert gap_std_scale(small, fit, held, sp) == 1.0
+    large = np.where(gaps, np.nan, 6.0 * np.sin(np.arange(n)))
+    assert gap_std_scale(large, fit, held, sp) == pytest.approx(np.max(np.abs(large[held])) / 2.0)
+    held[450:451] = True  # 21 samples: the 21st smallest, now allowed to narrow
+    assert gap_std_scale(small, fit, held, sp) == pytest.approx(np.max(np.abs(small[held])) / 2.0)
