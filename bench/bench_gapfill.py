@@ -106,12 +106,15 @@ def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask:
     e_kf = r.filtered_mean_mm[mask] - truth_mm[mask]
     e = r.mean_mm[mask] - truth_mm[mask]
     log.info("pipeline selection: %s (held-out %s)", r.model_name, {k: round(v, 3) for k, v in scores.items()})
+    # an oracle band for reference: the model's std rescaled so that its RMS is the true RMSE
+    s = r.std_mm[mask]
+    oracle = s * np.sqrt(np.mean(e ** 2)) / max(float(np.sqrt(np.mean(s ** 2))), 1e-300)
     return dict(model="pipeline selection (fill.py)", fitted=r.model_name, n_masked=int(mask.sum()),
                 masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
                 rts_rmse_mm=float(np.sqrt(np.mean(e ** 2))), rts_max_abs_mm=float(np.max(np.abs(e))),
                 coverage_2sigma=float(np.mean(np.abs(e) <= 2 * r.gap_std_scale * r.std_mm[mask])),
                 mean_std_mm=float(np.mean(r.gap_std_scale * r.std_mm[mask])), loglik=r.loglik,
-                gap_std_scale=r.gap_std_scale)
+                gap_std_scale=r.gap_std_scale, coverage_oracle=float(np.mean(np.abs(e) <= 2 * oracle)))
 
 
 def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
@@ -151,7 +154,9 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
 
 def coverage_over_seeds(noise_mm: float, n_seeds: int) -> pd.DataFrame:
     """The smooth step's own selection and calibration on the paper-fraction masks, noise seeds 0..n-1:
-    RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread)."""
+    RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread), and the coverage
+    of an oracle band (the model's std scaled to the true RMSE: what a perfect scale factor gives on
+    these few, correlated samples)."""
     t, d, window, _ = roof_record()
     rows = []
     for seed in range(n_seeds):
@@ -163,7 +168,8 @@ def coverage_over_seeds(noise_mm: float, n_seeds: int) -> pd.DataFrame:
             row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1))
             rows.append(dict(seed=seed, mask=sev, n=row["n_masked"], model=row["fitted"],
                              rts_rmse_mm=row["rts_rmse_mm"], coverage_2sigma=row["coverage_2sigma"],
-                             mean_std_mm=row["mean_std_mm"], gap_std_scale=row["gap_std_scale"]))
+                             mean_std_mm=row["mean_std_mm"], gap_std_scale=row["gap_std_scale"],
+                             coverage_oracle=row["coverage_oracle"]))
             log.info("seed %d %s: %s", seed, sev, rows[-1])
     return pd.DataFrame(rows)
 
