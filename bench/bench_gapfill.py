@@ -4,6 +4,7 @@ Usage::
 
     .venv/bin/python bench/bench_gapfill.py [--noise-mm 0.05] [--seed 0] [--fast]
     .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6   # calibration spread over noise seeds
+    .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --mask-by velocity   # gaps on the zero crossings
 
 The demo frame (``structure.aluminium_three_story()``, f1 = 5.5 Hz, 2 % damping) is
 driven by the demo excitation (``structure.demo_excitation()``: 15 s velocity-limited
@@ -152,18 +153,21 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
     return pd.concat(rows, ignore_index=True)
 
 
-def coverage_over_seeds(noise_mm: float, n_seeds: int) -> pd.DataFrame:
+def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacement") -> pd.DataFrame:
     """The smooth step's own selection and calibration on the paper-fraction masks, noise seeds 0..n-1:
     RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread), and the coverage
     of an oracle band (the model's std scaled to the true RMSE: what a perfect scale factor gives on
     these few, correlated samples)."""
     t, d, window, _ = roof_record()
+    # "velocity": the fastest samples masked instead, where blur makes real detections fail
+    # (the gaps then sit on the zero crossings, not the peaks)
+    rank = np.gradient(d, t) if mask_by == "velocity" else d
     rows = []
     for seed in range(n_seeds):
         rng = np.random.default_rng(seed)
         y = d + noise_mm * rng.standard_normal(t.size)
         for sev, frac in PAPER_MASK_FRACTIONS.items():
-            mask, _ = peak_mask(t, d, window, frac)
+            mask, _ = peak_mask(t, rank, window, frac)
             y_obs = np.where(mask, np.nan, y)
             row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1))
             rows.append(dict(seed=seed, mask=sev, n=row["n_masked"], model=row["fitted"],
@@ -213,13 +217,15 @@ def main(argv=None) -> int:
     ap.add_argument("--csv", type=Path, default=None, help="also write the full table as CSV")
     ap.add_argument("--coverage-seeds", type=int, default=0, metavar="N",
                     help="instead: the pipeline selection's RMSE and coverage over noise seeds 0..N-1")
+    ap.add_argument("--mask-by", choices=["displacement", "velocity"], default="displacement",
+                    help="with --coverage-seeds: mask the largest |d| (the paper) or the largest |v| (blur-like)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("shakecam.smooth").setLevel(logging.WARNING)
     logging.getLogger("shakecam.fill").setLevel(logging.WARNING)
     t0 = time.perf_counter()
     if args.coverage_seeds:
-        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds)
+        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by)
         print(tab.to_markdown(index=False, floatfmt=".3f") if _has_tabulate() else tab.to_string(index=False))
         for sev, g in tab.groupby("mask", sort=False):
             print(f"{sev}: RMSE mean {g['rts_rmse_mm'].mean():.3f} mm, coverage mean {g['coverage_2sigma'].mean():.3f} "
