@@ -271,9 +271,13 @@ def _rest_noise_mm2(measured: pd.DataFrame, tag_id: int, views: list[str], rest_
         xyz = d.loc[d["view"] == v, ["x_mm", "y_mm", "z_mm"]].to_numpy(float)
         xyz = xyz[np.all(np.isfinite(xyz), axis=1)]
         if len(xyz) >= 5:
-            mad = np.median(np.abs(xyz - np.median(xyz, axis=0)), axis=0)
-            out[i] = (1.4826 * mad) ** 2
+            out[i] = _mad_variance(xyz)
     return out
+
+
+def _mad_variance(v: np.ndarray) -> np.ndarray:
+    """Robust variance per column (or of a 1-D array): ``(1.4826 MAD)^2``."""
+    return (1.4826 * np.median(np.abs(v - np.median(v, axis=0)), axis=0)) ** 2
 
 
 def rest_noise_mm2(y_rest: np.ndarray, sp: dict) -> float:
@@ -282,9 +286,7 @@ def rest_noise_mm2(y_rest: np.ndarray, sp: dict) -> float:
     v = np.asarray(y_rest, float)
     v = v[np.isfinite(v)]
     floor = float(sp["min_r_mm2"])
-    if v.size < 5:
-        return floor
-    return max((1.4826 * float(np.median(np.abs(v - np.median(v))))) ** 2, floor)
+    return max(float(_mad_variance(v)), floor) if v.size >= 5 else floor
 
 
 # ------------------------------------------------------------------------- model selection
@@ -833,9 +835,9 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     heldout: list[dict] = []
     if series:
         # noise floor of each fitted series: its views' noise at rest (ML otherwise lets r -> 0)
-        r_floor = np.array([np.fmax(np.nanmin(np.append(rest_r[tid][:, a], np.inf)), float(sp["min_r_mm2"]))
-                            if np.isfinite(rest_r[tid][:, a]).any() else float(sp["min_r_mm2"])
-                            for tid, a in series])
+        min_r = float(sp["min_r_mm2"])
+        r_floor = np.array([max(float(np.nanmin(rest_r[tid][:, a])), min_r) if np.isfinite(rest_r[tid][:, a]).any()
+                            else min_r for tid, a in series])
         results, heldout = select_and_fit(t_nom, np.stack(fit_cols), kinds, freqs, sp, r_floor_mm2=r_floor)
     t_fit = time.perf_counter() - t_start
 
