@@ -130,12 +130,19 @@ def single_view_displacement(det: pd.DataFrame, camera: CameraModel, view: str, 
 
 def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_query: np.ndarray,
                       max_gap_frames: int = 1) -> np.ndarray:
-    """Image positions of one tag at other instants, by cubic (else linear) interpolation in time.
+    """Image positions of one tag at other instants, by 6-point (else 4-point, else linear) Lagrange interpolation.
 
     t_s (M,) increasing sample times on the reference clock, frame (M,) their frame numbers,
     uv (M, 2); t_query (Q,). A query is answered only between two samples at most
-    ``max_gap_frames + 1`` frames apart (never extrapolated); 4-point Lagrange interpolation is
-    used where the two outer neighbours exist and are as close, else linear.
+    ``max_gap_frames + 1`` frames apart (never extrapolated). The widest stencil whose
+    samples exist on both sides, each within ``max_gap_frames + 1`` frames of the next, is
+    used: 6 points, else 4, else the 2 neighbours (linear).
+
+    Why 6 points: near resonance a view's track moves by ``omega dt`` ~ 0.6 rad per frame
+    (5.5 Hz at 60 fps), where the 4-point rule attenuates a peak half-way between frames
+    by 0.25 % (the 6-point rule by 0.02 %); the other cameras of a multi-view
+    triangulation are read half-way between their frames, so the cubic rule's shrink
+    was a -0.1..-0.25 % scale error of every multi-view displacement at the peaks.
     Returns (Q, 2) with NaN where no answer.
     """
     out = np.full((len(t_query), 2), np.nan)
@@ -144,6 +151,38 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
             hit = np.isclose(t_query, t_s[0], atol=1e-9, rtol=0)
             out[hit] = uv[0]
         return out
+    M = len(t_s)
+    i = np.searchsorted(t_s, t_query, side="right") - 1  # left neighbour
+    ok = (i >= 0) & (i < M - 1)
+    i0 = np.clip(i, 0, M - 2)
+    i1 = i0 + 1
+    step_ok = np.diff(frame) <= max_gap_frames + 1  # (M-1,): sample j to j+1 close enough
+    ok &= step_ok[i0]
+    # exact hits on the last sample
+    last = np.isclose(t_query, t_s[-1], atol=1e-9, rtol=0)
+    ta, tb = t_s[i0], t_s[i1]
+    w = np.where(tb > ta, (t_query - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
+    res = uv[i0] * (1 - w)[:, None] + uv[i1] * w[:, None]
+    done = np.zeros(len(t_query), bool)
+    for half in (3, 2):  # 6-point, then 4-point stencils around (i0, i1)
+        nodes_i = i0[:, None] + np.arange(1 - half, half + 1)[None, :]  # (Q, 2 half)
+        use = ~done & (nodes_i[:, 0] >= 0) & (nodes_i[:, -1] <= M - 1)
+        ni = np.clip(nodes_i, 0, M - 1)
+        use &= np.all(step_ok[np.clip(ni[:, :-1], 0, M - 2)], axis=1)
+        nodes, vals = t_s[ni], uv[ni]  # (Q, P), (Q, P, 2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            L = np.ones(nodes.shape)
+            for a in range(nodes.shape[1]):
+                for b in range(nodes.shape[1]):
+                    if a != b:
+                        L[:, a] *= (t_query - nodes[:, b]) / (nodes[:, a] - nodes[:, b])
+            val = np.einsum("qa,qac->qc", L, vals)
+        use &= np.all(np.isfinite(val), axis=1)
+        res = np.where(use[:, None], val, res)
+        done |= use
+    out[ok] = res[ok]
+    out[last] = uv[-1]
+    return out
     i = np.searchsorted(t_s, t_query, side="right") - 1  # left neighbour
     ok = (i >= 0) & (i < len(t_s) - 1)
     i0 = np.clip(i, 0, len(t_s) - 2)

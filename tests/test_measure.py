@@ -76,6 +76,25 @@ def test_interpolate_track_is_exact_for_cubics_and_never_extrapolates():
     assert np.all(np.isnan(out))
 
 
+def test_interpolate_track_keeps_resonance_peaks_between_frames():
+    # a 5.5 Hz peak read half-way between 60 fps frames: the 4-point rule shrinks it by
+    # 1 - (9 cos(x/2) - cos(3x/2)) / 8 = 0.25 % (x = omega dt); the 6-point rule by 0.02 %
+    fps, f, a = 60.0, 5.5, 50.0
+    x = 2 * np.pi * f / fps
+    t = np.arange(40) / fps
+    uv = np.column_stack([a * np.cos(2 * np.pi * f * (t - t[20] - 0.5 / fps)), np.zeros(40)])
+    peak = interpolate_track(t, np.arange(40), uv, np.array([t[20] + 0.5 / fps]))[0, 0]
+    cubic = a * (9 * np.cos(x / 2) - np.cos(3 * x / 2)) / 8
+    quintic = a * (150 * np.cos(x / 2) - 25 * np.cos(3 * x / 2) + 3 * np.cos(5 * x / 2)) / 128
+    assert a - cubic > 0.1  # what the 4-point rule lost (0.12 mm)
+    np.testing.assert_allclose(peak, quintic, atol=1e-9)
+    assert abs(peak - a) < 0.015
+    # with a frame missing among the outer neighbours (no gap allowed), the 4-point rule
+    keep = np.r_[0:18, 19:40]
+    p4 = interpolate_track(t[keep], np.arange(40)[keep], uv[keep], np.array([t[20] + 0.5 / fps]), max_gap_frames=0)[0, 0]
+    np.testing.assert_allclose(p4, cubic, atol=1e-9)
+
+
 @pytest.mark.parametrize("offsets", [(0.0, 0.0042, -0.0071)])
 def test_multi_view_dlt_with_unsynchronised_cameras(offsets):
     drifts = (0.0, 30.0, -45.0)
