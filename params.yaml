@@ -19,6 +19,7 @@ sync:
 measure:
   max_interp_gap_frames: 1
   min_views: 2
+  exposure_correction: true
 smooth:
   views: [all, single]
   single_views: gaps

@@ -27,6 +27,7 @@ __all__ = [
     "table_motion",
     "single_view_displacement",
     "multi_view_displacement",
+    "exposure_corrected",
     "interpolate_track",
     "view_names",
 ]
@@ -103,6 +104,51 @@ def _rest_offsets(xyz: np.ndarray, t: np.ndarray, tag: np.ndarray, rest_window_s
         r = m & in_rest & np.all(np.isfinite(xyz), axis=1)
         if r.sum():
             out[m] = np.median(xyz[r], axis=0)
+    return out
+
+
+def exposure_corrected(det: pd.DataFrame, exposure_s: float) -> pd.DataFrame:
+    """Image positions at mid-exposure from the exposure-averaged ones a frame records.
+
+    A frame integrates light over the shutter time ``T``, so a tag's detected position
+    is (to first order) its mean position over the exposure,
+    ``u_bar = u + T^2 / 24 u'' + O(T^4)``: at a peak of a 5.5 Hz oscillation and a
+    1/165 s shutter that is ``(omega T)^2 / 24`` = 0.18 % of the amplitude towards zero,
+    0.1 mm at the roof of the demo, where the truth (and every other camera's time
+    stamp) is the mid-exposure position. ``u''`` is the three-point second difference of
+    the tag's own track on the reference clock, on runs of consecutive frames (a row
+    with a missing neighbour frame is left as recorded); its noise gain is
+    ``sqrt(6) T^2 / (24 dt^2)``, ~1 % at 60 fps, and it sees 97 % of the curvature of a
+    5.5 Hz motion at 60 fps. Near a zero crossing, where blur is largest, ``u'' ~ 0``
+    and nothing changes.
+
+    det: one camera's detections (tag_id, frame, time_s, u, v). Returns a copy with u, v
+    corrected (``T <= 0``: unchanged).
+    """
+    if not exposure_s > 0 or len(det) < 3:
+        return det
+    out = det.copy()
+    u = out[["u", "v"]].to_numpy(float).copy()
+    frame = out["frame"].to_numpy()
+    t = out["time_s"].to_numpy(float)
+    for _, idx in out.groupby("tag_id", sort=False).indices.items():
+        idx = idx[np.argsort(frame[idx], kind="stable")]
+        if idx.size < 3:
+            continue
+        f = frame[idx]
+        mid = idx[1:-1]
+        ok = (np.diff(f)[:-1] == 1) & (np.diff(f)[1:] == 1)
+        h1 = t[idx[1:-1]] - t[idx[:-2]]
+        h2 = t[idx[2:]] - t[idx[1:-1]]
+        ok &= (h1 > 0) & (h2 > 0)
+        if not ok.any():
+            continue
+        with np.errstate(divide="ignore", invalid="ignore"):
+            curv = 2.0 * ((u[idx[2:]] - u[mid]) / h2[:, None] - (u[mid] - u[idx[:-2]]) / h1[:, None]) \
+                / (h1 + h2)[:, None]
+        m = mid[ok]
+        u[m] = u[m] - exposure_s ** 2 / 24.0 * curv[ok]
+    out[["u", "v"]] = u
     return out
 
 

@@ -40,6 +40,9 @@ DEFAULT_PARAMS: dict = {
         # only across gaps up to this many frames
         "max_interp_gap_frames": 1,
         "min_views": 2,
+        # detections are exposure-averaged positions; move them to mid-exposure by the track's
+        # curvature (measure.exposure_corrected; needs cameras.<name>.exposure_s)
+        "exposure_correction": True,
     },
     "restore": {
         # restoration of tags lost to motion blur (shakecam/restore.py, docs/restoration.md)

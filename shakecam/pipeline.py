@@ -20,7 +20,7 @@ from .campaign import Campaign, load_campaign
 from .errors import CampaignError
 from .geometry import CameraModel
 from .io import read_json, read_parquet, sha256_file, write_json, write_parquet
-from .measure import fit_pose, multi_view_displacement, single_view_displacement, table_motion
+from .measure import exposure_corrected, fit_pose, multi_view_displacement, single_view_displacement, table_motion
 
 log = logging.getLogger(__name__)
 
@@ -265,6 +265,8 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
         d = d.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
         write_parquet(d[[c for c in DETECTION_COLUMNS if c in d.columns]], paths.detections_dir / f"{name}.parquet")
         tr = d[d["tag_id"].isin(tracked)]
+        if mp.get("exposure_correction", True):  # mid-exposure positions (measure.exposure_corrected)
+            tr = exposure_corrected(tr, campaign.cameras[name].exposure_s)
         tracks[name] = tr
         parts.append(single_view_displacement(tr, cameras[name], name, campaign.motion_plane_point,
                                               campaign.motion_plane_normal, campaign.rest_window_s))

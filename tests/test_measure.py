@@ -12,7 +12,7 @@ import pytest
 
 from shakecam import clocks
 from shakecam.geometry import CameraModel, project_points
-from shakecam.measure import interpolate_track, multi_view_displacement, single_view_displacement, view_names
+from shakecam.measure import exposure_corrected, interpolate_track, multi_view_displacement, single_view_displacement, view_names
 
 
 def look_at(K, eye, target, dist=None):
@@ -93,6 +93,28 @@ def test_interpolate_track_keeps_resonance_peaks_between_frames():
     keep = np.r_[0:18, 19:40]
     p4 = interpolate_track(t[keep], np.arange(40)[keep], uv[keep], np.array([t[20] + 0.5 / fps]), max_gap_frames=0)[0, 0]
     np.testing.assert_allclose(p4, cubic, atol=1e-9)
+
+
+def test_exposure_corrected_recovers_mid_exposure_positions():
+    # a frame records the mean position over its shutter time: A cos(w t) sinc(w T / 2)
+    fps, f, a, T = 60.0, 5.5, 300.0, 1 / 165
+    w = 2 * np.pi * f
+    frame = np.arange(120)
+    t = frame / fps + 0.37
+    mid = a * np.cos(w * t)
+    recorded = mid * np.sin(w * T / 2) / (w * T / 2)
+    det = pd.DataFrame({"tag_id": 3, "frame": frame, "time_s": t, "u": recorded + 900.0, "v": 0.5 * recorded})
+    det = det.drop(index=[50]).iloc[::-1]  # a missing frame; rows in any order
+    out = exposure_corrected(det, T).sort_values("frame")
+    rec = det.sort_values("frame")
+    inner = ~out["frame"].isin([0, 49, 51, 119]).to_numpy()  # rows with both neighbour frames
+    err = out["u"].to_numpy() - 900.0 - a * np.cos(w * out["time_s"].to_numpy())
+    bias = rec["u"].to_numpy() - 900.0 - a * np.cos(w * rec["time_s"].to_numpy())
+    assert np.abs(bias).max() > 0.5  # 0.18 % of 300 px
+    assert np.abs(err[inner]).max() < 0.04 * np.abs(bias).max()
+    np.testing.assert_allclose(out["v"].to_numpy()[inner], 0.5 * (out["u"].to_numpy()[inner] - 900.0), atol=1e-9)
+    np.testing.assert_array_equal(out["u"].to_numpy()[~inner], rec["u"].to_numpy()[~inner])
+    pd.testing.assert_frame_equal(exposure_corrected(det, 0.0), det)
 
 
 @pytest.mark.parametrize("offsets", [(0.0, 0.0042, -0.0071)])
