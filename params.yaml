@@ -30,6 +30,9 @@ smooth:
   damping_ratio: 0.02
   fit_modal: false
   offset: false
+  base_input: true
+  base_input_min_r2: 0.5
+  base_input_modes: 3
   heldout_fraction: 0.1
   heldout_near_gaps_s: 0.5
   heldout_near_gaps_periods: 1.0
@@ -39,6 +42,8 @@ smooth:
   min_r_mm2: 1.0e-4
   gap_std_scale_range: [0.05, 20.0]
   calibration_phase_tolerance: 0.3
+  calibration_max_periods: null
+  calibration_replicates: 1
   gap_std_scale_relative: true
   gap_std_scale_method: conformal
   gap_std_scale_quantile: 0.05

@@ -28,7 +28,10 @@ system identification would), ``smooth_track(model="auto")`` (joint held-out
 likelihood on 1-8 sample runs) with the Lomb-Scargle frequency fixed and with ML-refined
 frequency and damping, and the smooth step's own selection
 (:func:`shakecam.fill.select_and_fit`: marginal held-out density on runs as long as the
-record's gaps, near them; Lomb-Scargle frequency fixed).
+record's gaps, near them; Lomb-Scargle frequency fixed), without and with the table's
+motion (observed with the same noise) as the input (the base-excitation mean,
+:func:`shakecam.fill.base_excitation_mean`; ``--coverage-seeds`` uses it unless
+``--no-table-input``).
 Prints one table (paper: KF 4.72 / 13.81 mm, RTS 0.727 / 1.640 mm).
 """
 
@@ -47,7 +50,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shakecam import smooth  # noqa: E402
-from shakecam.fill import PAPER_MASK_FRACTIONS, peak_mask, rest_noise_mm2, select_and_fit  # noqa: E402
+from shakecam.fill import (PAPER_MASK_FRACTIONS, base_excitation_mean, peak_mask, rest_noise_mm2,  # noqa: E402
+                           select_and_fit)
 from shakecam.params import DEFAULT_PARAMS  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
@@ -59,8 +63,8 @@ PAPER = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.
 PAPER_THRESHOLDS_MM = {"medium": 10.0, "severe": 15.0}
 
 
-def roof_record(fps_hz: float = FPS_HZ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], float]:
-    """Demo frame, demo excitation: roof absolute X displacement on the camera clock.
+def roof_record(fps_hz: float = FPS_HZ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], float, np.ndarray]:
+    """Demo frame, demo excitation: roof and table absolute X displacement on the camera clock.
 
     Returns
     -------
@@ -72,16 +76,19 @@ def roof_record(fps_hz: float = FPS_HZ) -> tuple[np.ndarray, np.ndarray, tuple[f
         The last 3 s of the excitation (s).
     f1_hz : float
         The frame's first natural frequency (Hz), for the report only.
+    base_mm : (N,)
+        The table's (level 0) displacement (mm), exact: the smooth step's base input.
     """
     frame = structure.aluminium_three_story()
     base = structure.demo_excitation()
     motion = structure.simulate_response(frame, base)
     t_end = float(base.t_s[-1])
     t = np.arange(int(np.floor((t_end - EXPOSURE_S) * fps_hz))) / fps_hz + 0.5 * EXPOSURE_S
-    d = motion.displacement_mm(t)[:, frame.n_stories]
+    levels = motion.displacement_mm(t)
     # the excitation: 2 s rest, 15 s chirp (demo_excitation defaults)
     start, dur = 2.0, 15.0
-    return t, d, (start + dur - 3.0, start + dur), float(frame.modes().frequencies_hz[0])
+    return (t, levels[:, frame.n_stories], (start + dur - 3.0, start + dur), float(frame.modes().frequencies_hz[0]),
+            levels[:, 0])
 
 
 def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np.ndarray, str]]:
@@ -97,20 +104,30 @@ def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np
     return out
 
 
-def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, f_hz) -> dict:
+def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, f_hz,
+                 base_obs: np.ndarray | None = None) -> dict:
     """The smooth step's own choice (:func:`shakecam.fill.select_and_fit`, default parameters:
-    held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed), scored
-    like :func:`shakecam.smooth.masked_experiment` rows."""
+    held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed; with
+    ``base_obs``, the table's measured motion as the input: each kind also on the residual about
+    the base-excitation mean, :func:`shakecam.fill.base_excitation_mean`), scored like
+    :func:`shakecam.smooth.masked_experiment` rows."""
     sp = DEFAULT_PARAMS["smooth"]
     floor = rest_noise_mm2(y_obs[t_s < 1.0], sp)  # the first second is at rest, like the smooth step's
-    (r,), (scores,) = select_and_fit(t_s, y_obs[None], list(sp["candidates"]), f_hz, sp, r_floor_mm2=[floor])
+    mean, f_res = None, None
+    if base_obs is not None:
+        m, (bfit,) = base_excitation_mean(t_s, y_obs[None], base_obs, float(np.min(f_hz)), sp)
+        if bfit is not None and bfit.used:
+            mean, f_res = m, smooth.find_modal_frequencies(t_s, y_obs - m[0], n_modes=int(sp["n_modes"]))
+    (r,), (scores,) = select_and_fit(t_s, y_obs[None], list(sp["candidates"]), f_hz, sp, r_floor_mm2=[floor],
+                                     mean_mm=mean, mean_freqs=f_res)
     e_kf = r.filtered_mean_mm[mask] - truth_mm[mask]
     e = r.mean_mm[mask] - truth_mm[mask]
     log.info("pipeline selection: %s (held-out %s)", r.model_name, {k: round(v, 3) for k, v in scores.items()})
     # an oracle band for reference: the model's std rescaled so that its RMS is the true RMSE
     s = r.std_mm[mask]
     oracle = s * np.sqrt(np.mean(e ** 2)) / max(float(np.sqrt(np.mean(s ** 2))), 1e-300)
-    return dict(model="pipeline selection (fill.py)", fitted=r.model_name, n_masked=int(mask.sum()),
+    return dict(model="pipeline selection (fill.py)" + (" + table input" if base_obs is not None else ""),
+                fitted=r.model_name, n_masked=int(mask.sum()),
                 masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
                 rts_rmse_mm=float(np.sqrt(np.mean(e ** 2))), rts_max_abs_mm=float(np.max(np.abs(e))),
                 coverage_2sigma=float(np.mean(np.abs(e) <= 2 * r.gap_std_scale * r.std_mm[mask])),
@@ -118,8 +135,14 @@ def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask:
                 gap_std_scale=r.gap_std_scale, coverage_oracle=float(np.mean(np.abs(e) <= 2 * oracle)))
 
 
+def _table_measurement(base_mm: np.ndarray, noise_mm: float, seed: int) -> np.ndarray:
+    """The table's motion as the cameras measure it: + noise of its own draw."""
+    return base_mm + noise_mm * np.random.default_rng(seed + 10_000).standard_normal(base_mm.size)
+
+
 def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
-    t, d, window, f1 = roof_record()
+    t, d, window, f1, base = roof_record()
+    base_obs = _table_measurement(base, noise_mm, seed)
     log.info("roof: %d samples at %.2f fps, peak |d| %.1f mm, window %.1f-%.1f s, f1 %.3f Hz", t.size, FPS_HZ,
              np.max(np.abs(d)), window[0], window[1], f1)
     rows = []
@@ -142,7 +165,8 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
             models["auto (LS f, ML f/zeta)"] = {"model": "auto", "fit_modal": True}
         t0 = time.perf_counter()
         tab = smooth.masked_experiment(t, d, mask, models=models, noise_std_mm=noise_mm, seed=seed)
-        tab = pd.concat([tab, pd.DataFrame([pipeline_row(t, d, y_obs, mask, f_ls)])], ignore_index=True)
+        tab = pd.concat([tab, pd.DataFrame([pipeline_row(t, d, y_obs, mask, f_ls),
+                                            pipeline_row(t, d, y_obs, mask, f_ls, base_obs)])], ignore_index=True)
         log.info("%s: %d masked samples, %.1f s", label, int(mask.sum()), time.perf_counter() - t0)
         inside = (t >= window[0]) & (t < window[1])
         tab.insert(0, "mask", label)
@@ -153,12 +177,13 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
     return pd.concat(rows, ignore_index=True)
 
 
-def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacement") -> pd.DataFrame:
+def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacement",
+                        with_base: bool = True) -> pd.DataFrame:
     """The smooth step's own selection and calibration on the paper-fraction masks, noise seeds 0..n-1:
     RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread), and the coverage
     of an oracle band (the model's std scaled to the true RMSE: what a perfect scale factor gives on
     these few, correlated samples)."""
-    t, d, window, _ = roof_record()
+    t, d, window, _, base = roof_record()
     # "velocity": the fastest samples masked instead, where blur makes real detections fail
     # (the gaps then sit on the zero crossings, not the peaks)
     rank = np.gradient(d, t) if mask_by == "velocity" else d
@@ -169,7 +194,8 @@ def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacem
         for sev, frac in PAPER_MASK_FRACTIONS.items():
             mask, _ = peak_mask(t, rank, window, frac)
             y_obs = np.where(mask, np.nan, y)
-            row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1))
+            row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1),
+                               _table_measurement(base, noise_mm, seed) if with_base else None)
             rows.append(dict(seed=seed, mask=sev, n=row["n_masked"], model=row["fitted"],
                              rts_rmse_mm=row["rts_rmse_mm"], coverage_2sigma=row["coverage_2sigma"],
                              mean_std_mm=row["mean_std_mm"], gap_std_scale=row["gap_std_scale"],
@@ -219,13 +245,15 @@ def main(argv=None) -> int:
                     help="instead: the pipeline selection's RMSE and coverage over noise seeds 0..N-1")
     ap.add_argument("--mask-by", choices=["displacement", "velocity"], default="displacement",
                     help="with --coverage-seeds: mask the largest |d| (the paper) or the largest |v| (blur-like)")
+    ap.add_argument("--no-table-input", action="store_true",
+                    help="with --coverage-seeds: without the table's measured motion as the input")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("shakecam.smooth").setLevel(logging.WARNING)
     logging.getLogger("shakecam.fill").setLevel(logging.WARNING)
     t0 = time.perf_counter()
     if args.coverage_seeds:
-        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by)
+        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by, not args.no_table_input)
         print(tab.to_markdown(index=False, floatfmt=".3f") if _has_tabulate() else tab.to_string(index=False))
         for sev, g in tab.groupby("mask", sort=False):
             print(f"{sev}: RMSE mean {g['rts_rmse_mm'].mean():.3f} mm, coverage mean {g['coverage_2sigma'].mean():.3f} "

@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -304,7 +305,8 @@ def _runs(mask: np.ndarray) -> np.ndarray:
 
 def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
                         near_gaps_samples: float = 0.0, y_mm: np.ndarray | None = None,
-                        phase_tolerance: float = 0.0, half_window: int = 15) -> np.ndarray:
+                        phase_tolerance: float = 0.0, half_window: int = 15,
+                        max_distance_samples: float | None = None) -> np.ndarray:
     """Held-out runs of observed steps like the record's own gaps: their lengths, and near them.
 
     :func:`shakecam.smooth.heldout_mask` holds out runs of 1-8 samples anywhere; a model
@@ -345,6 +347,9 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
         Width of the phase match (units of local RMS); 0 = no phase matching.
     half_window : int
         Half-width (steps) of the local mean and RMS.
+    max_distance_samples : float, optional
+        Runs start at most this many steps from a real gap (with interior gaps only): the
+        held-out set then stops short of ``fraction`` where the gaps' surroundings are full.
 
     Returns
     -------
@@ -362,13 +367,15 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
     if lengths.size == 0:
         lengths = np.arange(1, 9)
         w = np.ones(starts.size)
-    elif near_gaps_samples > 0:
+    else:
         miss = first + np.flatnonzero(~obs[first:last + 1])
         j = np.clip(np.searchsorted(miss, starts), 1, miss.size) if miss.size > 1 else np.ones(starts.size, int)
         dist = np.minimum(np.abs(starts - miss[j - 1]), np.abs(miss[np.minimum(j, miss.size - 1)] - starts))
-        w = np.exp(-dist / float(near_gaps_samples))
-    else:
-        w = np.ones(starts.size)
+        w = np.exp(-dist / float(near_gaps_samples)) if near_gaps_samples > 0 else np.ones(starts.size)
+        if max_distance_samples is not None:
+            w = np.where(dist <= float(max_distance_samples), w, 0.0)
+    if not w.sum() > 0:
+        return held
     w = w / w.sum()
     weights = lengths / lengths.sum()
     rng = np.random.default_rng(seed)
@@ -388,8 +395,9 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
                 after = np.minimum(starts + L, obs.size - 1)
                 cand[int(L)] = _phase_feature(z[starts - 1], z[after])
             phase = (g_len, gap_feat, g_len / g_len.sum(), cand)
+    misses = 0
     for _ in range(50 * max(target, 1)):
-        if held.sum() >= target:
+        if held.sum() >= target or (max_distance_samples is not None and misses > 400):  # no room left near the gaps
             break
         if phase is None:
             L = int(rng.choice(lengths, p=weights))
@@ -401,12 +409,16 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
             d2 = np.sum((cand[L] - gap_feat[g]) ** 2, axis=1)
             p = w * np.exp(-0.5 * np.where(np.isfinite(d2), d2, np.inf) / phase_tolerance ** 2)
             if not p.sum() > 0:
+                misses += 1
                 continue
             p = p / p.sum()
         start = int(rng.choice(starts, p=p))
         win = slice(start - 1, start + L + 1)
         if start + L <= last and obs[win].all() and not held[win].any():
             held[start:start + L] = True
+            misses = 0
+        else:
+            misses += 1
     return held
 
 
@@ -434,7 +446,8 @@ def _phase_feature(z_before: np.ndarray, z_after: np.ndarray) -> np.ndarray:
 
 
 def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, sp: dict,
-                   r_floor_mm2: np.ndarray | None = None) -> tuple[list[smooth.SmoothResult], list[dict]]:
+                   r_floor_mm2: np.ndarray | None = None, mean_mm: np.ndarray | None = None,
+                   mean_freqs=None) -> tuple[list[smooth.SmoothResult], list[dict]]:
     """Model kind per series by held-out predictive likelihood on gap-like runs, then ML on all data.
 
     Every candidate is fitted (batched :func:`shakecam.smooth.smooth_tracks`) on the record
@@ -462,17 +475,23 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
         The ``smooth`` parameters.
     r_floor_mm2 : (B,), optional
         Lower bounds of each series' noise variance (mm^2), e.g. its noise at rest.
+    mean_mm : (B, N), optional
+        A deterministic mean model per series (the base excitation's forced response,
+        :func:`base_excitation_mean`; rows of 0 = none): every kind is also scored on
+        ``y - mean`` on the same held-out runs (with ``mean_freqs`` for the oscillators),
+        and per series the better of the two variants wins; the results' means then
+        include it (``SmoothResult.mean_model_mm``).
+    mean_freqs : (M,), optional
+        Oscillator frequencies of the residuals ``y - mean`` (default ``freqs``).
 
     Returns
     -------
     results : list of B SmoothResult
         Fits on all data (V = 1).
     heldout : list of B dict
-        Held-out score per candidate (empty without selection).
+        Held-out score per candidate (empty without selection); a candidate on the residual
+        about the mean model is named ``"<kind>+base"``.
     """
-    kw = dict(modal_frequencies_hz=freqs, damping_ratios=float(sp["damping_ratio"]), n_modes=int(sp["n_modes"]),
-              offset=bool(sp["offset"]), fit_modal=bool(sp["fit_modal"]), seed=int(sp["seed"]),
-              maxiter=int(sp["maxiter"]))
     B = y_mm.shape[0]
     floor = None if r_floor_mm2 is None else np.broadcast_to(np.asarray(r_floor_mm2, float), (B,))
     obs = np.isfinite(y_mm)
@@ -485,57 +504,114 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     else:
         near = float(sp["heldout_near_gaps_s"]) / dt
     frac, seed = float(sp["heldout_fraction"]), int(sp["seed"])
-    scores: dict[str, np.ndarray] = {}
-    sel_fits: dict[str, list] = {}
+    # variants: the series itself, and its residual about the mean model where one is given
+    with_mean = mean_mm is not None and bool(np.any(np.asarray(mean_mm) != 0))
+    variants = {"": (y_mm, freqs)}
+    if with_mean:
+        mean_mm = np.asarray(mean_mm, float)
+        variants["+base"] = (y_mm - mean_mm, freqs if mean_freqs is None else mean_freqs)
+    cands = [(v, k) for v in variants for k in kinds]
+
+    def kw(v: str) -> dict:
+        return dict(modal_frequencies_hz=variants[v][1], damping_ratios=float(sp["damping_ratio"]),
+                    n_modes=int(sp["n_modes"]), offset=bool(sp["offset"]), fit_modal=bool(sp["fit_modal"]),
+                    seed=int(sp["seed"]), maxiter=int(sp["maxiter"]))
+
+    scores: dict[tuple, np.ndarray] = {}
+    sel_fits: dict[tuple, list] = {}
+    # the residual about the mean has the measurement's noise: r of the series' own best model, fixed
+    # (free, ML would explain the residual's structure as noise and then not follow it: the stop of
+    # a test, 4 mm off measured frames)
+    r_fixed = None
+
+    def r_bounds(v: str, sel=slice(None)):
+        if v and r_fixed is not None:
+            return r_fixed[sel], r_fixed[sel]
+        return (None if floor is None else floor[sel]), None
+
     held = np.zeros_like(obs)
-    if len(kinds) > 1:
+    if len(cands) > 1:
         held = np.array([gap_matched_heldout(obs[b], frac, seed + b, near) for b in range(B)])
-        y_train = np.where(held, np.nan, y_mm)
         n_held = held.sum(axis=1)
-        for k in kinds:
-            fits = smooth.smooth_tracks(t_s, y_train, model=k, r_floor_mm2=floor, **kw)
+        for v, k in cands:
+            yv = variants[v][0]
+            if v and r_fixed is None:
+                plain = [max(kinds, key=lambda k_: scores[("", k_)][b]) for b in range(B)]
+                r_fixed = np.array([float(np.mean(sel_fits[("", plain[b])][b].model.params["r_mm2"]))
+                                    for b in range(B)])
+            lo_r, hi_r = r_bounds(v)
+            fits = smooth.smooth_tracks(t_s, np.where(held, np.nan, yv), model=k, r_floor_mm2=lo_r,
+                                        r_ceiling_mm2=hi_r, **kw(v))
             sc = np.zeros(B)
             for b, f in enumerate(fits):
                 if n_held[b] == 0:
-                    sc[b] = 0.0 if k == kinds[0] else -np.inf  # nothing held out: the first kind
+                    sc[b] = 0.0 if (v, k) == cands[0] else -np.inf  # nothing held out: the first kind
                     continue
                 var = f.std_mm[held[b]] ** 2 + float(np.mean(f.model.params["r_mm2"]))
-                e = y_mm[b, held[b]] - f.mean_mm[held[b]]
+                e = yv[b, held[b]] - f.mean_mm[held[b]]
                 sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
-            scores[k] = sc
-            sel_fits[k] = fits
-            log.info("smooth: held-out marginal log-density %s: %s nats/sample", k, np.round(sc, 3).tolist())
-        best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
+            if v:
+                sc[~np.any(mean_mm != 0, axis=1)] = -np.inf  # no mean model for the series: nothing to try
+            scores[(v, k)] = sc
+            sel_fits[(v, k)] = fits
+            log.info("smooth: held-out marginal log-density %s%s: %s nats/sample", k, v, np.round(sc, 3).tolist())
+        best = [max(cands, key=lambda c: scores[c][b]) for b in range(B)]
+        if with_mean:
+            # the mean model must also explain the observed samples: the log-likelihood of the training
+            # samples (comparable: the mean is deterministic, p(y) = p(y - mean)) of the best kind of
+            # each variant. A residual model fitted to a mostly small residual (q -> small) stops
+            # following the data where the mean fails (the stop of a test: 4 mm off measured frames).
+            for b in range(B):
+                if best[b][0]:
+                    ll = {v: max(sel_fits[(v, k)][b].loglik for k in kinds) for v in variants}
+                    if not ll["+base"] > ll[""]:
+                        best[b] = max([c for c in cands if not c[0]], key=lambda c: scores[c][b])
     else:
-        best = np.array([kinds[0]] * B)
+        best = [cands[0]] * B
     # Calibration of the filled samples' std: on runs that mirror the gaps (length, phase), with
     # the chosen kind fitted without them (the selection's runs when phase matching is off).
     tol = float(sp.get("calibration_phase_tolerance", 0.0) or 0.0)
     calibrate = sp.get("gap_std_scale_range") is not None
-    held_c = held
-    if calibrate and (tol > 0 or len(kinds) == 1):
-        held_c = np.array([gap_matched_heldout(obs[b], frac, seed + b, near, y_mm=y_mm[b], phase_tolerance=tol,
-                                               half_window=half) for b in range(B)])
+    # Optionally independent replicate sets within ``calibration_max_periods`` of the real gaps
+    # (docs/smoothing.md: a quota of runs spilling far from the gaps, into the free vibration
+    # after a test, measures another regime's errors; confined, they measure too few).
+    max_p = sp.get("calibration_max_periods")
+    max_d = None if max_p is None else float(max_p) * half  # half: one period in steps
+    n_rep = max(int(sp.get("calibration_replicates", 1) or 1), 1)
+    held_c = [held]
+    if calibrate and (tol > 0 or len(cands) == 1 or max_d is not None or n_rep > 1):
+        held_c = [np.array([gap_matched_heldout(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b],
+                                                phase_tolerance=tol, half_window=half, max_distance_samples=max_d)
+                            for b in range(B)]) for i in range(n_rep)]
     results: list = [None] * B
-    for k in kinds:
-        sel = np.flatnonzero(best == k)
+    for c in cands:
+        v, k = c
+        sel = np.array([b for b in range(B) if best[b] == c], int)
         if not sel.size:
             continue
-        fl = None if floor is None else floor[sel]
+        yv = variants[v][0][sel]
+        fl, ce = r_bounds(v, sel)
         scale = np.ones(sel.size)
         if calibrate:
-            if held_c is held and k in sel_fits:
-                cal = [sel_fits[k][b] for b in sel]
+            if held_c[0] is held and c in sel_fits:
+                cal = [[sel_fits[c][b] for b in sel]]
             else:
-                cal = smooth.smooth_tracks(t_s, np.where(held_c[sel], np.nan, y_mm[sel]), model=k, r_floor_mm2=fl,
-                                           **kw)
-            scale = np.array([gap_std_scale(y_mm[b], f, held_c[b], sp, half_window=half) for b, f in zip(sel, cal)])
-        for j, (b, r) in enumerate(zip(sel, smooth.smooth_tracks(t_s, y_mm[sel], model=k, r_floor_mm2=fl, **kw))):
+                cal = [smooth.smooth_tracks(t_s, np.where(hc[sel], np.nan, yv), model=k, r_floor_mm2=fl,
+                                            r_ceiling_mm2=ce, **kw(v)) for hc in held_c]
+            scale = np.array([gap_std_scale(yv[j], [cc[j] for cc in cal], [hc[b] for hc in held_c], sp,
+                                            half_window=half) for j, b in enumerate(sel)])
+        final = smooth.smooth_tracks(t_s, yv, model=k, r_floor_mm2=fl, r_ceiling_mm2=ce, **kw(v))
+        for j, (b, r) in enumerate(zip(sel, final)):
             r.gap_std_scale = float(scale[j])
+            if v:
+                r.mean_model_mm = mean_mm[b].copy()
+                r.mean_mm = r.mean_mm + mean_mm[b]
+                r.filtered_mean_mm = r.filtered_mean_mm + mean_mm[b]
+                r.model_name = r.model_name + v
             results[b] = r
     log.info("smooth: std scale on filled steps (held-out calibration) %s",
              np.round([r.gap_std_scale for r in results], 3).tolist())
-    return results, [{k: float(scores[k][b]) for k in kinds} if scores else {} for b in range(B)]
+    return results, [{k + v: float(scores[(v, k)][b]) for v, k in cands} if scores else {} for b in range(B)]
 
 
 def _motion_window(freqs, dt_s: float) -> int:
@@ -583,7 +659,7 @@ def _runs_moving_like_the_gaps(y_mm: np.ndarray, held: np.ndarray, half: int) ->
     return out
 
 
-def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, sp: dict,
+def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
                   half_window: int | None = None) -> float:
     """Calibration factor for the std of filled samples, from held-out gap-like runs.
 
@@ -617,10 +693,10 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
     ----------
     y_mm : (N,)
         The series with the real gaps (NaN) and the held-out samples observed.
-    fit : SmoothResult
-        The fit on the series minus the held-out samples.
-    held : (N,) bool
-        Held-out steps.
+    fit : SmoothResult or list of SmoothResult
+        The fit on the series minus the held-out samples (one per held-out set).
+    held : (N,) bool, or (R, N) with a list of R fits
+        Held-out steps (replicate sets are pooled).
     sp : dict
         The ``smooth`` parameters (``gap_std_scale_range``: (lo, hi); null = no calibration).
     half_window : int, optional
@@ -632,28 +708,39 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
         The factor (1.0 when nothing was held out or calibration is off).
     """
     rng_c = sp.get("gap_std_scale_range")
-    if rng_c is None or not np.any(held):
+    fits = list(fit) if isinstance(fit, (list, tuple)) else [fit]
+    helds = [np.asarray(h, bool) for h in (held if isinstance(fit, (list, tuple)) else [held])]
+    if rng_c is None or not any(h.any() for h in helds):
         return 1.0
     half = int(half_window) if half_window else 15
-    held = _runs_moving_like_the_gaps(y_mm, held, half)
-    runs = _run_slices(held)
-    if len(runs) < 3:
+    relative = bool(sp.get("gap_std_scale_relative", False))
+    scores, sums, n_runs = [], [0.0, 0.0], 0  # conformal scores; chi2: sum g (e^2 - r), sum s^2
+    for f, h in zip(fits, helds):
+        h = _runs_moving_like_the_gaps(y_mm, h, half)
+        runs = _run_slices(h)
+        if not runs:
+            continue
+        e2 = (y_mm - f.mean_mm) ** 2
+        s2 = f.std_mm ** 2
+        r = float(np.mean(f.model.params["r_mm2"]))
+        if not (np.all(np.isfinite(e2[h])) and np.all(np.isfinite(s2[h]))) or np.sum(s2[h]) <= 0:
+            continue
+        if relative:
+            level, ref = _gap_level(y_mm, h, half)
+            gain = [np.clip((ref / np.nanmean(level[sl])) ** 2, 0.25, 4.0) if np.isfinite(ref) else 1.0
+                    for sl in runs]
+        else:
+            gain = [1.0] * len(runs)
+        n_runs += len(runs)
+        for g, sl in zip(gain, runs):
+            scores.append(np.sqrt(g * np.maximum(e2[sl] - r, 0.0) / np.maximum(s2[sl], 1e-300)))
+            sums[0] += g * (float(np.sum(e2[sl])) - (sl.stop - sl.start) * r)
+        sums[1] += float(np.sum(s2[h]))
+    if n_runs < 3:
         return 1.0  # no held-out run where the structure moves as it does in the gaps: keep the model's std
-    e2 = (y_mm - fit.mean_mm) ** 2
-    s2 = fit.std_mm ** 2
-    r = float(np.mean(fit.model.params["r_mm2"]))
-    if not (np.all(np.isfinite(e2[held])) and np.all(np.isfinite(s2[held]))) or np.sum(s2[held]) <= 0:
-        return 1.0
-    if sp.get("gap_std_scale_relative", False):
-        level, ref = _gap_level(y_mm, held, half)
-        gain = np.array([np.clip((ref / np.nanmean(level[sl])) ** 2, 0.25, 4.0) if np.isfinite(ref) else 1.0
-                         for sl in runs])
-    else:
-        gain = np.ones(len(runs))
     if sp.get("gap_std_scale_method", "chi2") == "conformal":
         # split-conformal: the factor that makes +-2 c s cover 95.4 % of the held-out samples
-        score = np.sort(np.concatenate([np.sqrt(g * np.maximum(e2[sl] - r, 0.0) / np.maximum(s2[sl], 1e-300))
-                                        for g, sl in zip(gain, runs)]))
+        score = np.sort(np.concatenate(scores))
         k = int(np.ceil((score.size + 1) * 0.9545)) - 1
         if k >= score.size:
             # under 21 samples the 95.45 % quantile is unbounded (the conformal rule's +inf):
@@ -662,9 +749,8 @@ def gap_std_scale(y_mm: np.ndarray, fit: smooth.SmoothResult, held: np.ndarray, 
         else:
             c2 = (score[k] / 2.0) ** 2
     else:
-        num = sum(g * (float(np.sum(e2[sl])) - (sl.stop - sl.start) * r) for g, sl in zip(gain, runs))
         q = float(sp.get("gap_std_scale_quantile", 0.05))
-        c2 = num / float(np.sum(s2[held])) * len(runs) / float(stats.chi2.ppf(q, len(runs)))
+        c2 = sums[0] / sums[1] * n_runs / float(stats.chi2.ppf(q, n_runs))
     lo, hi = float(rng_c[0]), float(rng_c[1])
     return float(np.clip(np.sqrt(max(c2, 0.0)), lo, hi))
 
@@ -759,6 +845,99 @@ def _reference_tracks(campaign: Campaign, results_dir: Path) -> tuple[pd.DataFra
                          "v": pd.Series(dtype=float)}), info
 
 
+def _fill_short_gaps(t: np.ndarray, y: np.ndarray, min_fraction: float = 0.9) -> np.ndarray | None:
+    """``y`` (N,) with its NaNs filled by a cubic spline through the observed samples, or None
+    when fewer than ``min_fraction`` of them are observed."""
+    obs = np.isfinite(y)
+    if obs.sum() < max(8, min_fraction * y.size):
+        return None
+    if obs.all():
+        return y.astype(float, copy=True)
+    from scipy.interpolate import CubicSpline
+
+    out = y.astype(float, copy=True)
+    out[~obs] = CubicSpline(t[obs], y[obs])(t[~obs])
+    return out
+
+
+def _splined_mean(tracks: list[tuple[np.ndarray, np.ndarray]], t: np.ndarray) -> np.ndarray | None:
+    """Mean over tracks ``(t_k, y_k)`` of their cubic splines at ``t`` (NaN outside a track and
+    more than 1.5 sample periods from its nearest sample), None without a track of 8 samples."""
+    from scipy.interpolate import CubicSpline
+
+    out = []
+    for tk, yk in tracks:
+        ok = np.isfinite(yk)
+        if ok.sum() < 8:
+            continue
+        tk, yk = tk[ok], yk[ok]
+        v = CubicSpline(tk, yk)(t)
+        k, dist = _nearest(tk, t)
+        out.append(np.where(dist <= 1.5 * float(np.median(np.diff(tk))), v, np.nan))
+    if not out:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(np.stack(out), axis=0)
+
+
+def _base_at(data: dict, base_ids: list[int], axis: int, t: np.ndarray) -> np.ndarray | None:
+    """The base tags' mean fit column on ``axis`` at the instants ``t`` (:func:`_splined_mean`)."""
+    return _splined_mean([(data[b].grid_t, data[b].fit[:, axis]) for b in base_ids], t)
+
+
+def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray | None, f0_hz: float | None,
+                         sp: dict) -> tuple[np.ndarray, list]:
+    """The base-excitation mean model of series on a shake table (:func:`shakecam.smooth.fit_base_excitation`).
+
+    :func:`select_and_fit` then scores every kind also on ``y - mean`` and keeps, per series,
+    the better variant; with the mean, the estimate is the mean plus the residual's fill.
+
+    Parameters
+    ----------
+    t_s : (N,)
+        Clock (s).
+    y_mm : (B, N)
+        Series (mm), NaN = missing.
+    base_mm : (N,) or None
+        The base's measured displacement on the same axis (NaN = missing; a spline bridges
+        its gaps when at least 90 % of it is observed).
+    f0_hz : float or None
+        The record's dominant frequency (centre of the search).
+    sp : dict
+        The ``smooth`` parameters (``base_input``, ``base_input_min_r2``).
+
+    Returns
+    -------
+    mean : (B, N)
+        The mean model (mm); 0 where not used.
+    fits : list of B (BaseExcitationFit or None)
+    """
+    y = np.atleast_2d(np.asarray(y_mm, float))
+    zero = np.zeros_like(y)
+    if not sp.get("base_input", True) or base_mm is None or f0_hz is None or not np.isfinite(f0_hz) or f0_hz <= 0:
+        return zero, [None] * y.shape[0]
+    base = _fill_short_gaps(np.asarray(t_s, float), np.asarray(base_mm, float))
+    if base is None:
+        return zero, [None] * y.shape[0]
+    fits, mean = smooth.fit_base_excitation(t_s, y, base, float(f0_hz), n_modes=int(sp.get("base_input_modes", 3)),
+                                            min_r2=float(sp.get("base_input_min_r2", 0.5)))
+    return np.where(np.isfinite(mean), mean, 0.0), fits
+
+
+def _stamp_values(grid_t: np.ndarray, values: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """A function known on the grid instants, at the union clock's stamps (cubic spline between instants)."""
+    if stamps.size == grid_t.size and np.array_equal(stamps, grid_t):
+        return values
+    from scipy.interpolate import CubicSpline
+
+    out = CubicSpline(grid_t, values)(stamps)
+    on = np.searchsorted(grid_t, stamps)
+    hit = (on < grid_t.size) & (grid_t[np.minimum(on, grid_t.size - 1)] == stamps)
+    out[hit] = values[on[hit]]
+    return out
+
+
 def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame, fps: float,
                   sp: dict) -> tuple[pd.DataFrame, dict]:
     """Fused, gap-filled displacement of every tracked tag at every reference frame.
@@ -831,6 +1010,39 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=int(sp["n_modes"]))
         log.info("smooth: modal frequencies %s Hz (Lomb-Scargle of tag %d axis %s)", np.round(freqs, 3).tolist(),
                  series[ib][0], AXES[series[ib][1]])
+    # ---- base-excitation mean (the shake table's measured motion as the input), per axis
+    mean_grid = {s: np.zeros(n_frames) for s in series}
+    base_fits: dict[tuple, object] = {}
+    base_ids = [t for t in tags if campaign.tracked_tags[t].level == 0 and data[t].grid_t.size == n_frames]
+    moving = [i for i, (tid, _) in enumerate(series) if campaign.tracked_tags[tid].level != 0]
+    if sp.get("base_input", True) and base_ids and moving:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            spread = [np.nanstd(fit_cols[i]) for i in moving]
+        f0 = _lowest_frequency(freqs)
+        if f0 is None:
+            f0 = float(np.atleast_1d(smooth.find_modal_frequencies(t_nom, fit_cols[moving[int(np.nanargmax(spread))]],
+                                                                   n_modes=1))[0])
+        for i in moving:
+            tid, a = series[i]
+            # the base at this tag's own instants (a rolling shutter exposes rows at different times)
+            base = _base_at(data, base_ids, a, data[tid].grid_t)
+            m, fits = base_excitation_mean(t_nom, fit_cols[i][None], base, f0, sp)
+            base_fits[series[i]] = fits[0]
+            if fits[0] is not None and fits[0].used:
+                mean_grid[series[i]] = m[0]
+        n_used = sum(1 for f in base_fits.values() if f is not None and f.used)
+        log.info("smooth: base-excitation mean (base tags %s) fitted on %d of %d series", base_ids, n_used,
+                 len(moving))
+    any_mean = any(np.any(m != 0) for m in mean_grid.values())
+    mean_freqs = None
+    if any_mean and sp["modal_frequencies_hz"] is None and "oscillators" in kinds:
+        # the residuals' frequencies: the periodogram of the most moving series' residual
+        with_m = [i for i, s in enumerate(series) if np.any(mean_grid[s] != 0)]
+        with np.errstate(all="ignore"):
+            ib = with_m[int(np.nanargmax([np.nanstd(fit_cols[i] - mean_grid[series[i]]) for i in with_m]))]
+        mean_freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib] - mean_grid[series[ib]],
+                                                   n_modes=int(sp["n_modes"]))
     results: list[smooth.SmoothResult] = []
     heldout: list[dict] = []
     if series:
@@ -838,7 +1050,13 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         min_r = float(sp["min_r_mm2"])
         r_floor = np.array([max(float(np.nanmin(rest_r[tid][:, a])), min_r) if np.isfinite(rest_r[tid][:, a]).any()
                             else min_r for tid, a in series])
-        results, heldout = select_and_fit(t_nom, np.stack(fit_cols), kinds, freqs, sp, r_floor_mm2=r_floor)
+        # per series, the held-out selection decides between the series and its residual about the mean
+        results, heldout = select_and_fit(t_nom, np.stack(fit_cols), kinds, freqs, sp, r_floor_mm2=r_floor,
+                                          mean_mm=np.stack([mean_grid[s] for s in series]) if any_mean else None,
+                                          mean_freqs=mean_freqs)
+        for s_, r_ in zip(series, results):
+            if r_.mean_model_mm is None:
+                mean_grid[s_] = np.zeros(n_frames)
     t_fit = time.perf_counter() - t_start
 
     # ---- per-view noise (EM) and the final pass on each tag's exact clock, batched by structure
@@ -856,7 +1074,10 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     em_ll: dict[tuple, list] = {}
     for key, members in sorted(groups.items(), key=lambda kv: kv[1][0]):
         st = [data[series[i][0]].stamps for i in members]
-        ys = [data[series[i][0]].y[:, :, series[i][1]] for i in members]
+        # the residual about the base-excitation mean, on each tag's exact clock
+        ys = [data[series[i][0]].y[:, :, series[i][1]]
+              - _stamp_values(data[series[i][0]].grid_t, mean_grid[series[i]], data[series[i][0]].stamps)[:, None]
+              for i in members]
         r0 = np.stack([models[i].params["r_mm2"] for i in members])
         # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
         # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
@@ -865,7 +1086,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         for j, i in enumerate(members):
             s = series[i]
             gp = data[s[0]].grid_pos
-            est_mean[s], est_std[s] = mean[j][gp], std[j][gp]
+            est_mean[s], est_std[s] = mean[j][gp] + mean_grid[s], std[j][gp]
             r_used[s] = r[j]
             em_ll[s] = ll[j].tolist()
     t_all = time.perf_counter() - t_start
@@ -894,6 +1115,8 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                 "model": res.model_name, "params": prm,
                 "heldout_nats_per_sample": heldout[series.index(s)],
                 "fit_loglik": res.loglik, "em_loglik": em_ll[s], "gap_std_scale": res.gap_std_scale,
+                "base_excitation": None if base_fits.get(s) is None else {**base_fits[s].to_dict(),
+                                                                           "selected": res.mean_model_mm is not None},
                 "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},
                 "rest_r_mm2_per_view": {v: (None if np.isnan(rest_r[tid][j, a]) else float(rest_r[tid][j, a]))
                                         for j, v in enumerate(view_cols)},
@@ -1085,7 +1308,7 @@ def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> t
 
 
 def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, truth_mm: np.ndarray | None = None,
-                      freqs=None, fractions: dict | None = None) -> dict:
+                      freqs=None, fractions: dict | None = None, base_mm: np.ndarray | None = None) -> dict:
     """The paper's virtual gap experiment on a measured series: mask its peaks, fill, score.
 
     The smooth step's own selection and calibration (:func:`select_and_fit`) run on the
@@ -1107,6 +1330,9 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
         Oscillator frequencies (Hz); default: Lomb-Scargle of the masked series.
     fractions : dict name -> fraction, optional
         Default :data:`PAPER_MASK_FRACTIONS`.
+    base_mm : (N,), optional
+        The base's measured displacement on the same axis at ``t_s``: the smooth step's
+        base-excitation mean (:func:`base_excitation_mean`) is fitted on the masked series.
 
     Returns
     -------
@@ -1131,13 +1357,21 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
             continue
         ym = np.where(mask, np.nan, y)
         f = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym, n_modes=int(sp["n_modes"]))
-        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y[t < t[0] + 1.0], sp)])
+        mean, (bfit,) = base_excitation_mean(t, ym[None], base_mm, _lowest_frequency(f), sp)
+        f_res = None
+        if bfit is not None and bfit.used:  # the residual's own frequencies
+            f_res = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym - mean[0],
+                                                                                  n_modes=int(sp["n_modes"]))
+        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y[t < t[0] + 1.0], sp)],
+                                 mean_mm=mean if f_res is not None else None, mean_freqs=f_res)
         e = r.mean_mm[mask] - ref[mask]
         sd = r.std_mm[mask] * r.gap_std_scale
         out[name] = {"threshold_mm": thr, "n": int(mask.sum()), "model": r.model_name,
                      "rmse_mm": float(np.sqrt(np.mean(e ** 2))), "max_abs_mm": float(np.max(np.abs(e))),
                      "coverage_2sigma": float(np.mean(np.abs(e) <= 2 * sd)), "mean_std_mm": float(np.mean(sd)),
                      "gap_std_scale": float(r.gap_std_scale),
+                     "base_excitation": None if bfit is None else {**bfit.to_dict(),
+                                                                   "selected": r.mean_model_mm is not None},
                      "reference": "measured" if truth_mm is None else "truth"}
         if truth_mm is not None:
             # the split of the error against truth: the fill against the masked measurements (what
@@ -1145,6 +1379,19 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
             out[name]["rmse_vs_measured_mm"] = float(np.sqrt(np.mean((r.mean_mm[mask] - y[mask]) ** 2)))
             out[name]["measurement_rmse_mm"] = float(np.sqrt(np.mean((y[mask] - ref[mask]) ** 2)))
     return out
+
+
+def _base_on(campaign: Campaign, displacement: pd.DataFrame, view: str, axis: int, t: np.ndarray) -> np.ndarray | None:
+    """The base tags' (level 0) mean measured displacement of ``view`` on ``axis`` at ``t``
+    (:func:`_splined_mean`), None without base tags."""
+    ids = [t_ for t_, tag in campaign.tracked_tags.items() if tag.level == 0]
+    d = displacement[displacement["tag_id"].isin(ids) & (displacement["source"] == "measured")
+                     & (displacement["view"] == view)]
+    tracks = []
+    for _, g in d.groupby("tag_id"):
+        g = g.sort_values("time_s", kind="stable")
+        tracks.append((g["time_s"].to_numpy(float), g[AXES[axis] + "_mm"].to_numpy(float)))
+    return _splined_mean(tracks, t)
 
 
 def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict,
@@ -1181,7 +1428,7 @@ def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s
     if truth is not None and int(tid) in truth:
         tt, xyz = truth[int(tid)]
         true = np.where((t >= tt[0]) & (t <= tt[-1]), np.interp(t, tt, xyz[:, a]), np.nan)
-    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true)
+    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=_base_on(campaign, displacement, view, a, t))
     log.info("smooth: virtual gaps on tag %d %s (%s): %s", tid, AXES[a], view,
              {k: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k, v in res.items()})
     return {"tag_id": int(tid), "view": view, "axis": AXES[a], "window_s": [float(w) for w in window_s], **res}

@@ -95,6 +95,13 @@ DEFAULT_PARAMS: dict = {
         # also fit f and zeta by ML (about 4x slower)
         "fit_modal": False,
         "offset": False,
+        # the base tags' (level 0) measured motion as the input: each floor's series minus the
+        # first mode's forced response to the base acceleration is what the state-space model
+        # fills (smooth.fit_base_excitation), where that response explains at least
+        # base_input_min_r2 of the motion relative to the base
+        "base_input": True,
+        "base_input_min_r2": 0.5,
+        "base_input_modes": 3,
         # model selection: held-out runs as long as the record's gaps, starting near them
         # (preference decaying over this many seconds; 0 = anywhere)
         "heldout_fraction": 0.1,
@@ -114,6 +121,11 @@ DEFAULT_PARAMS: dict = {
         # (local RMS units; 0: the selection's runs), errors scaled to the gaps' motion level,
         # "conformal" (95.45 % of held-out samples inside +-2 std) or "chi2" (RMS at a quantile)
         "calibration_phase_tolerance": 0.3,
+        # ... starting at most this many periods of the lowest oscillator frequency from a real gap
+        # (null: anywhere), in this many independent sets (each a refit), pooled. Off by default:
+        # confined near the demo's gaps they under-covered (docs/smoothing.md)
+        "calibration_max_periods": None,
+        "calibration_replicates": 1,
         "gap_std_scale_relative": True,
         "gap_std_scale_method": "conformal",
         "gap_std_scale_quantile": 0.05,

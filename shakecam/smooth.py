@@ -53,6 +53,9 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "StateSpaceModel",
+    "BaseExcitationFit",
+    "fit_base_excitation",
+    "forced_response",
     "KalmanResult",
     "SmoothResult",
     "MODEL_KINDS",
@@ -492,6 +495,210 @@ def _prior_batch(kind: str, offset: bool, p: Mapping[str, np.ndarray], center_mm
     return m0, P0
 
 
+# --------------------------------------------------------------------------- base excitation
+def forced_response(t_s: np.ndarray, base_acc_mm_s2: np.ndarray, f_hz: np.ndarray, zeta: np.ndarray) -> np.ndarray:
+    """Relative displacement of unit-participation oscillators driven by a base acceleration.
+
+    ``x'' + 2 zeta w x' + w^2 x = -a_base(t)``, at rest at ``t_s[0]``, with the input
+    linear between samples (first-order hold): exact per step, through the matrix
+    exponential of the system augmented by the input and its slope. Irregular steps
+    are allowed (one exponential per distinct step).
+
+    Parameters
+    ----------
+    t_s : (N,)
+        Strictly increasing time stamps (s).
+    base_acc_mm_s2 : (N,)
+        Base acceleration at ``t_s`` (mm/s^2), finite.
+    f_hz, zeta : (G,)
+        Natural frequencies (Hz) and damping ratios of the oscillators.
+
+    Returns
+    -------
+    (G, N)
+        Each oscillator's relative displacement (mm) per unit participation.
+    """
+    t = np.asarray(t_s, float)
+    u = np.asarray(base_acc_mm_s2, float)
+    f = np.atleast_1d(np.asarray(f_hz, float))
+    z = np.broadcast_to(np.atleast_1d(np.asarray(zeta, float)), f.shape)
+    G, N = f.size, t.size
+    dts, idx = _prepare_time(t)
+    # one exponential per distinct step, the steps taken to 1 ns (a phase error of ~3e-8 rad per step)
+    dq, iq = np.unique(np.round(dts, 9), return_inverse=True)
+    idx = iq[idx]
+    w = 2.0 * np.pi * f
+    M = np.zeros((dq.size, G, 4, 4))
+    M[..., 0, 1] = 1.0
+    M[..., 1, 0], M[..., 1, 1], M[..., 1, 2] = -w ** 2, -2.0 * z * w, -1.0  # the input: -a_base
+    M[..., 2, 3] = 1.0  # the input's slope on the step
+    E = scipy.linalg.expm(M * dq[:, None, None, None])[..., :2, :]
+    dts = dq
+    out = np.zeros((G, N))
+    x = np.zeros((G, 2))
+    for k in range(1, N):
+        e = E[idx[k]]
+        h = dts[idx[k]]
+        x = np.einsum("gij,gj->gi", e[:, :, :2], x) + e[:, :, 2] * u[k - 1] + e[:, :, 3] * ((u[k] - u[k - 1]) / h)
+        out[:, k] = x[:, 0]
+    return out
+
+
+def second_difference(t_s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Three-point second derivative of ``y`` (..., N) on the clock ``t_s`` (N,); the ends copy their neighbour."""
+    t = np.asarray(t_s, float)
+    y = np.asarray(y, float)
+    h1, h2 = np.diff(t)[:-1], np.diff(t)[1:]
+    out = np.empty_like(y)
+    out[..., 1:-1] = 2.0 * ((y[..., 2:] - y[..., 1:-1]) / h2 - (y[..., 1:-1] - y[..., :-2]) / h1) / (h1 + h2)
+    out[..., 0], out[..., -1] = out[..., 1], out[..., -2]
+    return out
+
+
+@dataclass
+class BaseExcitationFit:
+    """A base-excitation mean model of one series: ``base(t) + sum_j gamma_j x_j(t)``.
+
+    Attributes
+    ----------
+    gamma : (M,)
+        Participation of each oscillator in the series (mm per mm of unit response).
+    f_hz, zeta : (M,)
+        Their natural frequencies (Hz) and damping ratios.
+    r2 : float
+        Share of the variance of ``y - base`` (observed samples) the forced response explains.
+    used : bool
+        Whether the mean model is applied (``r2 >= min_r2``).
+    """
+
+    gamma: np.ndarray
+    f_hz: np.ndarray
+    zeta: np.ndarray
+    r2: float
+    used: bool
+
+    def to_dict(self) -> dict:
+        return {"gamma": [float(g) for g in self.gamma], "f_hz": [float(f) for f in self.f_hz],
+                "zeta": [float(z) for z in self.zeta], "r2": float(self.r2), "used": bool(self.used)}
+
+
+def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, f0_hz: float, n_modes: int = 3,
+                        zetas: Sequence[float] = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08),
+                        f_span: float = 0.15, f_step: float = 0.005, min_gain: float = 0.1,
+                        min_r2: float = 0.5) -> tuple[list[BaseExcitationFit], np.ndarray]:
+    """Least-squares base-excitation mean of series moving with a measured base (shake table).
+
+    A structure on a shake table is driven by the table: its floors' motion relative to
+    the table is, mode by mode, the response of a damped oscillator to the table's
+    acceleration. Modelled as white forcing (the state-space models alone), that response
+    is predictable only a fraction of a period ahead; with the table's measured motion
+    as the input it is predictable across any gap, including where the excitation
+    changes (the ramp-down and stop of a test, where white forcing fails most). Here
+    the modes' forced responses are the series' mean: ``m(t) = base(t) + sum_j gamma_j
+    x_j(t)``, ``x_j`` the unit response (:func:`forced_response`) to ``base''``
+    (three-point second difference). Modes are added greedily: the first near ``f0``
+    (``f0 (1 +- f_span)``), each further one above 1.5 x the highest so far, up to 0.4 x
+    the sampling rate; each by a coarse grid in ``(f, zeta)`` (steps of ``f_step`` in
+    relative frequency, ``zetas``), refined twice by 10x finer grids around the best (near
+    resonance the fit is sharp in ``f``: 0.13 % of ``f`` moved the demo roof's residual by
+    40 %), the ``gamma`` jointly by least squares. A mode is kept only where it lowers the
+    residual sum of squares by at least ``min_gain`` of it. What the mean leaves
+    (nonlinearity, the response's start, noise) is for the state-space model of ``y - m``.
+
+    Parameters
+    ----------
+    t_s : (N,)
+        Clock (s).
+    y_mm : (B, N)
+        Series (mm), NaN = missing.
+    base_mm : (N,)
+        The base's displacement on the same axis at ``t_s`` (mm), finite.
+    f0_hz : float
+        Centre of the first mode's search (the record's dominant frequency).
+    n_modes : int
+        Most modes in the mean.
+    min_r2 : float
+        The mean is applied only where the forced response explains at least this share
+        of the relative motion's variance (else ``mean = NaN`` row and ``used = False``).
+
+    Returns
+    -------
+    fits : list of B BaseExcitationFit
+    mean : (B, N)
+        The mean model at ``t_s`` (mm); NaN rows where not used.
+    """
+    t = np.asarray(t_s, float)
+    y = np.atleast_2d(np.asarray(y_mm, float))
+    base = np.asarray(base_mm, float)
+    B, N = y.shape
+    acc = second_difference(t, base)
+    obs = np.isfinite(y)
+    rel = np.where(obs, y - base, 0.0)
+    zg = np.asarray(zetas, float)
+    f_max = 0.4 / float(np.median(np.diff(t)))
+
+    def best_of(X: np.ndarray, rows: np.ndarray, target: np.ndarray):
+        """Per series b: the best of the candidates rows[b] (indices into X) for target[b], gamma, SS."""
+        Xc = X[rows] * obs[:, None, :]  # (B, C, N)
+        xx = np.einsum("bcn,bcn->bc", Xc, Xc)
+        xy = np.einsum("bcn,bn->bc", Xc, target)
+        gam = np.where(xx > 0, xy / np.where(xx > 0, xx, 1.0), 0.0)
+        ss = np.sum(target * target, axis=1)[:, None] - gam * xy
+        j = np.argmin(ss, axis=1)
+        return rows[np.arange(B), j]
+
+    cols: list[list[np.ndarray]] = [[] for _ in range(B)]
+    modes: list[list[tuple[float, float]]] = [[] for _ in range(B)]
+    gam = [np.zeros(0) for _ in range(B)]
+    resid = rel.copy()
+    ss_now = np.sum(resid * resid, axis=1)
+    active = np.ones(B, bool)
+    for m in range(max(int(n_modes), 1)):
+        if m == 0:
+            fs = f0_hz * (1.0 + np.arange(-f_span, f_span + 0.5 * f_step, f_step))
+        else:
+            lo = 1.5 * max((max(f for f, _ in md) for md in modes if md), default=f0_hz)
+            if lo >= f_max:
+                break
+            fs = lo * (1.0 + 2 * f_step) ** np.arange(int(np.log(f_max / lo) / np.log1p(2 * f_step)) + 1)
+        ff, zz = (v.ravel() for v in np.meshgrid(fs, zg, indexing="ij"))
+        g = best_of(forced_response(t, acc, ff, zz), np.broadcast_to(np.arange(ff.size), (B, ff.size)), resid)
+        fb, zb = ff[g], zz[g]
+        for width_f, width_z in ((f_step * (1 if m == 0 else 2), 0.5), (0.1 * f_step, 0.05)):
+            # 10x finer grids around each series' best (21 frequencies x 11 damping ratios)
+            df = np.linspace(-width_f, width_f, 21)
+            dz = np.exp(np.linspace(-width_z, width_z, 11))
+            f2 = (fb[:, None, None] * (1.0 + df)[None, :, None] * np.ones_like(dz)).reshape(B, -1)
+            z2 = (zb[:, None, None] * np.ones_like(df)[None, :, None] * dz).reshape(B, -1)
+            X2 = forced_response(t, acc, f2.ravel(), z2.ravel())
+            j = best_of(X2, np.arange(f2.size).reshape(B, -1), resid)
+            fb, zb = f2.ravel()[j], z2.ravel()[j]
+        for b in np.flatnonzero(active):
+            C = np.column_stack(cols[b] + [X2[j[b]]])
+            sol = np.linalg.lstsq(C[obs[b]], rel[b, obs[b]], rcond=None)[0]
+            r = np.where(obs[b], rel[b] - C @ sol, 0.0)
+            ss = float(r @ r)
+            if ss <= (1.0 - min_gain) * ss_now[b]:
+                cols[b].append(X2[j[b]])
+                modes[b].append((float(f2.ravel()[j[b]]), float(z2.ravel()[j[b]])))
+                gam[b], resid[b], ss_now[b] = sol, r, ss
+            else:
+                active[b] = False
+        if not active.any():
+            break
+    fits, mean = [], np.full(y.shape, np.nan)
+    for b in range(B):
+        ro = rel[b, obs[b]]
+        tot = float(np.sum((ro - ro.mean()) ** 2)) if ro.size else 0.0
+        r2 = 1.0 - float(ss_now[b]) / tot if tot > 0 and cols[b] else 0.0
+        used = bool(r2 >= min_r2 and obs[b].sum() >= 8)
+        fits.append(BaseExcitationFit(np.asarray(gam[b], float), np.array([f for f, _ in modes[b]]),
+                                      np.array([z for _, z in modes[b]]), r2, used))
+        if used:
+            mean[b] = base + np.column_stack(cols[b]) @ gam[b]
+    return fits, mean
+
+
 # --------------------------------------------------------------------------- filter / smoother
 
 
@@ -831,7 +1038,8 @@ def _initial_guess(kind: str, p: dict[str, np.ndarray], t_s: np.ndarray, y: np.n
 
 def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
                free: Sequence[str], init: bool = True, maxiter: int = 40, groups: np.ndarray | None = None,
-               xtol: float = 1e-4, r_floor_mm2: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+               xtol: float = 1e-4, r_floor_mm2: np.ndarray | None = None,
+               r_ceiling_mm2: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Exact ML of the ``free`` parameters of a batch of series (batched modified Newton).
 
     Works on the natural logs of the parameters. Series ``b`` has its own parameters,
@@ -873,6 +1081,13 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
         fl = np.log(np.clip(np.where(np.isfinite(fl), fl, 1e-8), 1e-8, 1e4))
         lo[:, j:j + V] = np.maximum(lo[:, j:j + V], fl)
         hi[:, j:j + V] = np.maximum(hi[:, j:j + V], lo[:, j:j + V])
+    if r_ceiling_mm2 is not None and "r_mm2" in free:  # equal to the floor: r held fixed
+        j = sum(sizes[:free.index("r_mm2")])
+        V = sizes[free.index("r_mm2")]
+        ce = np.broadcast_to(np.asarray(r_ceiling_mm2, float).reshape(B, -1), (B, V))[first]
+        ce = np.log(np.clip(np.where(np.isfinite(ce), ce, 1e4), 1e-8, 1e4))
+        hi[:, j:j + V] = np.minimum(hi[:, j:j + V], ce)
+        lo[:, j:j + V] = np.minimum(lo[:, j:j + V], hi[:, j:j + V])
     theta = np.clip(theta, lo, hi)
     center, scale = _data_scale(y)
     h = 1e-3
@@ -1195,6 +1410,9 @@ class SmoothResult:
         Factor for ``std_mm`` on filled (unobserved) steps, calibrated on held-out
         gap-like runs by :func:`shakecam.fill.select_and_fit` (1.0: not calibrated).
         ``std_mm`` itself is the model's value; the smooth step applies the factor.
+    mean_model_mm : (N,) or None
+        A deterministic mean (the base excitation's forced response) that the state-space
+        model was fitted around; included in ``mean_mm`` and ``filtered_mean_mm``.
     model : StateSpaceModel
         The fitted model.
     state_mean : (N, n)
@@ -1214,6 +1432,7 @@ class SmoothResult:
     state_mean: np.ndarray
     heldout: dict = field(default_factory=dict)
     gap_std_scale: float = 1.0
+    mean_model_mm: np.ndarray | None = None
 
 
 def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float | Sequence[float],
@@ -1230,7 +1449,8 @@ def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float 
 
 
 def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None, damping, offset: bool,
-              fit_modal: bool, maxiter: int, start: list | None = None, r_floor_mm2: np.ndarray | None = None):
+              fit_modal: bool, maxiter: int, start: list | None = None, r_floor_mm2: np.ndarray | None = None,
+              r_ceiling_mm2: np.ndarray | None = None):
     """Fit one model kind to a batch y (B, N, V); freqs (B, M) or None; ``start``: (B,) models
     to warm-start from (no data-driven initial guess). Returns (B,) models, (B,) loglik."""
     B, N, V = y.shape
@@ -1250,7 +1470,7 @@ def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None,
         ll = _run_batch(kind, False, p, t, y, store=False).loglik
         return [tmpl] * B, ll
     pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=start is None, maxiter=maxiter,
-                        r_floor_mm2=r_floor_mm2)
+                        r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2)
     models = [tmpl.with_params(**{k: v[b] for k, v in pf.items()}) for b in range(B)]
     return models, ll
 
@@ -1259,7 +1479,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
                   modal_frequencies_hz: Sequence[float] | None = None, damping_ratios: float | Sequence[float] = 0.02,
                   n_modes: int = 1, offset: bool = False, fit_modal: bool | None = None,
                   candidates: Sequence[str] = ("wna", "wnj", "oscillators"), heldout_fraction: float = 0.1,
-                  seed: int = 0, maxiter: int = 40, r_floor_mm2: Sequence[float] | np.ndarray | None = None
+                  seed: int = 0, maxiter: int = 40, r_floor_mm2: Sequence[float] | np.ndarray | None = None,
+                  r_ceiling_mm2: Sequence[float] | np.ndarray | None = None
                   ) -> list[SmoothResult]:
     """Fit, select and smooth many series on one clock in a single batched pass.
 
@@ -1297,6 +1518,10 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         Lower bounds of the fitted noise variances (mm^2), e.g. the noise measured at rest:
         a flexible process model otherwise explains the noise as motion (ML drives ``r`` to
         ~0) and a fill across a gap then extrapolates the neighbours' noise.
+    r_ceiling_mm2 : (B,) or (B, V), optional
+        Upper bounds of the noise variances (mm^2); equal to the floor, ``r`` is held fixed
+        (a residual about a mean model has the measurement's noise, known from the
+        series itself).
 
     Returns
     -------
@@ -1312,6 +1537,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
     B, N, V = y.shape
     floor = None if r_floor_mm2 is None else np.broadcast_to(
         np.asarray(r_floor_mm2, float).reshape(B, -1), (B, V))
+    ceiling = None if r_ceiling_mm2 is None else np.broadcast_to(
+        np.asarray(r_ceiling_mm2, float).reshape(B, -1), (B, V))
     observed = ~np.all(np.isnan(y), axis=2)  # (B, N)
     if np.any(observed.sum(axis=1) < 8):
         raise ValueError("y_mm: every series needs at least 8 observed samples")
@@ -1341,7 +1568,7 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         n_held = np.maximum(np.sum(~np.isnan(y) & held[:, :, None], axis=(1, 2)), 1)
         for k in kinds:
             models, ll_train = _fit_kind(k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter,
-                                         r_floor_mm2=floor)
+                                         r_floor_mm2=floor, r_ceiling_mm2=ceiling)
             train_fit[k] = models
             p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
             ll_all = _run_batch(k, models[0].offset, p, t, y, store=False).loglik
@@ -1359,7 +1586,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         fk = freqs[sel] if freqs is not None else None
         start = [train_fit[k][b] for b in sel] if k in train_fit else None
         models, ll = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter, start=start,
-                               r_floor_mm2=None if floor is None else floor[sel])
+                               r_floor_mm2=None if floor is None else floor[sel],
+                               r_ceiling_mm2=None if ceiling is None else ceiling[sel])
         p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
         res = _run_batch(k, models[0].offset, p, t, y[sel])
         h = models[0].h_row()

@@ -440,3 +440,78 @@ def test_gap_std_scale_conformal_needs_21_samples_to_narrow():
     assert gap_std_scale(large, fit, held, sp) == pytest.approx(np.max(np.abs(large[held])) / 2.0)
     held[450:451] = True  # 21 samples: the 21st smallest, now allowed to narrow
     assert gap_std_scale(small, fit, held, sp) == pytest.approx(np.max(np.abs(small[held])) / 2.0)
+
+
+def test_base_excitation_mean_selected_and_fills_a_table_driven_roof():
+    from shakecam import smooth
+    from shakecam.fill import base_excitation_mean, select_and_fit
+    from shakecam.params import DEFAULT_PARAMS
+
+    fps = 59.94
+    t = np.arange(1300) / fps
+    env = np.clip((t - 1.0) / 1.0, 0, 1) * np.clip((t[-1] - 3.0 - t) / 0.3, 0, 1)
+    base = 8.0 * env * np.sin(2 * np.pi * (3.5 * t + 0.1 * t ** 2))  # a chirp that stops 3 s before the end
+    rng = np.random.default_rng(4)
+    rel = smooth.forced_response(t, smooth.second_difference(t, base), np.array([5.5]), np.array([0.02]))[0]
+    truth = base + 1.25 * rel
+    y = truth + 0.02 * rng.standard_normal(t.size)
+    # blur-like gaps: the fastest 15 % of the samples in the two seconds before the stop
+    v = np.abs(np.gradient(truth, t))
+    win = (t > t[-1] - 5.3) & (t < t[-1] - 3.3)
+    gaps = win & (v > np.quantile(v[win], 0.85))
+    ym = np.where(gaps, np.nan, y)
+    sp = dict(DEFAULT_PARAMS["smooth"])
+    f = smooth.find_modal_frequencies(t, ym, n_modes=1)
+    mean, (bfit,) = base_excitation_mean(t, ym[None], base + 0.02 * rng.standard_normal(t.size), f[0], sp)
+    assert bfit.used and bfit.gamma[0] == pytest.approx(1.25, rel=0.05)
+    f_res = smooth.find_modal_frequencies(t, ym - mean[0], n_modes=1)
+    floor = [0.02 ** 2]
+    (with_base,), (scores,) = select_and_fit(t, ym[None], list(sp["candidates"]), f, sp, r_floor_mm2=floor,
+                                             mean_mm=mean, mean_freqs=f_res)
+    (plain,), _ = select_and_fit(t, ym[None], list(sp["candidates"]), f, sp, r_floor_mm2=floor)
+    assert with_base.model_name.endswith("+base") and with_base.mean_model_mm is not None
+    assert set(scores) == {k + v for k in sp["candidates"] for v in ("", "+base")}
+    err_base = np.sqrt(np.mean((with_base.mean_mm - truth)[gaps] ** 2))
+    err_plain = np.sqrt(np.mean((plain.mean_mm - truth)[gaps] ** 2))
+    assert err_base < 0.5 * err_plain
+
+
+def test_gap_matched_heldout_stays_within_the_radius():
+    from shakecam.fill import _run_slices, gap_matched_heldout
+
+    n = 600
+    obs = np.ones(n, bool)
+    for s in (200, 230, 260):
+        obs[s:s + 3] = False
+    held = gap_matched_heldout(obs, 0.1, seed=2, near_gaps_samples=10.0, max_distance_samples=12.0)
+    assert held.any() and not np.any(held & ~obs)
+    starts = [sl.start for sl in _run_slices(held)]
+    miss = np.flatnonzero(~obs)
+    assert max(np.min(np.abs(miss - s)) for s in starts) <= 12
+    assert held.sum() < 0.1 * obs.sum()  # no room for the quota there: fewer, not farther
+
+
+def test_gap_std_scale_pools_replicate_sets():
+    """Replicate held-out sets (each with its own fit) pool their scores: two sets of 12 samples
+    reach the 21 samples the conformal rule needs to narrow, and give the 24-sample quantile."""
+    from types import SimpleNamespace
+
+    from shakecam.fill import gap_std_scale
+
+    n = 600
+    gaps = np.zeros(n, bool)
+    gaps[500:505] = True
+    held_a, held_b = np.zeros(n, bool), np.zeros(n, bool)
+    for start in (100, 200, 300, 400):
+        held_a[start:start + 3] = True
+        held_b[start + 20:start + 23] = True
+    fit_a = SimpleNamespace(mean_mm=np.zeros(n), std_mm=np.ones(n),
+                            model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
+    fit_b = SimpleNamespace(mean_mm=np.full(n, 0.05), std_mm=np.full(n, 0.5),
+                            model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
+    sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal"}
+    y = np.where(gaps, np.nan, 0.3 * np.sin(np.arange(n)))
+    assert gap_std_scale(y, fit_a, held_a, sp) == 1.0  # 12 samples: may not narrow
+    scores = np.sort(np.r_[np.abs(y[held_a]) / 1.0, np.abs(y[held_b] - 0.05) / 0.5])
+    k = int(np.ceil(25 * 0.9545)) - 1
+    assert gap_std_scale(y, [fit_a, fit_b], [held_a, held_b], sp) == pytest.approx(scores[k] / 2.0)

@@ -342,3 +342,43 @@ def test_library_does_not_import_prefect_or_dvc():
     src = open(S.__file__).read()
     assert "prefect" not in src.lower()
     assert "dvc" not in src.lower()
+
+
+def _table_chirp(t):
+    """A table displacement (mm): a 3-8 Hz up-chirp of 5 mm with a 0.5 s ramp-in, stopping with a ramp-out."""
+    env = np.clip(t / 0.5, 0, 1) * np.clip((t[-1] - 0.3 - t) / 0.5, 0, 1)
+    return 5.0 * env * np.sin(2 * np.pi * (3.0 * t + 0.25 * t ** 2))
+
+
+def test_forced_response_matches_an_ode_solution_on_irregular_steps():
+    from scipy.integrate import solve_ivp
+
+    rng = np.random.default_rng(0)
+    t = np.cumsum(np.r_[0.0, 1 / FPS + 2e-4 * rng.standard_normal(599)])  # jittered clock
+    acc = S.second_difference(t, _table_chirp(t))
+    x = S.forced_response(t, acc, np.array([5.5, 14.0]), np.array([0.02, 0.05]))
+    for g, (f, z) in enumerate([(5.5, 0.02), (14.0, 0.05)]):
+        w = 2 * np.pi * f
+        sol = solve_ivp(lambda tt, s: [s[1], -w * w * s[0] - 2 * z * w * s[1] - np.interp(tt, t, acc)],
+                        (t[0], t[-1]), [0.0, 0.0], t_eval=t, rtol=1e-10, atol=1e-10, max_step=0.002)
+        # the input is linear between samples in both; only the integrator's error remains
+        assert np.abs(x[g] - sol.y[0]).max() < 1e-5 * np.abs(sol.y[0]).max()
+
+
+def test_fit_base_excitation_recovers_a_table_driven_mode():
+    t = np.arange(1200) / FPS
+    base = _table_chirp(t)
+    rng = np.random.default_rng(1)
+    x1 = S.forced_response(t, S.second_difference(t, base), np.array([5.4]), np.array([0.025]))[0]
+    y = base + 1.3 * x1 + 0.02 * rng.standard_normal(t.size)
+    y[rng.random(t.size) < 0.2] = np.nan
+    unrelated = 3.0 * np.sin(2 * np.pi * 1.1 * t) + 0.02 * rng.standard_normal(t.size)
+    fits, mean = S.fit_base_excitation(t, np.stack([y, unrelated + base]), base, 5.0)
+    f = fits[0]
+    assert f.used and f.r2 > 0.999
+    assert f.f_hz[0] == pytest.approx(5.4, rel=2e-3)
+    assert f.zeta[0] == pytest.approx(0.025, rel=0.1)
+    assert f.gamma[0] == pytest.approx(1.3, rel=0.02)
+    obs = np.isfinite(y)
+    assert np.sqrt(np.mean((y - mean[0])[obs] ** 2)) < 0.03  # the noise, not the motion (~30 mm)
+    assert not fits[1].used and np.all(np.isnan(mean[1]))  # a motion the table does not explain
