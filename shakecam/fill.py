@@ -557,10 +557,9 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
             log.info("smooth: held-out marginal log-density %s%s: %s nats/sample", k, v, np.round(sc, 3).tolist())
         best = [max(cands, key=lambda c: scores[c][b]) for b in range(B)]
         if with_mean:
-            # the mean model must also explain the observed samples: the log-likelihood of the training
-            # samples (comparable: the mean is deterministic, p(y) = p(y - mean)) of the best kind of
-            # each variant. A residual model fitted to a mostly small residual (q -> small) stops
-            # following the data where the mean fails (the stop of a test: 4 mm off measured frames).
+            # the mean model must also explain the observed samples, not only the held-out runs: the
+            # log-likelihood of the training samples of each variant's best kind (comparable: the
+            # mean is deterministic, p(y) = p(y - mean))
             for b in range(B):
                 if best[b][0]:
                     ll = {v: max(sel_fits[(v, k)][b].loglik for k in kinds) for v in variants}
