@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from .geometry import CameraModel, ray_plane_intersection, solve_pose, triangulate_dlt
+from .smooth import second_difference
 
 log = logging.getLogger(__name__)
 
@@ -135,18 +136,13 @@ def exposure_corrected(det: pd.DataFrame, exposure_s: float) -> pd.DataFrame:
         idx = idx[np.argsort(frame[idx], kind="stable")]
         if idx.size < 3:
             continue
-        f = frame[idx]
-        mid = idx[1:-1]
-        ok = (np.diff(f)[:-1] == 1) & (np.diff(f)[1:] == 1)
-        h1 = t[idx[1:-1]] - t[idx[:-2]]
-        h2 = t[idx[2:]] - t[idx[1:-1]]
-        ok &= (h1 > 0) & (h2 > 0)
+        f, ti = frame[idx], t[idx]
+        ok = (np.diff(f)[:-1] == 1) & (np.diff(f)[1:] == 1) & (np.diff(ti)[:-1] > 0) & (np.diff(ti)[1:] > 0)
         if not ok.any():
             continue
         with np.errstate(divide="ignore", invalid="ignore"):
-            curv = 2.0 * ((u[idx[2:]] - u[mid]) / h2[:, None] - (u[mid] - u[idx[:-2]]) / h1[:, None]) \
-                / (h1 + h2)[:, None]
-        m = mid[ok]
+            curv = second_difference(ti, u[idx].T).T[1:-1]
+        m = idx[1:-1][ok]
         u[m] = u[m] - exposure_s ** 2 / 24.0 * curv[ok]
     out[["u", "v"]] = u
     return out
