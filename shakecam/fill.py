@@ -1015,13 +1015,12 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     base_ids = [t for t in tags if campaign.tracked_tags[t].level == 0 and data[t].grid_t.size == n_frames]
     moving = [i for i, (tid, _) in enumerate(series) if campaign.tracked_tags[tid].level != 0]
     if sp.get("base_input", True) and base_ids and moving:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            spread = [np.nanstd(fit_cols[i]) for i in moving]
         f0 = _lowest_frequency(freqs)
-        if f0 is None:
-            f0 = float(np.atleast_1d(smooth.find_modal_frequencies(t_nom, fit_cols[moving[int(np.nanargmax(spread))]],
-                                                                   n_modes=1))[0])
+        if f0 is None:  # no oscillator frequencies yet: the periodogram of the most moving series
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ib = moving[int(np.nanargmax([np.nanstd(fit_cols[i]) for i in moving]))]
+            f0 = float(np.atleast_1d(smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=1))[0])
         for i in moving:
             tid, a = series[i]
             # the base at this tag's own instants (a rolling shutter exposes rows at different times)

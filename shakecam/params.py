@@ -95,10 +95,10 @@ DEFAULT_PARAMS: dict = {
         # also fit f and zeta by ML (about 4x slower)
         "fit_modal": False,
         "offset": False,
-        # the base tags' (level 0) measured motion as the input: each floor's series minus the
-        # first mode's forced response to the base acceleration is what the state-space model
-        # fills (smooth.fit_base_excitation), where that response explains at least
-        # base_input_min_r2 of the motion relative to the base
+        # the base tags' (level 0) measured motion as the input: each kind is also tried on the
+        # series minus the modes' forced response to the base acceleration (up to base_input_modes,
+        # smooth.fit_base_excitation), where that response explains at least base_input_min_r2 of
+        # the motion relative to the base; the held-out selection keeps the better variant
         "base_input": True,
         "base_input_min_r2": 0.5,
         "base_input_modes": 3,

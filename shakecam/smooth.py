@@ -533,13 +533,12 @@ def forced_response(t_s: np.ndarray, base_acc_mm_s2: np.ndarray, f_hz: np.ndarra
     M[..., 1, 0], M[..., 1, 1], M[..., 1, 2] = -w ** 2, -2.0 * z * w, -1.0  # the input: -a_base
     M[..., 2, 3] = 1.0  # the input's slope on the step
     E = scipy.linalg.expm(M * dq[:, None, None, None])[..., :2, :]
-    dts = dq
     out = np.zeros((G, N))
     x = np.zeros((G, 2))
     for k in range(1, N):
         e = E[idx[k]]
-        h = dts[idx[k]]
-        x = np.einsum("gij,gj->gi", e[:, :, :2], x) + e[:, :, 2] * u[k - 1] + e[:, :, 3] * ((u[k] - u[k - 1]) / h)
+        slope = (u[k] - u[k - 1]) / dq[idx[k]]
+        x = np.einsum("gij,gj->gi", e[:, :, :2], x) + e[:, :, 2] * u[k - 1] + e[:, :, 3] * slope
         out[:, k] = x[:, 0]
     return out
 
