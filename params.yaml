@@ -38,6 +38,10 @@ smooth:
   heldout_near_gaps_periods: 1.0
   seed: 0
   maxiter: 40
+  process_noise_profile: residual
+  process_noise_window_periods: 1.0
+  process_noise_iterations: 10
+  measurement_noise_profile: false
   em_iterations: 5
   min_r_mm2: 1.0e-4
   gap_std_scale_range: [0.05, 20.0]

@@ -512,10 +512,23 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
         variants["+base"] = (y_mm - mean_mm, freqs if mean_freqs is None else mean_freqs)
     cands = [(v, k) for v in variants for k in kinds]
 
+    # a process noise whose level varies in time, constant over +-this many periods (None: stationary),
+    # for the residuals about the mean model ("residual") or for every variant ("all")
+    q_periods = sp.get("process_noise_window_periods")
+    q_window = max(int(round(float(q_periods) * half)), 1) if q_periods else None
+    q_where = sp.get("process_noise_profile", "residual")
+    if q_where not in ("none", "residual", "all"):
+        raise CampaignError("params", "smooth.process_noise_profile",
+                            f"expected 'none', 'residual' or 'all', got {q_where!r}")
+
     def kw(v: str) -> dict:
+        profiled = q_where == "all" or (q_where == "residual" and bool(v))
         return dict(modal_frequencies_hz=variants[v][1], damping_ratios=float(sp["damping_ratio"]),
                     n_modes=int(sp["n_modes"]), offset=bool(sp["offset"]), fit_modal=bool(sp["fit_modal"]),
-                    seed=int(sp["seed"]), maxiter=int(sp["maxiter"]))
+                    seed=int(sp["seed"]), maxiter=int(sp["maxiter"]),
+                    q_window_steps=q_window if profiled else None,
+                    q_iterations=int(sp.get("process_noise_iterations", 10)),
+                    r_profile=bool(sp.get("measurement_noise_profile", False)))
 
     scores: dict[tuple, np.ndarray] = {}
     sel_fits: dict[tuple, list] = {}
@@ -547,7 +560,7 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
                 if n_held[b] == 0:
                     sc[b] = 0.0 if (v, k) == cands[0] else -np.inf  # nothing held out: the first kind
                     continue
-                var = f.std_mm[held[b]] ** 2 + float(np.mean(f.model.params["r_mm2"]))
+                var = f.std_mm[held[b]] ** 2 + _noise_mm2(f)[held[b]]
                 e = yv[b, held[b]] - f.mean_mm[held[b]]
                 sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
             if v:
@@ -611,6 +624,21 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     log.info("smooth: std scale on filled steps (held-out calibration) %s",
              np.round([r.gap_std_scale for r in results], 3).tolist())
     return results, [{k + v: float(scores[(v, k)][b]) for v, k in cands} if scores else {} for b in range(B)]
+
+
+def _spread(profile: np.ndarray | None) -> dict | None:
+    """Quantiles of a noise profile for summary.json."""
+    if profile is None:
+        return None
+    return {k: float(np.quantile(profile, q)) for k, q in (("p05", 0.05), ("median", 0.5), ("p95", 0.95),
+                                                          ("max", 1.0))}
+
+
+def _noise_mm2(fit: smooth.SmoothResult) -> np.ndarray:
+    """(N,) measurement noise variance of a fit at each step (mm^2): r, times its time profile if any."""
+    r = float(np.mean(fit.model.params["r_mm2"]))
+    rho = getattr(fit, "r_weight", None)
+    return r * (np.ones(np.shape(fit.mean_mm)) if rho is None else rho)
 
 
 def _motion_window(freqs, dt_s: float) -> int:
@@ -721,7 +749,7 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
             continue
         e2 = (y_mm - f.mean_mm) ** 2
         s2 = f.std_mm ** 2
-        r = float(np.mean(f.model.params["r_mm2"]))
+        r = _noise_mm2(f)
         if not (np.all(np.isfinite(e2[h])) and np.all(np.isfinite(s2[h]))) or np.sum(s2[h]) <= 0:
             continue
         if relative:
@@ -732,8 +760,8 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
             gain = [1.0] * len(runs)
         n_runs += len(runs)
         for g, sl in zip(gain, runs):
-            scores.append(np.sqrt(g * np.maximum(e2[sl] - r, 0.0) / np.maximum(s2[sl], 1e-300)))
-            sums[0] += g * (float(np.sum(e2[sl])) - (sl.stop - sl.start) * r)
+            scores.append(np.sqrt(g * np.maximum(e2[sl] - r[sl], 0.0) / np.maximum(s2[sl], 1e-300)))
+            sums[0] += g * (float(np.sum(e2[sl])) - float(np.sum(r[sl])))
         sums[1] += float(np.sum(s2[h]))
     if n_runs < 3:
         return 1.0  # no held-out run where the structure moves as it does in the gaps: keep the model's std
@@ -756,7 +784,9 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
 
 # ------------------------------------------------------------------------- exact-clock pass
 def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], y: list[np.ndarray],
-                r0: np.ndarray, em_iterations: int, min_r_mm2: np.ndarray):
+                r0: np.ndarray, em_iterations: int, min_r_mm2: np.ndarray,
+                q_weights: list[np.ndarray | None] | None = None,
+                r_weights: list[np.ndarray | None] | None = None):
     """EM for the per-view noise and the final KF + RTS pass of series sharing a model structure.
 
     Parameters
@@ -773,6 +803,11 @@ def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], 
         EM iterations for ``r`` (0: keep ``r0``).
     min_r_mm2 : (B, V)
         Floor of every ``r_v`` (mm^2).
+    q_weights : list of B (S_b,) arrays or None, optional
+        The process noise's time profile at each stamp (``SmoothResult.q_weight``).
+    r_weights : list of B (S_b,) arrays or None, optional
+        The measurement noise's time profile at each stamp (``SmoothResult.r_weight``):
+        every view's ``r_v`` times it.
 
     Returns
     -------
@@ -791,9 +826,13 @@ def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], 
     A = np.broadcast_to(np.eye(n), (B, S, n, n)).copy()  # padding steps: identity, no noise
     Q = np.zeros((B, S, n, n))
     Y = np.full((B, S, V), np.nan)
+    qm = smooth._q_mask(models[0].kind, models[0].n_modes, models[0].offset)
+    M2 = np.outer(qm, qm)
     for b, (mdl, t, yb) in enumerate(zip(models, stamps, y)):
         if t.size > 1:
             Ab, Qb = smooth.discretize(mdl, np.diff(t))
+            if q_weights is not None and q_weights[b] is not None:
+                Qb = Qb * (q_weights[b][1:, None, None] * M2 + (1.0 - M2))
             A[b, 1:t.size], Q[b, 1:t.size] = Ab, Qb
         Y[b, :t.size] = yb
     p = {k: np.stack([m.params[k] for m in models]) for k in models[0].params}
@@ -806,16 +845,20 @@ def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], 
     cnt = obs.sum(axis=1)  # (B, V)
     floor = np.asarray(min_r_mm2, float)
     r = np.maximum(np.asarray(r0, float), floor)
+    rho = np.ones((B, S))
+    for b in range(B):
+        if r_weights is not None and r_weights[b] is not None:
+            rho[b, :stamps[b].size] = r_weights[b]
     lls = []
     for it in range(em_iterations + 1):
-        kf = smooth.kalman_filter(Y, A, Q, H, r, m0, P0, idx=idx, store=True)
+        kf = smooth.kalman_filter(Y, A, Q, H, r, m0, P0, idx=idx, store=True, r_weight=rho)
         smooth.rts_smoother(kf, A, idx=idx)
         lls.append(kf.loglik)
         if it == em_iterations:
             break
         hm = kf.m_smooth @ h  # (B, S)
         hph = np.einsum("i,bsij,j->bs", h, kf.P_smooth, h)
-        e2 = np.where(obs, (np.nan_to_num(Y) - hm[:, :, None]) ** 2 + hph[:, :, None], 0.0)
+        e2 = np.where(obs, (np.nan_to_num(Y) - hm[:, :, None]) ** 2 + hph[:, :, None], 0.0) / rho[:, :, None]
         r_new = e2.sum(axis=1) / np.maximum(cnt, 1)
         r = np.where(cnt >= _MIN_EM_OBS, np.maximum(r_new, floor), r)
     hm = kf.m_smooth @ h
@@ -1080,7 +1123,14 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
         # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
         floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], float(sp["min_r_mm2"])) for i in members])
-        mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, int(sp["em_iterations"]), floor)
+        # the process noise's time profile (nominal clock) at each tag's exact stamps
+        def at_stamps(i, prof):
+            return None if prof is None else np.interp(data[series[i][0]].stamps, data[series[i][0]].grid_t, prof)
+
+        qw = [at_stamps(i, results[i].q_weight) for i in members]
+        rw = [at_stamps(i, results[i].r_weight) for i in members]
+        mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, int(sp["em_iterations"]), floor,
+                                       q_weights=qw, r_weights=rw)
         for j, i in enumerate(members):
             s = series[i]
             gp = data[s[0]].grid_pos
@@ -1113,6 +1163,9 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                 "model": res.model_name, "params": prm,
                 "heldout_nats_per_sample": heldout[series.index(s)],
                 "fit_loglik": res.loglik, "em_loglik": em_ll[s], "gap_std_scale": res.gap_std_scale,
+                # the process noise's time profile w (noise w q): its spread over the record
+                "process_noise_weight": _spread(res.q_weight),
+                "measurement_noise_weight": _spread(res.r_weight),
                 "base_excitation": None if base_fits.get(s) is None else {**base_fits[s].to_dict(),
                                                                            "selected": res.mean_model_mm is not None},
                 "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},

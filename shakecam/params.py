@@ -111,6 +111,17 @@ DEFAULT_PARAMS: dict = {
         "heldout_near_gaps_periods": 1.0,
         "seed": 0,
         "maxiter": 40,
+        # the process noise's level varies in time (quiet, driven, ringing down, struck): its time
+        # profile by EM, constant over +-this many periods of the lowest oscillator frequency (15
+        # frames without one), for the residuals about the base-excitation mean ("residual"), every
+        # variant ("all") or none; null window: stationary (docs/smoothing.md, "A forcing that varies
+        # in time")
+        "process_noise_profile": "residual",
+        "process_noise_window_periods": 1.0,
+        "process_noise_iterations": 10,
+        # with it, also try a time profile of the measurement noise (never below r), kept per series
+        # where the likelihood is higher; off: on the bench it took a growing forcing for noise
+        "measurement_noise_profile": False,
         # EM iterations for the per-view noise variances, and their floor (mm^2)
         "em_iterations": 5,
         "min_r_mm2": 1.0e-4,

@@ -294,6 +294,15 @@ def _h_row(kind: str, n_modes: int, offset: bool) -> np.ndarray:
     return h
 
 
+def _q_mask(kind: str, n_modes: int, offset: bool) -> np.ndarray:
+    """(n,) 1 for the states whose process noise a time-varying weight scales (all but the offset:
+    the weight is the forcing's level, the offset's drift is not forcing)."""
+    m = np.ones(_n_state(kind, n_modes, offset))
+    if kind == "oscillators" and offset:
+        m[-1] = 0.0
+    return m
+
+
 def _batch_params(model: StateSpaceModel, n_batch: int) -> dict[str, np.ndarray]:
     """Model parameters broadcast to (B, size) arrays."""
     return {k: np.broadcast_to(v, (n_batch, v.size)).copy() for k, v in model.params.items()}
@@ -763,7 +772,8 @@ def _mv(A: np.ndarray, m: np.ndarray) -> np.ndarray:
 
 def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray, r_mm2: np.ndarray,
                   m0: np.ndarray, P0: np.ndarray, idx: np.ndarray | None = None,
-                  store: bool = True) -> KalmanResult:
+                  store: bool = True, q_weight: np.ndarray | None = None,
+                  q_mask: np.ndarray | None = None, r_weight: np.ndarray | None = None) -> KalmanResult:
     """Kalman filter with missing observations (paper Eq. 11-15), batched.
 
     At step ``k`` the prior is ``m_k^- = A_k m_{k-1}``, ``P_k^- = A_k P_{k-1} A_k^T + Q_k``
@@ -789,6 +799,13 @@ def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray,
         Which of the ``K`` matrices each step uses.
     store : bool
         Keep the per-step means and covariances (False: log-likelihood only).
+    q_weight : (B, N) or (N,), optional
+        Per-step factor on the process noise: step ``k`` uses ``w_k Q_k`` on the states
+        of ``q_mask`` (a forcing whose level varies in time, :func:`process_noise_weight`).
+    q_mask : (n,), optional
+        1 for the states ``q_weight`` scales (default all).
+    r_weight : (B, N) or (N,), optional
+        Per-step factor on every view's noise variance (noise that grows with the motion).
 
     Returns
     -------
@@ -817,6 +834,12 @@ def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray,
     regular = A.shape[1] == 1
     if regular:
         A1, A1t, Q1 = A[:, 0], At[:, 0], Q[:, 0]
+    if q_weight is not None:
+        qw = np.broadcast_to(np.asarray(q_weight, float).reshape(-1, N), (B, N))
+        qm = np.ones(n) if q_mask is None else np.asarray(q_mask, float)
+        M2 = np.outer(qm, qm)[None]
+        M2c = 1.0 - M2
+    rwt = None if r_weight is None else np.broadcast_to(np.asarray(r_weight, float).reshape(-1, N), (B, N))
     m = np.array(m0, dtype=float)
     P = np.array(P0, dtype=float)
     ll = np.zeros(B)
@@ -832,6 +855,8 @@ def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray,
             else:
                 i = idx[k]
                 Ak, Akt, Qk = A[:, i], At[:, i], Q[:, i]
+            if q_weight is not None:
+                Qk = Qk * (qw[:, k, None, None] * M2 + M2c)
             m = _mv(Ak, m)
             P = _mm(_mm(Ak, P), Akt) + Qk
         if store:
@@ -842,17 +867,18 @@ def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray,
                 continue
             o = obs[:, k, v]
             sv = sel[v]
+            rv = r[:, v] if rwt is None else r[:, v] * rwt[:, k]
             if sv is None:
                 Ph = P @ H[v]
-                S = Ph @ H[v] + r[:, v]
+                S = Ph @ H[v] + rv
                 e = np.where(o, y0[:, k, v] - m @ H[v], 0.0)
             elif sv.size == 1:
                 Ph = P[:, :, sv[0]]
-                S = Ph[:, sv[0]] + r[:, v]
+                S = Ph[:, sv[0]] + rv
                 e = np.where(o, y0[:, k, v] - m[:, sv[0]], 0.0)
             else:
                 Ph = P[:, :, sv].sum(axis=2)
-                S = Ph[:, sv].sum(axis=1) + r[:, v]
+                S = Ph[:, sv].sum(axis=1) + rv
                 e = np.where(o, y0[:, k, v] - m[:, sv].sum(axis=1), 0.0)
             Kg = Ph * (o / S)[:, None]
             m = m + Kg * e[:, None]
@@ -937,8 +963,9 @@ def _data_scale(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.nan_to_num(center), np.nan_to_num(scale, nan=3.0)
 
 
-def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, scale=None):
-    """Filter (and smooth) a batch: p (B, .) params, y (B, N, V)."""
+def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, scale=None, q_weight=None,
+               r_weight=None):
+    """Filter (and smooth) a batch: p (B, .) params, y (B, N, V); q_weight (B, N) or None."""
     dts, idx = _prepare_time(t_s)
     if center is None:
         center, scale = _data_scale(y)
@@ -947,7 +974,14 @@ def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, sc
     M = p["f_hz"].shape[1] if kind == "oscillators" else 0
     h = _h_row(kind, M, offset)
     H = np.broadcast_to(h, (y.shape[2], h.size))
-    res = kalman_filter(y, A, Q, H, p["r_mm2"], m0, P0, idx=idx, store=store)
+    qm = None
+    if q_weight is not None:
+        qm = _q_mask(kind, M, offset)
+        if kind == "oscillators":  # the modes' stationary prior under the forcing level at the first stamp
+            M2 = np.outer(qm, qm)[None]
+            P0 = P0 * (np.asarray(q_weight, float).reshape(-1, y.shape[1])[:, :1, None] * M2 + (1.0 - M2))
+    res = kalman_filter(y, A, Q, H, p["r_mm2"], m0, P0, idx=idx, store=store, q_weight=q_weight, q_mask=qm,
+                        r_weight=r_weight)
     if store and smooth:
         rts_smoother(res, A, idx=idx)
     return res
@@ -1038,7 +1072,9 @@ def _initial_guess(kind: str, p: dict[str, np.ndarray], t_s: np.ndarray, y: np.n
 def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
                free: Sequence[str], init: bool = True, maxiter: int = 40, groups: np.ndarray | None = None,
                xtol: float = 1e-4, r_floor_mm2: np.ndarray | None = None,
-               r_ceiling_mm2: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+               r_ceiling_mm2: np.ndarray | None = None,
+               q_weight: np.ndarray | None = None,
+               r_weight: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Exact ML of the ``free`` parameters of a batch of series (batched modified Newton).
 
     Works on the natural logs of the parameters. Series ``b`` has its own parameters,
@@ -1051,6 +1087,7 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     log-space, projected on the bounds). A group stops when its accepted step is below
     ``xtol`` (log units, i.e. relative) or its damping saturates. ``r_floor_mm2`` (B,) or
     (B, V): lower bounds of the noise variances (a group takes its first series' bound).
+    ``q_weight`` (B, N): a fixed time profile of the process noise (:func:`kalman_filter`).
 
     Returns
     -------
@@ -1062,7 +1099,7 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     B = y.shape[0]
     free = [f for f in free if f in p]
     if not free:
-        return p, _run_batch(kind, offset, p, t_s, y, store=False).loglik
+        return p, _run_batch(kind, offset, p, t_s, y, store=False, q_weight=q_weight, r_weight=r_weight).loglik
     if init:
         p = _initial_guess(kind, p, t_s, y, free)
     groups = np.arange(B) if groups is None else np.asarray(groups, int)
@@ -1116,7 +1153,9 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
         th_s = th_g[gidx]  # (Bs, npar)
         stack = (th_s[None] + offs[:, None, :]).reshape(-1, npar)
         ll = _run_batch(kind, offset, params_of(stack, series), t_s, np.concatenate([y[series]] * S),
-                        store=False, center=np.tile(center[series], S), scale=np.tile(scale[series], S)).loglik
+                        store=False, center=np.tile(center[series], S), scale=np.tile(scale[series], S),
+                        q_weight=None if q_weight is None else np.tile(q_weight[series], (S, 1)),
+                        r_weight=None if r_weight is None else np.tile(r_weight[series], (S, 1))).loglik
         ll = np.where(np.isfinite(ll), ll, -1e300).reshape(S, -1)
         fs = np.stack([-np.bincount(gidx, ll[s], minlength=len(act)) for s in range(S)])  # (S, Ga)
         f0 = fs[0]
@@ -1164,7 +1203,132 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
         active[act[done]] = False
     log.debug("ML %s: %d iterations, %d/%d groups not converged", kind, it + 1, int(active.sum()), G)
     pf = params_of(theta[groups], np.arange(B))
-    return pf, _run_batch(kind, offset, pf, t_s, y, store=False).loglik
+    return pf, _run_batch(kind, offset, pf, t_s, y, store=False, q_weight=q_weight, r_weight=r_weight).loglik
+
+
+def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
+                          half_window: int, n_iter: int, q_weight: np.ndarray | None = None,
+                          r_weight: np.ndarray | None = None) -> np.ndarray:
+    """(B, N) time profile ``w`` of the process noise by EM, the other parameters fixed.
+
+    The model's forcing is white with intensity ``w_k q``, ``w`` varying slowly: a
+    shake-table test is quiet, then driven, then rings down or is struck, and one
+    stationary ``q`` makes the band too wide in one regime and too narrow in another.
+    E-step: the RTS smoother gives each step's expected process-noise energy
+    ``u_k = tr(Q_k^-1 E[e_k e_k^T | y]) / m`` with ``e_k = x_k - A_k x_{k-1}`` (``Q_k`` the
+    unweighted noise of the ``m`` forced states, the lag-one covariance
+    ``P^s_k G_{k-1}^T``). M-step: ``w_k`` maximises the likelihood of the steps within
+    ``+-half_window`` (triangular kernel), i.e. their weighted mean of ``u``. Inside a
+    gap ``u`` carries no information and ``w`` comes from the observed neighbours.
+    """
+    from scipy.ndimage import convolve1d
+
+    dts, idx = _prepare_time(t_s)
+    B, N = y.shape[0], y.shape[1]
+    A, Q = _discretize_batch(kind, offset, p, dts)
+    M = p["f_hz"].shape[1] if kind == "oscillators" else 0
+    sub = np.flatnonzero(_q_mask(kind, M, offset))
+    Qs = Q[:, :, sub[:, None], sub[None, :]]
+    # the noise of a step of ~0 length is singular: such steps carry no weight
+    ok = np.linalg.cond(Qs) < 1e12  # (B, K)
+    Qinv = np.linalg.inv(np.where(ok[..., None, None], Qs, np.eye(sub.size)))
+    ker = _triangular_kernel(half_window)
+    w = np.ones((B, N)) if q_weight is None else np.array(q_weight, float)
+    center, scale = _data_scale(y)
+    step = idx[1:]
+    for _ in range(max(int(n_iter), 0)):
+        res = _run_batch(kind, offset, p, t_s, y, center=center, scale=scale, q_weight=w, r_weight=r_weight)
+        ms, Ps, G = res.m_smooth, res.P_smooth, res.G
+        Ak = A[:, step]  # (B, N-1, n, n): transition k-1 -> k
+        d = ms[:, 1:] - np.einsum("bkij,bkj->bki", Ak, ms[:, :-1])
+        C = Ps[:, 1:] @ np.swapaxes(G[:, :-1], -1, -2)  # cov(x_k, x_{k-1} | y)
+        AC = Ak @ np.swapaxes(C, -1, -2)
+        E = (d[..., :, None] * d[..., None, :] + Ps[:, 1:] - np.swapaxes(AC, -1, -2) - AC
+             + Ak @ Ps[:, :-1] @ np.swapaxes(Ak, -1, -2))
+        E = E[:, :, sub[:, None], sub[None, :]]
+        u = np.einsum("bkij,bkji->bk", Qinv[:, step], E) / sub.size
+        valid = ok[:, step] & np.isfinite(u)
+        u = np.where(valid, np.maximum(u, 0.0), 0.0)
+        num = convolve1d(u, ker, axis=1, mode="constant")
+        den = convolve1d(valid.astype(float), ker, axis=1, mode="constant")
+        w_new = np.where(den > 0, num / np.maximum(den, 1e-300), np.nan)
+        w_new = np.concatenate([w_new[:, :1], w_new], axis=1)  # step 0 has no transition: its neighbour's
+        fill_v = np.nanmedian(w_new, axis=1, keepdims=True)
+        w_new = np.where(np.isfinite(w_new), w_new, fill_v)
+        # a floor: a weight of ~0 would pin the state to the model's free motion
+        w = np.maximum(w_new, 1e-4 * np.nanmedian(w_new, axis=1, keepdims=True) + 1e-300)
+    return w
+
+
+def _triangular_kernel(half_window: int) -> np.ndarray:
+    h = max(int(half_window), 1)
+    return 1.0 - np.abs(np.arange(-h, h + 1)) / (h + 1.0)
+
+
+def _noise_level_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
+                        half_window: int, n_iter: int, q_weight: np.ndarray | None = None) -> np.ndarray:
+    """(B, N) time profile of the measurement noise (step ``k``: ``rho_k r``), the process model fixed.
+
+    A tag's localisation noise grows with its motion (blur, timing): the y axis of a roof
+    tag at resonance scatters by 0.35 mm where it scatters by 0.05 mm at rest. Moment
+    estimate from the filter's innovations ``v_k`` (``E[v_k^2] = h P^-_k h + rho_k r``),
+    windowed over ``+-half_window`` steps (triangular kernel), never below 1 (the noise
+    at rest is the floor of the noise in motion); iterated with a damped (geometric-mean)
+    step, which the plain fixed point overshoots. Estimated before the forcing's profile
+    (``q_weight``), then again given it: estimated jointly by EM, such a burst is
+    explained as forcing and the smoother follows the noise (3x the error on that axis).
+    """
+    from scipy.ndimage import convolve1d
+
+    M = p["f_hz"].shape[1] if kind == "oscillators" else 0
+    h = _h_row(kind, M, offset)
+    obs = np.isfinite(y)
+    anyo = obs.any(axis=2)
+    r = np.asarray(p["r_mm2"], float)[:, None, :]
+    ker = _triangular_kernel(half_window)
+    den = convolve1d(anyo.astype(float), ker, axis=1, mode="constant")
+    center, scale = _data_scale(y)
+    rho = np.ones(y.shape[:2])
+    for _ in range(max(int(n_iter), 1)):
+        res = _run_batch(kind, offset, p, t_s, y, center=center, scale=scale, r_weight=rho, smooth=False,
+                         q_weight=q_weight)
+        hm = res.m_pred @ h
+        hph = np.einsum("i,bnij,j->bn", h, res.P_pred, h)
+        # innovations: E[v^2] = h P^- h + rho r
+        z = np.where(obs, (np.nan_to_num(y) - hm[:, :, None]) ** 2 - hph[:, :, None], 0.0) / r
+        zs = z.sum(axis=2) / np.maximum(obs.sum(axis=2), 1)
+        num = convolve1d(np.where(anyo, zs, 0.0), ker, axis=1, mode="constant")
+        est = np.maximum(np.where(den > 0, num / np.maximum(den, 1e-300), 1.0), 1.0)
+        # damped (geometric mean): the plain fixed-point step overshoots and alternates
+        rho = np.sqrt(rho * est)
+    return rho
+
+
+def process_noise_weight(model: StateSpaceModel, t_s: np.ndarray, y_mm: np.ndarray, half_window: int,
+                         n_iter: int = 10) -> np.ndarray:
+    """Time profile of a model's process noise by EM (``w_k``: step ``k`` has noise ``w_k Q_k``).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        Fitted model (its parameters are held fixed).
+    t_s : (N,)
+        Time stamps (s).
+    y_mm : (N,) or (N, V)
+        Observations (mm); NaN = missing.
+    half_window : int
+        Half-width (steps) of the window over which the noise level is taken as constant.
+    n_iter : int
+        EM iterations.
+
+    Returns
+    -------
+    (N,) array
+        ``w`` (dimensionless, ~1 where the fitted stationary ``q`` is right).
+    """
+    y = _as_views(y_mm, len(t_s))
+    return _process_noise_weight(model.kind, model.offset, _batch_params(model, 1), np.asarray(t_s, float),
+                                 y[None], half_window, n_iter)[0]
 
 
 def fit_ml(model: StateSpaceModel, t_s: np.ndarray, y_mm: np.ndarray, free: Sequence[str] | None = None,
@@ -1412,6 +1576,10 @@ class SmoothResult:
     mean_model_mm : (N,) or None
         A deterministic mean (the base excitation's forced response) that the state-space
         model was fitted around; included in ``mean_mm`` and ``filtered_mean_mm``.
+    q_weight : (N,) or None
+        The process noise's time profile (step ``k`` has ``w_k Q_k``), None if stationary.
+    r_weight : (N,) or None
+        The measurement noise's time profile (step ``k`` has ``rho_k r``), None if constant.
     model : StateSpaceModel
         The fitted model.
     state_mean : (N, n)
@@ -1432,6 +1600,8 @@ class SmoothResult:
     heldout: dict = field(default_factory=dict)
     gap_std_scale: float = 1.0
     mean_model_mm: np.ndarray | None = None
+    q_weight: np.ndarray | None = None
+    r_weight: np.ndarray | None = None
 
 
 def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float | Sequence[float],
@@ -1449,9 +1619,14 @@ def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float 
 
 def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None, damping, offset: bool,
               fit_modal: bool, maxiter: int, start: list | None = None, r_floor_mm2: np.ndarray | None = None,
-              r_ceiling_mm2: np.ndarray | None = None):
+              r_ceiling_mm2: np.ndarray | None = None, q_window: int | None = None, q_iterations: int = 10,
+              r_profile: bool = False):
     """Fit one model kind to a batch y (B, N, V); freqs (B, M) or None; ``start``: (B,) models
-    to warm-start from (no data-driven initial guess). Returns (B,) models, (B,) loglik."""
+    to warm-start from (no data-driven initial guess). With ``q_window`` (steps) the process
+    noise also gets a time profile (:func:`_process_noise_weight`): ML with w = 1, EM for w,
+    ML again given w, EM again; with ``r_profile`` the measurement noise's profile first
+    (:func:`_noise_level_weight`). Returns (B,) models, (B,) loglik, ((B, N) w, (B, N) rho),
+    each None when not estimated."""
     B, N, V = y.shape
     tmpl = _template(kind, V, freqs[0] if freqs is not None else None, damping, offset)
     p = _batch_params(tmpl, B)
@@ -1465,13 +1640,40 @@ def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None,
             free.append("q_offset_mm2_s")
         if fit_modal:
             free += ["f_hz", "zeta"]
-    if kind == "paper_cv":
+    if kind == "paper_cv":  # the paper's fixed settings: nothing estimated
         ll = _run_batch(kind, False, p, t, y, store=False).loglik
-        return [tmpl] * B, ll
+        return [tmpl] * B, ll, (None, None)
     pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=start is None, maxiter=maxiter,
                         r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2)
+    w = rw = None
+    if q_window:
+        def profiled(with_noise: bool):
+            """ML and the profiles: the forcing's (and first the noise's, with_noise), ML given them,
+            the profiles again given the new parameters."""
+            rho = _noise_level_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations) if with_noise else None
+            wq = _process_noise_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations, r_weight=rho)
+            pp, _ = _fit_batch(kind, tmpl.offset, pf, t, y, free, init=False, maxiter=maxiter,
+                               r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2, q_weight=wq, r_weight=rho)
+            if with_noise:
+                rho = _noise_level_weight(kind, tmpl.offset, pp, t, y, q_window, q_iterations, q_weight=wq)
+            wq = _process_noise_weight(kind, tmpl.offset, pp, t, y, q_window, q_iterations, q_weight=wq,
+                                       r_weight=rho)
+            return pp, wq, rho, _run_batch(kind, tmpl.offset, pp, t, y, store=False, q_weight=wq,
+                                           r_weight=rho).loglik
+
+        pf_q, w, _, ll = profiled(False)
+        pf = pf_q
+        if r_profile:
+            # a burst of noise and a burst of forcing both raise the residuals; with the noise's
+            # profile first, a forcing that grows is taken for noise, so per series the likelier wins
+            pf_r, w_r, rw_r, ll_r = profiled(True)
+            use = ll_r > ll
+            pf = {k: np.where(use[:, None], pf_r[k], pf_q[k]) for k in pf_q}
+            w = np.where(use[:, None], w_r, w)
+            rw = np.where(use[:, None], rw_r, 1.0)
+            ll = np.where(use, ll_r, ll)
     models = [tmpl.with_params(**{k: v[b] for k, v in pf.items()}) for b in range(B)]
-    return models, ll
+    return models, ll, (w, rw)
 
 
 def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
@@ -1479,7 +1681,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
                   n_modes: int = 1, offset: bool = False, fit_modal: bool | None = None,
                   candidates: Sequence[str] = ("wna", "wnj", "oscillators"), heldout_fraction: float = 0.1,
                   seed: int = 0, maxiter: int = 40, r_floor_mm2: Sequence[float] | np.ndarray | None = None,
-                  r_ceiling_mm2: Sequence[float] | np.ndarray | None = None
+                  r_ceiling_mm2: Sequence[float] | np.ndarray | None = None,
+                  q_window_steps: int | None = None, q_iterations: int = 10, r_profile: bool = False
                   ) -> list[SmoothResult]:
     """Fit, select and smooth many series on one clock in a single batched pass.
 
@@ -1521,6 +1724,14 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         Upper bounds of the noise variances (mm^2); equal to the floor, ``r`` is held fixed
         (a residual about a mean model has the measurement's noise, known from the
         series itself).
+    q_window_steps : int, optional
+        Give the process noise a time profile, its level taken as constant over
+        ``+-q_window_steps`` (EM, :func:`process_noise_weight`); None: stationary.
+    q_iterations : int
+        EM iterations of that profile (twice: before and after the ML refit).
+    r_profile : bool
+        With ``q_window_steps``: first give the measurement noise a time profile
+        (never below ``r``) from the stationary fit's residuals (:func:`_noise_level_weight`).
 
     Returns
     -------
@@ -1566,11 +1777,13 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         y_train[held] = np.nan
         n_held = np.maximum(np.sum(~np.isnan(y) & held[:, :, None], axis=(1, 2)), 1)
         for k in kinds:
-            models, ll_train = _fit_kind(k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter,
-                                         r_floor_mm2=floor, r_ceiling_mm2=ceiling)
+            models, ll_train, (w_train, rw_train) = _fit_kind(
+                k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter, r_floor_mm2=floor,
+                r_ceiling_mm2=ceiling, q_window=q_window_steps, q_iterations=q_iterations, r_profile=r_profile)
             train_fit[k] = models
             p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
-            ll_all = _run_batch(k, models[0].offset, p, t, y, store=False).loglik
+            ll_all = _run_batch(k, models[0].offset, p, t, y, store=False, q_weight=w_train,
+                                r_weight=rw_train).loglik
             scores[k] = (ll_all - ll_train) / n_held
             log.info("held-out log-density %s: %s nats/sample", k, np.round(scores[k], 3).tolist())
         best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
@@ -1584,11 +1797,12 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
             continue
         fk = freqs[sel] if freqs is not None else None
         start = [train_fit[k][b] for b in sel] if k in train_fit else None
-        models, ll = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter, start=start,
-                               r_floor_mm2=None if floor is None else floor[sel],
-                               r_ceiling_mm2=None if ceiling is None else ceiling[sel])
+        models, ll, (w, rw) = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter,
+                                        start=start, r_floor_mm2=None if floor is None else floor[sel],
+                                        r_ceiling_mm2=None if ceiling is None else ceiling[sel],
+                                        q_window=q_window_steps, q_iterations=q_iterations, r_profile=r_profile)
         p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
-        res = _run_batch(k, models[0].offset, p, t, y[sel])
+        res = _run_batch(k, models[0].offset, p, t, y[sel], q_weight=w, r_weight=rw)
         h = models[0].h_row()
         mean = res.m_smooth @ h
         std = np.sqrt(np.maximum(np.einsum("i,bnij,j->bn", h, res.P_smooth, h), 0.0))
@@ -1599,7 +1813,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
                 t_s=t, mean_mm=mean[j], std_mm=std[j], filtered_mean_mm=fmean[j], filtered_std_mm=fstd[j],
                 observed=observed[b], model_name=models[j].name, params=models[j].to_dict(),
                 loglik=float(ll[j]), model=models[j], state_mean=res.m_smooth[j],
-                heldout={kk: float(scores[kk][b]) for kk in kinds if len(kinds) > 1})
+                heldout={kk: float(scores[kk][b]) for kk in kinds if len(kinds) > 1},
+                q_weight=None if w is None else w[j], r_weight=None if rw is None else rw[j])
     return results
 
 

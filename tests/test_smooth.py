@@ -60,8 +60,9 @@ def _close(a, b, rtol=1e-9):
     assert np.abs(a - b).max() <= rtol * scale, np.abs(a - b).max() / scale
 
 
-def _sim_model(model, t, seed, n_views=1):
-    """Simulate states and observations (N, V) from a model (exact discretisation)."""
+def _sim_model(model, t, seed, n_views=1, q_weight=None):
+    """Simulate states and observations (N, V) from a model (exact discretisation); ``q_weight``
+    (N,): step k's process noise is ``q_weight[k] Q_k`` (a model without an offset state)."""
     rng = np.random.default_rng(seed)
     dts, idx = S._prepare_time(t)
     A, Q = S.discretize(model, dts)
@@ -71,7 +72,8 @@ def _sim_model(model, t, seed, n_views=1):
     x = m0 + L0 @ rng.standard_normal(len(m0))
     xs = [x]
     for k in range(1, len(t)):
-        x = A[idx[k]] @ x + Lq[idx[k]] @ rng.standard_normal(len(m0))
+        g = 1.0 if q_weight is None else np.sqrt(q_weight[k])
+        x = A[idx[k]] @ x + g * (Lq[idx[k]] @ rng.standard_normal(len(m0)))
         xs.append(x)
     xs = np.array(xs)
     d = xs @ model.h_row()
@@ -307,6 +309,72 @@ def test_coverage_on_masked_samples_from_the_model():
                        fit_modal=False)
     inside = np.abs(r.mean_mm[mask] - d[mask]) <= 2 * r.std_mm[mask]
     assert 0.90 <= inside.mean() <= 0.98
+
+
+def test_process_noise_weight_is_a_factor_on_q_and_spares_the_offset():
+    t = np.arange(400) / FPS
+    m = S.oscillator_bank([5.5], 0.03, 2e3, r_mm2=0.01, offset_q_mm2_s=0.5)
+    d, y = _sim_model(m.with_params(q_offset_mm2_s=[1e-9]), t, seed=21)
+    y[100:115] = np.nan
+    w = np.full((1, t.size), 3.0)
+    a = S._run_batch("oscillators", True, S._batch_params(m, 1), t, y[None], q_weight=w)
+    b = S.filter_smooth(m.with_params(q_mm2_s3=[6e3]), t, y)
+    np.testing.assert_allclose(a.m_smooth, b.m_smooth, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(a.P_smooth, b.P_smooth, rtol=1e-10, atol=1e-14)
+    assert a.loglik[0] == pytest.approx(b.loglik[0], rel=1e-12)
+
+
+def test_process_noise_profile_recovers_a_change_of_forcing_level():
+    # quiet, then driven 25x harder (a test's ramp-up): EM recovers both levels, and the band on
+    # gaps covers 90-98 % where one stationary q is too wide in the quiet part and too narrow in
+    # the driven part
+    t = np.arange(4000) / FPS
+    w_true = np.where(np.arange(t.size) < 2000, 1.0, 25.0)
+    true = S.oscillator_bank([5.5], 0.03, 2e3, r_mm2=0.0025)
+    d, y = _sim_model(true, t, seed=23, q_weight=w_true)
+    mask = _gap_runs(t.size, [3, 8, 5], 20, 12)
+    y[mask] = np.nan
+    kw = dict(model="oscillators", modal_frequencies_hz=[5.5], damping_ratios=0.03, fit_modal=False)
+    tv = S.smooth_track(t, y, q_window_steps=22, r_profile=True, **kw)
+    st = S.smooth_track(t, y, **kw)
+    q = tv.model.params["q_mm2_s3"][0] * tv.q_weight
+    quiet, driven = np.arange(t.size) < 1900, np.arange(t.size) >= 2100
+    assert np.median(q[quiet]) == pytest.approx(2e3, rel=0.3)
+    assert np.median(q[driven]) == pytest.approx(5e4, rel=0.3)
+    assert tv.loglik > st.loglik + 100
+
+    def cover(r, part):
+        m = mask & part
+        return np.mean(np.abs(r.mean_mm[m] - d[m]) <= 2 * r.std_mm[m])
+
+    assert 0.90 <= cover(tv, quiet) <= 0.98 and 0.90 <= cover(tv, driven) <= 0.98
+    assert cover(st, quiet) > 0.99 and cover(st, driven) < cover(tv, driven) - 0.05
+
+
+def test_noise_burst_is_not_taken_for_forcing():
+    # a stationary forcing, but the measurements scatter 5x more for 5 s (blur at resonance): with
+    # the noise's own profile the forcing's profile stays flat and the smoother does not follow
+    # the noise
+    t = np.arange(3000) / FPS
+    true = S.white_noise_acceleration(500.0, r_mm2=0.0004)
+    d, y = _sim_model(true, t, seed=29)
+    burst = (t > 20.0) & (t < 25.0)
+    y[burst, 0] = d[burst] + 0.1 * np.random.default_rng(30).standard_normal(burst.sum())
+    kw = dict(model="wna", q_window_steps=15)
+    only_q = S.smooth_track(t, y, **kw)
+    both = S.smooth_track(t, y, r_profile=True, **kw)
+
+    def rmse(r):
+        return float(np.sqrt(np.mean((r.mean_mm[burst] - d[burst]) ** 2)))
+
+    stationary = S.smooth_track(t, y, model="wna")
+    r = both.model.params["r_mm2"][0]
+    assert np.median(r * both.r_weight[burst]) == pytest.approx(0.01, rel=0.3)
+    assert np.median(r * both.r_weight[~burst]) == pytest.approx(0.0004, rel=0.5)
+    assert np.median(both.q_weight[burst]) < 1.5 * np.median(both.q_weight[~burst])
+    assert np.median(only_q.q_weight[burst]) > 10 * np.median(only_q.q_weight[~burst])
+    assert rmse(both) < 0.7 * rmse(only_q)
+    assert rmse(both) < rmse(stationary)
 
 
 # --------------------------------------------------------------------------- selection and experiment
