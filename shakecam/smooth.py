@@ -965,7 +965,7 @@ def _data_scale(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, scale=None, q_weight=None,
                r_weight=None):
-    """Filter (and smooth) a batch: p (B, .) params, y (B, N, V); q_weight (B, N) or None."""
+    """Filter (and smooth) a batch: p (B, .) params, y (B, N, V); q_weight, r_weight (B, N) or None."""
     dts, idx = _prepare_time(t_s)
     if center is None:
         center, scale = _data_scale(y)
@@ -1087,7 +1087,8 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     log-space, projected on the bounds). A group stops when its accepted step is below
     ``xtol`` (log units, i.e. relative) or its damping saturates. ``r_floor_mm2`` (B,) or
     (B, V): lower bounds of the noise variances (a group takes its first series' bound).
-    ``q_weight`` (B, N): a fixed time profile of the process noise (:func:`kalman_filter`).
+    ``q_weight``, ``r_weight`` (B, N): fixed time profiles of the process and measurement noise
+    (:func:`kalman_filter`).
 
     Returns
     -------
@@ -1730,8 +1731,9 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
     q_iterations : int
         EM iterations of that profile (twice: before and after the ML refit).
     r_profile : bool
-        With ``q_window_steps``: first give the measurement noise a time profile
-        (never below ``r``) from the stationary fit's residuals (:func:`_noise_level_weight`).
+        With ``q_window_steps``: also try a time profile of the measurement noise (never
+        below ``r``, from the innovations, :func:`_noise_level_weight`) estimated before
+        the forcing's; kept per series where the log-likelihood is higher.
 
     Returns
     -------
