@@ -827,12 +827,11 @@ def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], 
     Q = np.zeros((B, S, n, n))
     Y = np.full((B, S, V), np.nan)
     qm = smooth._q_mask(models[0].kind, models[0].n_modes, models[0].offset)
-    M2 = np.outer(qm, qm)
     for b, (mdl, t, yb) in enumerate(zip(models, stamps, y)):
         if t.size > 1:
             Ab, Qb = smooth.discretize(mdl, np.diff(t))
             if q_weights is not None and q_weights[b] is not None:
-                Qb = Qb * (q_weights[b][1:, None, None] * M2 + (1.0 - M2))
+                Qb = smooth._forcing_scaled(Qb, q_weights[b][1:], qm)
             A[b, 1:t.size], Q[b, 1:t.size] = Ab, Qb
         Y[b, :t.size] = yb
     p = {k: np.stack([m.params[k] for m in models]) for k in models[0].params}
@@ -1113,6 +1112,11 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     est_std = {s: None for s in series}
     r_used: dict[tuple, np.ndarray] = {}
     em_ll: dict[tuple, list] = {}
+    def at_stamps(i, profile):
+        """A noise profile on the nominal clock, at series i's exact stamps."""
+        td = data[series[i][0]]
+        return None if profile is None else np.interp(td.stamps, td.grid_t, profile)
+
     for key, members in sorted(groups.items(), key=lambda kv: kv[1][0]):
         st = [data[series[i][0]].stamps for i in members]
         # the residual about the base-excitation mean, on each tag's exact clock
@@ -1123,10 +1127,6 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
         # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
         floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], float(sp["min_r_mm2"])) for i in members])
-        # the process noise's time profile (nominal clock) at each tag's exact stamps
-        def at_stamps(i, prof):
-            return None if prof is None else np.interp(data[series[i][0]].stamps, data[series[i][0]].grid_t, prof)
-
         qw = [at_stamps(i, results[i].q_weight) for i in members]
         rw = [at_stamps(i, results[i].r_weight) for i in members]
         mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, int(sp["em_iterations"]), floor,

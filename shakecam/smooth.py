@@ -303,6 +303,12 @@ def _q_mask(kind: str, n_modes: int, offset: bool) -> np.ndarray:
     return m
 
 
+def _forcing_scaled(Q: np.ndarray, w: np.ndarray, q_mask: np.ndarray) -> np.ndarray:
+    """``Q`` (..., n, n) with the block of the forced states (``q_mask``) times ``w`` (...,)."""
+    M2 = np.outer(q_mask, q_mask)
+    return Q * (np.asarray(w, float)[..., None, None] * M2 + (1.0 - M2))
+
+
 def _batch_params(model: StateSpaceModel, n_batch: int) -> dict[str, np.ndarray]:
     """Model parameters broadcast to (B, size) arrays."""
     return {k: np.broadcast_to(v, (n_batch, v.size)).copy() for k, v in model.params.items()}
@@ -837,8 +843,6 @@ def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray,
     if q_weight is not None:
         qw = np.broadcast_to(np.asarray(q_weight, float).reshape(-1, N), (B, N))
         qm = np.ones(n) if q_mask is None else np.asarray(q_mask, float)
-        M2 = np.outer(qm, qm)[None]
-        M2c = 1.0 - M2
     rwt = None if r_weight is None else np.broadcast_to(np.asarray(r_weight, float).reshape(-1, N), (B, N))
     m = np.array(m0, dtype=float)
     P = np.array(P0, dtype=float)
@@ -856,7 +860,7 @@ def kalman_filter(y_mm: np.ndarray, A: np.ndarray, Q: np.ndarray, H: np.ndarray,
                 i = idx[k]
                 Ak, Akt, Qk = A[:, i], At[:, i], Q[:, i]
             if q_weight is not None:
-                Qk = Qk * (qw[:, k, None, None] * M2 + M2c)
+                Qk = _forcing_scaled(Qk, qw[:, k], qm)
             m = _mv(Ak, m)
             P = _mm(_mm(Ak, P), Akt) + Qk
         if store:
@@ -978,8 +982,7 @@ def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, sc
     if q_weight is not None:
         qm = _q_mask(kind, M, offset)
         if kind == "oscillators":  # the modes' stationary prior under the forcing level at the first stamp
-            M2 = np.outer(qm, qm)[None]
-            P0 = P0 * (np.asarray(q_weight, float).reshape(-1, y.shape[1])[:, :1, None] * M2 + (1.0 - M2))
+            P0 = _forcing_scaled(P0, np.asarray(q_weight, float).reshape(-1, y.shape[1])[:, 0], qm)
     res = kalman_filter(y, A, Q, H, p["r_mm2"], m0, P0, idx=idx, store=store, q_weight=q_weight, q_mask=qm,
                         r_weight=r_weight)
     if store and smooth:
