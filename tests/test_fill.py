@@ -474,6 +474,13 @@ def test_base_excitation_mean_selected_and_fills_a_table_driven_roof():
     err_base = np.sqrt(np.mean((with_base.mean_mm - truth)[gaps] ** 2))
     err_plain = np.sqrt(np.mean((plain.mean_mm - truth)[gaps] ** 2))
     assert err_base < 0.5 * err_plain
+    # the forcing's time profile is fitted for the residual about the mean only (process_noise_profile)
+    assert with_base.q_weight is not None and with_base.q_weight.shape == t.shape
+    assert plain.q_weight is None
+    from shakecam.errors import CampaignError
+
+    with pytest.raises(CampaignError, match="process_noise_profile"):
+        select_and_fit(t, ym[None], ["wna"], f, {**sp, "process_noise_profile": "sometimes"}, r_floor_mm2=floor)
 
 
 def test_gap_matched_heldout_stays_within_the_radius():
