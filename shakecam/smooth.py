@@ -1225,8 +1225,6 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
     ``+-half_window`` (triangular kernel), i.e. their weighted mean of ``u``. Inside a
     gap ``u`` carries no information and ``w`` comes from the observed neighbours.
     """
-    from scipy.ndimage import convolve1d
-
     dts, idx = _prepare_time(t_s)
     B, N = y.shape[0], y.shape[1]
     A, Q = _discretize_batch(kind, offset, p, dts)
@@ -1236,7 +1234,6 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
     # the noise of a step of ~0 length is singular: such steps carry no weight
     ok = np.linalg.cond(Qs) < 1e12  # (B, K)
     Qinv = np.linalg.inv(np.where(ok[..., None, None], Qs, np.eye(sub.size)))
-    ker = _triangular_kernel(half_window)
     w = np.ones((B, N)) if q_weight is None else np.array(q_weight, float)
     center, scale = _data_scale(y)
     step = idx[1:]
@@ -1252,10 +1249,7 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
         E = E[:, :, sub[:, None], sub[None, :]]
         u = np.einsum("bkij,bkji->bk", Qinv[:, step], E) / sub.size
         valid = ok[:, step] & np.isfinite(u)
-        u = np.where(valid, np.maximum(u, 0.0), 0.0)
-        num = convolve1d(u, ker, axis=1, mode="constant")
-        den = convolve1d(valid.astype(float), ker, axis=1, mode="constant")
-        w_new = np.where(den > 0, num / np.maximum(den, 1e-300), np.nan)
+        w_new = _windowed_mean(np.maximum(u, 0.0), valid, half_window)
         w_new = np.concatenate([w_new[:, :1], w_new], axis=1)  # step 0 has no transition: its neighbour's
         fill_v = np.nanmedian(w_new, axis=1, keepdims=True)
         w_new = np.where(np.isfinite(w_new), w_new, fill_v)
@@ -1264,9 +1258,16 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
     return w
 
 
-def _triangular_kernel(half_window: int) -> np.ndarray:
+def _windowed_mean(x: np.ndarray, valid: np.ndarray, half_window: int) -> np.ndarray:
+    """(B, K) mean of ``x`` over the ``valid`` steps within +-``half_window`` (triangular kernel);
+    NaN where there are none."""
+    from scipy.ndimage import convolve1d
+
     h = max(int(half_window), 1)
-    return 1.0 - np.abs(np.arange(-h, h + 1)) / (h + 1.0)
+    ker = 1.0 - np.abs(np.arange(-h, h + 1)) / (h + 1.0)
+    num = convolve1d(np.where(valid, x, 0.0), ker, axis=1, mode="constant")
+    den = convolve1d(valid.astype(float), ker, axis=1, mode="constant")
+    return np.where(den > 0, num / np.maximum(den, 1e-300), np.nan)
 
 
 def _noise_level_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
@@ -1282,15 +1283,11 @@ def _noise_level_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_
     (``q_weight``), then again given it: estimated jointly by EM, such a burst is
     explained as forcing and the smoother follows the noise (3x the error on that axis).
     """
-    from scipy.ndimage import convolve1d
-
     M = p["f_hz"].shape[1] if kind == "oscillators" else 0
     h = _h_row(kind, M, offset)
     obs = np.isfinite(y)
     anyo = obs.any(axis=2)
     r = np.asarray(p["r_mm2"], float)[:, None, :]
-    ker = _triangular_kernel(half_window)
-    den = convolve1d(anyo.astype(float), ker, axis=1, mode="constant")
     center, scale = _data_scale(y)
     rho = np.ones(y.shape[:2])
     for _ in range(max(int(n_iter), 1)):
@@ -1301,8 +1298,7 @@ def _noise_level_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_
         # innovations: E[v^2] = h P^- h + rho r
         z = np.where(obs, (np.nan_to_num(y) - hm[:, :, None]) ** 2 - hph[:, :, None], 0.0) / r
         zs = z.sum(axis=2) / np.maximum(obs.sum(axis=2), 1)
-        num = convolve1d(np.where(anyo, zs, 0.0), ker, axis=1, mode="constant")
-        est = np.maximum(np.where(den > 0, num / np.maximum(den, 1e-300), 1.0), 1.0)
+        est = np.fmax(_windowed_mean(zs, anyo, half_window), 1.0)  # NaN (no sample near): 1
         # damped (geometric mean): the plain fixed-point step overshoots and alternates
         rho = np.sqrt(rho * est)
     return rho
