@@ -48,6 +48,7 @@ smooth:
   calibration_phase_tolerance: 0.3
   calibration_max_periods: null
   calibration_replicates: 1
+  calibration_forcing_ratio: 2.0
   gap_std_scale_relative: true
   gap_std_scale_method: conformal
   gap_std_scale_quantile: 0.05

@@ -686,6 +686,38 @@ def _runs_moving_like_the_gaps(y_mm: np.ndarray, held: np.ndarray, half: int) ->
     return out
 
 
+def _runs_forced_like_the_gaps(y_mm: np.ndarray, fit, held: np.ndarray, ratio: float | None) -> np.ndarray:
+    """The held-out runs whose forcing level lies within ``ratio`` of the real gaps' (5-95 % range).
+
+    A fit with a forcing profile (``fit.q_weight``) says which regime each step is in: a
+    held-out run at a hammer tap (forcing 20-70x the stationary level) or in the quiet before
+    a test (0.01x) measures another regime's errors than gaps at resonance (0.1-2x): conformal
+    calibration assumes the runs exchangeable with the gaps. Without a profile, or when fewer
+    than 3 runs would be left, every run is kept.
+    """
+    w = getattr(fit, "q_weight", None)
+    if not ratio or w is None:
+        return held
+    obs = np.isfinite(y_mm) | held
+    idx = np.flatnonzero(obs)
+    gap = np.zeros(obs.size, bool)
+    if idx.size:
+        gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
+    if not gap.any():
+        return held
+    lo, hi = np.quantile(w[gap], [0.05, 0.95])
+    out = held.copy()
+    runs = _run_slices(held)
+    kept = 0
+    for sl in runs:
+        level = float(np.mean(w[sl]))
+        if lo / ratio <= level <= hi * ratio:
+            kept += 1
+        else:
+            out[sl] = False
+    return out if kept >= 3 else held
+
+
 def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
                   half_window: int | None = None) -> float:
     """Calibration factor for the std of filled samples, from held-out gap-like runs.
@@ -742,8 +774,9 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
     half = int(half_window) if half_window else 15
     relative = bool(sp.get("gap_std_scale_relative", False))
     scores, sums, n_runs = [], [0.0, 0.0], 0  # conformal scores; chi2: sum g (e^2 - r), sum s^2
+    ratio = sp.get("calibration_forcing_ratio")
     for f, h in zip(fits, helds):
-        h = _runs_moving_like_the_gaps(y_mm, h, half)
+        h = _runs_forced_like_the_gaps(y_mm, f, _runs_moving_like_the_gaps(y_mm, h, half), ratio)
         runs = _run_slices(h)
         if not runs:
             continue

@@ -137,6 +137,9 @@ DEFAULT_PARAMS: dict = {
         # confined near the demo's gaps they under-covered (docs/smoothing.md)
         "calibration_max_periods": None,
         "calibration_replicates": 1,
+        # ... and, for fits with a forcing profile, only runs whose forcing level is within this
+        # factor of the gaps' 5-95 % range (null: any; fill._runs_forced_like_the_gaps)
+        "calibration_forcing_ratio": 2.0,
         "gap_std_scale_relative": True,
         "gap_std_scale_method": "conformal",
         "gap_std_scale_quantile": 0.05,

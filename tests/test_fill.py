@@ -522,3 +522,39 @@ def test_gap_std_scale_pools_replicate_sets():
     scores = np.sort(np.r_[np.abs(y[held_a]) / 1.0, np.abs(y[held_b] - 0.05) / 0.5])
     k = int(np.ceil(25 * 0.9545)) - 1
     assert gap_std_scale(y, [fit_a, fit_b], [held_a, held_b], sp) == pytest.approx(scores[k] / 2.0)
+
+
+def test_gap_std_scale_keeps_runs_forced_like_the_gaps():
+    """With a forcing profile, runs in another forcing regime (an impact, the quiet before a test) do not set c."""
+    from types import SimpleNamespace
+
+    from shakecam.fill import _runs_forced_like_the_gaps, gap_std_scale
+
+    n = 1000
+    w = np.ones(n)
+    w[700:800] = 50.0  # an impact
+    w[:100] = 0.01  # at rest
+    gaps = np.zeros(n, bool)
+    gaps[500:505] = True
+    held = np.zeros(n, bool)
+    starts = (20, 200, 250, 300, 350, 400, 450, 720, 760)
+    for s in starts:
+        held[s:s + 5] = True  # 6 runs where w = 1 (30 samples), one at rest, two at the impact
+    e = np.zeros(n)
+    e[200:460] = 0.5 * np.sin(np.arange(260))  # |e| / s up to 0.5 in the gaps' regime
+    e[720:725] = 8.0  # the impact's runs are filled badly
+    e[20:25] = 3.0
+    y = np.where(gaps, np.nan, e)
+    fit = SimpleNamespace(mean_mm=np.zeros(n), std_mm=np.ones(n), q_weight=w,
+                          model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
+    kept = _runs_forced_like_the_gaps(y, fit, held, 2.0)
+    assert kept[200:455].sum() == 30 and not kept[720:725].any() and not kept[760:765].any() and not kept[20:25].any()
+    assert np.array_equal(_runs_forced_like_the_gaps(y, fit, held, None), held)
+    assert np.array_equal(_runs_forced_like_the_gaps(y, SimpleNamespace(q_weight=None), held, 2.0), held)
+    few = np.zeros(n, bool)
+    few[200:205] = few[720:725] = few[760:765] = True  # one run in the regime: too few, all kept
+    assert np.array_equal(_runs_forced_like_the_gaps(y, fit, few, 2.0), few)
+    sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal"}
+    assert gap_std_scale(y, fit, held, sp) == pytest.approx(4.0)  # the impact's run: 8 / 2
+    c = gap_std_scale(y, fit, held, dict(sp, calibration_forcing_ratio=2.0))
+    assert c == pytest.approx(np.max(np.abs(e[held & kept])) / 2.0) and c <= 0.25
