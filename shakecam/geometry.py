@@ -488,7 +488,7 @@ def ray_plane_intersection(
 
 
 def triangulate_dlt(
-    uv_views: Any, cameras: Sequence[CameraModel]
+    uv_views: Any, cameras: Sequence[CameraModel], row_weights: Any = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Multi-view DLT triangulation (paper Eq. 6-8, generalised to V >= 2 views).
 
@@ -506,6 +506,9 @@ def triangulate_dlt(
         Recorded (distorted) pixel coordinates of N points in V views, px; NaN where
         a view does not see the point.
     cameras : sequence of CameraModel, length V
+    row_weights : array_like, shape (V, N, 2), optional
+        Weight of each view's u and v rows after normalisation (1: all alike), e.g. the
+        inverse of a coordinate's error when it was interpolated in time (weighted LS).
 
     Returns
     -------
@@ -562,6 +565,11 @@ def triangulate_dlt(
     # Row normalisation (zero rows stay zero).
     row_norm = np.linalg.norm(A, axis=2, keepdims=True)
     np.divide(A, row_norm, out=A, where=row_norm > 0)
+    if row_weights is not None:
+        wts = np.asarray(row_weights, dtype=np.float64)
+        if wts.shape != (V, N, 2):
+            raise ValueError(f"row_weights: expected shape {(V, N, 2)}, got {wts.shape}")
+        A *= np.nan_to_num(np.transpose(wts, (1, 0, 2)).reshape(N, 2 * V), nan=0.0)[:, :, None]
 
     xyz = np.full((N, 3), np.nan)
     good = n_views >= 2

@@ -170,8 +170,14 @@ def single_view_displacement(det: pd.DataFrame, camera: CameraModel, view: str, 
     return out.dropna(subset=["x_mm"]).reset_index(drop=True)
 
 
+EXACT_ORDER = 99  # interpolate_track's order for a query on a sample (no interpolation)
+# a tag centre's localisation noise (px), sharp to blurred (~0.05-0.15 px): the scale of the
+# DLT row weights of interpolated coordinates
+DETECTION_NOISE_PX = 0.1
+
+
 def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_query: np.ndarray,
-                      max_gap_frames: int = 1) -> np.ndarray:
+                      max_gap_frames: int = 1, return_order: bool = False):
     """Image positions of one tag at other instants, by 6-point (else 4-point, else linear) Lagrange interpolation.
 
     t_s (M,) increasing sample times on the reference clock, frame (M,) their frame numbers,
@@ -185,14 +191,17 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
     by 0.25 % (the 6-point rule by 0.02 %); the other cameras of a multi-view
     triangulation are read half-way between their frames, so the cubic rule's shrink
     was a -0.1..-0.25 % scale error of every multi-view displacement at the peaks.
-    Returns (Q, 2) with NaN where no answer.
+    Returns (Q, 2) with NaN where no answer; with ``return_order`` also (Q,) the points of
+    each answer's stencil (6, 4, 2: linear; :data:`EXACT_ORDER` on a sample; 0: none) and
+    (Q, 2) the size of a linear answer's error, ``(t - t_a)(t_b - t) |u''| / 2`` with ``u''``
+    the track's second difference at the nearest samples (0 for the other answers).
     """
     out = np.full((len(t_query), 2), np.nan)
     if len(t_s) < 2:
         if len(t_s) == 1:
             hit = np.isclose(t_query, t_s[0], atol=1e-9, rtol=0)
             out[hit] = uv[0]
-        return out
+        return (out, np.where(np.isfinite(out[:, 0]), EXACT_ORDER, 0), np.zeros_like(out)) if return_order else out
     M = len(t_s)
     i = np.searchsorted(t_s, t_query, side="right") - 1  # left neighbour
     ok = (i >= 0) & (i < M - 1)
@@ -206,6 +215,7 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
     w = np.where(tb > ta, (t_query - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
     res = uv[i0] * (1 - w)[:, None] + uv[i1] * w[:, None]
     done = np.zeros(len(t_query), bool)
+    stencil = np.full(len(t_query), 2, np.int64)
     for half in (3, 2):  # 6-point, then 4-point stencils around (i0, i1)
         nodes_i = i0[:, None] + np.arange(1 - half, half + 1)[None, :]  # (Q, 2 half)
         use = ~done & (nodes_i[:, 0] >= 0) & (nodes_i[:, -1] <= M - 1)
@@ -221,40 +231,30 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
             val = np.einsum("qa,qac->qc", L, vals)
         use &= np.all(np.isfinite(val), axis=1)
         res = np.where(use[:, None], val, res)
+        stencil[use] = 2 * half
         done |= use
     out[ok] = res[ok]
     out[last] = uv[-1]
-    return out
-    i = np.searchsorted(t_s, t_query, side="right") - 1  # left neighbour
-    ok = (i >= 0) & (i < len(t_s) - 1)
-    i0 = np.clip(i, 0, len(t_s) - 2)
-    i1 = i0 + 1
-    gap = frame[i1] - frame[i0]
-    ok &= gap <= max_gap_frames + 1
-    # exact hits on the last sample
-    last = np.isclose(t_query, t_s[-1], atol=1e-9, rtol=0)
-    ta, tb = t_s[i0], t_s[i1]
-    w = np.where(tb > ta, (t_query - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
-    lin = uv[i0] * (1 - w)[:, None] + uv[i1] * w[:, None]
-    # cubic where i0-1 and i1+1 exist and are contiguous in frames
-    im, ip = i0 - 1, i1 + 1
-    cub_ok = (im >= 0) & (ip <= len(t_s) - 1)
-    imc, ipc = np.clip(im, 0, len(t_s) - 1), np.clip(ip, 0, len(t_s) - 1)
-    cub_ok &= (frame[i0] - frame[imc] <= max_gap_frames + 1) & (frame[ipc] - frame[i1] <= max_gap_frames + 1)
-    nodes = np.stack([t_s[imc], ta, tb, t_s[ipc]], axis=1)  # (Q, 4)
-    vals = np.stack([uv[imc], uv[i0], uv[i1], uv[ipc]], axis=1)  # (Q, 4, 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        L = np.ones((len(t_query), 4))
-        for a in range(4):
-            for b in range(4):
-                if a != b:
-                    L[:, a] *= (t_query - nodes[:, b]) / (nodes[:, a] - nodes[:, b])
-        cub = np.einsum("qa,qac->qc", L, vals)
-    cub_ok &= np.all(np.isfinite(cub), axis=1)
-    res = np.where(cub_ok[:, None], cub, lin)
-    out[ok] = res[ok]
-    out[last] = uv[-1]
-    return out
+    if not return_order:
+        return out
+    order = np.zeros(len(t_query), np.int64)
+    order[ok] = stencil[ok]
+    exact = np.zeros(len(t_query), bool)
+    exact[ok] = (np.abs(t_query[ok] - ta[ok]) < 1e-9) | (np.abs(t_query[ok] - tb[ok]) < 1e-9)
+    exact |= last
+    order[exact] = EXACT_ORDER
+    # a linear answer's error: the chord's sag, from the curvature at the nearest three samples
+    lin = order == 2
+    err = np.zeros_like(out)
+    if lin.any() and M >= 3:
+        j = np.clip(np.where(i0 >= 1, i0 - 1, i0), 0, M - 3)[lin]  # nodes j, j+1, j+2 around the interval
+        t0, t1, t2 = t_s[j], t_s[j + 1], t_s[j + 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            curv = 2.0 * ((uv[j + 2] - uv[j + 1]) / (t2 - t1)[:, None] - (uv[j + 1] - uv[j]) / (t1 - t0)[:, None]) \
+                / (t2 - t0)[:, None]
+        sag = 0.5 * ((t_query - ta) * (tb - t_query))[lin][:, None] * np.abs(curv)
+        err[lin] = np.where(np.isfinite(sag), sag, 0.0)
+    return out, order, err
 
 
 def view_names(cameras: list[str]) -> list[tuple[str, tuple[str, ...]]]:
@@ -282,13 +282,15 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
     for tid, g in grid.groupby("tag_id", sort=True):
         tq = g["time_s"].to_numpy(float)
         uv = np.full((len(names), len(tq), 2), np.nan)
+        err_px = np.zeros((len(names), len(tq), 2))
         for ci, cname in enumerate(names):
             d = tracks[cname]
             d = d[d["tag_id"] == tid].sort_values("time_s")
             if len(d) == 0:
                 continue
-            uv[ci] = interpolate_track(d["time_s"].to_numpy(float), d["frame"].to_numpy(), d[["u", "v"]].to_numpy(float),
-                                       tq, max_gap_frames)
+            uv[ci], _, err_px[ci] = interpolate_track(d["time_s"].to_numpy(float), d["frame"].to_numpy(),
+                                                      d[["u", "v"]].to_numpy(float), tq, max_gap_frames,
+                                                      return_order=True)
         for vname, members in view_names(names):
             idx = [names.index(m) for m in members]
             sub = uv[idx]
@@ -297,7 +299,11 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
             keep = seen.sum(axis=0) >= need
             if not keep.any():
                 continue
-            xyz, nv, rms = triangulate_dlt(sub[:, keep], [cameras[m] for m in members])
+            # a coordinate read by linear interpolation (its track misses a frame next to the
+            # instant) is off by up to A (omega dt)^2 / 8 at a peak (2.4 mm at the demo's roof),
+            # along the image motion: its DLT row weighs 1 / sqrt(1 + (error / detection noise)^2)
+            wts = 1.0 / np.sqrt(1.0 + (err_px[idx][:, keep] / DETECTION_NOISE_PX) ** 2)
+            xyz, nv, rms = triangulate_dlt(sub[:, keep], [cameras[m] for m in members], row_weights=wts)
             rows.append(pd.DataFrame({"time_s": tq[keep], "tag_id": np.int64(tid), "view": vname,
                                       "X": xyz[:, 0], "Y": xyz[:, 1], "Z": xyz[:, 2],
                                       "n_views": np.asarray(nv, dtype="int64"), "reprojection_px": rms}))

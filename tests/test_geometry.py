@@ -224,3 +224,22 @@ def test_triangulate_dlt_speed_100k_points():
     assert np.max(np.abs(out - xyz)) < 1e-5
     # Generous bound (shared, loaded CI cores): catches a per-point Python loop (minutes).
     assert elapsed < 10.0, f"triangulate_dlt took {elapsed:.2f} s for 100k points"
+
+
+def test_triangulate_dlt_row_weights():
+    """Weights of 1 change nothing; a coordinate off by 5 px with weight ~0 no longer pulls the point."""
+    rng = np.random.default_rng(7)
+    cams = rig()
+    xyz = scene_points(rng, 200)
+    uv = np.stack([project_points(xyz, c) for c in cams])
+    ones = np.ones(uv.shape)
+    np.testing.assert_array_equal(triangulate_dlt(uv, cams, row_weights=ones)[0], triangulate_dlt(uv, cams)[0])
+    bad = uv.copy()
+    bad[1, :, 0] += 5.0  # view 1's u is 5 px off
+    err_plain = np.linalg.norm(triangulate_dlt(bad, cams)[0] - xyz, axis=1)
+    w = ones.copy()
+    w[1, :, 0] = 1e-3
+    err_w = np.linalg.norm(triangulate_dlt(bad, cams, row_weights=w)[0] - xyz, axis=1)
+    assert np.median(err_plain) > 1.0 and np.max(err_w) < 0.05 * np.median(err_plain)
+    with pytest.raises(ValueError, match="row_weights"):
+        triangulate_dlt(uv, cams, row_weights=ones[:, :10])

@@ -144,3 +144,71 @@ def test_library_never_imports_prefect_or_dvc():
             "print(bad); sys.exit(1 if bad else 0)\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_interpolate_track_reports_its_stencil():
+    t = np.arange(30) / 60.0
+    frame = np.arange(30)
+    uv = np.column_stack([np.sin(5 * t), np.cos(5 * t)])
+    keep = ~np.isin(frame, [7, 8])  # two misses in a row: frames 6 -> 9 are 3 apart
+    tq = np.array([t[15] + 0.004, t[15], t[9] + 0.004, t[28] + 0.004, t[29], 1.0])
+    out, order, err = interpolate_track(t[keep], frame[keep], uv[keep], tq, max_gap_frames=1, return_order=True)
+    from shakecam.measure import EXACT_ORDER
+
+    assert order.tolist() == [6, EXACT_ORDER, 2, 2, EXACT_ORDER, 0]
+    assert np.isnan(out[-1]).all() and np.isfinite(out[:-1]).all()
+    true = np.column_stack([np.sin(5 * tq[:-1]), np.cos(5 * tq[:-1])])
+    assert np.all(err[[0, 1, 4, 5]] == 0)
+    # a linear answer's error estimate: the chord's sag, within 10 % of the actual error here
+    np.testing.assert_allclose(err[[2, 3]], np.abs(out[[2, 3]] - true[[2, 3]]), rtol=0.1)
+    np.testing.assert_array_equal(out, interpolate_track(t[keep], frame[keep], uv[keep], tq, max_gap_frames=1))
+
+
+def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
+    """A camera with two misses in a row next to a resonance peak: its chord there barely counts."""
+    fps, f_hz, amp = 59.94, 5.5, 50.0
+
+    def track(name, offset_s):
+        n = 120
+        t = np.arange(n) / fps + offset_s
+        xyz = np.tile(REST[0], (n, 1))
+        xyz[:, 0] += amp * np.sin(2 * np.pi * f_hz * (t - 0.5)) * (t > 0.5)
+        uv = project_points(xyz, CAMS[name])
+        return pd.DataFrame({"frame": np.arange(n), "tag_id": 0, "time_s": t, "u": uv[:, 0], "v": uv[:, 1]})
+
+    tracks = {"cam1": track("cam1", 0.0), "cam2": track("cam2", 0.0081), "cam3": track("cam3", -0.0043)}
+    ref = tracks["cam1"]
+    t_ref = ref["time_s"].to_numpy()
+    x_ref = np.sin(2 * np.pi * f_hz * (t_ref - 0.5)) * (t_ref > 0.5)
+    k = int(np.argmax(np.where(t_ref > 1.0, np.abs(x_ref), 0)))  # a peak
+    cam2 = tracks["cam2"]
+    f0 = int(cam2["frame"].to_numpy()[np.searchsorted(cam2["time_s"].to_numpy(), t_ref[k]) - 1])  # just before
+    tracks["cam2"] = cam2[~cam2["frame"].isin([f0 - 2, f0 - 1, f0 + 2, f0 + 3])]  # linear only around the peak
+    disp = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4))
+    all_ = disp[disp["view"] == "all"].set_index("time_s")
+    pair = disp[disp["view"] == "cam1+cam2"].set_index("time_s")
+    t_k = t_ref[k]
+    true = amp * np.sin(2 * np.pi * f_hz * (t_k - 0.5))
+    import shakecam.measure as measure
+
+    plain = {}
+    saved = measure.DETECTION_NOISE_PX
+    try:
+        measure.DETECTION_NOISE_PX = np.inf  # every row weighs 1: the unweighted DLT
+        d0 = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4))
+    finally:
+        measure.DETECTION_NOISE_PX = saved
+    for v in ("all", "cam1+cam2"):
+        plain[v] = d0[d0["view"] == v].set_index("time_s").loc[t_k]
+    # unweighted, cam2's chord pulls the point by 0.2 mm in x and 1.5 mm in depth (y); weighted, its
+    # u row (along the motion) hardly counts and the point is within 0.02 / 0.05 mm
+    assert abs(plain["all"]["x_mm"] - true) > 0.1 and abs(plain["all"]["y_mm"]) > 1.0
+    assert abs(all_.loc[t_k, "x_mm"] - true) < 0.02 and abs(all_.loc[t_k, "y_mm"]) < 0.05
+    # the pair cannot do without cam2's u row for depth, but it is still 3x better
+    assert abs(pair.loc[t_k, "x_mm"] - true) < abs(plain["cam1+cam2"]["x_mm"] - true) / 3
+    assert abs(pair.loc[t_k, "y_mm"]) < abs(plain["cam1+cam2"]["y_mm"]) / 3
+    # where every view was read by 4-6 points nothing changes
+    both = d0.merge(disp, on=["time_s", "tag_id", "view"], suffixes=("_0", "_w"))
+    sharp = np.abs(both["time_s"] - t_k) > 0.1
+    np.testing.assert_allclose(both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_w"],
+                               both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_0"], atol=1e-9)
