@@ -301,8 +301,13 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
                 continue
             # a coordinate read by linear interpolation (its track misses a frame next to the
             # instant) is off by up to A (omega dt)^2 / 8 at a peak (2.4 mm at the demo's roof),
-            # along the image motion: its DLT row weighs 1 / sqrt(1 + (error / detection noise)^2)
-            wts = 1.0 / np.sqrt(1.0 + (err_px[idx][:, keep] / DETECTION_NOISE_PX) ** 2)
+            # along the image motion: with three views or more its DLT row weighs
+            # 1 / sqrt(1 + (error / detection noise)^2). Not in a pair: there the row is the only
+            # redundancy, and without it depth rests on the vertical parallax (the demo's cam1+cam2
+            # went from 0.35 to 1.48 mm rms in 3D)
+            wts = None
+            if len(members) >= 3:
+                wts = 1.0 / np.sqrt(1.0 + (err_px[idx][:, keep] / DETECTION_NOISE_PX) ** 2)
             xyz, nv, rms = triangulate_dlt(sub[:, keep], [cameras[m] for m in members], row_weights=wts)
             rows.append(pd.DataFrame({"time_s": tq[keep], "tag_id": np.int64(tid), "view": vname,
                                       "X": xyz[:, 0], "Y": xyz[:, 1], "Z": xyz[:, 2],

@@ -204,9 +204,8 @@ def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     # u row (along the motion) hardly counts and the point is within 0.02 / 0.05 mm
     assert abs(plain["all"]["x_mm"] - true) > 0.1 and abs(plain["all"]["y_mm"]) > 1.0
     assert abs(all_.loc[t_k, "x_mm"] - true) < 0.02 and abs(all_.loc[t_k, "y_mm"]) < 0.05
-    # the pair cannot do without cam2's u row for depth, but it is still 3x better
-    assert abs(pair.loc[t_k, "x_mm"] - true) < abs(plain["cam1+cam2"]["x_mm"] - true) / 3
-    assert abs(pair.loc[t_k, "y_mm"]) < abs(plain["cam1+cam2"]["y_mm"]) / 3
+    # a pair cannot do without cam2's u row (depth): unweighted
+    assert pair.loc[t_k, "x_mm"] == plain["cam1+cam2"]["x_mm"]
     # where every view was read by 4-6 points nothing changes
     both = d0.merge(disp, on=["time_s", "tag_id", "view"], suffixes=("_0", "_w"))
     sharp = np.abs(both["time_s"] - t_k) > 0.1
