@@ -656,15 +656,21 @@ def _lowest_frequency(freqs) -> float | None:
     return float(f.min()) if f.size else None
 
 
-def _gap_level(y_mm: np.ndarray, held: np.ndarray, half: int) -> tuple[np.ndarray, float]:
-    """Local motion level with the held-out samples removed, and its median over the real interior gaps
-    (NaN without interior gaps)."""
+def _interior_gaps(y_mm: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """The real gaps between the first and last samples: NaN in ``y_mm`` and not held out."""
     obs = np.isfinite(y_mm) | held
-    level = _local_mean_std(np.where(held, np.nan, y_mm), max(half, 1))[1]  # local motion level
     idx = np.flatnonzero(obs)
     gap = np.zeros(obs.size, bool)
     if idx.size:
         gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
+    return gap
+
+
+def _gap_level(y_mm: np.ndarray, held: np.ndarray, half: int) -> tuple[np.ndarray, float]:
+    """Local motion level with the held-out samples removed, and its median over the real interior gaps
+    (NaN without interior gaps)."""
+    level = _local_mean_std(np.where(held, np.nan, y_mm), max(half, 1))[1]  # local motion level
+    gap = _interior_gaps(y_mm, held)
     return level, (float(np.nanmedian(level[gap])) if gap.any() else float("nan"))
 
 
@@ -698,11 +704,7 @@ def _runs_forced_like_the_gaps(y_mm: np.ndarray, fit, held: np.ndarray, ratio: f
     w = getattr(fit, "q_weight", None)
     if not ratio or w is None:
         return held
-    obs = np.isfinite(y_mm) | held
-    idx = np.flatnonzero(obs)
-    gap = np.zeros(obs.size, bool)
-    if idx.size:
-        gap[idx[0]:idx[-1] + 1] = ~obs[idx[0]:idx[-1] + 1]
+    gap = _interior_gaps(y_mm, held)
     if not gap.any():
         return held
     lo, hi = np.quantile(w[gap], [0.05, 0.95])
