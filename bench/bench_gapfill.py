@@ -5,6 +5,8 @@ Usage::
     .venv/bin/python bench/bench_gapfill.py [--noise-mm 0.05] [--seed 0] [--fast]
     .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6   # calibration spread over noise seeds
     .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --mask-by velocity   # gaps on the zero crossings
+    .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --impact   # + the demo's hammer tap at 17.25 s
+    .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --impact --smooth calibration_forcing_ratio=null
 
 The demo frame (``structure.aluminium_three_story()``, f1 = 5.5 Hz, 2 % damping) is
 driven by the demo excitation (``structure.demo_excitation()``: 15 s velocity-limited
@@ -45,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -63,8 +66,12 @@ PAPER = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.
 PAPER_THRESHOLDS_MM = {"medium": 10.0, "severe": 15.0}
 
 
-def roof_record(fps_hz: float = FPS_HZ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], float, np.ndarray]:
+def roof_record(fps_hz: float = FPS_HZ, impact: bool = False
+                ) -> tuple[np.ndarray, np.ndarray, tuple[float, float], float, np.ndarray]:
     """Demo frame, demo excitation: roof and table absolute X displacement on the camera clock.
+
+    With ``impact``, the demo scenario's hammer tap too: level 1, 0.25 s after the table stops,
+    600 mm/s (an input nobody measures).
 
     Returns
     -------
@@ -82,11 +89,13 @@ def roof_record(fps_hz: float = FPS_HZ) -> tuple[np.ndarray, np.ndarray, tuple[f
     frame = structure.aluminium_three_story()
     base = structure.demo_excitation()
     motion = structure.simulate_response(frame, base)
+    # the excitation: 2 s rest, 15 s chirp (demo_excitation defaults)
+    start, dur = 2.0, 15.0
+    if impact:
+        motion = structure.add_impacts(frame, motion, [(start + dur + 0.25, 1, 600.0)])
     t_end = float(base.t_s[-1])
     t = np.arange(int(np.floor((t_end - EXPOSURE_S) * fps_hz))) / fps_hz + 0.5 * EXPOSURE_S
     levels = motion.displacement_mm(t)
-    # the excitation: 2 s rest, 15 s chirp (demo_excitation defaults)
-    start, dur = 2.0, 15.0
     return (t, levels[:, frame.n_stories], (start + dur - 3.0, start + dur), float(frame.modes().frequencies_hz[0]),
             levels[:, 0])
 
@@ -105,13 +114,13 @@ def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np
 
 
 def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, f_hz,
-                 base_obs: np.ndarray | None = None) -> dict:
+                 base_obs: np.ndarray | None = None, sp: dict | None = None) -> dict:
     """The smooth step's own choice (:func:`shakecam.fill.select_and_fit`, default parameters:
     held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed; with
     ``base_obs``, the table's measured motion as the input: each kind also on the residual about
     the base-excitation mean, :func:`shakecam.fill.base_excitation_mean`), scored like
-    :func:`shakecam.smooth.masked_experiment` rows."""
-    sp = DEFAULT_PARAMS["smooth"]
+    :func:`shakecam.smooth.masked_experiment` rows. ``sp``: the smooth parameters (default: the defaults)."""
+    sp = DEFAULT_PARAMS["smooth"] if sp is None else sp
     floor = rest_noise_mm2(y_obs[t_s < 1.0], sp)  # the first second is at rest, like the smooth step's
     mean, f_res = None, None
     if base_obs is not None:
@@ -178,12 +187,12 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
 
 
 def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacement",
-                        with_base: bool = True) -> pd.DataFrame:
+                        with_base: bool = True, impact: bool = False, sp: dict | None = None) -> pd.DataFrame:
     """The smooth step's own selection and calibration on the paper-fraction masks, noise seeds 0..n-1:
     RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread), and the coverage
     of an oracle band (the model's std scaled to the true RMSE: what a perfect scale factor gives on
     these few, correlated samples)."""
-    t, d, window, _, base = roof_record()
+    t, d, window, _, base = roof_record(impact=impact)
     # "velocity": the fastest samples masked instead, where blur makes real detections fail
     # (the gaps then sit on the zero crossings, not the peaks)
     rank = np.gradient(d, t) if mask_by == "velocity" else d
@@ -195,7 +204,7 @@ def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacem
             mask, _ = peak_mask(t, rank, window, frac)
             y_obs = np.where(mask, np.nan, y)
             row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1),
-                               _table_measurement(base, noise_mm, seed) if with_base else None)
+                               _table_measurement(base, noise_mm, seed) if with_base else None, sp)
             rows.append(dict(seed=seed, mask=sev, n=row["n_masked"], model=row["fitted"],
                              rts_rmse_mm=row["rts_rmse_mm"], coverage_2sigma=row["coverage_2sigma"],
                              mean_std_mm=row["mean_std_mm"], gap_std_scale=row["gap_std_scale"],
@@ -247,13 +256,24 @@ def main(argv=None) -> int:
                     help="with --coverage-seeds: mask the largest |d| (the paper) or the largest |v| (blur-like)")
     ap.add_argument("--no-table-input", action="store_true",
                     help="with --coverage-seeds: without the table's measured motion as the input")
+    ap.add_argument("--impact", action="store_true",
+                    help="with --coverage-seeds: the demo's hammer tap on level 1 after the table stops")
+    ap.add_argument("--smooth", action="append", default=[], metavar="KEY=VALUE",
+                    help="with --coverage-seeds: override a smooth parameter (YAML value), repeatable")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("shakecam.smooth").setLevel(logging.WARNING)
     logging.getLogger("shakecam.fill").setLevel(logging.WARNING)
     t0 = time.perf_counter()
     if args.coverage_seeds:
-        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by, not args.no_table_input)
+        sp = dict(DEFAULT_PARAMS["smooth"])
+        for kv in args.smooth:
+            key, _, value = kv.partition("=")
+            if key not in sp:
+                ap.error(f"--smooth {kv}: no smooth parameter {key!r}")
+            sp[key] = yaml.safe_load(value)
+        tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by, not args.no_table_input,
+                                  args.impact, sp)
         print(tab.to_markdown(index=False, floatfmt=".3f") if _has_tabulate() else tab.to_string(index=False))
         for sev, g in tab.groupby("mask", sort=False):
             print(f"{sev}: RMSE mean {g['rts_rmse_mm'].mean():.3f} mm, coverage mean {g['coverage_2sigma'].mean():.3f} "
