@@ -24,6 +24,7 @@ import time
 import urllib.request
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import REPO
@@ -52,7 +53,9 @@ def campaigns(smoke_campaign, tmp_path_factory) -> dict[str, Path]:
     s1 = simulate_campaign("smoke", root / "s1", seed=1, progress=False)
     corrupt = root / "corrupt"
     shutil.copytree(smoke_campaign, corrupt)
-    (corrupt / "videos" / "cam2.mp4").write_bytes(os.urandom(300_000))
+    # seeded garbage: os.urandom bytes now and then parse as a container whose stream then fails
+    # to decode (another clear error, "no frame could be decoded"), which made this test flaky
+    (corrupt / "videos" / "cam2.mp4").write_bytes(np.random.default_rng(0).bytes(300_000))
     return {"s0": s0, "s1": Path(s1), "corrupt": corrupt}
 
 
