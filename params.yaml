@@ -44,7 +44,7 @@ smooth:
   measurement_noise_profile: false
   em_iterations: 5
   min_r_mm2: 1.0e-4
-  gap_std_scale_range: [0.05, 20.0]
+  gap_std_scale_range: [1.0, 20.0]
   calibration_phase_tolerance: 0.3
   calibration_max_periods: null
   calibration_replicates: 1

@@ -734,13 +734,15 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
     * ``smooth.gap_std_scale_relative``: the error of a fill across a gap grows with the
       motion's amplitude there (an amplitude or phase error of the model is a share of
       the motion), while held-out runs lie where it moves less than in the gaps (the
-      gaps are where it moves most). Each run's ``e^2 - r`` is scaled by
-      ``(gaps' level / run's level)^2`` (clipped to 1/4..4), level = local std.
+      gaps are where it moves most). Each run's fill error (its ``e^2 - r``) is scaled
+      by ``g = (gaps' level / run's level)^2`` (clipped to 1/4..4), level = local std.
     * ``smooth.gap_std_scale_method``: ``"conformal"`` (default) takes ``c`` so that
-      ``+-2 c s`` covers 95.45 % of the held-out samples (split-conformal: the
-      ``ceil((n + 1) 0.9545)``-th smallest ``sqrt(e^2 - r) / s``; with fewer than 21
-      samples that rank is past the last, and the model's band is only ever widened,
-      to the largest score, never narrowed). It aims at the coverage
+      the band on the measurement, ``+-2 sqrt(c^2 s^2 / g + r)`` (under the model as
+      likely to cover ``y`` as ``+-2 c s`` the truth), covers 95.45 % of the held-out
+      samples (split-conformal: the ``ceil((n + 1) 0.9545)``-th smallest score
+      ``sqrt(g (e^2 / 4 - r)) / s``, the least ``c`` that covers the sample; with fewer
+      than 21 samples that rank is past the last, and the model's band is only ever
+      widened, to the largest score, never narrowed). It aims at the coverage
       itself, so heavy tails (a few runs over a peak filled badly) widen the band as
       they should; the RMS estimate below does not see them. ``"chi2"``: ``c^2`` from the
       RMS, taken at quantile ``smooth.gap_std_scale_quantile`` of its chi-square
@@ -795,7 +797,10 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
             gain = [1.0] * len(runs)
         n_runs += len(runs)
         for g, sl in zip(gain, runs):
-            scores.append(np.sqrt(g * np.maximum(e2[sl] - r[sl], 0.0) / np.maximum(s2[sl], 1e-300)))
+            # the smallest c whose band on y, +-2 sqrt(c^2 s^2 / g + r), covers the sample (noise
+            # subtracted after the halving: sqrt(e^2 - r) / 2 would leave 3/4 of it in the score,
+            # and c 1.5-2.6x too large where r is of the order of s^2, on short gaps)
+            scores.append(np.sqrt(g * np.maximum(e2[sl] / 4.0 - r[sl], 0.0) / np.maximum(s2[sl], 1e-300)))
             sums[0] += g * (float(np.sum(e2[sl])) - float(np.sum(r[sl])))
         sums[1] += float(np.sum(s2[h]))
     if n_runs < 3:
@@ -807,9 +812,9 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
         if k >= score.size:
             # under 21 samples the 95.45 % quantile is unbounded (the conformal rule's +inf):
             # too little evidence to narrow the model's band, only to widen it
-            c2 = max(1.0, float(score[-1]) / 2.0) ** 2
+            c2 = max(1.0, float(score[-1])) ** 2
         else:
-            c2 = (score[k] / 2.0) ** 2
+            c2 = float(score[k]) ** 2
     else:
         q = float(sp.get("gap_std_scale_quantile", 0.05))
         c2 = sums[0] / sums[1] * n_runs / float(stats.chi2.ppf(q, n_runs))

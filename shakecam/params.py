@@ -126,8 +126,9 @@ DEFAULT_PARAMS: dict = {
         "em_iterations": 5,
         "min_r_mm2": 1.0e-4,
         # +-2 sigma calibration of filled samples on held-out gap-like runs (fill.gap_std_scale);
-        # null: the model's own std
-        "gap_std_scale_range": [0.05, 20.0],
+        # null: the model's own std. Floor 1: runs held out among observed neighbours are easier
+        # to fill than gaps in a dense mask, so they may widen the model's band, never narrow it
+        "gap_std_scale_range": [1.0, 20.0],
         # calibration runs mirror the gaps' phase in the oscillation within this tolerance
         # (local RMS units; 0: the selection's runs), errors scaled to the gaps' motion level,
         # "conformal" (95.45 % of held-out samples inside +-2 std) or "chi2" (RMS at a quantile)

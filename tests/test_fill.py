@@ -385,6 +385,33 @@ def test_gap_std_scale_conformal_and_motion_level():
         assert c_plain == pytest.approx(c * 0.6, rel=0.05)
 
 
+def test_gap_std_scale_conformal_subtracts_the_measurement_noise():
+    """Held-out errors are fill error (std c s) plus the measurement's noise (variance r): with r of
+    the order of s^2 (short gaps, a noisy camera) the conformal c is still the fill's own c."""
+    from types import SimpleNamespace
+
+    from shakecam.fill import gap_std_scale
+
+    rng = np.random.default_rng(11)
+    n, c_true = 8000, 0.5
+    s = np.full(n, 0.04)
+    held = np.zeros(n, bool)
+    for start in range(10, 7000, 6):
+        held[start:start + 2] = True
+    gaps = np.zeros(n, bool)
+    gaps[7500:7503] = True
+    for r in (0.0, 0.04 ** 2, 2 * 0.04 ** 2):
+        e = c_true * s * rng.standard_normal(n) + np.sqrt(r) * rng.standard_normal(n)
+        fit = SimpleNamespace(mean_mm=np.zeros(n), std_mm=s, model=SimpleNamespace(params={"r_mm2": np.array([r])}))
+        c = gap_std_scale(np.where(gaps, np.nan, e), fit, held, {"gap_std_scale_range": [0.05, 20.0],
+                                                                 "gap_std_scale_method": "conformal"})
+        # (the noise inside the halved score, sqrt(e^2 - r) / 2, gave 1.0 and 1.3 at the two noisy levels)
+        assert c == pytest.approx(c_true, rel=0.1)
+        # the default range's floor: held-out runs may widen the model's band, never narrow it
+        assert gap_std_scale(np.where(gaps, np.nan, e), fit, held, merge_params(None)["smooth"]) == 1.0
+        assert gap_std_scale(np.where(gaps, np.nan, 3 * e), fit, held, merge_params(None)["smooth"]) > 1.0
+
+
 def test_smooth_tracks_noise_floor():
     """A floor on r holds in the fit (ML on a flexible model otherwise drives r to ~0 on a chirp)."""
     from shakecam import smooth
