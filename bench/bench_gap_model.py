@@ -1,4 +1,4 @@
-"""Two diagnostics of the gap-filling model on the demo's measured roof (run ``make demo`` first).
+"""Three diagnostics of the gap-filling model on the demo's measured roof (run ``make demo`` first).
 
 Usage::
 
@@ -14,7 +14,7 @@ Usage::
    truth plus white noise (0.02 mm, ``--seed``) in place of its measurement, the paper's
    masks (none / medium / severe) on the peaks of the virtual-gap window, the table's
    measured motion as the input (``fill.base_excitation_mean``, fitted on the masked
-   series, or on the whole series: rows ``fixed mean``), and a ``--kind`` residual model
+   series, or on the whole series: rows ``whole series``), and a ``--kind`` residual model
    with the forcing's time profile and ``r`` fixed at the true noise. Printed: ``q w``
    (mm^2/s^3) averaged over the last second of the window, the RTS RMSE and the mean
    model std on the masked samples, and the +-2 std coverage of truth there.
@@ -86,9 +86,10 @@ def forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, kind: str, seed: 
     dt = float(np.median(np.diff(t)))
     last = (t >= window_s[1] - 1.0) & (t < window_s[1])
     f0 = fill._lowest_frequency(smooth.find_modal_frequencies(t, y, n_modes=1))
+    unit = "mm^2/s^5" if kind == "wnj" else "mm^2/s^3"
     print(f"\ntag {tid} x: truth + {noise_mm} mm white noise (seed {seed}), residual model {kind} with the "
           f"forcing profile, r fixed; q w averaged over {window_s[1] - 1.0:.2f}-{window_s[1]:.2f} s")
-    print("mean model   mask     n   q w (mm^2/s^3)  RMSE (mm)  mean std (mm)  +-2 std coverage")
+    print(f"mean model   mask     n   q w ({unit})  RMSE (mm)  mean std (mm)  +-2 std coverage")
     for fixed in (False, True):
         for name, frac in (("none", 0.0), *fill.PAPER_MASK_FRACTIONS.items()):
             mask = fill.peak_mask(t, y - rest, window_s, frac)[0] if frac else np.zeros(t.size, bool)
@@ -100,7 +101,7 @@ def forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, kind: str, seed: 
                                           r_floor_mm2=[noise_mm ** 2], r_ceiling_mm2=[noise_mm ** 2],
                                           q_window_steps=fill._motion_window(f_res, dt),
                                           q_iterations=int(sp["process_noise_iterations"]))
-            q = float(np.sum(res.model.params.get("q_mm2_s3", [0.0])))
+            q = float(np.sum(res.model.params["q_mm2_s5" if kind == "wnj" else "q_mm2_s3"]))
             at = mask if mask.any() else last
             e = res.mean_mm[at] + mean[0][at] - true[at]
             sd = res.std_mm[at]
@@ -141,6 +142,9 @@ def main(argv=None) -> int:
         return 2
     disp, _ = read_displacement(results)
     truth = load_truth_motion(campaign.truth_dir)
+    if not (disp["view"] == "all").any():
+        print(f"{results}: no multi-view ('all') rows; these diagnostics need a campaign of 2+ cameras", file=sys.stderr)
+        return 2
     window_s = json.loads(metrics.read_text())["gap_filling"]["virtual_gaps"]["window_s"]
     sp = load_params(ROOT / "params.yaml")["smooth"]
     for kv in a.smooth:
