@@ -116,7 +116,8 @@ def virtual_gaps_per_roof_tag(campaign, disp, truth, window_s, sp) -> None:
     print("tag  mask     n  model                  RMSE (mm)  max (mm)  mean std (mm)  coverage  c")
     for tid in sorted(t for t, tag in campaign.tracked_tags.items() if tag.level == top and t in truth):
         t, y, true = tag_series(disp, truth, tid)
-        vg = fill.virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=fill._base_on(campaign, disp, "all", 0, t))
+        base = fill._base_on(campaign, disp, "all", 0, t)
+        vg = fill.virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=base)
         for name, r in vg.items():
             if r.get("n"):
                 print(f"{tid:3d}  {name:7s} {r['n']:3d}  {r['model']:22s} {r['rmse_mm']:9.3f} {r['max_abs_mm']:9.3f} "
@@ -143,7 +144,7 @@ def main(argv=None) -> int:
     disp, _ = read_displacement(results)
     truth = load_truth_motion(campaign.truth_dir)
     if not (disp["view"] == "all").any():
-        print(f"{results}: no multi-view ('all') rows; these diagnostics need a campaign of 2+ cameras", file=sys.stderr)
+        print(f"{results}: no multi-view ('all') rows; these diagnostics need 2+ cameras", file=sys.stderr)
         return 2
     window_s = json.loads(metrics.read_text())["gap_filling"]["virtual_gaps"]["window_s"]
     sp = load_params(ROOT / "params.yaml")["smooth"]
