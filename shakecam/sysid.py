@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 from scipy import signal
 from scipy.optimize import linear_sum_assignment
+from threadpoolctl import threadpool_limits
 
 logger = logging.getLogger(__name__)
 
@@ -1064,15 +1065,19 @@ def identify(
     logger.info("identify: %d samples (%.2f s) at %.3f Hz, levels %s, methods %s",
                 y.shape[0], y.shape[0] * dt_s, fs_hz, list(levels), list(methods))
     out: dict[str, ModalResult] = {}
-    for m in methods:
-        if m == "fdd":
-            out[m] = fdd(y, fs_hz, n_modes, levels, f_range_hz, segment_s=segment_s)
-        elif m == "sobi":
-            out[m] = sobi(y, fs_hz, n_modes, levels, f_range_hz)
-        else:
-            out[m] = ssi_cov(y, fs_hz, n_modes, levels, f_range_hz)
-        out[m].extra["fs_hz"] = fs_hz
-        out[m].extra["t_range_s"] = (float(t[0]), float(t[-1]))
+    # One BLAS thread: OpenBLAS splits the Hankel products and SVDs differently per thread
+    # count, and the last bits of the modes moved between a 2-core local run and a Dask
+    # worker (which starts with OMP_NUM_THREADS=1): the same record must give the same modal.json.
+    with threadpool_limits(limits=1, user_api="blas"):
+        for m in methods:
+            if m == "fdd":
+                out[m] = fdd(y, fs_hz, n_modes, levels, f_range_hz, segment_s=segment_s)
+            elif m == "sobi":
+                out[m] = sobi(y, fs_hz, n_modes, levels, f_range_hz)
+            else:
+                out[m] = ssi_cov(y, fs_hz, n_modes, levels, f_range_hz)
+            out[m].extra["fs_hz"] = fs_hz
+            out[m].extra["t_range_s"] = (float(t[0]), float(t[-1]))
     return out
 
 

@@ -320,7 +320,9 @@ def test_process_noise_weight_is_a_factor_on_q_and_spares_the_offset():
     a = S._run_batch("oscillators", True, S._batch_params(m, 1), t, y[None], q_weight=w)
     b = S.filter_smooth(m.with_params(q_mm2_s3=[6e3]), t, y)
     np.testing.assert_allclose(a.m_smooth, b.m_smooth, rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(a.P_smooth, b.P_smooth, rtol=1e-10, atol=1e-14)
+    # atol at the covariance's scale (entries up to ~1e2): a cross term of ~0 differs by round-off
+    # between the two paths (1.1e-14 on one machine, within 1e-14 on another)
+    np.testing.assert_allclose(a.P_smooth, b.P_smooth, rtol=1e-10, atol=1e-13 * np.abs(b.P_smooth).max())
     assert a.loglik[0] == pytest.approx(b.loglik[0], rel=1e-12)
 
 
