@@ -347,3 +347,24 @@ def test_fdd_and_ssi_agree_with_pyoma2_within_half_pct(free_case, ambient_case):
     ours_fdd = sysid.fdd(y, FS_HZ, n_modes=3, segment_s=2048 / FS_HZ)
     np.testing.assert_allclose(ours_fdd.frequencies_hz, p_fdd, rtol=5e-3)
     np.testing.assert_allclose(res["ssi"].frequencies_hz, p_ssi, rtol=5e-3)
+
+
+def test_identify_gives_the_same_bits_whatever_the_callers_blas_threads():
+    # A Dask worker runs with one BLAS thread, a local run with one per core: OpenBLAS splits
+    # SSI's products differently, and the modes' last bits moved (modal.json differed between
+    # the two on numpy 2.4.6). identify pins one thread itself.
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(3)
+    t = np.arange(1800) / FS_HZ
+    free = np.column_stack([np.sin(2 * np.pi * f * t) * np.exp(-0.02 * 2 * np.pi * f * t) for f in (5.5, 15.4, 22.3)])
+    y = free @ rng.normal(size=(3, 3)) + 0.01 * rng.normal(size=(t.size, 3))
+    runs = []
+    for n_threads in (1, 2):
+        with threadpool_limits(limits=n_threads, user_api="blas"):
+            runs.append(sysid.identify(t, y, [1, 2, 3], n_modes=3))
+    for m in sysid.METHODS:
+        a, b = runs[0][m], runs[1][m]
+        assert a.frequencies_hz.tobytes() == b.frequencies_hz.tobytes(), m
+        assert a.damping_ratios.tobytes() == b.damping_ratios.tobytes(), m
+        assert a.mode_shapes.tobytes() == b.mode_shapes.tobytes(), m
