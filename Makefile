@@ -7,15 +7,27 @@ export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export DO_NOT_TRACK := 1
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: setup demo test test-fast bench clean-results
+.PHONY: setup demo test test-fast bench clean-results lock
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml
+# requirements.lock pins every package's version: a rerun on another machine installs what this
+# one did (a fresh install once resolved a newer numpy whose OpenBLAS moved modal.json's last bits)
+$(VENV)/.installed: pyproject.toml requirements.lock
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -c requirements.lock -e ".[test]"
+	touch $@
+
+# After changing pyproject.toml's dependencies: a fresh venv without the old pins, then pin what came.
+lock:
+	rm -rf $(VENV)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e ".[test]"
-	touch $@
+	@{ sed -n '1,3p' requirements.lock; $(BIN)/pip freeze --exclude-editable; } > requirements.lock.tmp
+	mv requirements.lock.tmp requirements.lock
+	touch $(VENV)/.installed
 
 # Simulate the demo campaign, run the pipeline, evaluate against truth; print where results are.
 demo: setup
