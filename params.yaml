@@ -49,6 +49,7 @@ smooth:
   calibration_max_periods: null
   calibration_replicates: 1
   calibration_forcing_ratio: 2.0
+  calibration_context_periods: null
   gap_std_scale_relative: true
   gap_std_scale_method: conformal
   gap_std_scale_quantile: 0.05

@@ -68,7 +68,7 @@ from .measure import interpolate_track
 log = logging.getLogger(__name__)
 
 __all__ = ["FUSED_VIEW", "AXES", "smooth_step", "fuse_and_fill", "fill_metrics", "resolve_views",
-           "smooth_summary_path", "gap_matched_heldout", "select_and_fit"]
+           "smooth_summary_path", "gap_matched_heldout", "gap_matched_runs", "select_and_fit"]
 
 FUSED_VIEW = "fused"
 AXES = ("x", "y", "z")
@@ -307,6 +307,16 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
                         near_gaps_samples: float = 0.0, y_mm: np.ndarray | None = None,
                         phase_tolerance: float = 0.0, half_window: int = 15,
                         max_distance_samples: float | None = None) -> np.ndarray:
+    """Held-out runs of observed steps like the record's own gaps (see :func:`gap_matched_runs`)."""
+    return gap_matched_runs(observed, fraction, seed, near_gaps_samples, y_mm, phase_tolerance, half_window,
+                            max_distance_samples)[0]
+
+
+def gap_matched_runs(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
+                     near_gaps_samples: float = 0.0, y_mm: np.ndarray | None = None,
+                     phase_tolerance: float = 0.0, half_window: int = 15,
+                     max_distance_samples: float | None = None,
+                     context_half_width: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Held-out runs of observed steps like the record's own gaps: their lengths, and near them.
 
     :func:`shakecam.smooth.heldout_mask` holds out runs of 1-8 samples anywhere; a model
@@ -350,17 +360,30 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
     max_distance_samples : float, optional
         Runs start at most this many steps from a real gap (with interior gaps only): the
         held-out set then stops short of ``fraction`` where the gaps' surroundings are full.
+    context_half_width : int
+        With phase matching: each run also copies the real gaps within this many steps of
+        the gap it mirrors, at the same offsets (the *context*, held out of the fit but not
+        scored). A gap in a dense cluster of gaps is filled from a sparser neighbourhood
+        than a lone run among observed samples, and a model's forcing level, fitted over a
+        window, grows with the local density of gaps (docs/smoothing.md); a run held out
+        with its gap's neighbourhood is filled under the same conditions as the gap.
+        Context never covers a run or a run's neighbours. 0 = no context.
 
     Returns
     -------
-    (N,) bool
-        Held-out steps (a subset of ``observed``).
+    held : (N,) bool
+        Held-out steps to score (a subset of ``observed``).
+    context : (N,) bool
+        Held-out steps not to score (observed, disjoint from ``held``; all False without
+        context).
     """
     obs = np.asarray(observed, bool)
     held = np.zeros(obs.size, bool)
+    context = np.zeros(obs.size, bool)
+    ctx = max(int(context_half_width), 0)
     idx = np.flatnonzero(obs)
     if idx.size < 3:
-        return held
+        return held, context
     first, last = int(idx[0]), int(idx[-1])
     lengths = _runs(~obs[first:last + 1])
     starts = np.arange(first + 1, last)
@@ -375,7 +398,7 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
         if max_distance_samples is not None:
             w = np.where(dist <= float(max_distance_samples), w, 0.0)
     if not w.sum() > 0:
-        return held
+        return held, context
     w = w / w.sum()
     weights = lengths / lengths.sum()
     rng = np.random.default_rng(seed)
@@ -389,12 +412,12 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
         gap_feat = _phase_feature(z[g_start - 1], z[g_start + g_len])
         ok = np.all(np.isfinite(gap_feat), axis=1)
         if ok.any():
-            g_len, gap_feat = g_len[ok], gap_feat[ok]
+            g_len, gap_feat, g_start = g_len[ok], gap_feat[ok], g_start[ok]
             cand = {}
             for L in np.unique(g_len):
                 after = np.minimum(starts + L, obs.size - 1)
                 cand[int(L)] = _phase_feature(z[starts - 1], z[after])
-            phase = (g_len, gap_feat, g_len / g_len.sum(), cand)
+            phase = (g_len, gap_feat, g_len / g_len.sum(), cand, g_start)
     misses = 0
     for _ in range(50 * max(target, 1)):
         if held.sum() >= target or (max_distance_samples is not None and misses > 400):  # no room left near the gaps
@@ -403,7 +426,7 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
             L = int(rng.choice(lengths, p=weights))
             p = w
         else:
-            g_len, gap_feat, g_w, cand = phase
+            g_len, gap_feat, g_w, cand, g_start = phase
             g = int(rng.choice(g_len.size, p=g_w))
             L = int(g_len[g])
             d2 = np.sum((cand[L] - gap_feat[g]) ** 2, axis=1)
@@ -414,12 +437,24 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
             p = p / p.sum()
         start = int(rng.choice(starts, p=p))
         win = slice(start - 1, start + L + 1)
-        if start + L <= last and obs[win].all() and not held[win].any():
+        if start + L <= last and obs[win].all() and not held[win].any() and not context[win].any():
             held[start:start + L] = True
             misses = 0
+            if ctx and phase is not None:
+                # the mirrored gap's neighbourhood: the real gaps within +-ctx steps of it, moved
+                # with the run, where observed and off every run and its two neighbours
+                gs = int(g_start[g])
+                lo, hi = max(gs - ctx, first), min(gs + L + ctx, last + 1)
+                src = np.arange(lo, hi)
+                src = src[~obs[src] & ((src < gs) | (src >= gs + L))]
+                dst = src + (start - gs)
+                dst = dst[(dst >= 0) & (dst < obs.size)]
+                protected = held | np.convolve(held, np.ones(3), mode="same").astype(bool)
+                dst = dst[obs[dst] & ~protected[dst]]
+                context[dst] = True
         else:
             misses += 1
-    return held
+    return held, context
 
 
 def _local_mean_std(y: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
@@ -590,11 +625,18 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     max_p = sp.get("calibration_max_periods")
     max_d = None if max_p is None else float(max_p) * half  # half: one period in steps
     n_rep = max(int(sp.get("calibration_replicates", 1) or 1), 1)
-    held_c = [held]
+    # each run with its gap's neighbourhood of gaps (``calibration_context_periods``, periods of
+    # the lowest frequency): a gap in a dense cluster is filled from fewer neighbours, under a
+    # forcing level raised by the cluster, than a lone run among observed samples
+    ctx_p = sp.get("calibration_context_periods")
+    ctx = int(round(float(ctx_p) * half)) if ctx_p and tol > 0 else 0
+    held_c, ctx_c = [held], [np.zeros_like(held)]
     if calibrate and (tol > 0 or len(cands) == 1 or max_d is not None or n_rep > 1):
-        held_c = [np.array([gap_matched_heldout(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b],
-                                                phase_tolerance=tol, half_window=half, max_distance_samples=max_d)
-                            for b in range(B)]) for i in range(n_rep)]
+        runs_c = [[gap_matched_runs(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b], phase_tolerance=tol,
+                                    half_window=half, max_distance_samples=max_d, context_half_width=ctx)
+                   for b in range(B)] for i in range(n_rep)]
+        held_c = [np.array([hb for hb, _ in rc]) for rc in runs_c]
+        ctx_c = [np.array([cb for _, cb in rc]) for rc in runs_c]
     results: list = [None] * B
     for c in cands:
         v, k = c
@@ -608,8 +650,8 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
             if held_c[0] is held and c in sel_fits:
                 cal = [[sel_fits[c][b] for b in sel]]
             else:
-                cal = [smooth.smooth_tracks(t_s, np.where(hc[sel], np.nan, yv), model=k, r_floor_mm2=fl,
-                                            r_ceiling_mm2=ce, **kw(v)) for hc in held_c]
+                cal = [smooth.smooth_tracks(t_s, np.where(hc[sel] | cc[sel], np.nan, yv), model=k, r_floor_mm2=fl,
+                                            r_ceiling_mm2=ce, **kw(v)) for hc, cc in zip(held_c, ctx_c)]
             scale = np.array([gap_std_scale(yv[j], [cc[j] for cc in cal], [hc[b] for hc in held_c], sp,
                                             half_window=half) for j, b in enumerate(sel)])
         final = smooth.smooth_tracks(t_s, yv, model=k, r_floor_mm2=fl, r_ceiling_mm2=ce, **kw(v))
@@ -1486,12 +1528,12 @@ def _base_on(campaign: Campaign, displacement: pd.DataFrame, view: str, axis: in
 
 
 def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict,
-                        truth: dict | None = None) -> dict:
+                        truth: dict | None = None, tag_id: int | None = None) -> dict:
     """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
 
-    The series is the first tag of the uppermost level, its multi-view rows (view "all",
-    else the first non-fused view with most rows), on the axis that moves most. With
-    ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
+    The series is the first tag of the uppermost level (or ``tag_id``), its multi-view rows
+    (view "all", else the first non-fused view with most rows), on the axis that moves most.
+    With ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
 
     Returns
     -------
@@ -1502,7 +1544,7 @@ def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s
     if not campaign.tracked_tags or len(window_s) != 2:
         return {}
     top = max(tag.level for tag in campaign.tracked_tags.values())
-    tid = min(t for t, tag in campaign.tracked_tags.items() if tag.level == top)
+    tid = min(t for t, tag in campaign.tracked_tags.items() if tag.level == top) if tag_id is None else int(tag_id)
     d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
     d = d[d["view"] != FUSED_VIEW]
     if d.empty:

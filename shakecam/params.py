@@ -141,6 +141,9 @@ DEFAULT_PARAMS: dict = {
         # ... and, for fits with a forcing profile, only runs whose forcing level is within this
         # factor of the gaps' 5-95 % range (null: any; fill._runs_forced_like_the_gaps)
         "calibration_forcing_ratio": 2.0,
+        # ... each run with the real gaps within this many periods of the gap it mirrors, moved with
+        # it (held out, not scored: a run then has its gap's sparse neighbourhood; null: none)
+        "calibration_context_periods": None,
         "gap_std_scale_relative": True,
         "gap_std_scale_method": "conformal",
         "gap_std_scale_quantile": 0.05,

@@ -346,6 +346,39 @@ def test_gap_matched_heldout_mirrors_the_gaps_phase():
                                                                phase_tolerance=0.3, half_window=12))
 
 
+def test_gap_matched_runs_carry_their_gaps_neighbourhood():
+    """With context, each run takes the real gaps around the gap it mirrors along: the context holes
+    are observed steps, off every run and its neighbours, and the runs' neighbourhoods are as sparse
+    as a clustered gap's."""
+    from shakecam.fill import _run_slices, gap_matched_heldout, gap_matched_runs
+
+    t = np.arange(2400) / 60.0
+    y = 30.0 * np.sin(2 * np.pi * 5.0 * t)  # 12 samples per period
+    obs = np.ones(t.size, bool)
+    # a dense cluster: every peak masked over 30-34 s, three observed samples between gaps
+    obs[np.flatnonzero((np.abs(y) > 15.0) & (t > 30.0) & (t < 34.0))] = False
+    ym = np.where(obs, y, np.nan)
+    kw = dict(near_gaps_samples=600.0, y_mm=ym, phase_tolerance=0.3, half_window=12)
+    held, context = gap_matched_runs(obs, 0.05, seed=4, context_half_width=12, **kw)
+    assert held.sum() > 0 and context.sum() > held.sum()
+    assert not (context & ~obs).any() and not (context & held).any()
+    near_runs = np.convolve(held, np.ones(3), mode="same").astype(bool)
+    assert not (context & near_runs & ~held).any()  # a run's neighbours stay observed
+    # each run's +-12 steps miss about as much as a cluster gap's (which miss ~2/3 of their steps)
+    cluster = obs[1800:2040]
+    share_gap = 1.0 - cluster.mean()
+    for sl in _run_slices(held):
+        around = np.r_[max(sl.start - 12, 0):sl.start, sl.stop:min(sl.stop + 12, obs.size)]
+        missing = (~obs | held | context)[around].mean()
+        assert missing > 0.5 * share_gap, (sl, missing, share_gap)
+    no_ctx, none = gap_matched_runs(obs, 0.05, seed=4, **kw)
+    assert not none.any()
+    np.testing.assert_array_equal(no_ctx, gap_matched_heldout(obs, 0.05, seed=4, **kw))
+    again = gap_matched_runs(obs, 0.05, seed=4, context_half_width=12, **kw)
+    np.testing.assert_array_equal(held, again[0])
+    np.testing.assert_array_equal(context, again[1])
+
+
 def test_gap_std_scale_conformal_and_motion_level():
     """Conformal c: +-2 c s covers 95.45 % of held-out errors drawn with a known c (Student-t tails too);
     with errors proportional to the motion and runs held out where it moves 3/5 as much, the level
