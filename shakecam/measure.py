@@ -283,11 +283,16 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
         tq = g["time_s"].to_numpy(float)
         uv = np.full((len(names), len(tq), 2), np.nan)
         err_px = np.zeros((len(names), len(tq), 2))
+        rest_px = np.full((len(names), 2), np.nan)  # each camera's median image position of the tag at rest
         for ci, cname in enumerate(names):
             d = tracks[cname]
             d = d[d["tag_id"] == tid].sort_values("time_s")
             if len(d) == 0:
                 continue
+            t_d = d["time_s"].to_numpy(float)
+            at_rest = (t_d >= rest_window_s[0]) & (t_d <= rest_window_s[1])
+            if at_rest.any():
+                rest_px[ci] = np.median(d[["u", "v"]].to_numpy(float)[at_rest], axis=0)
             uv[ci], _, err_px[ci] = interpolate_track(d["time_s"].to_numpy(float), d["frame"].to_numpy(),
                                                       d[["u", "v"]].to_numpy(float), tq, max_gap_frames,
                                                       return_order=True)
@@ -309,6 +314,17 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
             if len(members) >= 3:
                 wts = 1.0 / np.sqrt(1.0 + (err_px[idx][:, keep] / DETECTION_NOISE_PX) ** 2)
             xyz, nv, rms = triangulate_dlt(sub[:, keep], [cameras[m] for m in members], row_weights=wts)
+            # The rest position under the same rays: the cameras' rest pixels triangulated with each
+            # row's members and weights. With pose errors the rays do not meet, and where they cross
+            # depends on which views see the tag and how much each weighs; during motion both change
+            # (blur drops a view, interpolation reweighs one), so a rest point triangulated with
+            # other weights put steps of up to 0.12 mm into the demo's "all" depth. Differenced under
+            # the same rays the crossing error cancels to first order.
+            rest = np.zeros_like(xyz)
+            if np.all(np.isfinite(rest_px[idx])):
+                rest_uv = np.where(seen[:, keep][..., None], rest_px[idx][:, None, :], np.nan)
+                rest = triangulate_dlt(rest_uv, [cameras[m] for m in members], row_weights=wts)[0]
+            xyz = xyz - rest
             rows.append(pd.DataFrame({"time_s": tq[keep], "tag_id": np.int64(tid), "view": vname,
                                       "X": xyz[:, 0], "Y": xyz[:, 1], "Z": xyz[:, 2],
                                       "n_views": np.asarray(nv, dtype="int64"), "reprojection_px": rms}))

@@ -211,3 +211,31 @@ def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     sharp = np.abs(both["time_s"] - t_k) > 0.1
     np.testing.assert_allclose(both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_w"],
                                both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_0"], atol=1e-9)
+
+
+def test_all_view_displacement_does_not_step_when_a_view_drops_out():
+    """Pose errors: the three rays miss each other and the DLT point depends on which views see the
+    tag. A static tag must keep a zero displacement when one camera loses it during the record (blur
+    near resonance): the rest point is triangulated with each row's own views and weights."""
+    tracks = {c: sample_camera(c, 0.0, 0.0) for c in CAMS}
+    for name, d in tracks.items():  # the tags stand still
+        for tid, rest in zip((0, 6), REST):
+            m = d["tag_id"] == tid
+            d.loc[m, ["u", "v"]] = project_points(np.tile(rest, (int(m.sum()), 1)), CAMS[name])
+    # cam3's pixels as a camera 0.15 deg off its solved pose would see them: the rays no longer meet
+    cam = CAMS["cam3"]
+    rot = cv2.Rodrigues(np.array([0.0, np.deg2rad(0.15), 0.0]))[0]
+    seen_by = CameraModel(K=cam.K, dist=cam.dist, R=rot @ cam.R, t=rot @ cam.t)
+    d3 = tracks["cam3"]
+    for tid, rest in zip((0, 6), REST):
+        m = d3["tag_id"] == tid
+        d3.loc[m, ["u", "v"]] = project_points(np.tile(rest, (int(m.sum()), 1)), seen_by)
+    # cam2 loses tag 0 on frames 150-299
+    d2 = tracks["cam2"]
+    tracks["cam2"] = d2[~((d2["tag_id"] == 0) & (d2["frame"] >= 150))].reset_index(drop=True)
+    grid = tracks["cam1"][["tag_id", "frame", "time_s"]]
+    disp = multi_view_displacement(tracks, CAMS, grid, (0.0, 0.4))
+    g = disp[(disp["view"] == "all") & (disp["tag_id"] == 0)].sort_values("time_s")
+    assert (g["n_views"] == 2).sum() > 100 and (g["n_views"] == 3).sum() > 100
+    step = np.abs(g[["x_mm", "y_mm", "z_mm"]].to_numpy()).max()
+    assert step < 1e-6, step  # 3.2 mm with the rest point of all three views (before)
