@@ -442,14 +442,14 @@ def gap_matched_runs(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
             misses = 0
             if ctx and phase is not None:
                 # the mirrored gap's neighbourhood: the real gaps within +-ctx steps of it, moved
-                # with the run, where observed and off every run and its two neighbours
+                # with the run, where observed
                 gs = int(g_start[g])
                 lo, hi = max(gs - ctx, first), min(gs + L + ctx, last + 1)
                 src = np.arange(lo, hi)
                 src = src[~obs[src] & ((src < gs) | (src >= gs + L))]
                 dst = src + (start - gs)
                 dst = dst[(dst >= 0) & (dst < obs.size)]
-                protected = held | np.convolve(held, np.ones(3), mode="same").astype(bool)
+                protected = np.convolve(held, np.ones(3), mode="same") > 0  # the runs and their neighbours
                 dst = dst[obs[dst] & ~protected[dst]]
                 context[dst] = True
         else:

@@ -289,12 +289,11 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
             d = d[d["tag_id"] == tid].sort_values("time_s")
             if len(d) == 0:
                 continue
-            t_d = d["time_s"].to_numpy(float)
+            t_d, uv_d = d["time_s"].to_numpy(float), d[["u", "v"]].to_numpy(float)
             at_rest = (t_d >= rest_window_s[0]) & (t_d <= rest_window_s[1])
             if at_rest.any():
-                rest_px[ci] = np.median(d[["u", "v"]].to_numpy(float)[at_rest], axis=0)
-            uv[ci], _, err_px[ci] = interpolate_track(d["time_s"].to_numpy(float), d["frame"].to_numpy(),
-                                                      d[["u", "v"]].to_numpy(float), tq, max_gap_frames,
+                rest_px[ci] = np.median(uv_d[at_rest], axis=0)
+            uv[ci], _, err_px[ci] = interpolate_track(t_d, d["frame"].to_numpy(), uv_d, tq, max_gap_frames,
                                                       return_order=True)
         for vname, members in view_names(names):
             idx = [names.index(m) for m in members]
@@ -317,9 +316,10 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
             # The rest position under the same rays: the cameras' rest pixels triangulated with each
             # row's members and weights. With pose errors the rays do not meet, and where they cross
             # depends on which views see the tag and how much each weighs; during motion both change
-            # (blur drops a view, interpolation reweighs one), so a rest point triangulated with
-            # other weights put steps of up to 0.12 mm into the demo's "all" depth. Differenced under
-            # the same rays the crossing error cancels to first order.
+            # (blur drops a view, interpolation reweighs one), and a rest point triangulated with
+            # other weights left the crossing error in the displacement (the demo roof's "all" z:
+            # 0.056 mm rms off the truth, 0.020 mm with this). Differenced under the same rays it
+            # cancels to first order.
             rest = np.zeros_like(xyz)
             if np.all(np.isfinite(rest_px[idx])):
                 rest_uv = np.where(seen[:, keep][..., None], rest_px[idx][:, None, :], np.nan)
