@@ -12,7 +12,7 @@ from .io import read_json, read_parquet
 
 log = logging.getLogger(__name__)
 
-__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "restoration_identity_check"]
+__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "true_image_positions", "restoration_identity_check"]
 
 
 def sync_errors(sync: dict, truth_sync: dict) -> dict:
@@ -80,6 +80,33 @@ def displacement_errors(disp: pd.DataFrame, truth: dict[int, tuple[np.ndarray, n
     return out
 
 
+def true_image_positions(truth_dir: Path, camera: str, tag_ids, tau_s: np.ndarray,
+                         motion: dict | None = None) -> dict[int, np.ndarray]:
+    """The true image position of each tag's centre at the camera's own instants ``tau_s``.
+
+    The tag's centre (truth/scene.json ``centre_mm`` + truth/motion.parquet displacement at
+    the instant on the reference clock, from truth/sync.json's offset and drift) projected
+    with the true camera (truth/cameras.json). ``motion``: :func:`load_truth_motion`'s result, if
+    already loaded. Returns tag_id -> (n, 2) px.
+    """
+    from .geometry import CameraModel, project_points
+
+    truth_dir = Path(truth_dir)
+    scene = read_json(truth_dir / "scene.json")
+    cam = read_json(truth_dir / "cameras.json")[camera]
+    s = read_json(truth_dir / "sync.json")[camera]
+    motion = load_truth_motion(truth_dir) if motion is None else motion
+    model = CameraModel(cam["K"], cam["dist"], cam["R"], cam["t"])
+    t = s["offset_s"] + np.asarray(tau_s, float) * (1.0 + s["drift_ppm"] * 1e-6)
+    out = {}
+    for tid in tag_ids:
+        tt, xyz = motion[int(tid)]
+        X = np.asarray(scene["tags"][str(int(tid))]["centre_mm"], float)[None, :] + np.column_stack(
+            [np.interp(t, tt, xyz[:, k]) for k in range(3)])
+        out[int(tid)] = project_points(X, model)
+    return out
+
+
 def restoration_identity_check(ablation: pd.DataFrame, truth_dir: Path) -> dict:
     """Every validated restoration of the ablation (stages/restore/ablation.parquet) against
     the true image positions of the tags: is the nearest true tag the labelled one?
@@ -95,27 +122,15 @@ def restoration_identity_check(ablation: pd.DataFrame, truth_dir: Path) -> dict:
     dict
         method -> {"n", "wrong_id", "misplaced", "err_px_median", "err_px_p95", "err_px_max"}.
     """
-    from .geometry import CameraModel, project_points
-
     truth_dir = Path(truth_dir)
     scene = read_json(truth_dir / "scene.json")
-    cams = read_json(truth_dir / "cameras.json")
-    tsync = read_json(truth_dir / "sync.json")
     motion = load_truth_motion(truth_dir)
-    centre = {int(t): np.asarray(d["centre_mm"], float) for t, d in scene["tags"].items()}
-    ids = sorted(set(centre) & set(motion))
+    ids = sorted({int(t) for t in scene["tags"]} & set(motion))
     ok = ablation[ablation["success"].astype(bool)]
     err = np.full(len(ok), np.nan)
     wrong = np.zeros(len(ok), bool)
     for cam, g in ok.groupby("camera"):
-        model = CameraModel(cams[cam]["K"], cams[cam]["dist"], cams[cam]["R"], cams[cam]["t"])
-        s = tsync[cam]
-        t = s["offset_s"] + g["tau_s"].to_numpy(float) * (1.0 + s["drift_ppm"] * 1e-6)
-        uv_true = {}
-        for tid in ids:
-            tt, xyz = motion[tid]
-            X = centre[tid][None, :] + np.column_stack([np.interp(t, tt, xyz[:, k]) for k in range(3)])
-            uv_true[tid] = project_points(X, model)  # (n, 2)
+        uv_true = true_image_positions(truth_dir, str(cam), ids, g["tau_s"].to_numpy(float), motion)  # (n, 2) each
         uv = g[["u", "v"]].to_numpy(float)
         d_all = np.stack([np.hypot(*(uv - uv_true[tid]).T) for tid in ids], axis=1)  # (n, n_ids)
         lab = np.array([ids.index(int(t)) if int(t) in ids else -1 for t in g["tag_id"]])

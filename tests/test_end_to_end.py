@@ -125,3 +125,24 @@ def test_rolling_shutter_and_distortion_campaign(tmp_path):
     assert abs(err["offset_error_ms"]) < 0.3, err
     base = m["truth"]["base_multiview"]
     assert base["rmse_x_mm"] < 0.5 and base["coverage_min"] > 0.95, base
+
+
+def test_true_image_positions_land_on_the_raw_detections(smoke_results, smoke_campaign):
+    """truth/'s scene, motion, sync and cameras put each tracked tag where the detector found it:
+    median 0.1-0.2 px (the detector's own bias, docs/measurement.md), against tens of px for a
+    wrong clock or camera."""
+    from shakecam.evaluate import load_truth_motion, true_image_positions
+
+    out, _ = smoke_results
+    motion = load_truth_motion(smoke_campaign / "truth")
+    for path in sorted((out / "detections").glob("*.parquet")):
+        det = pd.read_parquet(path)
+        det = det[(det["source"] == "raw") & det["tag_id"].isin(list(motion))]
+        assert len(det) > 100, path
+        err = []
+        for tid, g in det.groupby("tag_id"):
+            true = true_image_positions(smoke_campaign / "truth", path.stem, [tid], g["tau_s"].to_numpy(float),
+                                        motion)[int(tid)]
+            err.append(np.hypot(*(g[["u", "v"]].to_numpy(float) - true).T))
+        err = np.concatenate(err)
+        assert np.median(err) < 0.3 and np.quantile(err, 0.95) < 1.5, (path.stem, np.median(err))
