@@ -14,9 +14,9 @@ that stands still, and the average over all sub-pixel positions for one that swe
 across many pixels. Printed per camera and tag, px: mean error at rest, in motion, and
 their difference. (docs/measurement.md, "Left: a depth offset during motion".)
 
-Then the same detector (also with ``quad_decimate`` 1, and with ``cv2.cornerSubPix`` on its
-corners) on a static synthetic tag (``tests/synth_tags.py``: exact pixel
-coverage, no noise) placed at 20 sub-pixel offsets in u: the centre's error against the
+Then the same detector (also with ``quad_decimate`` 1, with ``cv2.cornerSubPix`` on its
+corners, and refined by a homography fit of the tag's ideal image, ``cv2.findTransformECC``) on a static synthetic tag (``tests/synth_tags.py``: exact pixel
+coverage, no noise unless ``--noise``) placed at 20 sub-pixel offsets in u: the centre's error against the
 offset, per tag size (mean and peak-to-peak, px). A bias that changes with where the
 edges fall within a pixel ("pixel locking") is the detector's, not the simulator's.
 """
@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -41,14 +42,33 @@ from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
 from shakecam.evaluate import load_truth_motion, true_image_positions  # noqa: E402
 
 
-VARIANTS = ("pipeline", "quad_decimate 1", "cornerSubPix")
+VARIANTS = ("pipeline", "quad_decimate 1", "cornerSubPix", "ECC template fit")
+TEMPLATE_PX_PER_CELL = 16
 
 
-def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int = 20) -> np.ndarray:
+def ecc_centre(gray: np.ndarray, corners: np.ndarray, tag_id: int, cell_px: float) -> np.ndarray:
+    """The tag's centre from a homography fit of its ideal image (``cv2.findTransformECC``), started
+    at the detector's corners; the template is blurred by half an image pixel."""
+    from synth_tags import SUPERSAMPLE, TAG_CELLS, _tag_fine
+
+    c = TEMPLATE_PX_PER_CELL
+    tmpl = cv2.GaussianBlur(_tag_fine(tag_id, c // SUPERSAMPLE, 2).astype(np.float32), (0, 0), 0.5 * c / cell_px)
+    lo, hi = 2 * c - 0.5, (2 + TAG_CELLS) * c - 0.5  # the tag's outer corners in template pixels
+    tc = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
+    H = cv2.getPerspectiveTransform(tc, corners.astype(np.float32))
+    _, H = cv2.findTransformECC(tmpl, gray.astype(np.float32), H.astype(np.float32), cv2.MOTION_HOMOGRAPHY,
+                                (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), None, 1)
+    m = H @ np.array([(lo + hi) / 2, (lo + hi) / 2, 1.0])
+    return m[:2] / m[2]
+
+
+def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int = 20,
+                   noise: float = 0.0) -> np.ndarray:
     """Centre error (px, u) of the detector on a static synthetic tag at n sub-pixel offsets.
 
-    ``variant``: the pipeline's detector, the same with ``quad_decimate`` 1, or its corners
-    refined by ``cv2.cornerSubPix`` (centre = their mean, as the pipeline's).
+    ``variant``: the pipeline's detector, the same with ``quad_decimate`` 1, its corners
+    refined by ``cv2.cornerSubPix`` (centre = their mean, as the pipeline's), or a template
+    fit started at its corners (:func:`ecc_centre`). ``noise``: Gaussian noise (8-bit levels).
     """
     from synth_tags import SynthTag, _render_tag, _tag_fine
 
@@ -61,6 +81,7 @@ def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int 
         frame = np.full((160, 200), 128.0, np.float32)
         tag = SynthTag(tag_id=3, u0_px=100.0 + du, v0_px=80.0, cell_px=cell_px)
         _render_tag(frame, fine, tag, np.array([tag.u0_px]), np.array([tag.v0_px]), 2)
+        frame += np.random.default_rng(len(err)).normal(0.0, noise, frame.shape).astype(np.float32)
         gray = np.clip(np.round(frame), 0, 255).astype(np.uint8)
         obs = [o for o in detect_frame(gray, cfg) if o.tag_id == 3]
         if not obs:
@@ -70,6 +91,8 @@ def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int 
             c = cv2.cornerSubPix(gray, obs[0].corners.astype(np.float32).reshape(-1, 1, 2), (2, 2), (-1, -1),
                                  (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4))
             u = float(c[:, 0, 0].mean())
+        elif variant == "ECC template fit":
+            u = float(ecc_centre(gray, obs[0].corners, 3, cell_px)[0])
         err.append(u - tag.u0_px)
     return np.array(err)
 
@@ -77,6 +100,7 @@ def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--campaign", default="demo")
+    ap.add_argument("--noise", type=float, default=0.0, help="noise of the synthetic sweep (8-bit levels)")
     a = ap.parse_args(argv)
     campaign = load_campaign(ROOT / "data" / "campaigns" / a.campaign)
     results = ROOT / "data" / "results" / a.campaign / "detections"
@@ -108,12 +132,14 @@ def main(argv=None) -> int:
     if steps:
         s = np.abs(np.array(steps))
         print(f"\n|step| over cameras and tags: median {np.median(s):.3f} px, max {s.max():.3f} px")
-    print("\nstatic synthetic tag (tests/synth_tags.py, tag25h9, no noise), 20 sub-pixel offsets in u")
-    print("edge (px)  detector          centre error u: mean   peak-to-peak (px)")
+    print(f"\nstatic synthetic tag (tests/synth_tags.py, tag25h9, noise {a.noise:g}), 20 sub-pixel offsets in u")
+    print("edge (px)  detector           centre error u: mean   peak-to-peak (px)   ms per tag (render + detect + fit)")
     for cell in (4, 5, 6):
         for variant in VARIANTS:
-            e = subpixel_sweep(cell, "tag25h9", variant)
-            print(f"{7 * cell:9d}  {variant:16s}  {e.mean():+19.3f}  {np.ptp(e):8.3f}   ({e.size} detected)")
+            t0 = time.perf_counter()
+            e = subpixel_sweep(cell, "tag25h9", variant, noise=a.noise)
+            ms = 1e3 * (time.perf_counter() - t0) / max(e.size, 1)
+            print(f"{7 * cell:9d}  {variant:17s}  {e.mean():+19.3f}  {np.ptp(e):8.3f}   {ms:8.1f}   ({e.size} detected)")
     return 0
 
 
