@@ -14,11 +14,18 @@ that stands still, and the average over all sub-pixel positions for one that swe
 across many pixels. Printed per camera and tag, px: mean error at rest, in motion, and
 their difference. (docs/measurement.md, "Left: a depth offset during motion".)
 
-Then the same detector (also with ``quad_decimate`` 1, with ``cv2.cornerSubPix`` on its
-corners, and refined by a homography fit of the tag's ideal image, ``cv2.findTransformECC``) on a static synthetic tag (``tests/synth_tags.py``: exact pixel
-coverage, no noise unless ``--noise``) placed at 20 sub-pixel offsets in u: the centre's error against the
-offset, per tag size (mean and peak-to-peak, px). A bias that changes with where the
-edges fall within a pixel ("pixel locking") is the detector's, not the simulator's.
+Second, on each camera's own frames (tags 0-2, the rest window and every 6th frame in
+motion), the same comparison for the detector's centres and for a template fit started at
+its corners (``ecc_centre``: a homography fit of the tag's ideal image,
+``cv2.findTransformECC``): mean error at rest, in motion, the step, and the scatter in
+motion (takes about a minute).
+
+Third, a static synthetic tag (``tests/synth_tags.py``: exact pixel coverage, no noise
+unless ``--noise``) placed at 20 sub-pixel offsets in u, found by the pipeline's detector,
+by the same with ``quad_decimate`` 1, with ``cv2.cornerSubPix`` on its corners, and with the
+template fit: the centre's error against the offset, per tag size (mean and peak-to-peak,
+px) and the time per tag. A bias that changes with where the edges fall within a pixel
+("pixel locking") is the detector's, not the simulator's.
 """
 
 from __future__ import annotations
@@ -40,26 +47,63 @@ sys.path.insert(0, str(ROOT / "tests"))
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
 from shakecam.evaluate import load_truth_motion, true_image_positions  # noqa: E402
+from shakecam.simulate.scene import TAG_DICTIONARIES  # noqa: E402
+from shakecam.video import iter_gray_frames  # noqa: E402
 
 
 VARIANTS = ("pipeline", "quad_decimate 1", "cornerSubPix", "ECC template fit")
 TEMPLATE_PX_PER_CELL = 16
 
 
-def ecc_centre(gray: np.ndarray, corners: np.ndarray, tag_id: int, cell_px: float) -> np.ndarray:
-    """The tag's centre from a homography fit of its ideal image (``cv2.findTransformECC``), started
-    at the detector's corners; the template is blurred by half an image pixel."""
-    from synth_tags import SUPERSAMPLE, TAG_CELLS, _tag_fine
+def ecc_centre(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int) -> np.ndarray:
+    """The tag's centre from a homography fit of its ideal image (``cv2.findTransformECC``).
 
-    c = TEMPLATE_PX_PER_CELL
-    tmpl = cv2.GaussianBlur(_tag_fine(tag_id, c // SUPERSAMPLE, 2).astype(np.float32), (0, 0), 0.5 * c / cell_px)
-    lo, hi = 2 * c - 0.5, (2 + TAG_CELLS) * c - 0.5  # the tag's outer corners in template pixels
+    Template: the family's code (``cv2.aruco``) at ``TEMPLATE_PX_PER_CELL`` with a one-cell
+    white margin, blurred by half an image pixel; started at the detector's corners.
+    """
+    d = cv2.aruco.getPredefinedDictionary(TAG_DICTIONARIES[family])
+    cells, c = d.markerSize + 2, TEMPLATE_PX_PER_CELL
+    side = float(np.mean(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))  # image px
+    marker = cv2.aruco.generateImageMarker(d, int(tag_id), cells * c, borderBits=1)
+    tmpl = cv2.copyMakeBorder(marker, c, c, c, c, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
+    tmpl = cv2.GaussianBlur(tmpl, (0, 0), 0.5 * cells * c / side)
+    lo, hi = c - 0.5, (1 + cells) * c - 0.5  # the tag's outer corners in template pixels
     tc = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
-    H = cv2.getPerspectiveTransform(tc, corners.astype(np.float32))
+    H = cv2.getPerspectiveTransform(tc, np.asarray(corners, np.float32))
     _, H = cv2.findTransformECC(tmpl, gray.astype(np.float32), H.astype(np.float32), cv2.MOTION_HOMOGRAPHY,
                                 (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), None, 1)
     m = H @ np.array([(lo + hi) / 2, (lo + hi) / 2, 1.0])
     return m[:2] / m[2]
+
+
+def ecc_on_video(campaign, results: Path, camera: str, tags: list[int], motion, every: int = 6) -> None:
+    """The detector's and the template fit's errors on a camera's real frames: rest, motion, step."""
+    det = pd.read_parquet(results / f"{camera}.parquet")
+    det = det[(det["source"] == "raw") & det["tag_id"].isin(tags)]
+    r0, r1 = campaign.rest_window_s
+    t_frame = det.groupby("frame")["time_s"].first()
+    want = set(t_frame.index[((t_frame >= r0) & (t_frame <= r1)) | ((t_frame > r1 + 0.7) & (t_frame.index % every == 0))])
+    by_frame = {int(f): g for f, g in det[det["frame"].isin(want)].groupby("frame")}
+    rows = []
+    for k, gray in iter_gray_frames(campaign.cameras[camera].video):
+        for _, r in by_frame.get(k, pd.DataFrame()).iterrows():
+            try:
+                c = ecc_centre(gray, np.stack(r["corners"]), campaign.tag_family, int(r["tag_id"]))
+            except cv2.error:  # no convergence
+                c = np.full(2, np.nan)
+            rows.append((int(r["tag_id"]), r["time_s"], r["tau_s"], r["u"], r["v"], c[0], c[1]))
+    df = pd.DataFrame(rows, columns=["tag_id", "t", "tau", "u", "v", "u_ecc", "v_ecc"])
+    for tid, g in df.groupby("tag_id"):
+        true = true_image_positions(campaign.truth_dir, camera, [tid], g["tau"].to_numpy(float), motion)[int(tid)]
+        rest = ((g["t"] >= r0) & (g["t"] <= r1)).to_numpy()
+        moving = (g["t"] > r1 + 0.7).to_numpy()
+        for name, cols in (("detector", ["u", "v"]), ("ECC", ["u_ecc", "v_ecc"])):
+            e = g[cols].to_numpy(float) - true
+            er, em = np.nanmean(e[rest], axis=0), np.nanmean(e[moving], axis=0)
+            sd = np.sqrt(np.nanmean((e[moving] - em) ** 2, axis=0))
+            print(f"{camera:6s} {tid:4d}  {name:8s}  {er[0]:+.3f} / {er[1]:+.3f}   {em[0]:+.3f} / {em[1]:+.3f}   "
+                  f"{em[0] - er[0]:+.3f} / {em[1] - er[1]:+.3f}   {sd[0]:.3f} / {sd[1]:.3f}   "
+                  f"({rest.sum()} / {moving.sum()}, {int(np.isnan(e[:, 0]).sum())} failed)")
 
 
 def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int = 20,
@@ -92,7 +136,7 @@ def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int 
                                  (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4))
             u = float(c[:, 0, 0].mean())
         elif variant == "ECC template fit":
-            u = float(ecc_centre(gray, obs[0].corners, 3, cell_px)[0])
+            u = float(ecc_centre(gray, obs[0].corners, family, 3)[0])
         err.append(u - tag.u0_px)
     return np.array(err)
 
@@ -132,6 +176,10 @@ def main(argv=None) -> int:
     if steps:
         s = np.abs(np.array(steps))
         print(f"\n|step| over cameras and tags: median {np.median(s):.3f} px, max {s.max():.3f} px")
+    print(f"\nthe detector and a template fit (ECC) on the campaign's frames (rest, every 6th frame in motion), px u / v")
+    print("camera  tag  centre    at rest           in motion         step              std in motion")
+    for cam in sorted(campaign.cameras):
+        ecc_on_video(campaign, results, cam, tags[:3], motion)
     print(f"\nstatic synthetic tag (tests/synth_tags.py, tag25h9, noise {a.noise:g}), 20 sub-pixel offsets in u")
     print("edge (px)  detector           centre error u: mean   peak-to-peak (px)   ms per tag (render + detect + fit)")
     for cell in (4, 5, 6):
