@@ -22,6 +22,7 @@ stages:
       - ${campaign}/campaign.yaml
       - ${campaign}/videos
       - shakecam/detect.py
+      - shakecam/subpixel.py
       - shakecam/video.py
       - shakecam/clocks.py
     params:
@@ -53,11 +54,15 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/restore.py
+      # restored crops are searched by the same detector and refinement
+      - shakecam/detect.py
+      - shakecam/subpixel.py
       # the learned model's code; the model file itself is named by restore.deblur_model (a new
       # version is a new name), not a dep: that would make train-deblur an ancestor of the demo
       - shakecam/deblur/model.py
       - shakecam/deblur/train.py
     params:
+      - detect
       - restore
     outs:
       - ${results}/stages/restore
@@ -150,6 +155,7 @@ stages:
         - data/campaigns/${item}/campaign.yaml
         - data/campaigns/${item}/videos
         - shakecam/detect.py
+        - shakecam/subpixel.py
         - shakecam/video.py
         - shakecam/clocks.py
       params:
@@ -185,9 +191,12 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/restore.py
+        - shakecam/detect.py
+        - shakecam/subpixel.py
         - shakecam/deblur/model.py
         - shakecam/deblur/train.py
       params:
+        - detect
         - restore
       outs:
         - data/results/${item}/stages/restore

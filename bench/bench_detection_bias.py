@@ -16,12 +16,13 @@ their difference. (docs/measurement.md, "Left: a depth offset during motion".)
 
 Second, on each camera's own frames (tags 0-2, the rest window and every 6th frame in
 motion), the same comparison for the detector's centres and for a template fit started at
-its corners (``ecc_centre``: a homography fit of the tag's ideal image,
+its corners (the pipeline's ``DetectorConfig.subpixel = "template"``,
+``shakecam.subpixel.refine_corners``: a homography fit of the tag's ideal image by
 ``cv2.findTransformECC``): mean error at rest, in motion, the step, and the scatter in
 motion (takes about a minute).
 
 Third, a static synthetic tag (``tests/synth_tags.py``: exact pixel coverage, no noise
-unless ``--noise``) placed at 20 sub-pixel offsets in u, found by the pipeline's detector,
+unless ``--noise``) placed at 20 sub-pixel offsets in u, found by the detector alone,
 by the same with ``quad_decimate`` 1, with ``cv2.cornerSubPix`` on its corners, and with the
 template fit: the centre's error against the offset, per tag size (mean and peak-to-peak,
 px) and the time per tag. A bias that changes with where the edges fall within a pixel
@@ -47,57 +48,53 @@ sys.path.insert(0, str(ROOT / "tests"))
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
 from shakecam.evaluate import load_truth_motion, true_image_positions  # noqa: E402
-from shakecam.simulate.scene import TAG_DICTIONARIES  # noqa: E402
+from shakecam.subpixel import TemplateFitSettings, refine_corners  # noqa: E402
 from shakecam.video import iter_gray_frames  # noqa: E402
 
 
-VARIANTS = ("pipeline", "quad_decimate 1", "cornerSubPix", "ECC template fit")
-TEMPLATE_PX_PER_CELL = 16
+VARIANTS = ("detector", "quad_decimate 1", "cornerSubPix", "template fit")
+#: the detector without the pipeline's template fit
+DETECTOR_ONLY = dict(subpixel="none")
 
 
-def ecc_centre(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int) -> np.ndarray:
-    """The tag's centre from a homography fit of its ideal image (``cv2.findTransformECC``).
-
-    Template: the family's code (``cv2.aruco``) at ``TEMPLATE_PX_PER_CELL`` with a one-cell
-    white margin, blurred by half an image pixel; started at the detector's corners.
-    """
-    d = cv2.aruco.getPredefinedDictionary(TAG_DICTIONARIES[family])
-    cells, c = d.markerSize + 2, TEMPLATE_PX_PER_CELL
-    side = float(np.mean(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))  # image px
-    marker = cv2.aruco.generateImageMarker(d, int(tag_id), cells * c, borderBits=1)
-    tmpl = cv2.copyMakeBorder(marker, c, c, c, c, cv2.BORDER_CONSTANT, value=255).astype(np.float32)
-    tmpl = cv2.GaussianBlur(tmpl, (0, 0), 0.5 * cells * c / side)
-    lo, hi = c - 0.5, (1 + cells) * c - 0.5  # the tag's outer corners in template pixels
-    tc = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
-    H = cv2.getPerspectiveTransform(tc, np.asarray(corners, np.float32))
-    _, H = cv2.findTransformECC(tmpl, gray.astype(np.float32), H.astype(np.float32), cv2.MOTION_HOMOGRAPHY,
-                                (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), None, 1)
-    m = H @ np.array([(lo + hi) / 2, (lo + hi) / 2, 1.0])
-    return m[:2] / m[2]
+def template_centre(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int) -> np.ndarray:
+    """The pipeline's refined centre (mean of ``shakecam.subpixel.refine_corners``'s corners); NaN where it fails."""
+    c = refine_corners(gray, corners, family, tag_id, TemplateFitSettings())
+    return np.full(2, np.nan) if c is None else c.mean(axis=0)
 
 
 def ecc_on_video(campaign, results: Path, camera: str, tags: list[int], motion, every: int = 6) -> None:
-    """The detector's and the template fit's errors on a camera's real frames: rest, motion, step."""
+    """The detector's and the template fit's errors on a camera's real frames: rest, motion, step.
+
+    The tags are found again (detector only) in a box around each raw detection, so the
+    comparison does not depend on whether the stored detections were refined.
+    """
     det = pd.read_parquet(results / f"{camera}.parquet")
     det = det[(det["source"] == "raw") & det["tag_id"].isin(tags)]
     r0, r1 = campaign.rest_window_s
     t_frame = det.groupby("frame")["time_s"].first()
     want = set(t_frame.index[((t_frame >= r0) & (t_frame <= r1)) | ((t_frame > r1 + 0.7) & (t_frame.index % every == 0))])
     by_frame = {int(f): g for f, g in det[det["frame"].isin(want)].groupby("frame")}
+    cfg = DetectorConfig(family=campaign.tag_family, **DETECTOR_ONLY)
     rows = []
     for k, gray in iter_gray_frames(campaign.cameras[camera].video):
         for _, r in by_frame.get(k, pd.DataFrame()).iterrows():
-            try:
-                c = ecc_centre(gray, np.stack(r["corners"]), campaign.tag_family, int(r["tag_id"]))
-            except cv2.error:  # no convergence
-                c = np.full(2, np.nan)
-            rows.append((int(r["tag_id"]), r["time_s"], r["tau_s"], r["u"], r["v"], c[0], c[1]))
+            box = np.stack(r["corners"])
+            half = np.ptp(box, axis=0).max()
+            lo, hi = box.min(axis=0) - half, box.max(axis=0) + half
+            found = [o for o in detect_frame(gray, cfg, region=(lo[0], lo[1], hi[0], hi[1]))
+                     if o.tag_id == int(r["tag_id"])]
+            if not found:
+                continue
+            o = found[0]
+            c = template_centre(gray, o.corners, campaign.tag_family, o.tag_id)
+            rows.append((o.tag_id, r["time_s"], r["tau_s"], o.u, o.v, c[0], c[1]))
     df = pd.DataFrame(rows, columns=["tag_id", "t", "tau", "u", "v", "u_ecc", "v_ecc"])
     for tid, g in df.groupby("tag_id"):
         true = true_image_positions(campaign.truth_dir, camera, [tid], g["tau"].to_numpy(float), motion)[int(tid)]
         rest = ((g["t"] >= r0) & (g["t"] <= r1)).to_numpy()
         moving = (g["t"] > r1 + 0.7).to_numpy()
-        for name, cols in (("detector", ["u", "v"]), ("ECC", ["u_ecc", "v_ecc"])):
+        for name, cols in (("detector", ["u", "v"]), ("template", ["u_ecc", "v_ecc"])):
             e = g[cols].to_numpy(float) - true
             er, em = np.nanmean(e[rest], axis=0), np.nanmean(e[moving], axis=0)
             sd = np.sqrt(np.nanmean((e[moving] - em) ** 2, axis=0))
@@ -106,17 +103,17 @@ def ecc_on_video(campaign, results: Path, camera: str, tags: list[int], motion, 
                   f"({rest.sum()} / {moving.sum()}, {int(np.isnan(e[:, 0]).sum())} failed)")
 
 
-def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int = 20,
+def subpixel_sweep(cell_px: int, family: str, variant: str = "detector", n: int = 20,
                    noise: float = 0.0) -> np.ndarray:
     """Centre error (px, u) of the detector on a static synthetic tag at n sub-pixel offsets.
 
-    ``variant``: the pipeline's detector, the same with ``quad_decimate`` 1, its corners
+    ``variant``: the detector without refinement, the same with ``quad_decimate`` 1, its corners
     refined by ``cv2.cornerSubPix`` (centre = their mean, as the pipeline's), or a template
-    fit started at its corners (:func:`ecc_centre`). ``noise``: Gaussian noise (8-bit levels).
+    fit started at its corners (:func:`template_centre`, the pipeline's default). ``noise``: Gaussian noise (8-bit levels).
     """
     from synth_tags import SynthTag, _render_tag, _tag_fine
 
-    cfg = DetectorConfig(family=family)
+    cfg = DetectorConfig(family=family, **DETECTOR_ONLY)
     if variant == "quad_decimate 1":
         cfg = dataclasses.replace(cfg, quad_decimate_full=1.0, quad_decimate_crop=1.0)
     fine = _tag_fine(3, cell_px, 2)
@@ -135,8 +132,8 @@ def subpixel_sweep(cell_px: int, family: str, variant: str = "pipeline", n: int 
             c = cv2.cornerSubPix(gray, obs[0].corners.astype(np.float32).reshape(-1, 1, 2), (2, 2), (-1, -1),
                                  (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4))
             u = float(c[:, 0, 0].mean())
-        elif variant == "ECC template fit":
-            u = float(ecc_centre(gray, obs[0].corners, family, 3)[0])
+        elif variant == "template fit":
+            u = float(template_centre(gray, obs[0].corners, family, 3)[0])
         err.append(u - tag.u0_px)
     return np.array(err)
 
@@ -154,7 +151,7 @@ def main(argv=None) -> int:
     motion = load_truth_motion(campaign.truth_dir)
     tags = sorted(t for t in campaign.tracked_tags if t in motion)
     r0, r1 = campaign.rest_window_s
-    print(f"detection error vs the true projection (px, u / v), raw detections; rest {r0:g}-{r1:g} s, "
+    print(f"detection error vs the true projection (px, u / v), stored raw detections (as the pipeline refined them); rest {r0:g}-{r1:g} s, "
           f"motion from {r1 + 0.2:g} s")
     print("camera  tag    at rest (n)             in motion (n)            step (motion - rest)")
     steps = []
@@ -176,7 +173,7 @@ def main(argv=None) -> int:
     if steps:
         s = np.abs(np.array(steps))
         print(f"\n|step| over cameras and tags: median {np.median(s):.3f} px, max {s.max():.3f} px")
-    print(f"\nthe detector and a template fit (ECC) on the campaign's frames (rest, every 6th frame in motion), px u / v")
+    print(f"\nthe detector and a template fit on the campaign's frames (rest, every 6th frame in motion), px u / v")
     print("camera  tag  centre    at rest           in motion         step              std in motion")
     for cam in sorted(campaign.cameras):
         ecc_on_video(campaign, results, cam, tags[:3], motion)

@@ -6,8 +6,13 @@ Conventions of everything this module returns (see docs/detection.md):
   pupil-apriltags reports +0.5 px from it; 0.5 is subtracted here.
 - Corners in OpenCV aruco order [TL, TR, BR, BL] of the upright tag; pupil's order
   is [TR, TL, BL, BR] (``pupil[k] = aruco[(1 - k) % 4]``).
-- Tag centre = mean of the 4 corners (not pupil's ``center``, the diagonal crossing,
-  which is noisier under motion blur).
+- With ``DetectorConfig.subpixel == "template"`` (the default) the corners are those of
+  a homography fit of the tag's ideal image (:mod:`shakecam.subpixel`), which removes the
+  detector's pixel-locking bias, and the tag centre is that homography's image of the
+  tag's centre (where the diagonals cross; the mean of the corners is off it by the
+  perspective, up to 0.1 px on the demo). Where the fit fails, or with
+  ``subpixel == "none"``, the centre is the mean of the detector's 4 corners (not
+  pupil's ``center``, the diagonal crossing of corners that are noisy under motion blur).
 
 Detectors are created once per (family, parameters) and per process, and are never
 freed: pupil-apriltags' ``Detector.__del__`` frees the tag family before the
@@ -29,6 +34,7 @@ from pupil_apriltags import Detector
 from tqdm.auto import tqdm
 
 from shakecam.errors import VideoError
+from shakecam.subpixel import ARUCO_DICTIONARIES, TemplateFitSettings, projective_centre, refine_corners
 from shakecam.video import iter_gray_frames, probe_video
 
 log = logging.getLogger(__name__)
@@ -176,6 +182,14 @@ class DetectorConfig:
     max_crop_area_frac : float
         When the crops cover more than this fraction of the frame, scan the full
         frame instead.
+    subpixel : str
+        "template": refine every accepted detection's corners by a homography fit of the
+        tag's ideal image (:func:`shakecam.subpixel.refine_corners`; families without
+        an OpenCV dictionary stay as detected); "none": the detector's corners.
+    template_min_correlation : float
+        Template fits with a lower correlation keep the detector's corners.
+    template_max_shift_px : float
+        Template fits that move a corner further keep the detector's corners.
     """
 
     family: str = "tag25h9"
@@ -203,6 +217,9 @@ class DetectorConfig:
     crop_scale: float = 1.7
     crop_pad_px: float = 6.0
     max_crop_area_frac: float = 0.5
+    subpixel: str = "template"
+    template_min_correlation: float = 0.8
+    template_max_shift_px: float = 1.5
 
     def __post_init__(self):
         if self.family not in KNOWN_FAMILIES:
@@ -213,6 +230,18 @@ class DetectorConfig:
             raise ValueError("full_frame_every must be >= 1")
         if self.history_len < 1:
             raise ValueError("history_len must be >= 1")
+        if self.subpixel not in ("template", "none"):
+            raise ValueError(f"subpixel must be 'template' or 'none', got {self.subpixel!r}")
+        if self.subpixel == "template" and self.family not in ARUCO_DICTIONARIES:
+            log.warning("no template for tag family %s: its corners stay as detected", self.family)
+
+    @property
+    def template_fit(self) -> TemplateFitSettings | None:
+        """Settings of the corner refinement, or None when it is off."""
+        if self.subpixel != "template" or self.family not in ARUCO_DICTIONARIES:
+            return None
+        return TemplateFitSettings(min_correlation=self.template_min_correlation,
+                                   max_corner_shift_px=self.template_max_shift_px)
 
 
 @dataclass
@@ -223,11 +252,14 @@ class TagObservation:
     ----------
     tag_id : int
     u, v : float
-        Centre = mean of the corners, px, OpenCV convention, full-frame coordinates.
+        Centre, px, OpenCV convention, full-frame coordinates: the projective centre of
+        template-refined corners, else the mean of the detector's corners.
     corners : np.ndarray
         (4, 2) float64 [u, v] px, aruco order [TL, TR, BR, BL].
     decision_margin : float
     hamming : int
+    refined : bool
+        Whether the corners come from the template fit.
     """
 
     tag_id: int
@@ -236,6 +268,7 @@ class TagObservation:
     corners: np.ndarray
     decision_margin: float
     hamming: int
+    refined: bool = False
 
     @property
     def mean_side_px(self) -> float:
@@ -269,7 +302,8 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
     """Detect tags in a grayscale image or in a rectangular region of it.
 
     Detections failing ``config.max_hamming``, ``config.min_decision_margin`` or
-    the quad plausibility test are dropped; ids are not filtered here.
+    the quad plausibility test are dropped; ids are not filtered here. The corners
+    of the others are refined as ``config.subpixel`` says.
 
     Parameters
     ----------
@@ -302,6 +336,7 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
         quad_decimate = config.quad_decimate_crop if region is not None else config.quad_decimate_full
     det = get_detector(config.family, quad_decimate, config.quad_sigma, config.refine_edges,
                        config.decode_sharpening, config.nthreads)
+    fit = config.template_fit
     out = []
     for d in det.detect(img):
         if d.hamming > config.max_hamming or d.decision_margin < config.min_decision_margin:
@@ -311,9 +346,13 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
         corners[:, 1] += y0
         if not quad_is_plausible(corners, config.min_side_px, config.max_side_ratio):
             continue
-        centre = corners.mean(axis=0)
+        refined = None if fit is None else refine_corners(gray, corners, config.family, int(d.tag_id), fit)
+        if refined is not None:
+            corners, centre = refined, projective_centre(refined)
+        else:
+            centre = corners.mean(axis=0)
         out.append(TagObservation(int(d.tag_id), float(centre[0]), float(centre[1]), corners,
-                                  float(d.decision_margin), int(d.hamming)))
+                                  float(d.decision_margin), int(d.hamming), refined is not None))
     return out
 
 
@@ -414,7 +453,7 @@ class _TagTracker:
         self.last_full = None
         self.fruitless_full = 0  # consecutive full scans that found no new tag
         self.stats = {"frames": 0, "full_scans": 0, "crops": 0, "crop_retries": 0,
-                      "crop_px": 0, "rejected_size": 0}
+                      "crop_px": 0, "rejected_size": 0, "not_refined": 0}
 
     # ---- decisions -------------------------------------------------------------------
     def _needs_full(self, k: int) -> bool:
@@ -514,6 +553,8 @@ class _TagTracker:
                                          if self._accept(o)]
                                 self._keep_best(best, found)
         for tid, obs in best.items():
+            if cfg.template_fit is not None and not obs.refined:
+                self.stats["not_refined"] += 1
             tr = self.tracks.get(tid)
             if tr is None:
                 tr = self.tracks[tid] = _Track(cfg.history_len)
@@ -580,11 +621,12 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     -------
     pandas.DataFrame
         One row per (frame, tag) found, sorted by frame, tag_id:
-        frame (int64), tag_id (int64), u, v (float64, px, centre = mean of the
-        corners, OpenCV convention), corners (object: a list of 4 [u, v] lists,
+        frame (int64), tag_id (int64), u, v (float64, px, the tag centre, see
+        :class:`TagObservation`, OpenCV convention), corners (object: a list of 4 [u, v] lists,
         [TL, TR, BR, BL]; pyarrow writes list<list<double>>), decision_margin
         (float64), hamming (int64), source (str, "raw").
-        ``df.attrs["detect_stats"]`` counts full scans, crops and rejections.
+        ``df.attrs["detect_stats"]`` counts full scans, crops, rejections and
+        detections the template fit left as detected (``not_refined``).
 
     Raises
     ------

@@ -16,6 +16,7 @@ import pytest
 
 from shakecam.detect import DetectorConfig, detect_frame, detect_video, get_detector
 from shakecam.errors import VideoError
+from shakecam.subpixel import projective_centre
 
 sys.path.insert(0, str(Path(__file__).parent))
 from synth_tags import SynthScene, SynthTag, _render_tag, _tag_fine, background, write_video  # noqa: E402
@@ -66,14 +67,36 @@ def test_sharp_recall_accuracy_no_false_positives(sharp_clip, sharp_results, str
     assert m["u"].notna().all(), "recall must be 100% on sharp frames"
     assert len(df) == len(truth), "no detection without a true tag behind it"
     du, dv = m["u"] - m["u_true"], m["v"] - m["v_true"]
+    # the template fit removes pupil's ~-0.1 px edge bias (measured rms 0.015 px, max 0.024)
+    for d in (du, dv):
+        assert np.sqrt(np.mean(d**2)) < 0.03
+        assert abs(d.mean()) < 0.01
+        assert d.abs().max() < 0.06
+    assert df.attrs["detect_stats"]["not_refined"] == 0
+    corners = np.array(df["corners"].tolist())  # (N, 4, 2)
+    centres = np.array([projective_centre(c) for c in corners])
+    np.testing.assert_allclose(centres, df[["u", "v"]].to_numpy(), atol=1e-9)
+    assert (df["source"] == "raw").all() and (df["decision_margin"] > 100).all()
+
+
+def test_detector_alone_keeps_its_edge_bias_and_mean_of_corners(sharp_clip, sharp_results):
+    """``subpixel="none"``: the detector's corners, centre = their mean, and its known bias."""
+    path, truth = sharp_clip
+    df = detect_video(path, EXPECTED, DetectorConfig(strategy="full", subpixel="none"), progress=False)
+    m = _match(df, truth)
+    assert m["u"].notna().all()
+    du, dv = m["u"] - m["u_true"], m["v"] - m["v_true"]
     # pupil's edge refinement leaves a ~-0.1 px bias on both axes (docs/detection.md)
     for d in (du, dv):
-        assert np.sqrt(np.mean(d**2)) < 0.15
+        assert 0.05 < np.sqrt(np.mean(d**2)) < 0.15
         assert abs(d.mean()) < 0.15
         assert d.abs().max() < 0.35
-    corners = np.array(df["corners"].tolist())  # (N, 4, 2)
+    corners = np.array(df["corners"].tolist())
     np.testing.assert_allclose(corners.mean(axis=1), df[["u", "v"]].to_numpy(), atol=1e-9)
-    assert (df["source"] == "raw").all() and (df["decision_margin"] > 100).all()
+    # the same tags, refined: 4x closer to the truth
+    ref = _match(sharp_results["full"], truth)
+    rms = lambda mm: np.sqrt(np.mean((mm["u"] - mm["u_true"]) ** 2 + (mm["v"] - mm["v_true"]) ** 2))
+    assert rms(ref) < rms(m) / 4
 
 
 def test_tracking_matches_full_frame_baseline(sharp_results):

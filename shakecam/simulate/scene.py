@@ -35,6 +35,8 @@ from fractions import Fraction
 import cv2
 import numpy as np
 
+from shakecam.subpixel import ARUCO_DICTIONARIES
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -52,13 +54,9 @@ __all__ = [
     "tag_image",
 ]
 
-#: pupil-apriltags family name -> OpenCV aruco dictionary with the same codes.
-TAG_DICTIONARIES = {
-    "tag25h9": cv2.aruco.DICT_APRILTAG_25h9,
-    "tag36h11": cv2.aruco.DICT_APRILTAG_36h11,
-    "tag36h10": cv2.aruco.DICT_APRILTAG_36h10,
-    "tag16h5": cv2.aruco.DICT_APRILTAG_16h5,
-}
+#: pupil-apriltags family name -> OpenCV aruco dictionary with the same codes (one home:
+#: the detector's template fit draws the same codes).
+TAG_DICTIONARIES = ARUCO_DICTIONARIES
 
 #: Reflectances (linear albedo) of the scene's materials.
 PAPER_WHITE = 0.85

@@ -1,0 +1,69 @@
+"""The template fit of shakecam.subpixel against exact renders of a tag at known positions."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shakecam.detect import DetectorConfig, detect_frame
+from shakecam.subpixel import TemplateFitSettings, projective_centre, refine_corners
+
+sys.path.insert(0, str(Path(__file__).parent))
+from synth_tags import SynthTag, _render_tag, _tag_fine  # noqa: E402
+
+
+def _render(cell_px: int, u0: float, v0: float, noise: float = 0.0, seed: int = 0) -> np.ndarray:
+    frame = np.full((200, 240), 128.0, np.float32)
+    tag = SynthTag(tag_id=3, u0_px=u0, v0_px=v0, cell_px=cell_px)
+    _render_tag(frame, _tag_fine(3, cell_px, 2), tag, np.array([u0]), np.array([v0]), 2)
+    frame += np.random.default_rng(seed).normal(0.0, noise, frame.shape).astype(np.float32)
+    return np.clip(np.round(frame), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("cell_px", [4, 5, 10])
+def test_template_fit_removes_pixel_locking(cell_px):
+    """Swept over 20 sub-pixel offsets, the detector's centre locks by >= 0.09 px peak-to-peak
+    (measured 0.11-0.22); the refined one by < 0.06 px (measured 0.035-0.04; 0.056 on 10 px
+    cells, where ``max_px_per_cell`` caps the template at 2.4x the image's resolution)."""
+    detector, refined = [], []
+    for i, du in enumerate(np.arange(20) / 20):
+        u0, v0 = 100.0 + du, 80.0 + 0.37 * du
+        gray = _render(cell_px, u0, v0, noise=2.0, seed=i)
+        raw = [o for o in detect_frame(gray, DetectorConfig(subpixel="none")) if o.tag_id == 3]
+        fit = [o for o in detect_frame(gray, DetectorConfig()) if o.tag_id == 3]
+        assert len(raw) == 1 and len(fit) == 1 and fit[0].refined and not raw[0].refined
+        detector.append([raw[0].u - u0, raw[0].v - v0])
+        refined.append([fit[0].u - u0, fit[0].v - v0])
+    detector, refined = np.array(detector), np.array(refined)
+    assert np.ptp(detector[:, 0]) > 0.09
+    assert np.ptp(refined[:, 0]) < 0.06 and np.ptp(refined[:, 1]) < 0.06
+    assert np.abs(refined.mean(axis=0)).max() < 0.03
+    assert np.abs(refined).max() < 0.05
+
+
+def test_projective_centre_is_the_image_of_the_centre():
+    import cv2
+
+    square = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
+    H = np.array([[40.0, 3.0, 100.0], [-2.0, 35.0, 50.0], [0.002, -0.003, 1.0]])
+    quad = cv2.perspectiveTransform(square.reshape(-1, 1, 2), H).reshape(4, 2)
+    centre = cv2.perspectiveTransform(np.array([[[0.5, 0.5]]]), H).reshape(2)
+    np.testing.assert_allclose(projective_centre(quad), centre, atol=1e-9)
+    assert np.linalg.norm(quad.mean(axis=0) - centre) > 0.02  # the mean of corners is not it (0.033 px)
+
+
+def test_failed_fits_keep_the_detectors_corners():
+    gray = _render(5, 100.3, 80.6)
+    obs = [o for o in detect_frame(gray, DetectorConfig(subpixel="none")) if o.tag_id == 3][0]
+    assert refine_corners(gray, obs.corners, "tag25h9", 3) is not None
+    # the wrong code: the fit's correlation falls below the threshold
+    assert refine_corners(gray, obs.corners, "tag25h9", 4, TemplateFitSettings(min_correlation=0.95)) is None
+    # a blank image: nothing to fit
+    assert refine_corners(np.full_like(gray, 128), obs.corners, "tag25h9", 3) is None
+    # no OpenCV dictionary for this family
+    assert refine_corners(gray, obs.corners, "tagStandard41h12", 3) is None
+    # a start far off: the corner shift bound rejects whatever it converges to
+    assert refine_corners(gray, obs.corners + 4.0, "tag25h9", 3, TemplateFitSettings(max_corner_shift_px=1.0)) is None
