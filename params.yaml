@@ -10,6 +10,7 @@ detect:
   min_decision_margin: 25.0
   max_hamming: 1
   full_frame_every: 30
+  subpixel: template
 sync:
   max_offset_s: 60.0
   audio_window_s: 4.0

@@ -25,6 +25,9 @@ DEFAULT_PARAMS: dict = {
         "min_decision_margin": 25.0,
         "max_hamming": 1,
         "full_frame_every": 30,
+        # corners refined by a homography fit of the tag's ideal image: removes the detector's
+        # pixel-locking bias (~0.1 px; shakecam/subpixel.py, docs/detection.md); "none" to skip
+        "subpixel": "template",
     },
     "sync": {
         "max_offset_s": 60.0,
