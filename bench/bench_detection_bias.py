@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT / "tests"))
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
 from shakecam.evaluate import load_truth_motion, true_image_positions  # noqa: E402
-from shakecam.subpixel import TemplateFitSettings, refine_corners  # noqa: E402
+from shakecam.subpixel import TemplateFitSettings, projective_centre, refine_corners  # noqa: E402
 from shakecam.video import iter_gray_frames  # noqa: E402
 
 
@@ -58,9 +58,9 @@ DETECTOR_ONLY = dict(subpixel="none")
 
 
 def template_centre(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int) -> np.ndarray:
-    """The pipeline's refined centre (mean of ``shakecam.subpixel.refine_corners``'s corners); NaN where it fails."""
+    """The pipeline's refined centre (``shakecam.subpixel.refine_corners``, then where the diagonals cross); NaN where it fails."""
     c = refine_corners(gray, corners, family, tag_id, TemplateFitSettings())
-    return np.full(2, np.nan) if c is None else c.mean(axis=0)
+    return np.full(2, np.nan) if c is None else projective_centre(c)
 
 
 def ecc_on_video(campaign, results: Path, camera: str, tags: list[int], motion, every: int = 6) -> None:

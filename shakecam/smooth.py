@@ -596,10 +596,24 @@ class BaseExcitationFit:
                 "zeta": [float(z) for z in self.zeta], "r2": float(self.r2), "used": bool(self.used)}
 
 
+def _blocked_cv_ss(C: np.ndarray, y: np.ndarray, obs: np.ndarray, folds: int) -> float:
+    """Sum of squared errors of ``y ~ C gamma`` on each of ``folds`` contiguous blocks of the
+    observed samples, fitted on the others."""
+    idx = np.flatnonzero(obs)
+    ss = 0.0
+    for blk in np.array_split(idx, folds):
+        train = np.ones(idx.size, bool)
+        train[np.searchsorted(idx, blk)] = False
+        g = np.linalg.lstsq(C[idx[train]], y[idx[train]], rcond=None)[0]
+        e = y[blk] - C[blk] @ g
+        ss += float(e @ e)
+    return ss
+
+
 def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, f0_hz: float, n_modes: int = 3,
                         zetas: Sequence[float] = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08),
                         f_span: float = 0.15, f_step: float = 0.005, min_gain: float = 0.1,
-                        min_r2: float = 0.5) -> tuple[list[BaseExcitationFit], np.ndarray]:
+                        min_r2: float = 0.5, cv_folds: int = 5) -> tuple[list[BaseExcitationFit], np.ndarray]:
     """Least-squares base-excitation mean of series moving with a measured base (shake table).
 
     A structure on a shake table is driven by the table: its floors' motion relative to
@@ -616,7 +630,12 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
     relative frequency, ``zetas``), refined twice by 10x finer grids around the best (near
     resonance the fit is sharp in ``f``: 0.13 % of ``f`` moved the demo roof's residual by
     40 %), the ``gamma`` jointly by least squares. A mode is kept only where it lowers the
-    residual sum of squares by at least ``min_gain`` of it. What the mean leaves
+    residual sum of squares by at least ``min_gain`` of it, and each mode after the first
+    only where it also lowers by ``min_gain`` the error on ``cv_folds`` contiguous blocks of
+    the record, each predicted with ``gamma`` fitted on the others. (Fitted on a record
+    whose peaks are gaps, a light second mode passed the in-sample test and followed the
+    rest, then missed the gaps: the demo's severe virtual gaps went from 0.15 to 0.30 mm.)
+    What the mean leaves
     (nonlinearity, the response's start, noise) is for the state-space model of ``y - m``.
 
     Parameters
@@ -634,6 +653,8 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
     min_r2 : float
         The mean is applied only where the forced response explains at least this share
         of the relative motion's variance (else ``mean = NaN`` row and ``used = False``).
+    cv_folds : int
+        Blocks of the blocked cross-validation of further modes (< 2: in-sample test only).
 
     Returns
     -------
@@ -692,7 +713,14 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
             sol = np.linalg.lstsq(C[obs[b]], rel[b, obs[b]], rcond=None)[0]
             r = np.where(obs[b], rel[b] - C @ sol, 0.0)
             ss = float(r @ r)
-            if ss <= (1.0 - min_gain) * ss_now[b]:
+            gains = ss <= (1.0 - min_gain) * ss_now[b]
+            if gains and m > 0 and cv_folds > 1:
+                # a further mode must also predict blocks of the record it was not fitted on: fitted
+                # where gaps took the peaks, a light mode can follow the rest and miss the gaps
+                cv_new = _blocked_cv_ss(C, rel[b], obs[b], cv_folds)
+                cv_old = _blocked_cv_ss(np.column_stack(cols[b]), rel[b], obs[b], cv_folds)
+                gains = cv_new <= (1.0 - min_gain) * cv_old
+            if gains:
                 cols[b].append(X2[j[b]])
                 modes[b].append((float(f2.ravel()[j[b]]), float(z2.ravel()[j[b]])))
                 gam[b], resid[b], ss_now[b] = sol, r, ss

@@ -452,3 +452,25 @@ def test_fit_base_excitation_recovers_a_table_driven_mode():
     obs = np.isfinite(y)
     assert np.sqrt(np.mean((y - mean[0])[obs] ** 2)) < 0.03  # the noise, not the motion (~30 mm)
     assert not fits[1].used and np.all(np.isnan(mean[1]))  # a motion the table does not explain
+
+
+def test_fit_base_excitation_keeps_only_modes_that_predict_unseen_blocks():
+    """A second mode is kept only if it also predicts blocks of the record it was not fitted
+    on: a real one is, and a burst near 15 Hz the table did not cause (a tap at the end) is
+    not, though in-sample it lowers the residual by more than ``min_gain``."""
+    t = np.arange(1200) / FPS
+    base = 2.0 * np.sin(2 * np.pi * np.cumsum(2.0 + 18.0 * t / t[-1]) / FPS) * np.minimum(1.0, t)
+    acc = S.second_difference(t, base)
+    x1, x2 = S.forced_response(t, acc, np.array([5.5, 15.4]), np.array([0.02, 0.02]))
+    rng = np.random.default_rng(0)
+    noise = 0.05 * rng.standard_normal(t.size)
+    burst = np.where(t > 16.0, 1.5 * np.sin(2 * np.pi * 15.4 * t), 0.0)
+    two_modes = base + 1.3 * x1 - 0.3 * x2 + noise
+    tapped = base + 1.3 * x1 + burst + noise
+    fits, _ = S.fit_base_excitation(t, np.stack([two_modes, tapped]), base, 5.5, n_modes=3)
+    np.testing.assert_allclose(fits[0].f_hz, [5.5, 15.4], rtol=2e-3)
+    np.testing.assert_allclose(fits[0].gamma, [1.3, -0.3], rtol=0.02)
+    np.testing.assert_allclose(fits[1].f_hz, [5.5], rtol=2e-3)
+    # without the cross-validation the burst is taken for a mode
+    (in_sample,), _ = S.fit_base_excitation(t, tapped[None], base, 5.5, n_modes=3, cv_folds=0)
+    assert in_sample.f_hz.size == 2
