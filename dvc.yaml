@@ -125,7 +125,9 @@ stages:
       - shakecam/evaluate.py
       - shakecam/report.py
       - shakecam/pipeline.py
+      # the virtual-gap experiment refits the gap-filling models
       - shakecam/fill.py
+      - shakecam/smooth.py
     params:
       - metrics
       - smooth
@@ -268,6 +270,7 @@ stages:
         - shakecam/report.py
         - shakecam/pipeline.py
         - shakecam/fill.py
+        - shakecam/smooth.py
       params:
         - metrics
         - smooth
