@@ -67,3 +67,36 @@ def test_failed_fits_keep_the_detectors_corners():
     assert refine_corners(gray, obs.corners, "tagStandard41h12", 3) is None
     # a start far off: the corner shift bound rejects whatever it converges to
     assert refine_corners(gray, obs.corners + 4.0, "tag25h9", 3, TemplateFitSettings(max_corner_shift_px=1.0)) is None
+
+
+@pytest.mark.parametrize("family", ["tag16h5", "tag36h11"])
+def test_template_fit_on_other_families(family):
+    """The template's geometry (border and code cells) is right for the other families: an
+    exact render of each, placed at sub-pixel offsets, is refined to within 0.05 px."""
+    import cv2
+
+    from shakecam.subpixel import ARUCO_DICTIONARIES
+
+    d = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[family])
+    cells, cell_px, S = d.markerSize + 2, 5, 8
+    marker = cv2.aruco.generateImageMarker(d, 7, cells * cell_px * S, borderBits=1)
+    fine = cv2.copyMakeBorder(marker, 2 * cell_px * S, 2 * cell_px * S, 2 * cell_px * S, 2 * cell_px * S,
+                              cv2.BORDER_CONSTANT, value=255).astype(np.float32)
+    side_fine = fine.shape[0]
+    errs = []
+    for i, du in enumerate(np.arange(10) / 10):
+        u0, v0 = 100.0 + du, 90.0 + 0.3 * du  # the tag's centre, OpenCV convention
+        canvas = np.full((200 * S, 220 * S), 128.0, np.float32)
+        # top-left of the fine image in fine pixels: centre - half size, pixel centres at +0.5
+        x0 = int(round((u0 + 0.5) * S - side_fine / 2))
+        y0 = int(round((v0 + 0.5) * S - side_fine / 2))
+        canvas[y0:y0 + side_fine, x0:x0 + side_fine] = fine
+        u_true = (x0 + side_fine / 2) / S - 0.5
+        v_true = (y0 + side_fine / 2) / S - 0.5
+        gray = cv2.resize(canvas, (220, 200), interpolation=cv2.INTER_AREA)
+        gray = np.clip(np.round(gray + np.random.default_rng(i).normal(0, 2, gray.shape)), 0, 255).astype(np.uint8)
+        obs = [o for o in detect_frame(gray, DetectorConfig(family=family)) if o.tag_id == 7]
+        assert len(obs) == 1 and obs[0].refined
+        errs.append([obs[0].u - u_true, obs[0].v - v_true])
+    errs = np.array(errs)
+    assert np.abs(errs).max() < 0.05, errs
