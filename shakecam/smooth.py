@@ -45,6 +45,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
+import scipy.interpolate
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
@@ -56,6 +57,7 @@ __all__ = [
     "BaseExcitationFit",
     "fit_base_excitation",
     "forced_response",
+    "base_unit_responses",
     "KalmanResult",
     "SmoothResult",
     "MODEL_KINDS",
@@ -596,6 +598,45 @@ class BaseExcitationFit:
                 "zeta": [float(z) for z in self.zeta], "r2": float(self.r2), "used": bool(self.used)}
 
 
+def base_unit_responses(t_s: np.ndarray, base_mm: np.ndarray, f_hz: np.ndarray, zeta: np.ndarray,
+                        upsample: int = 4) -> np.ndarray:
+    """Unit-participation relative responses to a sampled base displacement (:func:`forced_response`).
+
+    The base is a band-limited signal between its samples, not a piecewise-linear one: it is
+    interpolated by a cubic spline onto a grid ``upsample`` times finer, differentiated
+    twice there, and the oscillators run on that grid. With the second difference of the
+    samples themselves (``upsample=1``) the modelled table acceleration has the
+    three-point difference's gain ``sinc^2(f / fps)`` and the linear hold's again: a mode
+    at 10.5 Hz filmed at 30 fps came out 2.3x too small and 9 % off in shape (a 4 Hz
+    mode: 10 %; at 60 fps 3.7 %), against 1.1x and 2.4 % (1.4 %; 1.0 %) on a 4x grid
+    (measured against an ODE solution, tests/test_smooth.py).
+
+    Parameters
+    ----------
+    t_s : (N,)
+        Strictly increasing time stamps (s).
+    base_mm : (N,)
+        Base displacement at ``t_s`` (mm), finite.
+    f_hz, zeta : (G,)
+        Natural frequencies (Hz) and damping ratios.
+    upsample : int
+        Fine steps per sample (1: the samples' own second difference).
+
+    Returns
+    -------
+    (G, N)
+        Relative displacement (mm) per unit participation at ``t_s``.
+    """
+    t = np.asarray(t_s, float)
+    b = np.asarray(base_mm, float)
+    L = max(int(upsample), 1)
+    if L == 1 or t.size < 4:
+        return forced_response(t, second_difference(t, b), f_hz, zeta)
+    tf = np.interp(np.arange((t.size - 1) * L + 1) / L, np.arange(t.size), t)
+    bf = scipy.interpolate.make_interp_spline(t, b, k=3)(tf)
+    return forced_response(tf, second_difference(tf, bf), f_hz, zeta)[:, ::L]
+
+
 def _blocked_cv_ss(C: np.ndarray, y: np.ndarray, obs: np.ndarray, folds: int) -> float:
     """Sum of squared errors of ``y ~ C gamma`` on each of ``folds`` contiguous blocks of the
     observed samples, fitted on the others."""
@@ -623,8 +664,8 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
     as the input it is predictable across any gap, including where the excitation
     changes (the ramp-down and stop of a test, where white forcing fails most). Here
     the modes' forced responses are the series' mean: ``m(t) = base(t) + sum_j gamma_j
-    x_j(t)``, ``x_j`` the unit response (:func:`forced_response`) to ``base''``
-    (three-point second difference). Modes are added greedily: the first near ``f0``
+    x_j(t)``, ``x_j`` the unit response to ``base''`` (:func:`base_unit_responses`: the
+    base splined onto a 4x finer grid). Modes are added greedily: the first near ``f0``
     (``f0 (1 +- f_span)``), each further one above 1.5 x the highest so far, up to 0.4 x
     the sampling rate; each by a coarse grid in ``(f, zeta)`` (steps of ``f_step`` in
     relative frequency, ``zetas``), refined twice by 10x finer grids around the best (near
@@ -666,7 +707,6 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
     y = np.atleast_2d(np.asarray(y_mm, float))
     base = np.asarray(base_mm, float)
     B, N = y.shape
-    acc = second_difference(t, base)
     obs = np.isfinite(y)
     rel = np.where(obs, y - base, 0.0)
     zg = np.asarray(zetas, float)
@@ -697,7 +737,7 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
                 break
             fs = lo * (1.0 + 2 * f_step) ** np.arange(int(np.log(f_max / lo) / np.log1p(2 * f_step)) + 1)
         ff, zz = (v.ravel() for v in np.meshgrid(fs, zg, indexing="ij"))
-        g = best_of(forced_response(t, acc, ff, zz), np.broadcast_to(np.arange(ff.size), (B, ff.size)), resid)
+        g = best_of(base_unit_responses(t, base, ff, zz), np.broadcast_to(np.arange(ff.size), (B, ff.size)), resid)
         fb, zb = ff[g], zz[g]
         for width_f, width_z in ((f_step * (1 if m == 0 else 2), 0.5), (0.1 * f_step, 0.05)):
             # 10x finer grids around each series' best (21 frequencies x 11 damping ratios)
@@ -705,7 +745,7 @@ def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, 
             dz = np.exp(np.linspace(-width_z, width_z, 11))
             f2 = (fb[:, None, None] * (1.0 + df)[None, :, None] * np.ones_like(dz)).reshape(B, -1)
             z2 = (zb[:, None, None] * np.ones_like(df)[None, :, None] * dz).reshape(B, -1)
-            X2 = forced_response(t, acc, f2.ravel(), z2.ravel())
+            X2 = base_unit_responses(t, base, f2.ravel(), z2.ravel())
             j = best_of(X2, np.arange(f2.size).reshape(B, -1), resid)
             fb, zb = f2.ravel()[j], z2.ravel()[j]
         for b in np.flatnonzero(active):

@@ -509,10 +509,15 @@ def test_base_excitation_mean_selected_and_fills_a_table_driven_roof():
 
     fps = 59.94
     t = np.arange(1300) / fps
-    env = np.clip((t - 1.0) / 1.0, 0, 1) * np.clip((t[-1] - 3.0 - t) / 0.3, 0, 1)
-    base = 8.0 * env * np.sin(2 * np.pi * (3.5 * t + 0.1 * t ** 2))  # a chirp that stops 3 s before the end
+    from oscillator_truth import relative_response
+
+    def table(tt):  # a chirp that stops 3 s before the end
+        env = np.clip((tt - 1.0) / 1.0, 0, 1) * np.clip((t[-1] - 3.0 - tt) / 0.3, 0, 1)
+        return 8.0 * env * np.sin(2 * np.pi * (3.5 * tt + 0.1 * tt ** 2))
+
+    base = table(t)
     rng = np.random.default_rng(4)
-    rel = smooth.forced_response(t, smooth.second_difference(t, base), np.array([5.5]), np.array([0.02]))[0]
+    rel = relative_response(t, table, 5.5, 0.02)
     truth = base + 1.25 * rel
     y = truth + 0.02 * rng.standard_normal(t.size)
     # blur-like gaps: the fastest 15 % of the samples in the two seconds before the stop

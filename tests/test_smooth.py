@@ -416,8 +416,38 @@ def test_library_does_not_import_prefect_or_dvc():
 
 def _table_chirp(t):
     """A table displacement (mm): a 3-8 Hz up-chirp of 5 mm with a 0.5 s ramp-in, stopping with a ramp-out."""
-    env = np.clip(t / 0.5, 0, 1) * np.clip((t[-1] - 0.3 - t) / 0.5, 0, 1)
+    return _table_chirp_at(t, t[-1])
+
+
+def _table_chirp_at(t, t_end):
+    """:func:`_table_chirp` of a record ending at ``t_end``, at any instants ``t``."""
+    env = np.clip(t / 0.5, 0, 1) * np.clip((t_end - 0.3 - t) / 0.5, 0, 1)
     return 5.0 * env * np.sin(2 * np.pi * (3.0 * t + 0.25 * t ** 2))
+
+
+def test_base_unit_responses_follow_the_band_limited_table():
+    """Against the exact response to a smooth table motion sampled at 30 fps: the samples'
+    own second difference makes a 10.5 Hz mode 2.3x too small and 9 % off in shape; the
+    4x finer splined grid 1.15x and 2.4 % (4 Hz: 10 % -> 1.4 %)."""
+    from oscillator_truth import relative_response
+
+    t = np.arange(240) / 30.0
+    fr = np.linspace(2, 14, 25)
+    ph = np.random.default_rng(0).uniform(0, 2 * np.pi, fr.size)
+
+    def table(tt):
+        tt = np.atleast_1d(tt)
+        return 0.3 * np.clip(tt / 0.5, 0, 1) * np.sum(np.sin(2 * np.pi * fr[:, None] * tt + ph[:, None]), axis=0)
+
+    for f, coarse_shape, fine_shape in ((4.0, 0.08, 0.02), (10.47, 0.07, 0.03)):
+        truth = relative_response(t, table, f, 0.02)
+        errs = []
+        for up in (1, 4):
+            x = S.base_unit_responses(t, table(t), np.array([f]), np.array([0.02]), upsample=up)[0]
+            g = (x @ truth) / (x @ x)
+            errs.append((g, np.sqrt(np.mean((g * x - truth) ** 2) / np.mean(truth ** 2))))
+        assert errs[0][1] > coarse_shape and errs[1][1] < fine_shape
+        assert abs(errs[1][0] - 1) < 0.2 and abs(errs[1][0] - 1) < abs(errs[0][0] - 1)
 
 
 def test_forced_response_matches_an_ode_solution_on_irregular_steps():
@@ -436,10 +466,12 @@ def test_forced_response_matches_an_ode_solution_on_irregular_steps():
 
 
 def test_fit_base_excitation_recovers_a_table_driven_mode():
+    from oscillator_truth import relative_response
+
     t = np.arange(1200) / FPS
     base = _table_chirp(t)
     rng = np.random.default_rng(1)
-    x1 = S.forced_response(t, S.second_difference(t, base), np.array([5.4]), np.array([0.025]))[0]
+    x1 = relative_response(t, lambda tt: _table_chirp_at(tt, t[-1]), 5.4, 0.025)
     y = base + 1.3 * x1 + 0.02 * rng.standard_normal(t.size)
     y[rng.random(t.size) < 0.2] = np.nan
     unrelated = 3.0 * np.sin(2 * np.pi * 1.1 * t) + 0.02 * rng.standard_normal(t.size)
@@ -458,10 +490,15 @@ def test_fit_base_excitation_keeps_only_modes_that_predict_unseen_blocks():
     """A second mode is kept only if it also predicts blocks of the record it was not fitted
     on: a real one is, and a burst near 15 Hz the table did not cause (a tap at the end) is
     not, though in-sample it lowers the residual by more than ``min_gain``."""
+    from oscillator_truth import relative_response
+
     t = np.arange(1200) / FPS
-    base = 2.0 * np.sin(2 * np.pi * np.cumsum(2.0 + 18.0 * t / t[-1]) / FPS) * np.minimum(1.0, t)
-    acc = S.second_difference(t, base)
-    x1, x2 = S.forced_response(t, acc, np.array([5.5, 15.4]), np.array([0.02, 0.02]))
+
+    def table(tt):  # a 2-17 Hz up-chirp of 2 mm with a 1 s ramp-in
+        return 2.0 * np.sin(2 * np.pi * (2.0 * tt + 7.5 * tt ** 2 / t[-1])) * np.minimum(1.0, tt)
+
+    base = table(t)
+    x1, x2 = relative_response(t, table, 5.5, 0.02), relative_response(t, table, 15.4, 0.02)
     rng = np.random.default_rng(0)
     noise = 0.05 * rng.standard_normal(t.size)
     burst = np.where(t > 16.0, 1.5 * np.sin(2 * np.pi * 15.4 * t), 0.0)
@@ -469,7 +506,7 @@ def test_fit_base_excitation_keeps_only_modes_that_predict_unseen_blocks():
     tapped = base + 1.3 * x1 + burst + noise
     fits, _ = S.fit_base_excitation(t, np.stack([two_modes, tapped]), base, 5.5, n_modes=3)
     np.testing.assert_allclose(fits[0].f_hz, [5.5, 15.4], rtol=2e-3)
-    np.testing.assert_allclose(fits[0].gamma, [1.3, -0.3], rtol=0.02)
+    np.testing.assert_allclose(fits[0].gamma, [1.3, -0.3], rtol=0.05)  # measured 1.318, -0.313
     np.testing.assert_allclose(fits[1].f_hz, [5.5], rtol=2e-3)
     # without the cross-validation the burst is taken for a mode
     (in_sample,), _ = S.fit_base_excitation(t, tapped[None], base, 5.5, n_modes=3, cv_folds=0)
