@@ -454,6 +454,7 @@ class _TagTracker:
         self.fruitless_full = 0  # consecutive full scans that found no new tag
         self.stats = {"frames": 0, "full_scans": 0, "crops": 0, "crop_retries": 0,
                       "crop_px": 0, "rejected_size": 0, "not_refined": 0}
+        self.refining = config.template_fit is not None
 
     # ---- decisions -------------------------------------------------------------------
     def _needs_full(self, k: int) -> bool:
@@ -553,7 +554,7 @@ class _TagTracker:
                                          if self._accept(o)]
                                 self._keep_best(best, found)
         for tid, obs in best.items():
-            if cfg.template_fit is not None and not obs.refined:
+            if self.refining and not obs.refined:
                 self.stats["not_refined"] += 1
             tr = self.tracks.get(tid)
             if tr is None:

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "projective_centre", "refine_corners", "tag_template"]
+__all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "code_cells", "projective_centre", "refine_corners",
+           "tag_template"]
 
 #: pupil-apriltags family name -> OpenCV aruco dictionary with the same codes.
 ARUCO_DICTIONARIES = {
@@ -75,12 +76,17 @@ class TemplateFitSettings:
     max_corner_shift_px: float = 1.5
 
 
+@functools.lru_cache(maxsize=None)
+def code_cells(family: str) -> int:
+    """Cells across the tag's black border: the code's bits plus the border on each side."""
+    return cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[family]).markerSize + 2
+
+
 @functools.lru_cache(maxsize=256)
 def _code_image(family: str, tag_id: int, px_per_cell: int, margin_px: int) -> np.ndarray:
     """The tag's code with its white margin, float32 0-255 (cached: the same for every frame)."""
     d = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[family])
-    cells = d.markerSize + 2
-    marker = cv2.aruco.generateImageMarker(d, int(tag_id), cells * px_per_cell, borderBits=1)
+    marker = cv2.aruco.generateImageMarker(d, int(tag_id), code_cells(family) * px_per_cell, borderBits=1)
     img = cv2.copyMakeBorder(marker, margin_px, margin_px, margin_px, margin_px, cv2.BORDER_CONSTANT, value=255)
     img = img.astype(np.float32)
     img.setflags(write=False)
@@ -114,7 +120,7 @@ def tag_template(family: str, tag_id: int, side_px: float, settings: TemplateFit
         (4, 2) float32 [TL, TR, BR, BL] of the black border's outside, OpenCV pixel
         convention.
     """
-    cells = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[family]).markerSize + 2
+    cells = code_cells(family)
     # The image is resampled onto the template's grid by bilinear interpolation, whose
     # smoothing depends on the sub-pixel phase: a template finer than the image by
     # ``oversample`` averages that out (at 1.6x the centre still locks by 0.09 px
@@ -181,7 +187,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     side = float(np.mean(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
     tmpl, tc = tag_template(family, tag_id, side, s)
     # only the tag's neighbourhood: ECC computes gradients over its whole input image
-    cells = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[family]).markerSize + 2
+    cells = code_cells(family)
     pad = side / cells * (s.margin_cells + 1.0) + 3.0
     h, w = gray.shape
     x0 = max(int(np.floor(corners[:, 0].min() - pad)), 0)

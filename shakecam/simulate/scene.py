@@ -35,7 +35,7 @@ from fractions import Fraction
 import cv2
 import numpy as np
 
-from shakecam.subpixel import ARUCO_DICTIONARIES
+from shakecam.subpixel import ARUCO_DICTIONARIES, code_cells
 
 log = logging.getLogger(__name__)
 
@@ -469,13 +469,9 @@ def tag_image(family: str, tag_id: int, px_per_cell: int) -> np.ndarray:
         (S, S) float32, 1 = white, 0 = black, S = (marker bits + 2) * px_per_cell.
     """
     d = cv2.aruco.getPredefinedDictionary(TAG_DICTIONARIES[family])
-    n_cells = d.markerSize + 2
+    n_cells = code_cells(family)
     img = cv2.aruco.generateImageMarker(d, int(tag_id), n_cells * px_per_cell, borderBits=1)
     return (img.astype(np.float32) / 255.0).round()
-
-
-def _n_cells(family: str) -> int:
-    return cv2.aruco.getPredefinedDictionary(TAG_DICTIONARIES[family]).markerSize + 2
 
 
 def _material(shape, base: float, rng: np.random.Generator, grain: float = 0.03, smooth_px: float = 1.5) -> np.ndarray:
@@ -502,7 +498,7 @@ class _FaceBuilder:
 
     def add_tag(self, family, tag_id, centre_uv_mm, tag_size_mm, px_per_cell, quiet_cells: float) -> np.ndarray:
         """Print tag ``tag_id`` centred near plane point ``centre_uv_mm``; return the exact centre (u, v) mm."""
-        n_cells = _n_cells(family)
+        n_cells = code_cells(family)
         side_px = n_cells * px_per_cell
         b0 = int(round(centre_uv_mm[0] * self.r - 0.5 * side_px))
         a0 = int(round(centre_uv_mm[1] * self.r - 0.5 * side_px))
@@ -599,7 +595,7 @@ def build_scene(
         raise ValueError(f"tag family {tag_family!r} has no OpenCV dictionary")
     rng = np.random.default_rng(seed)
     g = geometry
-    n_cells = _n_cells(tag_family)
+    n_cells = code_cells(tag_family)
     cell_mm = tag_size_mm / n_cells
     r = texture_px_per_cell / cell_mm  # texture px per mm
     paper_mm = tag_size_mm + 2 * quiet_cells * cell_mm
