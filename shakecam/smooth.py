@@ -608,7 +608,7 @@ def base_unit_responses(t_s: np.ndarray, base_mm: np.ndarray, f_hz: np.ndarray, 
     samples themselves (``upsample=1``) the modelled table acceleration has the
     three-point difference's gain ``sinc^2(f / fps)`` and the linear hold's again: a mode
     at 10.5 Hz filmed at 30 fps came out 2.3x too small and 9 % off in shape (a 4 Hz
-    mode: 10 %; at 60 fps 3.7 %), against 1.1x and 2.4 % (1.4 %; 1.0 %) on a 4x grid
+    mode: 10 %; at 60 fps 3.7 %), against 1.15x and 2.4 % (1.4 %; 1.0 %) on a 4x grid
     (measured against an ODE solution, tests/test_smooth.py).
 
     Parameters
