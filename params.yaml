@@ -54,6 +54,7 @@ smooth:
   gap_std_scale_relative: true
   gap_std_scale_method: conformal
   gap_std_scale_quantile: 0.05
+  level_accuracy: true
 metrics:
   windows: auto
   virtual_gaps: true

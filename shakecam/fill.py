@@ -36,9 +36,16 @@ frame of the reference camera (docs/smoothing.md, "In the pipeline"):
    of the most moving series) unless given.
 4. **Per-view noise** by EM (closed-form ``r_v`` update, the process model held fixed)
    on the exact union clock, each ``r_v`` floored at that view's noise in the rest
-   window (``(1.4826 MAD)^2``), then the final Kalman filter + RTS smoother pass; the
-   fused row's ``x_std_mm`` ... is ``sqrt(h P^s h^T)``, the posterior standard deviation
-   of the true displacement (measurement noise excluded).
+   window (``(1.4826 MAD)^2``), then the final Kalman filter + RTS smoother pass:
+   ``sqrt(h P^s h^T)``, the posterior standard deviation of the displacement the views
+   measure (their white noise excluded); on filled frames times the held-out
+   calibration (:func:`gap_std_scale`).
+5. **Accuracy** (``smooth.level_accuracy``, :func:`level_accuracy`): the measure step's
+   errors that are correlated in time (pose, blur bias, timing) are not white noise and
+   the smoother follows them. Where a level has two or more tags, their spread about
+   each other (a rigid floor moves as one) gives an accuracy std per frame, added in
+   quadrature: the fused row's ``x_std_mm`` ... On the demo it lifts the measured
+   frames' +-2 std coverage of the truth from 0.54 to 0.96.
 
 ``results/displacement.parquet`` = the measured rows unchanged + the ``view = "fused"``
 rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source "smoothed" | "filled", n_views
@@ -1061,6 +1068,71 @@ def _stamp_values(grid_t: np.ndarray, values: np.ndarray, stamps: np.ndarray) ->
     return out
 
 
+def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list[np.ndarray],
+                   half_window: int) -> list[np.ndarray] | None:
+    """Accuracy std (mm) of each tag of one level on one axis, from how the level's tags disagree.
+
+    The smoother's std of a measured frame is the noise-only precision: it does not see the
+    measure step's errors that are correlated in time (pose, a blurred tag's sub-pixel bias,
+    the timing of a moving tag), 2-4x that std on the demo. A floor of a shake-table frame is
+    rigid in its plane, so its tags move as one; with independent errors of equal variance
+    ``sigma^2``, tag ``i``'s deviation from the mean of the other ``n - 1`` has variance
+    ``sigma^2 n / (n - 1)``. So ``sigma_i^2(t)`` is the windowed mean (+-``half_window`` steps,
+    triangular) of ``(d_i - mean_j d_j)^2 (n - 1) / n`` over the frames every tag measured.
+    Real relative motion (torsion, an out-of-plane floor mode) counts as error: the term is
+    conservative there. Errors common to the level's tags (one camera's pose, the sync offset)
+    are not in it.
+
+    Parameters
+    ----------
+    t_s : list of n (N,) arrays
+        Each tag's clock (the reference frames; a rolling shutter exposes each tag's row at its
+        own instant, so the others are read at tag ``i``'s instants by a cubic spline).
+    d_mm : list of n (N,) arrays
+        Each tag's estimate on that clock (mm).
+    measured : list of n (N,) bool arrays
+        Frames where the tag was measured (filled frames carry the fill's error, not the
+        measurement's).
+    half_window : int
+        Half-width (frames) of the window.
+
+    Returns
+    -------
+    list of n (N,) arrays, or None
+        Per tag; None with fewer than 2 tags or no frame every tag measured.
+    """
+    from scipy.interpolate import CubicSpline
+
+    n = len(d_mm)
+    if n < 2:
+        return None
+    N = min(len(d) for d in d_mm)
+    t = [np.asarray(x, float)[:N] for x in t_s]
+    d = [np.asarray(x, float)[:N] for x in d_mm]
+    ok = np.logical_and.reduce([np.asarray(m, bool)[:N] for m in measured]
+                               + [np.isfinite(x) for x in d])
+    if not ok.any():
+        return None
+    out = []
+    for i in range(n):
+        others = []
+        for j in range(n):
+            if j == i:
+                continue
+            if np.allclose(t[j], t[i], rtol=0.0, atol=1e-7):
+                others.append(d[j])
+            else:
+                fin = np.isfinite(d[j])
+                others.append(CubicSpline(t[j][fin], d[j][fin], extrapolate=False)(t[i]))
+        dev2 = (d[i] - np.mean(others, axis=0)) ** 2 * (n - 1) / n
+        valid = ok & np.isfinite(dev2)
+        w = smooth._windowed_mean(dev2[None], valid[None], half_window)[0]
+        w = np.where(np.isfinite(w), w, np.nanmedian(w) if np.isfinite(w).any() else 0.0)
+        out.append(np.sqrt(w))
+    return out
+
+
+
 def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame, fps: float,
                   sp: dict) -> tuple[pd.DataFrame, dict]:
     """Fused, gap-filled displacement of every tracked tag at every reference frame.
@@ -1221,6 +1293,19 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             em_ll[s] = ll[j].tolist()
     t_all = time.perf_counter() - t_start
 
+    # ---- accuracy of the measured motion: the spread of the tags of each level (a rigid floor)
+    accuracy: dict[tuple, np.ndarray] = {}
+    if sp.get("level_accuracy", True):
+        half = _motion_window(freqs, 1.0 / float(fps))
+        by_level: dict[tuple, list[tuple]] = {}
+        for s in series:
+            by_level.setdefault((campaign.tracked_tags[s[0]].level, s[1]), []).append(s)
+        for members in by_level.values():
+            acc = level_accuracy([data[s[0]].grid_t for s in members], [est_mean[s] for s in members],
+                                 [data[s[0]].measured for s in members], half)
+            for s, a_ in zip(members, acc or []):
+                accuracy[s] = a_
+
     # ---- rows and summary
     rows = []
     summary_tags: dict = {}
@@ -1239,6 +1324,9 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             res = by_series[s]
             # filled steps: the model's std times its held-out calibration (gap_std_scale)
             est_std[s] = np.where(td.measured, est_std[s], est_std[s] * res.gap_std_scale)
+            precision = est_std[s]
+            if s in accuracy:  # precision and accuracy: independent, in quadrature
+                est_std[s] = np.sqrt(est_std[s] ** 2 + accuracy[s] ** 2)
             vals[:, a], sds[:, a] = est_mean[s], est_std[s]
             prm = models[series.index(s)].with_params(r_mm2=r_used[s]).to_dict()
             axes_doc[AXES[a]] = {
@@ -1255,6 +1343,10 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                                         for j, v in enumerate(view_cols)},
                 "mean_std_filled_mm": float(np.mean(est_std[s][~td.measured])) if (~td.measured).any() else None,
                 "mean_std_smoothed_mm": float(np.mean(est_std[s][td.measured])) if td.measured.any() else None,
+                # the smoother's own (noise-only) std on measured frames, and the level's accuracy term
+                "mean_precision_smoothed_mm": (float(np.mean(precision[td.measured])) if td.measured.any()
+                                               else None),
+                "accuracy_std_mm": _spread(accuracy.get(s)),
             }
         tag = campaign.tracked_tags[tid]
         summary_tags[str(tid)] = {

@@ -623,3 +623,86 @@ def test_gap_std_scale_keeps_runs_forced_like_the_gaps():
     assert gap_std_scale(y, fit, held, sp) == pytest.approx(4.0)  # the impact's run: 8 / 2
     c = gap_std_scale(y, fit, held, dict(sp, calibration_forcing_ratio=2.0))
     assert c == pytest.approx(np.max(np.abs(e[held & kept])) / 2.0) and c <= 0.25
+
+
+def _correlated_error(rng, n: int, sigma: float, span: int = 9) -> np.ndarray:
+    """(n,) zero-mean error with std ``sigma``, correlated over ~``span`` samples (moving average)."""
+    e = np.convolve(rng.standard_normal(n + span), np.ones(span), mode="valid")[:n]
+    return sigma * e / np.sqrt(span)
+
+
+def test_level_accuracy_recovers_correlated_errors_of_a_rigid_floor():
+    from shakecam.fill import level_accuracy
+
+    rng = np.random.default_rng(3)
+    n, fps = 2400, 60.0
+    t = np.arange(n) / fps
+    motion = 40.0 * np.sin(2 * np.pi * 5.0 * t)
+    # the error doubles halfway (more blur later in a test): 0.02 then 0.04 mm, per tag, independent
+    level = np.where(t < t[n // 2], 0.02, 0.04)
+    for n_tags in (2, 3):
+        d = [motion + level * _correlated_error(rng, n, 1.0) for _ in range(n_tags)]
+        measured = [np.ones(n, bool)] * n_tags
+        acc = level_accuracy([t] * n_tags, d, measured, half_window=12)
+        assert acc is not None and len(acc) == n_tags
+        for a in acc:
+            first, second = a[100:n // 2 - 100], a[n // 2 + 100:-100]
+            assert np.sqrt(np.mean(first ** 2)) == pytest.approx(0.02, rel=0.15)
+            assert np.sqrt(np.mean(second ** 2)) == pytest.approx(0.04, rel=0.15)
+    # one tag on the level, or no frame every tag measured: nothing to compare
+    assert level_accuracy([t], [motion], [np.ones(n, bool)], 12) is None
+    assert level_accuracy([t, t], [motion, motion], [np.ones(n, bool), np.zeros(n, bool)], 12) is None
+
+
+def test_level_accuracy_reads_the_other_tags_at_their_own_instants():
+    # a rolling shutter exposes two tags of one floor 4 ms apart: the same motion at other instants
+    from shakecam.fill import level_accuracy
+
+    fps = 60.0
+    t1 = np.arange(1200) / fps
+    t2 = t1 + 0.004
+    f = 5.5
+    d1, d2 = (50.0 * np.sin(2 * np.pi * f * tt) for tt in (t1, t2))
+    ones = np.ones(t1.size, bool)
+    acc = level_accuracy([t1, t2], [d1, d2], [ones, ones], half_window=11)
+    naive = np.sqrt(np.mean((d1 - d2) ** 2) / 2)  # frame by frame: 50 mm x 2 pi 5.5 Hz x 4 ms / 2
+    assert naive > 3.0
+    for a in acc:
+        # the cubic spline's error at 0.58 rad per frame: 0.009 % of the amplitude inside, up to
+        # 0.07 % at its not-a-knot ends
+        assert np.max(a[30:-30]) < 0.006 and np.max(a) < 0.05
+
+
+def test_fused_std_carries_the_level_accuracy(tmp_path):
+    """Two tags of one floor, each measured with its own slowly varying error (shared by its views):
+    the smoother's noise-only std misses it; with the level's spread the band covers the truth."""
+    fn = damped_sine(20.0, 2.2, 0.02, 1.0)
+    truth = {0: (2, fn), 1: (2, fn)}
+    camp, res, info = write_synthetic_results(tmp_path / "a", truth, N_FRAMES)
+    path = res / "stages" / "measure" / "displacement.parquet"
+    disp = read_parquet(path)
+    rng = np.random.default_rng(7)
+    sigma = 0.08
+    tf = np.arange(0.0, N_FRAMES / FPS + 0.1, 1.0 / FPS)
+    for tid in truth:
+        err = _correlated_error(rng, tf.size, sigma, span=15)  # over 0.5 s: the smoother follows it
+        sel = disp["tag_id"] == tid
+        disp.loc[sel, "x_mm"] += np.interp(disp.loc[sel, "time_s"], tf, err)
+    write_parquet(disp, path)
+    cover = {}
+    for on in (False, True):
+        params = merge_params({"smooth": {"level_accuracy": on}})
+        out = smooth_step(camp, res, params)
+        df = read_parquet(out)
+        m = fill_metrics(df, info["truth"])
+        cover[on] = [m["tags"][str(t)]["smoothed"]["coverage_2sigma_x"] for t in truth]
+        rmse = [m["tags"][str(t)]["smoothed"]["rmse_x_mm"] for t in truth]
+        s = read_json(smooth_summary_path(res))["tags"]["0"]["axes"]["x"]
+        if on:
+            assert s["accuracy_std_mm"]["median"] == pytest.approx(sigma, rel=0.35), s["accuracy_std_mm"]
+        else:
+            assert s["accuracy_std_mm"] is None
+    # noise-only band: 0.74 / 0.85 (the EM's r takes up part of the error); with the level's spread 0.95 / 0.99
+    assert np.mean(cover[False]) < 0.82, cover
+    assert min(cover[True]) >= 0.9, cover
+    assert min(rmse) > 0.5 * sigma  # the estimates follow the error (the views share it): not a smoothing gain
