@@ -44,8 +44,9 @@ frame of the reference camera (docs/smoothing.md, "In the pipeline"):
    errors that are correlated in time (pose, blur bias, timing) are not white noise and
    the smoother follows them. Where a level has two or more tags, their spread about
    each other (a rigid floor moves as one) gives an accuracy std per frame, added in
-   quadrature: the fused row's ``x_std_mm`` ... On the demo it lifts the measured
-   frames' +-2 std coverage of the truth from 0.54 to 0.96.
+   quadrature on measured frames: the fused row's ``x_std_mm`` ... On the demo it lifts
+   their +-2 std coverage of the truth from 0.54 to 0.96. Filled frames keep the
+   calibrated band (its held-out scores already hold a measurement's own error).
 
 ``results/displacement.parquet`` = the measured rows unchanged + the ``view = "fused"``
 rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source "smoothed" | "filled", n_views
@@ -1085,12 +1086,14 @@ def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list
 
     Parameters
     ----------
-    t_s : list of n (N,) arrays
-        Each tag's clock (the reference frames; a rolling shutter exposes each tag's row at its
-        own instant, so the others are read at tag ``i``'s instants by a cubic spline).
-    d_mm : list of n (N,) arrays
-        Each tag's estimate on that clock (mm).
-    measured : list of n (N,) bool arrays
+    t_s : list of n (N_i,) arrays
+        Each tag's clock, increasing (the reference frames; a rolling shutter exposes each
+        tag's row at its own instant, so the others are read at tag ``i``'s instants by a
+        cubic spline, and count as measured there when their nearest frame, within half a
+        frame, is).
+    d_mm : list of n (N_i,) arrays
+        Each tag's estimate on that clock (mm), finite where the spline reads it.
+    measured : list of n (N_i,) bool arrays
         Frames where the tag was measured (filled frames carry the fill's error, not the
         measurement's).
     half_window : int
@@ -1098,39 +1101,43 @@ def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list
 
     Returns
     -------
-    list of n (N,) arrays, or None
-        Per tag; None with fewer than 2 tags or no frame every tag measured.
+    list of n (N_i,) arrays, or None
+        Per tag, on its clock; None with fewer than 2 tags or no frame every tag measured.
     """
     from scipy.interpolate import CubicSpline
 
     n = len(d_mm)
     if n < 2:
         return None
-    N = min(len(d) for d in d_mm)
-    t = [np.asarray(x, float)[:N] for x in t_s]
-    d = [np.asarray(x, float)[:N] for x in d_mm]
-    ok = np.logical_and.reduce([np.asarray(m, bool)[:N] for m in measured]
-                               + [np.isfinite(x) for x in d])
-    if not ok.any():
-        return None
-    out = []
+    t = [np.asarray(x, float) for x in t_s]
+    d = [np.asarray(x, float) for x in d_mm]
+    meas = [np.asarray(m, bool) & np.isfinite(x) for m, x in zip(measured, d)]
+    out, any_ok = [], False
     for i in range(n):
-        others = []
+        others, ok = [], meas[i].copy()
         for j in range(n):
             if j == i:
                 continue
-            if np.allclose(t[j], t[i], rtol=0.0, atol=1e-7):
+            if t[j].shape == t[i].shape and np.allclose(t[j], t[i], rtol=0.0, atol=1e-7):
                 others.append(d[j])
-            else:
-                fin = np.isfinite(d[j])
-                others.append(CubicSpline(t[j][fin], d[j][fin], extrapolate=False)(t[i]))
+                ok &= meas[j]
+                continue
+            fin = np.isfinite(d[j])
+            if fin.sum() < 4:
+                return None
+            others.append(CubicSpline(t[j][fin], d[j][fin], extrapolate=False)(t[i]))
+            # tag j measured at tag i's instant: its nearest frame, within half a frame
+            k = np.clip(np.searchsorted(t[j], t[i]), 1, t[j].size - 1)
+            k = np.where(np.abs(t[j][k - 1] - t[i]) <= np.abs(t[j][k] - t[i]), k - 1, k)
+            step = float(np.median(np.diff(t[j]))) if t[j].size > 1 else np.inf
+            ok &= meas[j][k] & (np.abs(t[j][k] - t[i]) <= 0.5 * step)
         dev2 = (d[i] - np.mean(others, axis=0)) ** 2 * (n - 1) / n
         valid = ok & np.isfinite(dev2)
+        any_ok |= bool(valid.any())
         w = smooth._windowed_mean(dev2[None], valid[None], half_window)[0]
         w = np.where(np.isfinite(w), w, np.nanmedian(w) if np.isfinite(w).any() else 0.0)
         out.append(np.sqrt(w))
-    return out
-
+    return out if any_ok else None
 
 
 def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame, fps: float,
@@ -1325,8 +1332,11 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             # filled steps: the model's std times its held-out calibration (gap_std_scale)
             est_std[s] = np.where(td.measured, est_std[s], est_std[s] * res.gap_std_scale)
             precision = est_std[s]
-            if s in accuracy:  # precision and accuracy: independent, in quadrature
-                est_std[s] = np.sqrt(est_std[s] ** 2 + accuracy[s] ** 2)
+            if s in accuracy:
+                # measured frames: precision and accuracy, independent, in quadrature. Filled frames
+                # keep their calibrated band: its held-out scores are against measurements, so each
+                # already holds a measurement's own error
+                est_std[s] = np.where(td.measured, np.sqrt(est_std[s] ** 2 + accuracy[s] ** 2), est_std[s])
             vals[:, a], sds[:, a] = est_mean[s], est_std[s]
             prm = models[series.index(s)].with_params(r_mm2=r_used[s]).to_dict()
             axes_doc[AXES[a]] = {

@@ -150,8 +150,8 @@ DEFAULT_PARAMS: dict = {
         "gap_std_scale_relative": True,
         "gap_std_scale_method": "conformal",
         "gap_std_scale_quantile": 0.05,
-        # the fused rows' std also carries the measurement's accuracy: the spread of the tags of
-        # one level (a rigid floor moves as one; fill.level_accuracy), in quadrature with the
+        # the measured frames' std also carries the measurement's accuracy: the spread of the tags
+        # of one level (a rigid floor moves as one; fill.level_accuracy), in quadrature with the
         # smoother's noise-only std; levels with one tag keep the smoother's std
         "level_accuracy": True,
     },

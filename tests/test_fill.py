@@ -689,11 +689,13 @@ def test_fused_std_carries_the_level_accuracy(tmp_path):
         sel = disp["tag_id"] == tid
         disp.loc[sel, "x_mm"] += np.interp(disp.loc[sel, "time_s"], tf, err)
     write_parquet(disp, path)
-    cover = {}
+    cover, filled_std = {}, {}
     for on in (False, True):
         params = merge_params({"smooth": {"level_accuracy": on}})
         out = smooth_step(camp, res, params)
         df = read_parquet(out)
+        f = df[(df["view"] == FUSED_VIEW) & (df["source"] == "filled")]
+        filled_std[on] = f["x_std_mm"].to_numpy()
         m = fill_metrics(df, info["truth"])
         cover[on] = [m["tags"][str(t)]["smoothed"]["coverage_2sigma_x"] for t in truth]
         rmse = [m["tags"][str(t)]["smoothed"]["rmse_x_mm"] for t in truth]
@@ -706,3 +708,6 @@ def test_fused_std_carries_the_level_accuracy(tmp_path):
     assert np.mean(cover[False]) < 0.82, cover
     assert min(cover[True]) >= 0.9, cover
     assert min(rmse) > 0.5 * sigma  # the estimates follow the error (the views share it): not a smoothing gain
+    # filled frames keep their calibrated band
+    assert filled_std[True].size > 0
+    np.testing.assert_array_equal(filled_std[True], filled_std[False])
