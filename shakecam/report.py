@@ -19,6 +19,10 @@ Sections and figure ids:
 - displacement per level (``fig-displacement-level-<level>``), one panel per view: measured
   samples, smoothed line, filled samples, +-2 sigma band where std columns exist, truth;
 - errors vs truth (``fig-truth-rmse``) and vs the LVDT (tables);
+- gap filling and uncertainty (tables): per tag the filled share, the model, its held-out
+  factor, the std's precision and accuracy parts and, with truth, RMSE and +-2 sigma
+  coverage of the smoothed and filled frames; the paper's virtual gap experiment
+  (metrics.json "gap_filling") against the paper's RTS RMSE;
 - sync (table per camera, audio / motion details from sync.json);
 - camera poses and reprojection errors (``fig-poses``);
 - modal identification: the record and segment (``fig-sysid-record``), Table 1 layout
@@ -489,6 +493,61 @@ def _section_errors(ctx: _Context) -> str:
     return "\n".join(parts)
 
 
+def _section_gap_filling(ctx: _Context) -> str:
+    from .fill import PAPER_RTS_RMSE_MM
+
+    m = ctx.json("metrics.json")
+    gf = (m or {}).get("gap_filling")
+    summ = ctx.json("stages/smooth/summary.json") or {}
+    if not gf and not summ:
+        return _missing("No gap-filling figures yet: run the smooth and metrics steps.")
+    parts = ['<p class="note">The fused track of each tag (view "fused"): smoothed where a view measured '
+             'it, filled where none did. Its std on measured frames is the smoother\'s precision in '
+             'quadrature with the level\'s accuracy term (the spread of the level\'s tags); on filled '
+             'frames, the model\'s std times its held-out factor c (docs/smoothing.md).</p>']
+    tags = (gf or {}).get("tags") or {}
+    st = summ.get("tags") or {}
+    ids = sorted({int(t) for t in tags} | {int(t) for t in st})
+    if ids:
+        rows = []
+        for t in ids:
+            rec, sx = tags.get(str(t)) or {}, ((st.get(str(t)) or {}).get("axes") or {}).get("x") or {}
+            sm, fl = rec.get("smoothed") or {}, rec.get("filled") or {}
+            ff = rec.get("filled_fraction", (st.get(str(t)) or {}).get("filled_fraction"))
+            acc = sx.get("accuracy_std_mm") or {}
+            rows.append([_e(ctx.label_of(t)), _fmt(None if ff is None else 100 * ff, 1), _e(sx.get("model") or "?"),
+                         _fmt(sx.get("gap_std_scale"), 2), _fmt(sx.get("mean_precision_smoothed_mm"), 4),
+                         _fmt(acc.get("median"), 4), _fmt(sx.get("mean_std_filled_mm"), 3),
+                         _fmt(sm.get("rmse_x_mm"), 3), _fmt(sm.get("coverage_2sigma_x"), 3),
+                         _fmt(fl.get("rmse_x_mm"), 3), _fmt(fl.get("coverage_2sigma_x"), 3)])
+        parts.append("<p>Per tag, X axis (coverage: share of frames whose &plusmn;2&sigma; band holds the truth; "
+                     "&ndash; without truth or without such frames):</p>" + _table(
+                         [[("tag", 1), ("filled (%)", 1), ("model", 1), ("c", 1), ("precision (mm)", 1),
+                           ("accuracy, median (mm)", 1), ("filled std (mm)", 1), ("smoothed RMSE (mm)", 1),
+                           ("smoothed coverage", 1), ("filled RMSE (mm)", 1), ("filled coverage", 1)]], rows))
+    vg = (gf or {}).get("virtual_gaps") or {}
+    masks = [k for k in ("medium", "severe") if (vg.get(k) or {}).get("n")]
+    if masks:
+        rows = [[_e(k), _fmt(vg[k].get("threshold_mm"), 1), _fmt(vg[k].get("n")), _e(vg[k].get("model") or "?"),
+                 _fmt(vg[k].get("rmse_mm")), _fmt(vg[k].get("max_abs_mm")), _fmt(vg[k].get("mean_std_mm")),
+                 _fmt(vg[k].get("coverage_2sigma")), _fmt(vg[k].get("gap_std_scale"), 2),
+                 _fmt(PAPER_RTS_RMSE_MM.get(k))] for k in masks]
+        win = vg.get("window_s") or []
+        where = (f"tag {_e(ctx.label_of(vg['tag_id']))}, {_e(vg.get('axis', 'x'))}, view {_e(vg.get('view', '?'))}"
+                 if "tag_id" in vg else "the uppermost level")
+        parts.append(f"<p>The paper's virtual gap experiment (section 5.3) on {where}: the peaks of "
+                     f"{_fmt(win[0], 2) if win else '?'}-{_fmt(win[1], 2) if len(win) > 1 else '?'} s masked (the paper's "
+                     f"fractions of the window), filled by the smooth step's own selection and calibration, scored "
+                     f"against {_e((vg[masks[0]].get('reference') or 'truth'))}:</p>" + _table(
+                         [[("mask", 1), ("threshold (mm)", 1), ("samples", 1), ("model", 1), ("RTS RMSE (mm)", 1),
+                           ("max |error| (mm)", 1), ("mean std (mm)", 1), ("&plusmn;2&sigma; coverage", 1), ("c", 1),
+                           ("paper RTS RMSE (mm)", 1)]], rows))
+    elif gf is not None:
+        parts.append(_missing("No virtual gap experiment in metrics.json (metrics.virtual_gaps off, or no "
+                              "multi-view track of the uppermost level)."))
+    return "\n".join(parts)
+
+
 def _section_sync(ctx: _Context) -> str:
     s = ctx.json("sync.json")
     if s is None:
@@ -745,6 +804,7 @@ _SECTIONS: list[tuple[str, str, Callable[[_Context], str]]] = [
     ("hit-miss", "Hit/miss table", _section_hitmiss),
     ("displacement", "Displacement time histories", _section_displacement),
     ("errors", "Errors against truth and LVDT", _section_errors),
+    ("gap-filling", "Gap filling and uncertainty", _section_gap_filling),
     ("sync", "Clock synchronisation", _section_sync),
     ("poses", "Camera poses and reprojection errors", _section_poses),
     ("modal", "Modal identification", _section_modal),

@@ -181,5 +181,18 @@ def make_results(tmp: Path, seed: int = 2, fused: bool = True, gap_fraction: flo
              "lvdt": lvdt_comparison(tb, xb, tl, xl, camp.rest_window_s),
              "truth": {"sync_error": sync_errors(sync, truth_sync),
                        "displacement_error": displacement_errors(disp, truth, n)}}
+        if fused:
+            from shakecam.fill import fill_metrics
+
+            m["gap_filling"] = fill_metrics(disp, truth)
+            # the virtual gap experiment's record as metrics.json holds it (its own run takes ~40 s)
+            m["gap_filling"]["virtual_gaps"] = {
+                "tag_id": 0, "view": "all", "axis": "x", "window_s": [6.0, 9.0],
+                "medium": {"threshold_mm": 8.1, "n": 22, "model": "wna+base", "rmse_mm": 0.11, "max_abs_mm": 0.21,
+                           "coverage_2sigma": 0.909, "mean_std_mm": 0.115, "gap_std_scale": 1.0,
+                           "reference": "truth"},
+                "severe": {"threshold_mm": 5.2, "n": 70, "model": "oscillators[5.2Hz]+base", "rmse_mm": 0.10,
+                           "max_abs_mm": 0.24, "coverage_2sigma": 0.957, "mean_std_mm": 0.1, "gap_std_scale": 1.14,
+                           "reference": "truth"}}
         write_json(m, res / "metrics.json")
     return campaign, res

@@ -42,8 +42,13 @@ def test_report_is_self_contained_with_every_section(report):
     # no external resources: every src/href is inline data or an in-page anchor
     for ref in re.findall(r'(?:src|href)="([^"]*)"', text):
         assert ref.startswith("data:image/png;base64,") or ref.startswith("#"), ref
-    for sid in ("summary", "detection-timeline", "hit-miss", "displacement", "errors", "sync", "poses", "modal"):
+    for sid in ("summary", "detection-timeline", "hit-miss", "displacement", "errors", "gap-filling", "sync", "poses",
+                "modal"):
         assert f'<section id="{sid}">' in text
+    # the gap-filling tables: per tag, and the virtual gaps against the paper's RTS RMSE
+    gap = text[text.index('<section id="gap-filling">'):text.index('<section id="sync">')]
+    assert "paper RTS RMSE (mm)" in gap and "<td>0.727</td>" in gap and "<td>1.640</td>" in gap
+    assert "smoothed coverage" in gap and "oscillators[5.2Hz]+base" in gap
     assert 'class="error"' not in text  # no section failed
     assert "MAC vs truth" in text and "GDD" in text  # Table 1 vs truth; Table 2 with the restored method
 
@@ -54,6 +59,7 @@ def test_report_sections_say_what_is_missing(tmp_path):
     _, results = make_results(tmp_path, fused=False, metrics=False)  # no modal.json, no metrics.json
     text = build_report(results).read_text()  # results alone: no campaign folder
     assert "No modal.json yet" in text and "No metrics.json yet" in text
+    assert "No gap-filling figures yet" in text
     assert 'class="error"' not in text
     assert "fig-detection-timeline-cam1" in figure_ids(text) and "fig-poses" in figure_ids(text)
 
