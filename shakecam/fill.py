@@ -1127,10 +1127,8 @@ def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list
                 return None
             others.append(CubicSpline(t[j][fin], d[j][fin], extrapolate=False)(t[i]))
             # tag j measured at tag i's instant: its nearest frame, within half a frame
-            k = np.clip(np.searchsorted(t[j], t[i]), 1, t[j].size - 1)
-            k = np.where(np.abs(t[j][k - 1] - t[i]) <= np.abs(t[j][k] - t[i]), k - 1, k)
-            step = float(np.median(np.diff(t[j]))) if t[j].size > 1 else np.inf
-            ok &= meas[j][k] & (np.abs(t[j][k] - t[i]) <= 0.5 * step)
+            k, dist = _nearest(t[j], t[i])
+            ok &= meas[j][k] & (dist <= 0.5 * float(np.median(np.diff(t[j]))))
         dev2 = (d[i] - np.mean(others, axis=0)) ** 2 * (n - 1) / n
         valid = ok & np.isfinite(dev2)
         any_ok |= bool(valid.any())
