@@ -53,8 +53,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shakecam import smooth  # noqa: E402
-from shakecam.fill import (PAPER_MASK_FRACTIONS, base_excitation_mean, peak_mask, rest_noise_mm2,  # noqa: E402
-                           select_and_fit)
+from shakecam.fill import (PAPER_MASK_FRACTIONS, PAPER_VIRTUAL_GAP_RMSE_MM, base_excitation_mean,  # noqa: E402
+                           peak_mask, rest_noise_mm2, select_and_fit)
 from shakecam.params import DEFAULT_PARAMS  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
@@ -62,7 +62,6 @@ log = logging.getLogger("bench_gapfill")
 
 FPS_HZ = 60000.0 / 1001.0
 EXPOSURE_S = 1.0 / 165.0
-PAPER = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.640}}
 PAPER_THRESHOLDS_MM = {"medium": 10.0, "severe": 15.0}
 
 
@@ -231,8 +230,9 @@ def format_table(tab: pd.DataFrame) -> str:
             ms = "-" if not np.isfinite(r["mean_std_mm"]) else f"{r['mean_std_mm']:.3f}"
             fitted = r["model"] if r["fitted"] == r["model"] else f"{r['model']} -> {r['fitted']}"
             lines.append(f"| {head} | {fitted} | {kf} | {rts} | {r['rts_max_abs_mm']:.3f} | {cov} | {ms} |")
-    lines.append("| paper (FE model) medium 12.22 % / severe 38.89 % | paper CV | 4.72 / 13.81 | 0.727 / 1.640 "
-                 "| - | - | - |")
+    p = PAPER_VIRTUAL_GAP_RMSE_MM
+    lines.append(f"| paper (FE model) medium 12.22 % / severe 38.89 % | paper CV | {p['medium']['kf']:.2f} / "
+                 f"{p['severe']['kf']:.2f} | {p['medium']['rts']:.3f} / {p['severe']['rts']:.3f} | - | - | - |")
     return "\n".join(lines)
 
 

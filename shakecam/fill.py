@@ -1511,8 +1511,8 @@ def _error_stats(e: np.ndarray, sd: np.ndarray) -> dict:
 #: excitation: 12.22 % / 38.89 % of its window. Thresholds by those fractions make the test
 #: comparable across structures of any amplitude (docs/smoothing.md).
 PAPER_MASK_FRACTIONS = {"medium": 0.1222, "severe": 0.3889}
-# the paper's RTS RMSE on its virtual gaps (section 5.3; its KF 4.72 / 13.81 mm): the reference of the report
-PAPER_RTS_RMSE_MM = {"medium": 0.727, "severe": 1.640}
+# the paper's KF and RTS RMSE on its virtual gaps (section 5.3): the reference of the report and the bench
+PAPER_VIRTUAL_GAP_RMSE_MM = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.640}}
 
 
 def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> tuple[np.ndarray, float]:

@@ -494,7 +494,7 @@ def _section_errors(ctx: _Context) -> str:
 
 
 def _section_gap_filling(ctx: _Context) -> str:
-    from .fill import PAPER_RTS_RMSE_MM
+    from .fill import PAPER_VIRTUAL_GAP_RMSE_MM
 
     m = ctx.json("metrics.json")
     gf = (m or {}).get("gap_filling")
@@ -531,14 +531,15 @@ def _section_gap_filling(ctx: _Context) -> str:
         rows = [[_e(k), _fmt(vg[k].get("threshold_mm"), 1), _fmt(vg[k].get("n")), _e(vg[k].get("model") or "?"),
                  _fmt(vg[k].get("rmse_mm")), _fmt(vg[k].get("max_abs_mm")), _fmt(vg[k].get("mean_std_mm")),
                  _fmt(vg[k].get("coverage_2sigma")), _fmt(vg[k].get("gap_std_scale"), 2),
-                 _fmt(PAPER_RTS_RMSE_MM.get(k))] for k in masks]
+                 _fmt((PAPER_VIRTUAL_GAP_RMSE_MM.get(k) or {}).get("rts"))] for k in masks]
         win = vg.get("window_s") or []
+        span = f"{_fmt(win[0], 2)}-{_fmt(win[1], 2)} s" if len(win) == 2 else "the window"
         where = (f"tag {_e(ctx.label_of(vg['tag_id']))}, {_e(vg.get('axis', 'x'))}, view {_e(vg.get('view', '?'))}"
                  if "tag_id" in vg else "the uppermost level")
         parts.append(f"<p>The paper's virtual gap experiment (section 5.3) on {where}: the peaks of "
-                     f"{_fmt(win[0], 2) if win else '?'}-{_fmt(win[1], 2) if len(win) > 1 else '?'} s masked (the paper's "
-                     f"fractions of the window), filled by the smooth step's own selection and calibration, scored "
-                     f"against {_e((vg[masks[0]].get('reference') or 'truth'))}:</p>" + _table(
+                     f"{span} masked (the paper's fractions of the window), filled by the smooth step's own "
+                     f"selection and calibration, scored against "
+                     f"{_e(vg[masks[0]].get('reference') or 'truth')}:</p>" + _table(
                          [[("mask", 1), ("threshold (mm)", 1), ("samples", 1), ("model", 1), ("RTS RMSE (mm)", 1),
                            ("max |error| (mm)", 1), ("mean std (mm)", 1), ("&plusmn;2&sigma; coverage", 1), ("c", 1),
                            ("paper RTS RMSE (mm)", 1)]], rows))
