@@ -111,16 +111,24 @@ def forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, kind: str, seed: 
 
 
 def virtual_gaps_per_roof_tag(campaign, disp, truth, window_s, sp) -> None:
-    top = max(tag.level for tag in campaign.tracked_tags.values())
-    print(f"\nvirtual gaps on the tags of level {top} (the axis that moves most, view 'all', against truth)")
+    vg = fill.virtual_gap_metrics(campaign, disp, window_s, sp, truth)
+    if not vg:
+        print("\nno multi-view series of the uppermost level: no virtual gaps")
+        return
+    level = vg["level"]
+    print(f"\nvirtual gaps on the tags of level {level['level']} (the axis that moves most, view 'all', against truth)")
     print("tag  mask     n  model                  RMSE (mm)  max (mm)  mean std (mm)  coverage  c")
-    for tid in sorted(t for t, tag in campaign.tracked_tags.items() if tag.level == top and t in truth):
-        vg = fill.virtual_gap_metrics(campaign, disp, window_s, sp, truth, tag_id=tid)
+    for tid, rec in vg["tags"].items():
         for name in fill.PAPER_MASK_FRACTIONS:
-            r = vg.get(name, {})
+            r = rec.get(name, {})
             if r.get("n"):
-                print(f"{tid:3d}  {name:7s} {r['n']:3d}  {r['model']:22s} {r['rmse_mm']:9.3f} {r['max_abs_mm']:9.3f} "
+                print(f"{tid:>3s}  {name:7s} {r['n']:3d}  {r['model']:22s} {r['rmse_mm']:9.3f} {r['max_abs_mm']:9.3f} "
                       f"{r['mean_std_mm']:14.3f} {r['coverage_2sigma']:9.3f}  {r['gap_std_scale']:.2f}")
+    for name in fill.PAPER_MASK_FRACTIONS:
+        r = level.get(name, {})
+        if r.get("n"):
+            print(f"all  {name:7s} {r['n']:3d}  {'(pooled, ' + str(r['n_tags']) + ' tags)':22s} {r['rmse_mm']:9.3f} "
+                  f"{r['max_abs_mm']:9.3f} {r['mean_std_mm']:14.3f} {r['coverage_2sigma']:9.3f}")
 
 
 def main(argv=None) -> int:

@@ -1629,24 +1629,41 @@ def _base_on(campaign: Campaign, displacement: pd.DataFrame, view: str, axis: in
     return _splined_mean(tracks, t)
 
 
-def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict,
-                        truth: dict | None = None, tag_id: int | None = None) -> dict:
-    """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
+def pool_virtual_gaps(records: list[dict]) -> dict:
+    """Several tags' :func:`virtual_gap_check` records of one mask pooled over their masked samples.
 
-    The series is the first tag of the uppermost level (or ``tag_id``), its multi-view rows
-    (view "all", else the first non-fused view with most rows), on the axis that moves most.
-    With ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
+    The tags of one floor are masked where the floor moves most, so their samples are of one
+    experiment; pooled, the coverage is a share of twice (three times ...) the samples of one
+    tag, which on a few correlated gaps is a coarse estimate (docs/smoothing.md).
+
+    Parameters
+    ----------
+    records : list of dict
+        Per tag, one mask's record (``n``, ``rmse_mm``, ``max_abs_mm``, ``coverage_2sigma``,
+        ``mean_std_mm``); records with ``n == 0`` are skipped.
 
     Returns
     -------
     dict
-        ``{"tag_id", "view", "axis", "window_s", "medium": {...}, "severe": {...}}``, or
-        ``{}`` when there is no usable series.
+        ``n`` (total), ``n_tags``, ``rmse_mm`` (over all samples), ``max_abs_mm``,
+        ``coverage_2sigma`` and ``mean_std_mm`` (sample-weighted means); ``{"n": 0}`` when
+        no record has samples.
     """
-    if not campaign.tracked_tags or len(window_s) != 2:
-        return {}
-    top = max(tag.level for tag in campaign.tracked_tags.values())
-    tid = min(t for t, tag in campaign.tracked_tags.items() if tag.level == top) if tag_id is None else int(tag_id)
+    recs = [r for r in records if r.get("n")]
+    if not recs:
+        return {"n": 0}
+    n = np.array([r["n"] for r in recs], float)
+    w = n / n.sum()
+    return {"n": int(n.sum()), "n_tags": len(recs),
+            "rmse_mm": float(np.sqrt(np.sum(w * np.array([r["rmse_mm"] for r in recs]) ** 2))),
+            "max_abs_mm": float(max(r["max_abs_mm"] for r in recs)),
+            "coverage_2sigma": float(np.sum(w * np.array([r["coverage_2sigma"] for r in recs]))),
+            "mean_std_mm": float(np.sum(w * np.array([r["mean_std_mm"] for r in recs])))}
+
+
+def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict, truth: dict | None,
+                      tid: int) -> dict:
+    """:func:`virtual_gap_check` on one tag's multi-view series ({} when it has none)."""
     d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
     d = d[d["view"] != FUSED_VIEW]
     if d.empty:
@@ -1666,4 +1683,44 @@ def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s
     res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=_base_on(campaign, displacement, view, a, t))
     log.info("smooth: virtual gaps on tag %d %s (%s): %s", tid, AXES[a], view,
              {k: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k, v in res.items()})
-    return {"tag_id": int(tid), "view": view, "axis": AXES[a], "window_s": [float(w) for w in window_s], **res}
+    return {"tag_id": int(tid), "view": view, "axis": AXES[a], **res}
+
+
+def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict,
+                        truth: dict | None = None, tag_id: int | None = None) -> dict:
+    """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
+
+    Each tag of the uppermost level (or ``tag_id`` alone) is checked on its multi-view rows
+    (view "all", else the first non-fused view with most rows), on the axis that moves most.
+    With ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
+
+    Returns
+    -------
+    dict
+        ``{"tag_id", "view", "axis", "window_s", "medium": {...}, "severe": {...}}`` of the
+        first tag with a usable series; with the whole level also ``"tags"`` (every tag's
+        record by id) and ``"level"`` (per mask, :func:`pool_virtual_gaps` of the tags).
+        ``{}`` when there is no usable series.
+    """
+    if not campaign.tracked_tags or len(window_s) != 2:
+        return {}
+    top = max(tag.level for tag in campaign.tracked_tags.values())
+    ids = (sorted(t for t, tag in campaign.tracked_tags.items() if tag.level == top) if tag_id is None
+           else [int(tag_id)])
+    per_tag = {}
+    for tid in ids:
+        rec = _tag_virtual_gaps(campaign, displacement, window_s, sp, truth, tid)
+        if rec:
+            per_tag[tid] = rec
+    if not per_tag:
+        return {}
+    first = per_tag[min(per_tag)]
+    out = {"tag_id": first["tag_id"], "view": first["view"], "axis": first["axis"],
+           "window_s": [float(w) for w in window_s],
+           **{k: v for k, v in first.items() if k not in ("tag_id", "view", "axis")}}
+    if tag_id is None:
+        masks = [k for k in first if isinstance(first[k], dict)]
+        out["tags"] = {str(t): r for t, r in per_tag.items()}
+        out["level"] = {"level": int(top), **{k: pool_virtual_gaps([r.get(k) or {} for r in per_tag.values()])
+                                              for k in masks}}
+    return out

@@ -160,7 +160,8 @@ DEFAULT_PARAMS: dict = {
         # mild / medium / severe seconds before resonance), or a list of [name, start_s, end_s]
         "windows": "auto",
         # the paper's virtual gap experiment on the uppermost level's measured motion in those
-        # windows (shakecam.fill.virtual_gap_metrics; ~40 s): gap_filling.virtual_gaps
+        # windows, every tag of that level and pooled (shakecam.fill.virtual_gap_metrics; ~40 s a tag):
+        # gap_filling.virtual_gaps
         "virtual_gaps": True,
     },
     "sysid": {

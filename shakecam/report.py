@@ -528,21 +528,38 @@ def _section_gap_filling(ctx: _Context) -> str:
     vg = (gf or {}).get("virtual_gaps") or {}
     masks = [k for k in ("medium", "severe") if (vg.get(k) or {}).get("n")]
     if masks:
-        rows = [[_e(k), _fmt(vg[k].get("threshold_mm"), 1), _fmt(vg[k].get("n")), _e(vg[k].get("model") or "?"),
-                 _fmt(vg[k].get("rmse_mm")), _fmt(vg[k].get("max_abs_mm")), _fmt(vg[k].get("mean_std_mm")),
-                 _fmt(vg[k].get("coverage_2sigma")), _fmt(vg[k].get("gap_std_scale"), 2),
-                 _fmt((PAPER_VIRTUAL_GAP_RMSE_MM.get(k) or {}).get("rts"))] for k in masks]
+        # every tag of the uppermost level (metrics.json "tags"; older files: the first tag), then the
+        # level's samples pooled
+        per_tag = vg.get("tags") or ({str(vg["tag_id"]): vg} if "tag_id" in vg else {"?": vg})
+        pooled = vg.get("level") or {}
+        rows = []
+        for k in masks:
+            paper = _fmt((PAPER_VIRTUAL_GAP_RMSE_MM.get(k) or {}).get("rts"))
+            for t, rec in per_tag.items():
+                r = rec.get(k) or {}
+                if not r.get("n"):
+                    continue
+                rows.append([_e(ctx.label_of(int(t)) if t.lstrip("-").isdigit() else t), _e(k),
+                             _fmt(r.get("threshold_mm"), 1), _fmt(r.get("n")), _e(r.get("model") or "?"),
+                             _fmt(r.get("rmse_mm")), _fmt(r.get("max_abs_mm")), _fmt(r.get("mean_std_mm")),
+                             _fmt(r.get("coverage_2sigma")), _fmt(r.get("gap_std_scale"), 2), paper])
+            p_ = pooled.get(k) or {}
+            if (p_.get("n_tags") or 0) > 1:
+                rows.append([f"level {_fmt(pooled.get('level'))}, pooled", _e(k), "&ndash;", _fmt(p_.get("n")),
+                             "&ndash;", _fmt(p_.get("rmse_mm")), _fmt(p_.get("max_abs_mm")),
+                             _fmt(p_.get("mean_std_mm")), _fmt(p_.get("coverage_2sigma")), "&ndash;", paper])
         win = vg.get("window_s") or []
         span = f"{_fmt(win[0], 2)}-{_fmt(win[1], 2)} s" if len(win) == 2 else "the window"
-        where = (f"tag {_e(ctx.label_of(vg['tag_id']))}, {_e(vg.get('axis', 'x'))}, view {_e(vg.get('view', '?'))}"
+        where = (f"the uppermost level's tags ({_e(vg.get('axis', 'x'))}, view {_e(vg.get('view', '?'))})"
                  if "tag_id" in vg else "the uppermost level")
         parts.append(f"<p>The paper's virtual gap experiment (section 5.3) on {where}: the peaks of "
                      f"{span} masked (the paper's fractions of the window), filled by the smooth step's own "
                      f"selection and calibration, scored against "
-                     f"{_e(vg[masks[0]].get('reference') or 'truth')}:</p>" + _table(
-                         [[("mask", 1), ("threshold (mm)", 1), ("samples", 1), ("model", 1), ("RTS RMSE (mm)", 1),
-                           ("max |error| (mm)", 1), ("mean std (mm)", 1), ("&plusmn;2&sigma; coverage", 1), ("c", 1),
-                           ("paper RTS RMSE (mm)", 1)]], rows))
+                     f"{_e(vg[masks[0]].get('reference') or 'truth')}. A tag's coverage is a share of a few "
+                     f"correlated gaps; the level's row pools its tags' samples:</p>" + _table(
+                         [[("tag", 1), ("mask", 1), ("threshold (mm)", 1), ("samples", 1), ("model", 1),
+                           ("RTS RMSE (mm)", 1), ("max |error| (mm)", 1), ("mean std (mm)", 1),
+                           ("&plusmn;2&sigma; coverage", 1), ("c", 1), ("paper RTS RMSE (mm)", 1)]], rows))
     elif gf is not None:
         parts.append(_missing("No virtual gap experiment in metrics.json (metrics.virtual_gaps off, or no "
                               "multi-view track of the uppermost level)."))

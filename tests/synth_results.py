@@ -194,5 +194,14 @@ def make_results(tmp: Path, seed: int = 2, fused: bool = True, gap_fraction: flo
                 "severe": {"threshold_mm": 5.2, "n": 70, "model": "oscillators[5.2Hz]+base", "rmse_mm": 0.10,
                            "max_abs_mm": 0.24, "coverage_2sigma": 0.957, "mean_std_mm": 0.1, "gap_std_scale": 1.14,
                            "reference": "truth"}}
+            vg = m["gap_filling"]["virtual_gaps"]
+            other = {"tag_id": 1, "view": "all", "axis": "x",
+                     "medium": {**vg["medium"], "coverage_2sigma": 1.0, "rmse_mm": 0.13},
+                     "severe": {**vg["severe"], "coverage_2sigma": 0.871, "model": "wnj+base"}}
+            vg["tags"] = {"0": {k: vg[k] for k in ("tag_id", "view", "axis", "medium", "severe")}, "1": other}
+            vg["level"] = {"level": 1, "medium": {"n": 44, "n_tags": 2, "rmse_mm": 0.1204, "max_abs_mm": 0.21,
+                                                   "coverage_2sigma": 0.9545, "mean_std_mm": 0.115},
+                           "severe": {"n": 140, "n_tags": 2, "rmse_mm": 0.10, "max_abs_mm": 0.24,
+                                      "coverage_2sigma": 0.914, "mean_std_mm": 0.1}}
         write_json(m, res / "metrics.json")
     return campaign, res

@@ -480,6 +480,27 @@ def test_virtual_gap_check_splits_the_error_against_truth():
         assert v["reference"] == "truth" and 0.0 <= v["coverage_2sigma"] <= 1.0
 
 
+def test_pool_virtual_gaps_weights_each_tag_by_its_samples():
+    """Two tags' records pooled equal the statistics over their samples taken together."""
+    from shakecam.fill import pool_virtual_gaps
+
+    rng = np.random.default_rng(2)
+    recs, e_all, s_all = [], [], []
+    for n in (22, 70):
+        e, sd = 0.1 * rng.standard_normal(n), 0.05 + 0.1 * rng.random(n)
+        recs.append({"n": n, "rmse_mm": float(np.sqrt(np.mean(e ** 2))), "max_abs_mm": float(np.max(np.abs(e))),
+                     "coverage_2sigma": float(np.mean(np.abs(e) <= 2 * sd)), "mean_std_mm": float(np.mean(sd))})
+        e_all.append(e), s_all.append(sd)
+    e, sd = np.concatenate(e_all), np.concatenate(s_all)
+    p = pool_virtual_gaps(recs + [{"n": 0}])
+    assert p["n"] == 92 and p["n_tags"] == 2
+    assert p["rmse_mm"] == pytest.approx(np.sqrt(np.mean(e ** 2)), rel=1e-12)
+    assert p["max_abs_mm"] == pytest.approx(np.max(np.abs(e)), rel=1e-12)
+    assert p["coverage_2sigma"] == pytest.approx(np.mean(np.abs(e) <= 2 * sd), rel=1e-12)
+    assert p["mean_std_mm"] == pytest.approx(np.mean(sd), rel=1e-12)
+    assert pool_virtual_gaps([{"n": 0}]) == {"n": 0}
+
+
 def test_gap_std_scale_conformal_needs_21_samples_to_narrow():
     """Under 21 held-out samples the 95.45 % quantile is unbounded: the band may widen, never narrow."""
     from types import SimpleNamespace

@@ -49,6 +49,9 @@ def test_report_is_self_contained_with_every_section(report):
     gap = text[text.index('<section id="gap-filling">'):text.index('<section id="sync">')]
     assert "paper RTS RMSE (mm)" in gap and "<td>0.727</td>" in gap and "<td>1.640</td>" in gap
     assert "smoothed coverage" in gap and "oscillators[5.2Hz]+base" in gap
+    # every tag of the uppermost level, and the level's samples pooled
+    assert "wnj+base" in gap and "<td>0.871</td>" in gap
+    assert "level 1, pooled" in gap and "<td>0.914</td>" in gap and "<td>0.955</td>" in gap
     assert 'class="error"' not in text  # no section failed
     assert "MAC vs truth" in text and "GDD" in text  # Table 1 vs truth; Table 2 with the restored method
 
