@@ -20,6 +20,7 @@ sync:
 measure:
   max_interp_gap_frames: 1
   min_views: 2
+  max_interp_sag_px: null
   exposure_correction: true
 smooth:
   views: [all, single]

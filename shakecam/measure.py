@@ -209,8 +209,6 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
     i1 = i0 + 1
     step_ok = np.diff(frame) <= max_gap_frames + 1  # (M-1,): sample j to j+1 close enough
     ok &= step_ok[i0]
-    # exact hits on the last sample
-    last = np.isclose(t_query, t_s[-1], atol=1e-9, rtol=0)
     ta, tb = t_s[i0], t_s[i1]
     w = np.where(tb > ta, (t_query - ta) / np.where(tb > ta, tb - ta, 1.0), 0.0)
     res = uv[i0] * (1 - w)[:, None] + uv[i1] * w[:, None]
@@ -234,14 +232,18 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
         stencil[use] = 2 * half
         done |= use
     out[ok] = res[ok]
-    out[last] = uv[-1]
+    # a query on a sample is that sample, whatever the gaps around it: the reference camera's own
+    # detection on the frame before a gap (blur drops the next frames at resonance) was dropped from
+    # every triangulation it belongs to, and a pair read the peak by another camera's linear chord
+    # instead (1.3-1.5 mm off at the demo's roof without restoration)
+    j = np.clip(np.searchsorted(t_s, t_query), 0, M - 1)
+    j = np.where((j > 0) & (np.abs(t_s[j - 1] - t_query) < np.abs(t_s[j] - t_query)), j - 1, j)
+    exact = np.abs(t_s[j] - t_query) < 1e-9
+    out[exact] = uv[j[exact]]
     if not return_order:
         return out
     order = np.zeros(len(t_query), np.int64)
     order[ok] = stencil[ok]
-    exact = np.zeros(len(t_query), bool)
-    exact[ok] = (np.abs(t_query[ok] - ta[ok]) < 1e-9) | (np.abs(t_query[ok] - tb[ok]) < 1e-9)
-    exact |= last
     order[exact] = EXACT_ORDER
     # a linear answer's error: the chord's sag, from the curvature at the nearest three samples
     lin = order == 2
@@ -267,11 +269,14 @@ def view_names(cameras: list[str]) -> list[tuple[str, tuple[str, ...]]]:
 
 def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel],
                             grid: pd.DataFrame, rest_window_s, *, max_gap_frames: int = 1,
-                            min_views: int = 2) -> pd.DataFrame:
+                            min_views: int = 2, max_interp_sag_px: float | None = None) -> pd.DataFrame:
     """DLT triangulation for every camera pair and for all cameras, on a common time grid.
 
     tracks: camera -> detections of tracked tags (tag_id, frame, time_s (reference clock), u, v).
     grid: rows (tag_id, time_s) at which to triangulate (the reference camera's time stamps).
+    max_interp_sag_px: a camera whose track is read at an instant by the linear rule with a sag
+    (:func:`interpolate_track`) above this (px) does not count in that instant's rows (None: every
+    reading counts, weighted in views of 3+ cameras).
     Returns displacement rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source, n_views,
     reprojection_px).
     """
@@ -295,6 +300,14 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
                 rest_px[ci] = np.median(uv_d[at_rest], axis=0)
             uv[ci], _, err_px[ci] = interpolate_track(t_d, d["frame"].to_numpy(), uv_d, tq, max_gap_frames,
                                                       return_order=True)
+            if max_interp_sag_px is not None:
+                # a chord across a peak (the track misses the frames on one side of the instant: blur at
+                # resonance) is millimetres off; in a pair it is half the row, and in "all" beside one
+                # exact view it still sets the depth, so such a reading does not count: the single views
+                # measure that instant at their own stamps
+                far = np.max(err_px[ci], axis=1) > float(max_interp_sag_px)
+                uv[ci][far] = np.nan
+                err_px[ci][far] = 0.0
         for vname, members in view_names(names):
             idx = [names.index(m) for m in members]
             sub = uv[idx]

@@ -12,7 +12,7 @@ import pytest
 
 from shakecam import clocks
 from shakecam.geometry import CameraModel, project_points
-from shakecam.measure import exposure_corrected, interpolate_track, multi_view_displacement, single_view_displacement, view_names
+from shakecam.measure import EXACT_ORDER, exposure_corrected, interpolate_track, multi_view_displacement, single_view_displacement, view_names
 
 
 def look_at(K, eye, target, dist=None):
@@ -74,6 +74,13 @@ def test_interpolate_track_is_exact_for_cubics_and_never_extrapolates():
     keep = np.r_[0:8, 11:20]
     out = interpolate_track(t[keep], frame[keep], uv[keep], np.array([t[9]]), max_gap_frames=1)
     assert np.all(np.isnan(out))
+    # ... but a query on a sample next to such a gap is that sample (on either side of it)
+    out, order, _ = interpolate_track(t[keep], frame[keep], uv[keep], np.array([t[7], t[11], t[19]]),
+                                      max_gap_frames=1, return_order=True)
+    np.testing.assert_array_equal(out, uv[[7, 11, 19]])
+    assert np.all(order == EXACT_ORDER)
+    lone = np.r_[0:3, 6, 10:20]  # a lone sample between two wide gaps
+    np.testing.assert_array_equal(interpolate_track(t[lone], frame[lone], uv[lone], np.array([t[6]]))[0], uv[6])
 
 
 def test_interpolate_track_keeps_resonance_peaks_between_frames():
@@ -211,6 +218,19 @@ def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     sharp = np.abs(both["time_s"] - t_k) > 0.1
     np.testing.assert_allclose(both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_w"],
                                both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_0"], atol=1e-9)
+    # with max_interp_sag_px the chord does not count at all: the pair has no row at the peak (its
+    # unweighted chord was off), "all" is cam1 + cam3, and the rows elsewhere are the same (but at the
+    # record's ends, read by the linear rule too)
+    assert abs(pair.loc[t_k, "x_mm"] - true) > 0.1
+    ds = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4), max_interp_sag_px=0.2)
+    pair_s = ds[ds["view"] == "cam1+cam2"].set_index("time_s")
+    all_s = ds[ds["view"] == "all"].set_index("time_s")
+    assert t_k not in pair_s.index and t_k in pair.index
+    assert all_s.loc[t_k, "n_views"] == 2 and abs(all_s.loc[t_k, "x_mm"] - true) < 0.02
+    assert abs(all_s.loc[t_k, "y_mm"]) < 0.05
+    same = ds.merge(disp, on=["time_s", "tag_id", "view"], suffixes=("_s", "_w"))
+    far = (np.abs(same["time_s"] - t_k) > 0.1) & (same["time_s"] > 0.1) & (same["time_s"] < 1.9)
+    np.testing.assert_allclose(same.loc[far, "x_mm_s"], same.loc[far, "x_mm_w"], atol=1e-9)
 
 
 def test_all_view_displacement_does_not_step_when_a_view_drops_out():
