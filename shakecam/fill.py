@@ -148,6 +148,9 @@ class _TagData:
         Cameras contributing at the grid instant.
     n_obs : (V,) int
         Used samples per view column.
+    measured_axes : (N, 3) bool
+        Per axis: some used view measures that axis at the grid instant (single views do not
+        measure the axis along the motion plane's normal). Default: ``measured`` on every axis.
     """
 
     grid_t: np.ndarray
@@ -158,6 +161,11 @@ class _TagData:
     measured: np.ndarray
     n_views: np.ndarray
     n_obs: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    measured_axes: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.measured_axes is None:
+            self.measured_axes = np.repeat(np.asarray(self.measured, bool)[:, None], 3, axis=1)
 
 
 def _nearest(grid_t: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -260,10 +268,12 @@ def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: l
     else:
         single_used = single_at
     measured_k = has_multi | single_used.any(axis=1)
+    # an axis that no single view measures (along the plane's normal) is a fill where only single views saw the tag
+    measured_axes = has_multi[:, None] | (single_used.any(axis=1)[:, None] & np.asarray(single_axes, bool)[None, :])
     n_views = np.where(has_multi, multi_nv.max(axis=1) if multi else 0, single_used.sum(axis=1)).astype("int64")
     n_obs = np.sum(np.isfinite(y[:, :, 0]) | np.isfinite(y[:, :, 2]), axis=0)
     return _TagData(grid_t=grid_t, stamps=stamps, grid_pos=grid_pos, y=y, fit=fit, measured=measured_k,
-                    n_views=n_views, n_obs=n_obs)
+                    n_views=n_views, n_obs=n_obs, measured_axes=measured_axes)
 
 
 def _rest_noise_mm2(measured: pd.DataFrame, tag_id: int, views: list[str], rest_window_s) -> np.ndarray:
@@ -1307,7 +1317,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             by_level.setdefault((campaign.tracked_tags[s[0]].level, s[1]), []).append(s)
         for members in by_level.values():
             acc = level_accuracy([data[s[0]].grid_t for s in members], [est_mean[s] for s in members],
-                                 [data[s[0]].measured for s in members], half)
+                                 [data[s[0]].measured_axes[:, s[1]] for s in members], half)
             for s, a_ in zip(members, acc or []):
                 accuracy[s] = a_
 
@@ -1327,14 +1337,15 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                 axes_doc[AXES[a]] = {"model": None, "reason": "fewer than 8 observed frames"}
                 continue
             res = by_series[s]
+            meas = td.measured_axes[:, a]  # this axis measured at the frame (a fill where not)
             # filled steps: the model's std times its held-out calibration (gap_std_scale)
-            est_std[s] = np.where(td.measured, est_std[s], est_std[s] * res.gap_std_scale)
+            est_std[s] = np.where(meas, est_std[s], est_std[s] * res.gap_std_scale)
             precision = est_std[s]
             if s in accuracy:
                 # measured frames: precision and accuracy, independent, in quadrature. Filled frames
                 # keep their calibrated band: its held-out scores are against measurements, so each
                 # already holds a measurement's own error
-                est_std[s] = np.where(td.measured, np.sqrt(est_std[s] ** 2 + accuracy[s] ** 2), est_std[s])
+                est_std[s] = np.where(meas, np.sqrt(est_std[s] ** 2 + accuracy[s] ** 2), est_std[s])
             vals[:, a], sds[:, a] = est_mean[s], est_std[s]
             prm = models[series.index(s)].with_params(r_mm2=r_used[s]).to_dict()
             axes_doc[AXES[a]] = {
@@ -1349,10 +1360,12 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                 "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},
                 "rest_r_mm2_per_view": {v: (None if np.isnan(rest_r[tid][j, a]) else float(rest_r[tid][j, a]))
                                         for j, v in enumerate(view_cols)},
-                "mean_std_filled_mm": float(np.mean(est_std[s][~td.measured])) if (~td.measured).any() else None,
-                "mean_std_smoothed_mm": float(np.mean(est_std[s][td.measured])) if td.measured.any() else None,
+                "mean_std_filled_mm": float(np.mean(est_std[s][~meas])) if (~meas).any() else None,
+                "mean_std_smoothed_mm": float(np.mean(est_std[s][meas])) if meas.any() else None,
+                # frames where the tag was measured but not this axis (single views only, normal axis)
+                "n_filled_axis_only": int(np.sum(td.measured & ~meas)),
                 # the smoother's own (noise-only) std on measured frames, and the level's accuracy term
-                "mean_precision_smoothed_mm": (float(np.mean(precision[td.measured])) if td.measured.any()
+                "mean_precision_smoothed_mm": (float(np.mean(precision[meas])) if meas.any()
                                                else None),
                 "accuracy_std_mm": _spread(accuracy.get(s)),
             }

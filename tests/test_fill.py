@@ -242,6 +242,33 @@ def test_summary_json(smoothed):
     assert r["all"] < r["cam1"] and r["all"] < r["cam2"]
 
 
+def test_an_axis_no_view_measured_is_a_fill(smoothed):
+    """y (the plane normal) is measured by the multi-view rows only: on a frame that only single
+    views saw, its std is the calibrated fill's band, not a measured sample's."""
+    camp, res, info, params, out = smoothed
+    df = read_parquet(out)
+    s = read_json(smooth_summary_path(res))
+    n_only = 0
+    for tid in TRUTH:
+        g = df[(df["view"] == FUSED_VIEW) & (df["tag_id"] == tid)].sort_values("time_s")
+        multi = np.isin(np.round(g["time_s"].to_numpy(), 9),
+                        np.round(df[(df["view"] == "all") & (df["tag_id"] == tid)]["time_s"].to_numpy(), 9))
+        only_single = (g["source"].to_numpy() == "smoothed") & ~multi
+        axes = s["tags"][str(tid)]["axes"]
+        assert axes["y"]["n_filled_axis_only"] == int(only_single.sum())
+        assert axes["x"]["n_filled_axis_only"] == 0 and axes["z"]["n_filled_axis_only"] == 0
+        n_only += int(only_single.sum())
+        # the summary's filled / smoothed std of y count those frames as fills
+        ys, fill_y = g["y_std_mm"].to_numpy(), ~multi
+        assert axes["y"]["mean_std_filled_mm"] == pytest.approx(np.mean(ys[fill_y]), rel=1e-9)
+        assert axes["y"]["mean_std_smoothed_mm"] == pytest.approx(np.mean(ys[multi]), rel=1e-9)
+        fill_x = g["source"].to_numpy() == "filled"
+        assert axes["x"]["mean_std_filled_mm"] == pytest.approx(np.mean(g["x_std_mm"].to_numpy()[fill_x]), rel=1e-9)
+        if only_single.sum() >= 3:  # wider there than where the triangulation measured y
+            assert np.median(ys[only_single]) > np.median(ys[multi])
+    assert n_only >= 3  # the fixture's blur misses leave single-view-only frames
+
+
 def test_deterministic_bytes(smoothed, tmp_path):
     camp, res, info, params, out = smoothed
     camp2, res2, _ = write_synthetic_results(tmp_path, TRUTH, N_FRAMES)
