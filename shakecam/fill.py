@@ -60,7 +60,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +72,7 @@ from .campaign import Campaign, load_campaign
 from .errors import CampaignError
 from .io import read_json, read_parquet, write_json, write_parquet
 from .measure import interpolate_track
+from .measure import nearest_sample as _nearest
 
 log = logging.getLogger(__name__)
 
@@ -150,7 +151,7 @@ class _TagData:
         Used samples per view column.
     measured_axes : (N, 3) bool
         Per axis: some used view measures that axis at the grid instant (single views do not
-        measure the axis along the motion plane's normal). Default: ``measured`` on every axis.
+        measure the axis along the motion plane's normal).
     """
 
     grid_t: np.ndarray
@@ -160,20 +161,8 @@ class _TagData:
     fit: np.ndarray
     measured: np.ndarray
     n_views: np.ndarray
-    n_obs: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
-    measured_axes: np.ndarray | None = None
-
-    def __post_init__(self):
-        if self.measured_axes is None:
-            self.measured_axes = np.repeat(np.asarray(self.measured, bool)[:, None], 3, axis=1)
-
-
-def _nearest(grid_t: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Index (M,) of the nearest grid instant to each t (M,) and |t - grid| (M,) (s)."""
-    j = np.clip(np.searchsorted(grid_t, t), 1, len(grid_t) - 1)
-    left = np.abs(t - grid_t[j - 1]) <= np.abs(grid_t[j] - t)
-    k = np.where(left, j - 1, j)
-    return k, np.abs(t - grid_t[k])
+    n_obs: np.ndarray
+    measured_axes: np.ndarray
 
 
 def _frame_numbers(t: np.ndarray) -> np.ndarray:

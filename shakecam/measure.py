@@ -30,6 +30,7 @@ __all__ = [
     "multi_view_displacement",
     "exposure_corrected",
     "interpolate_track",
+    "nearest_sample",
     "view_names",
 ]
 
@@ -176,6 +177,15 @@ EXACT_ORDER = 99  # interpolate_track's order for a query on a sample (no interp
 DETECTION_NOISE_PX = 0.1
 
 
+def nearest_sample(t_s: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Index (M,) of the nearest of the increasing times ``t_s`` (at least 2) to each of ``t`` (M,),
+    and the distance ``|t - t_s[k]|`` (M,), s."""
+    j = np.clip(np.searchsorted(t_s, t), 1, len(t_s) - 1)
+    left = np.abs(t - t_s[j - 1]) <= np.abs(t_s[j] - t)
+    k = np.where(left, j - 1, j)
+    return k, np.abs(t - t_s[k])
+
+
 def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_query: np.ndarray,
                       max_gap_frames: int = 1, return_order: bool = False):
     """Image positions of one tag at other instants, by 6-point (else 4-point, else linear) Lagrange interpolation.
@@ -236,9 +246,8 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
     # detection on the frame before a gap (blur drops the next frames at resonance) was dropped from
     # every triangulation it belongs to, and a pair read the peak by another camera's linear chord
     # instead (1.3-1.5 mm off at the demo's roof without restoration)
-    j = np.clip(np.searchsorted(t_s, t_query), 0, M - 1)
-    j = np.where((j > 0) & (np.abs(t_s[j - 1] - t_query) < np.abs(t_s[j] - t_query)), j - 1, j)
-    exact = np.abs(t_s[j] - t_query) < 1e-9
+    j, dist = nearest_sample(t_s, t_query)
+    exact = dist < 1e-9
     out[exact] = uv[j[exact]]
     if not return_order:
         return out
