@@ -16,9 +16,7 @@ after the end of the excitation (``--split-s``, default 17.0 s for the demo). Ab
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
@@ -29,17 +27,11 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from bench_demo import run  # noqa: E402  (the shakecam command line, exits on failure)
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.evaluate import load_truth_motion  # noqa: E402
 from shakecam.fill import fill_metrics  # noqa: E402
 from shakecam.params import load_params  # noqa: E402
-
-
-def shakecam(*args: str) -> None:
-    r = subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=REPO,
-                       env={**os.environ, "PYTHONPATH": str(REPO)})
-    if r.returncode != 0:
-        sys.exit(f"failed: shakecam {' '.join(args)}")
 
 
 def main() -> int:
@@ -80,7 +72,7 @@ def main() -> int:
     p = a.out / "params.yaml"
     p.write_text(yaml.safe_dump(params))
     for step in ("restore", "measure", "smooth"):
-        shakecam(step, str(campaign_dir), "--out", str(results), "--params", str(p))
+        run(step, str(campaign_dir), "--out", str(results), "--params", str(p))
 
     disp = pd.read_parquet(results / "displacement.parquet")
     truth = load_truth_motion(campaign.truth_dir)

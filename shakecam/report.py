@@ -530,7 +530,7 @@ def _section_gap_filling(ctx: _Context) -> str:
     if masks:
         # every tag of the uppermost level (metrics.json "tags"; older files: the first tag), then the
         # level's samples pooled
-        per_tag = vg.get("tags") or ({str(vg["tag_id"]): vg} if "tag_id" in vg else {"?": vg})
+        per_tag = vg.get("tags") or {str(vg["tag_id"]): vg}
         pooled = vg.get("level") or {}
         rows = []
         for k in masks:
@@ -539,7 +539,7 @@ def _section_gap_filling(ctx: _Context) -> str:
                 r = rec.get(k) or {}
                 if not r.get("n"):
                     continue
-                rows.append([_e(ctx.label_of(int(t)) if t.lstrip("-").isdigit() else t), _e(k),
+                rows.append([_e(ctx.label_of(int(t))), _e(k),
                              _fmt(r.get("threshold_mm"), 1), _fmt(r.get("n")), _e(r.get("model") or "?"),
                              _fmt(r.get("rmse_mm")), _fmt(r.get("max_abs_mm")), _fmt(r.get("mean_std_mm")),
                              _fmt(r.get("coverage_2sigma")), _fmt(r.get("gap_std_scale"), 2), paper])
@@ -550,8 +550,7 @@ def _section_gap_filling(ctx: _Context) -> str:
                              _fmt(p_.get("mean_std_mm")), _fmt(p_.get("coverage_2sigma")), "&ndash;", paper])
         win = vg.get("window_s") or []
         span = f"{_fmt(win[0], 2)}-{_fmt(win[1], 2)} s" if len(win) == 2 else "the window"
-        where = (f"the uppermost level's tags ({_e(vg.get('axis', 'x'))}, view {_e(vg.get('view', '?'))})"
-                 if "tag_id" in vg else "the uppermost level")
+        where = f"the uppermost level's tags ({_e(vg.get('axis', 'x'))}, view {_e(vg.get('view', '?'))})"
         parts.append(f"<p>The paper's virtual gap experiment (section 5.3) on {where}: the peaks of "
                      f"{span} masked (the paper's fractions of the window), filled by the smooth step's own "
                      f"selection and calibration, scored against "
