@@ -149,6 +149,15 @@ stages:
       outs:
         - data/campaigns/${key}
 
+  lab-import:
+    foreach: ${lab.imported}
+    do:
+      cmd: rm -rf data/campaigns/${key} && cp -R ${item} data/campaigns/${key} && chmod -R u+w data/campaigns/${key}
+      deps:
+        - ${item}
+      outs:
+        - data/campaigns/${key}
+
   lab-detect:
     foreach: ${lab.campaigns}
     do:

@@ -50,6 +50,8 @@ smooth:
   calibration_phase_tolerance: 0.3
   calibration_max_periods: null
   calibration_replicates: 1
+  calibration_min_samples: 21
+  calibration_max_replicates: 8
   calibration_forcing_ratio: 2.0
   calibration_context_periods: null
   gap_std_scale_relative: true
@@ -114,4 +116,8 @@ lab:
   simulated:
     smoke-s0: {scenario: smoke, seed: 0}
     rolling-s0: {scenario: rolling, seed: 0}
-  campaigns: [smoke-s0, rolling-s0]
+  # campaigns made elsewhere, copied in from git: an independent simulator's 4 s campaign (2 stories,
+  # 640x360 at 30 fps, audio offset and drift), so its figures are tracked beside ours
+  imported:
+    tiny-independent: tests/data/tiny-independent
+  campaigns: [smoke-s0, rolling-s0, tiny-independent]

@@ -639,9 +639,16 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     ctx = int(round(float(ctx_p) * half)) if ctx_p and tol > 0 else 0
     held_c, ctx_c = [held], [np.zeros_like(held)]
     if calibrate and (tol > 0 or len(cands) == 1 or max_d is not None or n_rep > 1):
-        runs_c = [[gap_matched_runs(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b], phase_tolerance=tol,
-                                    half_window=half, max_distance_samples=max_d, context_half_width=ctx)
-                   for b in range(B)] for i in range(n_rep)]
+        def draw(i: int) -> list:
+            return [gap_matched_runs(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b], phase_tolerance=tol,
+                                     half_window=half, max_distance_samples=max_d, context_half_width=ctx)
+                    for b in range(B)]
+        runs_c = [draw(0)]
+        # a short record holds out few samples per set (the 4 s lab campaigns: 9-11 in 2-5 runs), and
+        # with fewer than 3 runs left by the guards the model's own band stayed (2x too narrow on
+        # an independent simulator's 4 s campaign): more sets until the 95.45 % conformal rank exists
+        n_rep = max(n_rep, _calibration_sets([hb for hb, _ in runs_c[0]], sp))
+        runs_c += [draw(i) for i in range(1, n_rep)]
         held_c = [np.array([hb for hb, _ in rc]) for rc in runs_c]
         ctx_c = [np.array([cb for _, cb in rc]) for rc in runs_c]
     results: list = [None] * B
@@ -673,6 +680,18 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     log.info("smooth: std scale on filled steps (held-out calibration) %s",
              np.round([r.gap_std_scale for r in results], 3).tolist())
     return results, [{k + v: float(scores[(v, k)][b]) for v, k in cands} if scores else {} for b in range(B)]
+
+
+def _calibration_sets(held: list[np.ndarray], sp: dict) -> int:
+    """Held-out sets for the calibration: enough that each series holds out at least
+    ``smooth.calibration_min_samples`` (the split-conformal 95.45 % quantile needs 21),
+    at most ``smooth.calibration_max_replicates``; 1 when off (null) or nothing is held out."""
+    need, cap = sp.get("calibration_min_samples"), sp.get("calibration_max_replicates")
+    counts = [int(np.sum(h)) for h in held if np.any(h)]
+    if not need or not counts:
+        return 1
+    sets = int(np.ceil(float(need) / min(counts)))
+    return int(np.clip(sets, 1, int(cap) if cap else sets))
 
 
 def _spread(profile: np.ndarray | None) -> dict | None:

@@ -144,6 +144,10 @@ DEFAULT_PARAMS: dict = {
         # confined near the demo's gaps they under-covered (docs/smoothing.md)
         "calibration_max_periods": None,
         "calibration_replicates": 1,
+        # ... and more sets where one holds out fewer than this many samples of a series (short
+        # records), up to calibration_max_replicates (null: calibration_replicates sets)
+        "calibration_min_samples": 21,
+        "calibration_max_replicates": 8,
         # ... and, for fits with a forcing profile, only runs whose forcing level is within this
         # factor of the gaps' 5-95 % range (null: any; fill._runs_forced_like_the_gaps)
         "calibration_forcing_ratio": 2.0,

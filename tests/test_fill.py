@@ -759,3 +759,46 @@ def test_fused_std_carries_the_level_accuracy(tmp_path):
     # filled frames keep their calibrated band
     assert filled_std[True].size > 0
     np.testing.assert_array_equal(filled_std[True], filled_std[False])
+
+
+def test_short_record_calibrates_on_enough_held_out_samples(monkeypatch):
+    """A 4 s record at 30 fps holds out about 12 samples per set: more sets are drawn (each a
+    refit) until the calibration sees the 21 samples the conformal rank needs; a long record
+    keeps one set. With fewer than 3 runs left by the guards the model's own band used to stay
+    (on an independent simulator's 4 s campaign it covered 0.59 / 0.67 of the virtual gaps)."""
+    from shakecam import fill
+
+    seen = []
+    real = fill.gap_std_scale
+
+    def spy(y_mm, fit, held, sp, half_window=None):
+        seen.append([np.asarray(h, bool) for h in held])
+        return real(y_mm, fit, held, sp, half_window=half_window)
+
+    monkeypatch.setattr(fill, "gap_std_scale", spy)
+    sp = merge_params(None)["smooth"]
+    rng = np.random.default_rng(3)
+
+    def record(seconds):
+        t = np.arange(int(seconds * FPS)) / FPS
+        y = 20.0 * np.sin(2 * np.pi * 4.0 * t) * np.minimum(t / 2.0, 1.0) + rng.normal(0, 0.03, t.size)
+        gaps = (np.abs(y) > 17.0) & (t > 2.0)
+        gaps &= np.r_[True, ~gaps[:-1]]  # single-sample gaps at the peaks
+        return t, np.where(gaps, np.nan, y)
+
+    for seconds, sets in ((4.0, None), (40.0, 1)):
+        seen.clear()
+        t, y = record(seconds)
+        fill.select_and_fit(t, y[None], ["oscillators"], [4.0], sp)
+        (helds,) = seen
+        per_set = [int(h.sum()) for h in helds]
+        assert all(not np.any(h & ~np.isfinite(y)) for h in helds)  # held out of observed samples only
+        if sets is None:
+            assert len(helds) > 1 and per_set[0] < 21 <= sum(per_set), per_set
+            assert len(helds) == int(np.ceil(21 / per_set[0]))
+        else:
+            assert len(helds) == sets and per_set[0] >= 21, per_set
+    seen.clear()
+    t, y = record(4.0)
+    fill.select_and_fit(t, y[None], ["oscillators"], [4.0], {**sp, "calibration_min_samples": None})
+    assert len(seen[0]) == 1

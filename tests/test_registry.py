@@ -53,9 +53,12 @@ def test_registry_lists_campaigns_the_stages_can_find():
 
     for name, spec in lab["simulated"].items():
         assert spec["scenario"] in SCENARIOS, name
+    for name, src in lab.get("imported", {}).items():
+        assert (REPO / src / "campaign.yaml").is_file(), name  # copied in from git
     for name in lab["campaigns"]:
-        # simulated here, or a campaign added to DVC by hand (data/campaigns/NAME.dvc)
-        assert name in lab["simulated"] or (REPO / "data" / "campaigns" / f"{name}.dvc").is_file(), name
+        # simulated here, imported from git, or a campaign added to DVC by hand (data/campaigns/NAME.dvc)
+        assert (name in lab["simulated"] or name in lab.get("imported", {})
+                or (REPO / "data" / "campaigns" / f"{name}.dvc").is_file()), name
 
 
 def test_pipeline_params_ignore_the_registry_section():
@@ -79,3 +82,5 @@ def test_dvc_expands_one_stage_per_campaign_and_step():
             assert f"lab-{step}@{c}" in names
     for c in params["lab"]["simulated"]:
         assert f"lab-simulate@{c}" in names
+    for c in params["lab"].get("imported", {}):
+        assert f"lab-import@{c}" in names
