@@ -20,7 +20,7 @@ sync:
 measure:
   max_interp_gap_frames: 1
   min_views: 2
-  max_interp_sag_px: null
+  max_interp_error_px: 0.2
   exposure_correction: true
 smooth:
   views: [all, single]

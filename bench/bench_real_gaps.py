@@ -1,7 +1,7 @@
 """Gap filling on real gaps: the smooth step on a campaign's detections without restoration.
 
     .venv/bin/python bench/bench_real_gaps.py [--campaign demo] [--out /tmp/shakecam-real-gaps]
-                                              [--set measure.max_interp_sag_px=0.2 ...]
+                                              [--set measure.max_interp_error_px=0.2 ...]
 
 The demo's restoration recovers every frame, so its fused rows have no filled frame and
 metrics.json's ``gap_filling.all.filled`` is empty. Here the detections of a finished run

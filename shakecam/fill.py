@@ -152,6 +152,9 @@ class _TagData:
     measured_axes : (N, 3) bool
         Per axis: some used view measures that axis at the grid instant (single views do not
         measure the axis along the motion plane's normal).
+    plane : (N, 3) float
+        On the axes single views do not measure: their value at the grid instant (the motion
+        plane's constraint, mean over the cameras that saw the tag there), NaN elsewhere.
     """
 
     grid_t: np.ndarray
@@ -163,6 +166,7 @@ class _TagData:
     n_views: np.ndarray
     n_obs: np.ndarray
     measured_axes: np.ndarray
+    plane: np.ndarray
 
 
 def _frame_numbers(t: np.ndarray) -> np.ndarray:
@@ -206,6 +210,7 @@ def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: l
     single_at = np.zeros((N, len(single)), dtype=bool)
     interp_fill = np.full((N, 3), np.nan)
     exact_fill = np.full((N, 3), np.nan)
+    plane_sum, plane_n = np.zeros((N, 3)), np.zeros((N, 3))
     for j, cam in enumerate(single):
         g = d[d["view"] == cam].sort_values("time_s", kind="stable")
         g = g[np.isfinite(g["x_mm"].to_numpy(float))]
@@ -213,9 +218,13 @@ def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: l
             continue
         t = g["time_s"].to_numpy(float)
         xyz = g[cols].to_numpy(float, copy=True)
-        xyz[:, ~single_axes] = np.nan
         k, dist = _nearest(grid_t, t)
         assoc = dist <= 0.5 * period
+        # the axes a single view does not measure: its value there is the plane's constraint
+        normal_ax = np.isfinite(xyz) & ~np.asarray(single_axes, bool)[None, :]
+        np.add.at(plane_sum, k[assoc], np.where(normal_ax, xyz, 0.0)[assoc])
+        np.add.at(plane_n, k[assoc], normal_ax[assoc].astype(float))
+        xyz[:, ~single_axes] = np.nan
         single_at[k[assoc], j] = True
         keep = assoc.copy()
         if single_mode == "gaps":
@@ -261,8 +270,35 @@ def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: l
     measured_axes = has_multi[:, None] | (single_used.any(axis=1)[:, None] & np.asarray(single_axes, bool)[None, :])
     n_views = np.where(has_multi, multi_nv.max(axis=1) if multi else 0, single_used.sum(axis=1)).astype("int64")
     n_obs = np.sum(np.isfinite(y[:, :, 0]) | np.isfinite(y[:, :, 2]), axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        plane = np.where(plane_n > 0, plane_sum / np.maximum(plane_n, 1), np.nan)
     return _TagData(grid_t=grid_t, stamps=stamps, grid_pos=grid_pos, y=y, fit=fit, measured=measured_k,
-                    n_views=n_views, n_obs=n_obs, measured_axes=measured_axes)
+                    n_views=n_views, n_obs=n_obs, measured_axes=measured_axes, plane=plane)
+
+
+def _plane_beyond_span(td: _TagData, axis: int, mean: np.ndarray, std: np.ndarray) -> int:
+    """Frames before the first or after the last that measured ``axis`` (one along the plane's
+    normal, which only multi-view rows measure) but that single views saw: there the estimate is
+    the plane's constraint, with the axis' spread about it as its std. In place; returns the count.
+
+    A smoother extrapolates such an axis from the last multi-view rows, and at a record's end those
+    are the worst (the other cameras read by the 4-point or linear rule, depth from a fraction of a
+    pixel): on an independent simulator's 4 s campaign the roof's y went 13 mm off over 4 frames,
+    with a std of 1.3 mm. The single views' plane constraint is what they measure there; how far
+    the tag leaves the plane is known from the frames that measured the axis.
+    """
+    idx = np.flatnonzero(td.measured_axes[:, axis])
+    frames = np.arange(td.grid_t.size)
+    on = np.isfinite(td.plane[:, axis])
+    beyond = on & ((frames < idx[0]) | (frames > idx[-1]))
+    if not beyond.any():
+        return 0
+    both = td.measured_axes[:, axis] & on & np.isfinite(td.fit[:, axis])
+    dev = (td.fit[both, axis] - td.plane[both, axis]) if both.any() else td.fit[idx, axis] - np.nanmean(td.fit[idx, axis])
+    spread = float(np.sqrt(np.nanmean(dev ** 2)))
+    mean[beyond] = td.plane[beyond, axis]
+    std[beyond] = spread
+    return int(beyond.sum())
 
 
 def _rest_noise_mm2(measured: pd.DataFrame, tag_id: int, views: list[str], rest_window_s) -> np.ndarray:
@@ -1348,6 +1384,9 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             meas = td.measured_axes[:, a]  # this axis measured at the frame (a fill where not)
             # filled steps: the model's std times its held-out calibration (gap_std_scale)
             est_std[s] = np.where(meas, est_std[s], est_std[s] * res.gap_std_scale)
+            n_plane = 0
+            if not single_axes[a] and meas.any():
+                n_plane = _plane_beyond_span(td, a, est_mean[s], est_std[s])
             precision = est_std[s]
             if s in accuracy:
                 # measured frames: precision and accuracy, independent, in quadrature. Filled frames
@@ -1372,6 +1411,9 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                 "mean_std_smoothed_mm": float(np.mean(est_std[s][meas])) if meas.any() else None,
                 # frames where the tag was measured but not this axis (single views only, normal axis)
                 "n_filled_axis_only": int(np.sum(td.measured & ~meas)),
+                # ... of which before the first or after the last frame that measured it: the plane's
+                # constraint, not the model's extrapolation (_plane_beyond_span)
+                "n_plane_constraint": n_plane,
                 # the smoother's own (noise-only) std on measured frames, and the level's accuracy term
                 "mean_precision_smoothed_mm": (float(np.mean(precision[meas])) if meas.any()
                                                else None),

@@ -203,8 +203,9 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
     was a -0.1..-0.25 % scale error of every multi-view displacement at the peaks.
     Returns (Q, 2) with NaN where no answer; with ``return_order`` also (Q,) the points of
     each answer's stencil (6, 4, 2: linear; :data:`EXACT_ORDER` on a sample; 0: none) and
-    (Q, 2) the size of a linear answer's error, ``(t - t_a)(t_b - t) |u''| / 2`` with ``u''``
-    the track's second difference at the nearest samples (0 for the other answers).
+    (Q, 2) the size of a 2- or 4-point answer's error, Lagrange's remainder with the derivative
+    from the divided difference over the stencil and the next sample (for the linear rule the
+    chord's sag ``(t - t_a)(t_b - t) |u''| / 2``; 0 for the other answers).
     """
     out = np.full((len(t_query), 2), np.nan)
     if len(t_s) < 2:
@@ -254,17 +255,27 @@ def interpolate_track(t_s: np.ndarray, frame: np.ndarray, uv: np.ndarray, t_quer
     order = np.zeros(len(t_query), np.int64)
     order[ok] = stencil[ok]
     order[exact] = EXACT_ORDER
-    # a linear answer's error: the chord's sag, from the curvature at the nearest three samples
-    lin = order == 2
+    # the error of a 2- or 4-point answer: Lagrange's remainder, prod(t - t_i) f^(P)(xi) / P!, with
+    # f^(P) / P! the P-th divided difference over the stencil and its nearest other sample (for the
+    # linear rule the chord's sag, (t - t_a)(t_b - t) |u''| / 2). The 6-point rule's is left at 0:
+    # 0.02 % of the amplitude at 60 fps, 0.17 % at 30 fps (4 Hz), against 1.2 % for the 4-point rule
     err = np.zeros_like(out)
-    if lin.any() and M >= 3:
-        j = np.clip(np.where(i0 >= 1, i0 - 1, i0), 0, M - 3)[lin]  # nodes j, j+1, j+2 around the interval
-        t0, t1, t2 = t_s[j], t_s[j + 1], t_s[j + 2]
+    for P, first in ((2, i0), (4, i0 - 1)):
+        sel = order == P
+        if not sel.any() or M < P + 1:
+            continue
+        lo = first[sel]
+        # the extra node: the sample before the stencil, else the one after it
+        lo = np.clip(np.where(lo >= 1, lo - 1, lo), 0, M - P - 1)
+        nodes = lo[:, None] + np.arange(P + 1)[None, :]  # (S, P + 1), increasing
+        tn, dd = t_s[nodes], uv[nodes].astype(float)  # (S, P + 1), (S, P + 1, 2)
         with np.errstate(divide="ignore", invalid="ignore"):
-            curv = 2.0 * ((uv[j + 2] - uv[j + 1]) / (t2 - t1)[:, None] - (uv[j + 1] - uv[j]) / (t1 - t0)[:, None]) \
-                / (t2 - t0)[:, None]
-        sag = 0.5 * ((t_query - ta) * (tb - t_query))[lin][:, None] * np.abs(curv)
-        err[lin] = np.where(np.isfinite(sag), sag, 0.0)
+            for k in range(1, P + 1):  # Newton's divided differences, in place
+                dd[:, :P + 1 - k] = (dd[:, 1:P + 2 - k] - dd[:, :P + 1 - k]) / (tn[:, k:] - tn[:, :P + 1 - k])[..., None]
+            st = first[sel][:, None] + np.arange(P)[None, :]  # the stencil's own nodes
+            w = np.abs(np.prod(t_query[sel][:, None] - t_s[st], axis=1))
+            e = w[:, None] * np.abs(dd[:, 0])
+        err[sel] = np.where(np.isfinite(e), e, 0.0)
     return out, order, err
 
 
@@ -278,14 +289,14 @@ def view_names(cameras: list[str]) -> list[tuple[str, tuple[str, ...]]]:
 
 def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel],
                             grid: pd.DataFrame, rest_window_s, *, max_gap_frames: int = 1,
-                            min_views: int = 2, max_interp_sag_px: float | None = None) -> pd.DataFrame:
+                            min_views: int = 2, max_interp_error_px: float | None = None) -> pd.DataFrame:
     """DLT triangulation for every camera pair and for all cameras, on a common time grid.
 
     tracks: camera -> detections of tracked tags (tag_id, frame, time_s (reference clock), u, v).
     grid: rows (tag_id, time_s) at which to triangulate (the reference camera's time stamps).
-    max_interp_sag_px: a camera whose track is read at an instant by the linear rule with a sag
-    (:func:`interpolate_track`) above this (px) does not count in that instant's rows (None: every
-    reading counts, weighted in views of 3+ cameras).
+    max_interp_error_px: a camera whose track is read at an instant by the 4-point or linear rule
+    with an error estimate (:func:`interpolate_track`) above this (px) does not count in that
+    instant's rows (None: every reading counts, weighted in views of 3+ cameras).
     Returns displacement rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source, n_views,
     reprojection_px).
     """
@@ -309,12 +320,13 @@ def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, 
                 rest_px[ci] = np.median(uv_d[at_rest], axis=0)
             uv[ci], _, err_px[ci] = interpolate_track(t_d, d["frame"].to_numpy(), uv_d, tq, max_gap_frames,
                                                       return_order=True)
-            if max_interp_sag_px is not None:
+            if max_interp_error_px is not None:
                 # a chord across a peak (the track misses the frames on one side of the instant: blur at
-                # resonance) is millimetres off; in a pair it is half the row, and in "all" beside one
-                # exact view it still sets the depth, so such a reading does not count: the single views
-                # measure that instant at their own stamps
-                far = np.max(err_px[ci], axis=1) > float(max_interp_sag_px)
+                # resonance) is millimetres off, a cubic at a record's end at 30 fps a few tenths; in a
+                # pair it is half the row, and in "all" beside one exact view it still sets the depth,
+                # so such a reading does not count: the single views measure that instant at their own
+                # stamps
+                far = np.max(err_px[ci], axis=1) > float(max_interp_error_px)
                 uv[ci][far] = np.nan
                 err_px[ci][far] = 0.0
         for vname, members in view_names(names):

@@ -43,9 +43,10 @@ DEFAULT_PARAMS: dict = {
         # only across gaps up to this many frames
         "max_interp_gap_frames": 1,
         "min_views": 2,
-        # ... and a camera read there by the linear rule (it misses a frame next to the instant) counts
-        # only while the chord's sag is at most this (px; null: always, weighted in views of 3+)
-        "max_interp_sag_px": None,
+        # ... and a camera read there by the 4-point or linear rule (it misses a frame next to the
+        # instant, or the record ends) counts only while that reading's error estimate is at most
+        # this (px; null: always, weighted in views of 3+; docs/measurement.md)
+        "max_interp_error_px": 0.2,
         # detections are exposure-averaged positions; move them to mid-exposure by the track's
         # curvature (measure.exposure_corrected; needs cameras.<name>.exposure_s)
         "exposure_correction": True,

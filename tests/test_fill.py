@@ -802,3 +802,50 @@ def test_short_record_calibrates_on_enough_held_out_samples(monkeypatch):
     t, y = record(4.0)
     fill.select_and_fit(t, y[None], ["oscillators"], [4.0], {**sp, "calibration_min_samples": None})
     assert len(seen[0]) == 1
+
+
+def test_the_plane_normal_beyond_the_last_multi_view_row_is_the_plane(tmp_path):
+    """At a record's end the other camera stops first: the last frames have single views only, and
+    the last multi-view rows are the worst (read by short stencils). A smoother extrapolated y (the
+    plane's normal) from them, 13 mm off over 4 frames on an independent simulator's campaign. There
+    the fused y is the single views' plane constraint, with the tag's spread about the plane as std."""
+    camp, res, info = write_synthetic_results(tmp_path / "a", TRUTH, N_FRAMES)
+    path = res / "stages" / "measure" / "displacement.parquet"
+    disp = read_parquet(path)
+    tid, n_end = 0, 5
+    multi = (disp["view"] == "all") & (disp["tag_id"] == tid)
+    t_multi = np.sort(disp.loc[multi, "time_s"].to_numpy())
+    cut = t_multi[-n_end]
+    disp = disp[~(multi & (disp["time_s"] >= cut))].copy()
+    last = (disp["view"] == "all") & (disp["tag_id"] == tid) & (disp["time_s"] >= t_multi[-n_end - 4])
+    disp.loc[last, "y_mm"] += np.linspace(0.5, 2.0, int(last.sum()))  # a depth trend in the last 4 rows
+    write_parquet(disp, path)
+    smooth_step(camp, res, merge_params(None))
+    df = read_parquet(res / "displacement.parquet")
+    g = df[(df["view"] == FUSED_VIEW) & (df["tag_id"] == tid)].sort_values("time_s")
+    end = g["time_s"].to_numpy() >= cut - 1e-9
+    single_only = end & (g["source"].to_numpy() == "smoothed")
+    assert single_only.sum() >= n_end - 1
+    y = g["y_mm"].to_numpy()
+    assert np.all(y[single_only] == 0.0)  # the single views' y: in the plane by construction
+    ys = g["y_std_mm"].to_numpy()[single_only]
+    m = disp[(disp["view"] == "all") & (disp["tag_id"] == tid)]
+    spread = np.sqrt(np.mean(m["y_mm"].to_numpy() ** 2))  # the multi-view y about the plane (y = 0)
+    assert ys == pytest.approx(np.full(ys.size, spread), rel=0.05)
+    s = read_json(smooth_summary_path(res))["tags"][str(tid)]["axes"]
+    t_left = np.sort(m["time_s"].to_numpy())
+    tg = g["time_s"].to_numpy()
+    beyond = ((tg < t_left[0] - 1e-9) | (tg > t_left[-1] + 1e-9)) & (g["source"].to_numpy() == "smoothed")
+    assert s["y"]["n_plane_constraint"] == int(beyond.sum()) and s["x"]["n_plane_constraint"] == 0
+    # without it the trend is extrapolated: the model's y runs off past the last row
+    import shakecam.fill as fill
+
+    saved = fill._plane_beyond_span
+    try:
+        fill._plane_beyond_span = lambda *a: 0
+        smooth_step(camp, res, merge_params(None))
+    finally:
+        fill._plane_beyond_span = saved
+    g0 = read_parquet(res / "displacement.parquet")
+    g0 = g0[(g0["view"] == FUSED_VIEW) & (g0["tag_id"] == tid)].sort_values("time_s")
+    assert np.max(np.abs(g0["y_mm"].to_numpy()[single_only])) > 1.0

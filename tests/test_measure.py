@@ -171,6 +171,29 @@ def test_interpolate_track_reports_its_stencil():
     np.testing.assert_array_equal(out, interpolate_track(t[keep], frame[keep], uv[keep], tq, max_gap_frames=1))
 
 
+def test_interpolate_track_estimates_the_error_of_its_2_and_4_point_answers():
+    """At a record's ends only the 4-point and linear rules have samples on both sides: at 30 fps
+    and 4 Hz they are off by 1.2 % and 9 % of the amplitude at a peak, and their remainder
+    estimates (divided differences) match the actual errors over all phases (rms within 10 %)."""
+    w = 2 * np.pi * 4.0
+    est, actual = {2: [], 4: []}, {2: [], 4: []}
+    for ph in np.linspace(0, 2 * np.pi, 37)[:-1]:
+        t, frame = np.arange(30) / 30.0, np.arange(30)
+        uv = 20.0 * np.column_stack([np.sin(w * t + ph), np.cos(w * t + ph)])
+        tq = np.array([t[27] + 0.0123, t[28] + 0.0123, t[1] + 0.02, t[0] + 0.02, t[14] + 0.0123])
+        out, order, err = interpolate_track(t, frame, uv, tq, max_gap_frames=1, return_order=True)
+        assert order.tolist() == [4, 2, 4, 2, 6]
+        assert np.all(err[4] == 0)  # the 6-point rule's error is not estimated (0.17 % here)
+        true = 20.0 * np.column_stack([np.sin(w * tq + ph), np.cos(w * tq + ph)])
+        for p in (2, 4):
+            est[p] += list(err[order == p].ravel())
+            actual[p] += list(np.abs(out - true)[order == p].ravel())
+    for p, (lo, hi) in ((2, (0.9, 1.4)), (4, (0.1, 0.2))):
+        rms_e, rms_a = np.sqrt(np.mean(np.square(est[p]))), np.sqrt(np.mean(np.square(actual[p])))
+        assert lo < rms_a < hi, (p, rms_a)
+        assert abs(rms_e / rms_a - 1) < 0.1, (p, rms_e, rms_a)
+
+
 def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     """A camera with two misses in a row next to a resonance peak: its chord there barely counts."""
     fps, f_hz, amp = 59.94, 5.5, 50.0
@@ -218,11 +241,11 @@ def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     sharp = np.abs(both["time_s"] - t_k) > 0.1
     np.testing.assert_allclose(both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_w"],
                                both.loc[sharp & (both["time_s"] > 0.1) & (both["time_s"] < 1.9), "x_mm_0"], atol=1e-9)
-    # with max_interp_sag_px the chord does not count at all: the pair has no row at the peak (its
+    # with max_interp_error_px the chord does not count at all: the pair has no row at the peak (its
     # unweighted chord was off), "all" is cam1 + cam3, and the rows elsewhere are the same (but at the
     # record's ends, read by the linear rule too)
     assert abs(pair.loc[t_k, "x_mm"] - true) > 0.1
-    ds = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4), max_interp_sag_px=0.2)
+    ds = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4), max_interp_error_px=0.2)
     pair_s = ds[ds["view"] == "cam1+cam2"].set_index("time_s")
     all_s = ds[ds["view"] == "all"].set_index("time_s")
     assert t_k not in pair_s.index and t_k in pair.index
