@@ -289,7 +289,7 @@ def view_names(cameras: list[str]) -> list[tuple[str, tuple[str, ...]]]:
 
 def multi_view_displacement(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel],
                             grid: pd.DataFrame, rest_window_s, *, max_gap_frames: int = 1,
-                            min_views: int = 2, max_interp_error_px: float | None = None) -> pd.DataFrame:
+                            min_views: int = 2, max_interp_error_px: float | None = 0.2) -> pd.DataFrame:
     """DLT triangulation for every camera pair and for all cameras, on a common time grid.
 
     tracks: camera -> detections of tracked tags (tag_id, frame, time_s (reference clock), u, v).

@@ -214,7 +214,8 @@ def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     cam2 = tracks["cam2"]
     f0 = int(cam2["frame"].to_numpy()[np.searchsorted(cam2["time_s"].to_numpy(), t_ref[k]) - 1])  # just before
     tracks["cam2"] = cam2[~cam2["frame"].isin([f0 - 2, f0 - 1, f0 + 2, f0 + 3])]  # linear only around the peak
-    disp = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4))
+    disp = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4),
+                                   max_interp_error_px=None)  # every reading counts, weighted
     all_ = disp[disp["view"] == "all"].set_index("time_s")
     pair = disp[disp["view"] == "cam1+cam2"].set_index("time_s")
     t_k = t_ref[k]
@@ -225,7 +226,8 @@ def test_dlt_down_weights_a_coordinate_read_by_linear_interpolation_at_a_peak():
     saved = measure.DETECTION_NOISE_PX
     try:
         measure.DETECTION_NOISE_PX = np.inf  # every row weighs 1: the unweighted DLT
-        d0 = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4))
+        d0 = multi_view_displacement(tracks, CAMS, ref[["tag_id", "frame", "time_s"]], (0.0, 0.4),
+                                     max_interp_error_px=None)
     finally:
         measure.DETECTION_NOISE_PX = saved
     for v in ("all", "cam1+cam2"):
