@@ -85,6 +85,10 @@ def test_independent_campaign(tmp_path):
     assert base["rmse_x_mm"] < 0.6, base
     assert m["lvdt"]["rmse_mm"] < 0.8, m["lvdt"]
     assert abs(m["lvdt"]["offset_s"] - (-0.2)) < 0.005, m["lvdt"]
+    # the fused rows of every tag and frame, against truth: 0.116 mm in 3D (0.69 mm when the record's
+    # last frames, seen by one camera only, had y extrapolated from the last pair rows: 13 mm off)
+    fused = m["gap_filling"]["all"]["smoothed"]
+    assert fused["rmse_3d_mm"] < 0.25 and fused["rmse_x_mm"] < 0.15, fused
 
 
 def test_bad_input_is_one_line_naming_file_and_field(tmp_path):
