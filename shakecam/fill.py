@@ -270,8 +270,7 @@ def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: l
     measured_axes = has_multi[:, None] | (single_used.any(axis=1)[:, None] & np.asarray(single_axes, bool)[None, :])
     n_views = np.where(has_multi, multi_nv.max(axis=1) if multi else 0, single_used.sum(axis=1)).astype("int64")
     n_obs = np.sum(np.isfinite(y[:, :, 0]) | np.isfinite(y[:, :, 2]), axis=0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        plane = np.where(plane_n > 0, plane_sum / np.maximum(plane_n, 1), np.nan)
+    plane = np.where(plane_n > 0, plane_sum / np.maximum(plane_n, 1), np.nan)
     return _TagData(grid_t=grid_t, stamps=stamps, grid_pos=grid_pos, y=y, fit=fit, measured=measured_k,
                     n_views=n_views, n_obs=n_obs, measured_axes=measured_axes, plane=plane)
 

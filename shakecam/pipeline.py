@@ -274,7 +274,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     grid = reference_grid(campaign, tracks, infos)
     parts.append(multi_view_displacement(tracks, cameras, grid, campaign.rest_window_s,
                                          max_gap_frames=mp["max_interp_gap_frames"], min_views=mp["min_views"],
-                                         max_interp_error_px=mp.get("max_interp_error_px")))
+                                         max_interp_error_px=mp["max_interp_error_px"]))
     disp = pd.concat([p for p in parts if len(p)], ignore_index=True)
     disp = disp.sort_values(["view", "tag_id", "time_s"], kind="stable").reset_index(drop=True)
     return write_parquet(disp, paths.measured)
