@@ -1605,13 +1605,15 @@ def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> t
 
 
 def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, truth_mm: np.ndarray | None = None,
-                      freqs=None, fractions: dict | None = None, base_mm: np.ndarray | None = None) -> dict:
+                      freqs=None, fractions: dict | None = None, base_mm: np.ndarray | None = None,
+                      rest_window_s=None) -> dict:
     """The paper's virtual gap experiment on a measured series: mask its peaks, fill, score.
 
     The smooth step's own selection and calibration (:func:`select_and_fit`) run on the
     series with the masked samples removed; the filled mean and calibrated std are scored
     against ``truth_mm`` where given, else against the masked measurements themselves
-    (then the error includes their noise). Rest is the median of the first second.
+    (then the error includes their noise). Rest (the level the peaks are measured from, 0
+    without samples, and the noise floor) is the series in ``rest_window_s``.
 
     Parameters
     ----------
@@ -1630,6 +1632,8 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
     base_mm : (N,), optional
         The base's measured displacement on the same axis at ``t_s``: the smooth step's
         base-excitation mean (:func:`base_excitation_mean`) is fitted on the masked series.
+    rest_window_s : (t0, t1), optional
+        The campaign's rest window (reference clock); default: the series' first second.
 
     Returns
     -------
@@ -1642,7 +1646,8 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
     """
     t = np.asarray(t_s, float)
     y = np.asarray(y_mm, float)
-    rest = float(np.nanmedian(y[t < t[0] + 1.0])) if np.isfinite(y[t < t[0] + 1.0]).any() else 0.0
+    y_rest = _rest_samples(t, y, rest_window_s)
+    rest = float(np.nanmedian(y_rest)) if np.isfinite(y_rest).any() else 0.0
     ref = y if truth_mm is None else np.asarray(truth_mm, float)
     kinds = list(sp["candidates"]) if sp["model"] == "auto" else [sp["model"]]
     out = {}
@@ -1659,7 +1664,7 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
         if bfit is not None and bfit.used:  # the residual's own frequencies
             f_res = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym - mean[0],
                                                                                   n_modes=int(sp["n_modes"]))
-        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y[t < t[0] + 1.0], sp)],
+        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y_rest, sp)],
                                  mean_mm=mean if f_res is not None else None, mean_freqs=f_res)
         e = r.mean_mm[mask] - ref[mask]
         sd = r.std_mm[mask] * r.gap_std_scale
@@ -1676,6 +1681,19 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
             out[name]["rmse_vs_measured_mm"] = float(np.sqrt(np.mean((r.mean_mm[mask] - y[mask]) ** 2)))
             out[name]["measurement_rmse_mm"] = float(np.sqrt(np.mean((y[mask] - ref[mask]) ** 2)))
     return out
+
+
+def _rest_samples(t: np.ndarray, y: np.ndarray, rest_window_s=None) -> np.ndarray:
+    """The samples of ``y`` in the rest window; without a window, in the series' first second.
+
+    A window holding few samples of the series stays what it is (:func:`rest_noise_mm2` then
+    gives the floor): its first second is not rest where a view starts late. The `all` rows
+    begin when the last camera starts, after the table had started on a variant campaign;
+    the noise floor was then the motion's (4 mm), and every fill's band collapsed to 0.
+    """
+    if rest_window_s is None:
+        return y[t < t[0] + 1.0]
+    return y[(t >= float(rest_window_s[0])) & (t <= float(rest_window_s[1]))]
 
 
 def _base_on(campaign: Campaign, displacement: pd.DataFrame, view: str, axis: int, t: np.ndarray) -> np.ndarray | None:
@@ -1742,7 +1760,8 @@ def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, 
     if truth is not None and int(tid) in truth:
         tt, xyz = truth[int(tid)]
         true = np.where((t >= tt[0]) & (t <= tt[-1]), np.interp(t, tt, xyz[:, a]), np.nan)
-    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=_base_on(campaign, displacement, view, a, t))
+    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=_base_on(campaign, displacement, view, a, t),
+                            rest_window_s=campaign.rest_window_s)
     log.info("smooth: virtual gaps on tag %d %s (%s): %s", tid, AXES[a], view,
              {k: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k, v in res.items()})
     return {"tag_id": int(tid), "view": view, "axis": AXES[a], **res}

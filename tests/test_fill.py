@@ -507,6 +507,25 @@ def test_virtual_gap_check_splits_the_error_against_truth():
         assert v["reference"] == "truth" and 0.0 <= v["coverage_2sigma"] <= 1.0
 
 
+def test_virtual_gap_check_takes_rest_from_the_rest_window():
+    """A view that starts as the table starts (its first second is motion): rest and the noise
+    floor come from the campaign's rest window, not the series' first second. With the first
+    second the floor was the motion's (r ~ 25 mm^2 here), and the fills smoothed over the peaks."""
+    from shakecam.fill import virtual_gap_check
+
+    t = 0.9 + np.arange(480) / 60.0  # the view starts at 0.9 s, the table at 1.0 s
+    truth = np.clip((t - 1.0) / 2.0, 0.0, 1.0) * 20.0 * np.sin(2 * np.pi * 2.0 * (t - 1.0))
+    y = truth + 0.02 * np.random.default_rng(4).standard_normal(t.size)
+    sp = merge_params(None)["smooth"]
+    first_second = virtual_gap_check(t, y, (5.0, 8.0), sp, truth_mm=truth)
+    windowed = virtual_gap_check(t, y, (5.0, 8.0), sp, truth_mm=truth, rest_window_s=(0.3, 0.95))
+    for name in ("medium", "severe"):
+        w, f = windowed[name], first_second[name]
+        assert w["rmse_mm"] < 0.05 and w["coverage_2sigma"] >= 0.9
+        assert w["mean_std_mm"] < 0.1  # not the motion's noise floor
+        assert f["mean_std_mm"] > 0.5 and f["rmse_mm"] > 1.3 * w["rmse_mm"]
+
+
 def test_pool_virtual_gaps_weights_each_tag_by_its_samples():
     """Two tags' records pooled equal the statistics over their samples taken together."""
     from shakecam.fill import pool_virtual_gaps
