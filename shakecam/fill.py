@@ -1741,29 +1741,79 @@ def pool_virtual_gaps(records: list[dict]) -> dict:
             "mean_std_mm": float(np.sum(w * np.array([r["mean_std_mm"] for r in recs])))}
 
 
+def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, view: str) -> tuple | None:
+    """One tag's record for the virtual gaps: (t (N,), xyz (N, 3)) on its reference grid (the fused
+    rows' instants), ``view``'s rows where it has one, else a single view's row taken at the grid
+    instant itself (the reference camera); None without fused rows."""
+    fused = displacement[(displacement["tag_id"] == tid) & (displacement["view"] == FUSED_VIEW)]
+    if len(fused) < 2:
+        return None
+    d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
+    cols = ["x_mm", "y_mm", "z_mm"]
+    t = np.sort(fused["time_s"].to_numpy(float))
+    xyz = np.full((t.size, 3), np.nan)
+    dv = d[d["view"] == view]
+    k, dist = _nearest(t, dv["time_s"].to_numpy(float))
+    ok = dist <= 0.25 * float(np.median(np.diff(t)))
+    xyz[k[ok]] = dv[cols].to_numpy(float)[ok]
+    in_plane = np.flatnonzero(np.abs(np.asarray(campaign.motion_plane_normal, float)) < 0.5)
+    for cam in campaign.camera_names:
+        ds = d[d["view"] == cam]
+        if ds.empty:
+            continue
+        k, dist = _nearest(t, ds["time_s"].to_numpy(float))
+        on = dist <= 1e-6  # at the grid instant itself: no interpolation between frames
+        vals = ds[cols].to_numpy(float)[on]
+        for a in in_plane:
+            col = xyz[:, a]
+            free = ~np.isfinite(col[k[on]])
+            col[k[on][free]] = vals[free, a]
+    return t, xyz
+
+
 def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict, truth: dict | None,
                       tid: int) -> dict:
-    """:func:`virtual_gap_check` on one tag's multi-view series ({} when it has none)."""
+    """:func:`virtual_gap_check` on one tag's record ({} when it has none).
+
+    The record (:func:`_record_on_grid`): the tag's multi-view rows (view "all", else the
+    non-fused view with most rows) on its reference grid, and where that view has no row, a
+    single view sampled at the grid instant itself, as the smooth step has it; the base tags'
+    the same way. (On the multi-view rows alone, a stretch that only single views measured was
+    a real gap beside the masked peaks: on a campaign whose two cameras both saw the roof
+    only at its turning points for 0.5 s, the peaks beside it were filled across 0.5 s, 5 mm
+    off. Single views interpolated onto the grid, as the fit columns have them, are not
+    used: between two frames at 30 fps they are a share of the amplitude off at a peak.)
+    Without fused rows, the multi-view rows alone.
+    """
     d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
     d = d[d["view"] != FUSED_VIEW]
     if d.empty:
         return {}
-    view = "all" if (d["view"] == "all").any() else str(d["view"].value_counts().idxmax())
-    d = d[d["view"] == view].sort_values("time_s", kind="stable")
     cols = ["x_mm", "y_mm", "z_mm"]
-    a = int(np.nanargmax([np.nanstd(d[c].to_numpy(float)) if d[c].notna().sum() > 1 else -1.0 for c in cols]))
-    t = d["time_s"].to_numpy(float)
-    y = d[cols[a]].to_numpy(float)
+    view = "all" if (d["view"] == "all").any() else str(d["view"].value_counts().idxmax())
+    rec = _record_on_grid(campaign, displacement, tid, view)
+    if rec is None:
+        dv = d[d["view"] == view].sort_values("time_s", kind="stable")
+        t, xyz = dv["time_s"].to_numpy(float), dv[cols].to_numpy(float)
+    else:
+        t, xyz = rec
+    a = int(np.nanargmax([np.nanstd(xyz[:, i]) if np.sum(np.isfinite(xyz[:, i])) > 1 else -1.0 for i in range(3)]))
+    y = xyz[:, a]
     if np.sum(np.isfinite(y)) < _MIN_OBS:
         return {}
+    if rec is None:
+        base = _base_on(campaign, displacement, view, a, t)
+    else:
+        base_recs = [_record_on_grid(campaign, displacement, b, view)
+                     for b, tag in campaign.tracked_tags.items() if tag.level == 0]
+        base = _splined_mean([(tb, xb[:, a]) for tb, xb in (r for r in base_recs if r is not None)], t)
     true = None
     if truth is not None and int(tid) in truth:
-        tt, xyz = truth[int(tid)]
-        true = np.where((t >= tt[0]) & (t <= tt[-1]), np.interp(t, tt, xyz[:, a]), np.nan)
-    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=_base_on(campaign, displacement, view, a, t),
-                            rest_window_s=campaign.rest_window_s)
+        tt, txyz = truth[int(tid)]
+        true = np.where((t >= tt[0]) & (t <= tt[-1]), np.interp(t, tt, txyz[:, a]), np.nan)
+    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=base, rest_window_s=campaign.rest_window_s)
     log.info("smooth: virtual gaps on tag %d %s (%s): %s", tid, AXES[a], view,
-             {k: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k, v in res.items()})
+             {k_: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k_, v in res.items()})
     return {"tag_id": int(tid), "view": view, "axis": AXES[a], **res}
 
 
@@ -1771,8 +1821,8 @@ def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s
                         truth: dict | None = None, tag_id: int | None = None) -> dict:
     """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
 
-    Each tag of the uppermost level (or ``tag_id`` alone) is checked on its multi-view rows
-    (view "all", else the first non-fused view with most rows), on the axis that moves most.
+    Each tag of the uppermost level (or ``tag_id`` alone) is checked on the record the smooth
+    step fills from (:func:`_tag_virtual_gaps`), on the axis that moves most.
     With ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
 
     Returns

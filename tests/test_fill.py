@@ -279,6 +279,42 @@ def test_deterministic_bytes(smoothed, tmp_path):
         smooth_summary_path(res2).read_text().replace(str(camp2), "")
 
 
+def test_virtual_gaps_take_the_reference_view_where_the_multi_view_row_is_missing(smoothed):
+    """The virtual gaps' record of a tag: its `all` rows on the reference grid, and where blur left
+    no `all` row but the reference camera saw the tag, that camera's row at the grid instant (not
+    a gap next to the masked peaks); other cameras' rows (off the grid instants) and the plane's
+    normal from single views are not used."""
+    from shakecam.campaign import load_campaign
+    from shakecam.fill import _record_on_grid, virtual_gap_metrics
+
+    camp, res, info, params, out = smoothed
+    df = read_parquet(out)
+    campaign = load_campaign(camp)
+    tid = 0
+    t, xyz = _record_on_grid(campaign, df, tid, "all")
+    m = df[(df["tag_id"] == tid) & (df["source"] == "measured")]
+    a = m[m["view"] == "all"].set_index("time_s")["x_mm"]
+    c1 = m[m["view"] == "cam1"].set_index("time_s")["x_mm"]
+    on_all = np.isin(t, a.index.to_numpy())
+    only_cam1 = np.isin(t, c1.index.to_numpy()) & ~on_all
+    assert only_cam1.sum() >= 10  # blur misses of the other camera
+    np.testing.assert_array_equal(xyz[on_all, 0], a.loc[t[on_all]].to_numpy())
+    np.testing.assert_array_equal(xyz[only_cam1, 0], c1.loc[t[only_cam1]].to_numpy())
+    assert np.all(np.isnan(xyz[~on_all & ~only_cam1, 0]))  # no view at the instant: still a gap
+    assert np.all(np.isnan(xyz[only_cam1, 1]))  # the normal: single views do not measure it
+    # the experiment masks the peaks of that record: the window's samples include the cam1 rows
+    window = (1.0, 4.0)
+    vg = virtual_gap_metrics(campaign, df, window, params["smooth"], info["truth"], tag_id=tid)
+    inside = (t >= window[0]) & (t < window[1]) & np.isfinite(xyz[:, 0])
+    assert vg["medium"]["n"] == pytest.approx(0.1222 * inside.sum(), abs=2)
+    # on the `all` rows alone (no fused rows: the former record) the peaks lay beside the blur's gaps
+    # of `all`, filled across them: 10 mm off where the reference view measured the motion (2 mm here)
+    only_all = virtual_gap_metrics(campaign, df[df["view"] != FUSED_VIEW], window, params["smooth"], info["truth"],
+                                   tag_id=tid)
+    for k in ("medium", "severe"):
+        assert vg[k]["rmse_mm"] < 0.4 * only_all[k]["rmse_mm"]
+
+
 def test_gap_matched_heldout_runs_like_the_gaps():
     from shakecam.fill import _runs, gap_matched_heldout
 
