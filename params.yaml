@@ -24,7 +24,7 @@ measure:
   exposure_correction: true
 smooth:
   views: [all, single]
-  single_views: gaps
+  single_views: always
   model: auto
   candidates: [wna, wnj, oscillators]
   modal_frequencies_hz: null

@@ -91,7 +91,7 @@ DEFAULT_PARAMS: dict = {
         "views": ["all", "single"],
         # "gaps": a single-camera sample only where no multi-view row exists (its pixels are
         # already in the triangulation); "always": every sample (counts pixels twice)
-        "single_views": "gaps",
+        "single_views": "always",
         # "auto" (held-out predictive likelihood among candidates) | paper_cv | wna | wnj | oscillators
         "model": "auto",
         "candidates": ["wna", "wnj", "oscillators"],
