@@ -169,6 +169,14 @@ class _TagData:
     plane: np.ndarray
 
 
+def _single_view_axes(campaign: Campaign, multi: list[str]) -> np.ndarray:
+    """(3,) bool: the axes single views measure, those in the motion plane; every axis without a
+    multi-view track (nothing else observes the plane's normal: their plane constraint is used)."""
+    if not multi:
+        return np.ones(3, bool)
+    return np.abs(np.asarray(campaign.motion_plane_normal, float)) < 0.5
+
+
 def _frame_numbers(t: np.ndarray) -> np.ndarray:
     """Frame numbers (M,) of one camera's samples from their times (M,), s, for gap lengths."""
     if t.size < 2:
@@ -1223,16 +1231,14 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                                                        f"(views: {sorted(measured['view'].unique())})")
     if sp["single_views"] not in ("gaps", "always"):
         raise CampaignError("params", "smooth.single_views", "expected 'gaps' or 'always'")
-    normal = np.abs(np.asarray(campaign.motion_plane_normal, float))
-    single_axes = normal < 0.5
     view_cols = multi + single
     tags = sorted(campaign.tracked_tags)
-
-    if not multi and not single_axes.all():
+    single_axes = _single_view_axes(campaign, multi)
+    in_plane = np.abs(np.asarray(campaign.motion_plane_normal, float)) < 0.5
+    if not multi and not in_plane.all():
         # nothing but single views observes the axis along the plane normal: use their plane constraint
         log.info("smooth: no multi-view track; axis %s from the single views' plane constraint",
-                 ",".join(AXES[i] for i in range(3) if not single_axes[i]))
-        single_axes = np.ones(3, bool)
+                 ",".join(AXES[i] for i in range(3) if not in_plane[i]))
     data: dict[int, _TagData] = {}
     for tid in tags:
         g = grid[grid["tag_id"] == tid].sort_values("frame", kind="stable")
@@ -1741,62 +1747,57 @@ def pool_virtual_gaps(records: list[dict]) -> dict:
             "mean_std_mm": float(np.sum(w * np.array([r["mean_std_mm"] for r in recs])))}
 
 
-def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, view: str) -> tuple | None:
-    """One tag's record for the virtual gaps: (t (N,), xyz (N, 3)) on its reference grid (the fused
-    rows' instants), ``view``'s rows where it has one, else a single view's row taken at the grid
-    instant itself (the reference camera); None without fused rows."""
+def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp: dict) -> tuple | None:
+    """One tag's record for the virtual gaps: (t (N,), xyz (N, 3), view) on its reference grid (the
+    fused rows' instants), as :func:`_associate` has the smooth views there: the first multi-view
+    row, else a single view's row at the grid instant itself (the reference camera; none
+    interpolated between frames). None without fused rows or measured smooth views."""
     fused = displacement[(displacement["tag_id"] == tid) & (displacement["view"] == FUSED_VIEW)]
     if len(fused) < 2:
         return None
-    d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
-    cols = ["x_mm", "y_mm", "z_mm"]
+    measured = displacement[(displacement["source"] == "measured") & (displacement["view"] != FUSED_VIEW)]
+    try:
+        multi, single = resolve_views(sp["views"], campaign, measured["view"].unique())
+    except CampaignError:
+        return None
+    if not multi and not single:
+        return None
     t = np.sort(fused["time_s"].to_numpy(float))
+    td = _associate(measured, tid, t, multi, single, _single_view_axes(campaign, multi), "gaps")
+    at_grid = td.y[td.grid_pos]  # (N, V, 3): each view at the grid instants themselves
     xyz = np.full((t.size, 3), np.nan)
-    dv = d[d["view"] == view]
-    k, dist = _nearest(t, dv["time_s"].to_numpy(float))
-    ok = dist <= 0.25 * float(np.median(np.diff(t)))
-    xyz[k[ok]] = dv[cols].to_numpy(float)[ok]
-    in_plane = np.flatnonzero(np.abs(np.asarray(campaign.motion_plane_normal, float)) < 0.5)
-    for cam in campaign.camera_names:
-        ds = d[d["view"] == cam]
-        if ds.empty:
-            continue
-        k, dist = _nearest(t, ds["time_s"].to_numpy(float))
-        on = dist <= 1e-6  # at the grid instant itself: no interpolation between frames
-        vals = ds[cols].to_numpy(float)[on]
-        for a in in_plane:
-            col = xyz[:, a]
-            free = ~np.isfinite(col[k[on]])
-            col[k[on][free]] = vals[free, a]
-    return t, xyz
+    for v in range(at_grid.shape[1]):
+        m = np.isnan(xyz) & np.isfinite(at_grid[:, v])
+        xyz[m] = at_grid[:, v][m]
+    return t, xyz, (multi[0] if multi else single[0])
 
 
 def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict, truth: dict | None,
                       tid: int) -> dict:
     """:func:`virtual_gap_check` on one tag's record ({} when it has none).
 
-    The record (:func:`_record_on_grid`): the tag's multi-view rows (view "all", else the
-    non-fused view with most rows) on its reference grid, and where that view has no row, a
-    single view sampled at the grid instant itself, as the smooth step has it; the base tags'
-    the same way. (On the multi-view rows alone, a stretch that only single views measured was
+    The record (:func:`_record_on_grid`): the tag's multi-view rows on its reference grid,
+    and where there is none, a single view sampled at the grid instant itself, as the smooth
+    step has them; the base tags' the same way. (On the multi-view rows alone, a stretch that only single views measured was
     a real gap beside the masked peaks: on a campaign whose two cameras both saw the roof
     only at its turning points for 0.5 s, the peaks beside it were filled across 0.5 s, 5 mm
     off. Single views interpolated onto the grid, as the fit columns have them, are not
     used: between two frames at 30 fps they are a share of the amplitude off at a peak.)
-    Without fused rows, the multi-view rows alone.
+    Without fused rows, the multi-view rows alone (view "all", else the non-fused view with
+    most rows).
     """
     d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
     d = d[d["view"] != FUSED_VIEW]
     if d.empty:
         return {}
     cols = ["x_mm", "y_mm", "z_mm"]
-    view = "all" if (d["view"] == "all").any() else str(d["view"].value_counts().idxmax())
-    rec = _record_on_grid(campaign, displacement, tid, view)
+    rec = _record_on_grid(campaign, displacement, tid, sp)
     if rec is None:
+        view = "all" if (d["view"] == "all").any() else str(d["view"].value_counts().idxmax())
         dv = d[d["view"] == view].sort_values("time_s", kind="stable")
         t, xyz = dv["time_s"].to_numpy(float), dv[cols].to_numpy(float)
     else:
-        t, xyz = rec
+        t, xyz, view = rec
     a = int(np.nanargmax([np.nanstd(xyz[:, i]) if np.sum(np.isfinite(xyz[:, i])) > 1 else -1.0 for i in range(3)]))
     y = xyz[:, a]
     if np.sum(np.isfinite(y)) < _MIN_OBS:
@@ -1804,9 +1805,9 @@ def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, 
     if rec is None:
         base = _base_on(campaign, displacement, view, a, t)
     else:
-        base_recs = [_record_on_grid(campaign, displacement, b, view)
+        base_recs = [_record_on_grid(campaign, displacement, b, sp)
                      for b, tag in campaign.tracked_tags.items() if tag.level == 0]
-        base = _splined_mean([(tb, xb[:, a]) for tb, xb in (r for r in base_recs if r is not None)], t)
+        base = _splined_mean([(r[0], r[1][:, a]) for r in base_recs if r is not None], t)
     true = None
     if truth is not None and int(tid) in truth:
         tt, txyz = truth[int(tid)]

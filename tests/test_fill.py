@@ -291,7 +291,8 @@ def test_virtual_gaps_take_the_reference_view_where_the_multi_view_row_is_missin
     df = read_parquet(out)
     campaign = load_campaign(camp)
     tid = 0
-    t, xyz = _record_on_grid(campaign, df, tid, "all")
+    t, xyz, view = _record_on_grid(campaign, df, tid, params["smooth"])
+    assert view == "all"
     m = df[(df["tag_id"] == tid) & (df["source"] == "measured")]
     a = m[m["view"] == "all"].set_index("time_s")["x_mm"]
     c1 = m[m["view"] == "cam1"].set_index("time_s")["x_mm"]
