@@ -1778,11 +1778,12 @@ def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, 
 
     The record (:func:`_record_on_grid`): the tag's multi-view rows on its reference grid,
     and where there is none, a single view sampled at the grid instant itself, as the smooth
-    step has them; the base tags' the same way. (On the multi-view rows alone, a stretch that only single views measured was
-    a real gap beside the masked peaks: on a campaign whose two cameras both saw the roof
-    only at its turning points for 0.5 s, the peaks beside it were filled across 0.5 s, 5 mm
-    off. Single views interpolated onto the grid, as the fit columns have them, are not
-    used: between two frames at 30 fps they are a share of the amplitude off at a peak.)
+    step has them; the base tags' the same way. (On the multi-view rows alone, a stretch that
+    only single views measured was a real gap beside the masked peaks: on a campaign whose two
+    cameras both saw the roof only at its turning points for 0.5 s, the peaks beside it were
+    filled across 0.5 s, 5 mm off. Single views interpolated onto the grid, as the fit columns
+    have them, are not used: between two frames at 30 fps they are a share of the amplitude
+    off at a peak.)
     Without fused rows, the multi-view rows alone (view "all", else the non-fused view with
     most rows).
     """
