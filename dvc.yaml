@@ -2,6 +2,8 @@
 # dependencies (data, code, params) changed, and what follows them.
 # Each stage calls one `shakecam` step; each step reads and writes files of the
 # results folder (docs/architecture.md, "Results folder layout").
+# A stage's code deps are every shakecam module its step imports, transitively, and
+# params.py (the defaults): tests/test_structure.py checks them against shakecam.steps.STEPS.
 vars:
   - campaign: data/campaigns/demo
   - results: data/results/demo
@@ -10,7 +12,10 @@ stages:
   simulate:
     cmd: shakecam simulate --scenario ${simulate.scenario} --seed ${simulate.seed} --out ${campaign} --no-progress
     deps:
+      - shakecam/__init__.py
+      - shakecam/io.py
       - shakecam/simulate
+      - shakecam/subpixel.py
     params:
       - simulate
     outs:
@@ -21,10 +26,19 @@ stages:
     deps:
       - ${campaign}/campaign.yaml
       - ${campaign}/videos
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/clocks.py
       - shakecam/detect.py
+      - shakecam/errors.py
+      - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
+      - shakecam/params.py
+      - shakecam/steps/__init__.py
+      - shakecam/steps/detect.py
       - shakecam/subpixel.py
       - shakecam/video.py
-      - shakecam/clocks.py
     params:
       - detect
     outs:
@@ -36,9 +50,20 @@ stages:
       - ${campaign}/campaign.yaml
       - ${campaign}/videos
       - ${results}/stages/detect
-      - shakecam/sync.py
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/clocks.py
+      - shakecam/errors.py
       - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
       - shakecam/measure.py
+      - shakecam/params.py
+      - shakecam/smooth.py
+      - shakecam/steps/__init__.py
+      - shakecam/steps/sync.py
+      - shakecam/sync.py
+      - shakecam/video.py
     params:
       - sync
     outs:
@@ -53,14 +78,27 @@ stages:
       - ${results}/stages/detect
       - ${results}/sync.json
       - ${results}/poses.json
-      - shakecam/restore.py
-      # restored crops are searched by the same detector and refinement
-      - shakecam/detect.py
-      - shakecam/subpixel.py
-      # the learned model's code; the model file itself is named by restore.deblur_model (a new
-      # version is a new name), not a dep: that would make train-deblur an ancestor of the demo
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/clocks.py
+      - shakecam/deblur/__init__.py
+      - shakecam/deblur/dataset.py
       - shakecam/deblur/model.py
       - shakecam/deblur/train.py
+      - shakecam/detect.py
+      - shakecam/errors.py
+      - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
+      - shakecam/params.py
+      - shakecam/restore.py
+      - shakecam/simulate
+      - shakecam/steps/__init__.py
+      - shakecam/steps/restore.py
+      - shakecam/subpixel.py
+      - shakecam/video.py
+      # the learned model's file is named by restore.deblur_model (a new version is a new
+      # name), not a dep: that would make train-deblur an ancestor of the demo
     params:
       - detect
       - restore
@@ -75,8 +113,18 @@ stages:
       - ${results}/stages/restore
       - ${results}/sync.json
       - ${results}/poses.json
-      - shakecam/measure.py
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/clocks.py
+      - shakecam/errors.py
       - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
+      - shakecam/measure.py
+      - shakecam/params.py
+      - shakecam/smooth.py
+      - shakecam/steps/__init__.py
+      - shakecam/steps/measure.py
     params:
       - measure
     outs:
@@ -90,8 +138,19 @@ stages:
       - ${results}/stages/detect
       - ${results}/detections
       - ${results}/stages/measure
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/clocks.py
+      - shakecam/errors.py
       - shakecam/fill.py
+      - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
+      - shakecam/measure.py
+      - shakecam/params.py
       - shakecam/smooth.py
+      - shakecam/steps/__init__.py
+      - shakecam/steps/smooth.py
     params:
       - smooth
     outs:
@@ -103,7 +162,16 @@ stages:
     deps:
       - ${campaign}/campaign.yaml
       - ${results}/displacement.parquet
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/errors.py
+      - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
       - shakecam/modal.py
+      - shakecam/params.py
+      - shakecam/steps/__init__.py
+      - shakecam/steps/sysid.py
       - shakecam/sysid.py
     params:
       - sysid
@@ -121,16 +189,33 @@ stages:
       - ${results}/modal.json
       - ${results}/sync.json
       - ${results}/poses.json
-      - shakecam/metrics.py
+      - shakecam/__init__.py
+      - shakecam/campaign.py
+      - shakecam/clocks.py
+      - shakecam/errors.py
       - shakecam/evaluate.py
-      - shakecam/report.py
-      - shakecam/pipeline.py
-      # the virtual-gap experiment refits the gap-filling models
       - shakecam/fill.py
+      - shakecam/geometry.py
+      - shakecam/io.py
+      - shakecam/layout.py
+      - shakecam/measure.py
+      - shakecam/metrics.py
+      - shakecam/modal.py
+      - shakecam/params.py
+      - shakecam/report.py
       - shakecam/smooth.py
-    params:
-      - metrics
+      - shakecam/steps/__init__.py
+      - shakecam/steps/metrics.py
+      - shakecam/sync.py
+      - shakecam/sysid.py
+    params:  # metrics.json records every parameter (provenance)
+      - detect
+      - sync
+      - restore
+      - measure
       - smooth
+      - sysid
+      - metrics
     metrics:
       - ${results}/metrics.json
     outs:
@@ -145,7 +230,10 @@ stages:
     do:
       cmd: shakecam simulate --scenario ${item.scenario} --seed ${item.seed} --out data/campaigns/${key} --no-progress
       deps:
+        - shakecam/__init__.py
+        - shakecam/io.py
         - shakecam/simulate
+        - shakecam/subpixel.py
       outs:
         - data/campaigns/${key}
 
@@ -165,10 +253,19 @@ stages:
       deps:
         - data/campaigns/${item}/campaign.yaml
         - data/campaigns/${item}/videos
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/clocks.py
         - shakecam/detect.py
+        - shakecam/errors.py
+        - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
+        - shakecam/params.py
+        - shakecam/steps/__init__.py
+        - shakecam/steps/detect.py
         - shakecam/subpixel.py
         - shakecam/video.py
-        - shakecam/clocks.py
       params:
         - detect
       outs:
@@ -182,9 +279,20 @@ stages:
         - data/campaigns/${item}/campaign.yaml
         - data/campaigns/${item}/videos
         - data/results/${item}/stages/detect
-        - shakecam/sync.py
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/clocks.py
+        - shakecam/errors.py
         - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
         - shakecam/measure.py
+        - shakecam/params.py
+        - shakecam/smooth.py
+        - shakecam/steps/__init__.py
+        - shakecam/steps/sync.py
+        - shakecam/sync.py
+        - shakecam/video.py
       params:
         - sync
       outs:
@@ -201,11 +309,25 @@ stages:
         - data/results/${item}/stages/detect
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
-        - shakecam/restore.py
-        - shakecam/detect.py
-        - shakecam/subpixel.py
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/clocks.py
+        - shakecam/deblur/__init__.py
+        - shakecam/deblur/dataset.py
         - shakecam/deblur/model.py
         - shakecam/deblur/train.py
+        - shakecam/detect.py
+        - shakecam/errors.py
+        - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
+        - shakecam/params.py
+        - shakecam/restore.py
+        - shakecam/simulate
+        - shakecam/steps/__init__.py
+        - shakecam/steps/restore.py
+        - shakecam/subpixel.py
+        - shakecam/video.py
       params:
         - detect
         - restore
@@ -222,8 +344,18 @@ stages:
         - data/results/${item}/stages/restore
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
-        - shakecam/measure.py
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/clocks.py
+        - shakecam/errors.py
         - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
+        - shakecam/measure.py
+        - shakecam/params.py
+        - shakecam/smooth.py
+        - shakecam/steps/__init__.py
+        - shakecam/steps/measure.py
       params:
         - measure
       outs:
@@ -239,8 +371,19 @@ stages:
         - data/results/${item}/stages/detect
         - data/results/${item}/detections
         - data/results/${item}/stages/measure
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/clocks.py
+        - shakecam/errors.py
         - shakecam/fill.py
+        - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
+        - shakecam/measure.py
+        - shakecam/params.py
         - shakecam/smooth.py
+        - shakecam/steps/__init__.py
+        - shakecam/steps/smooth.py
       params:
         - smooth
       outs:
@@ -254,7 +397,16 @@ stages:
       deps:
         - data/campaigns/${item}/campaign.yaml
         - data/results/${item}/displacement.parquet
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/errors.py
+        - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
         - shakecam/modal.py
+        - shakecam/params.py
+        - shakecam/steps/__init__.py
+        - shakecam/steps/sysid.py
         - shakecam/sysid.py
       params:
         - sysid
@@ -274,15 +426,33 @@ stages:
         - data/results/${item}/modal.json
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
-        - shakecam/metrics.py
+        - shakecam/__init__.py
+        - shakecam/campaign.py
+        - shakecam/clocks.py
+        - shakecam/errors.py
         - shakecam/evaluate.py
-        - shakecam/report.py
-        - shakecam/pipeline.py
         - shakecam/fill.py
+        - shakecam/geometry.py
+        - shakecam/io.py
+        - shakecam/layout.py
+        - shakecam/measure.py
+        - shakecam/metrics.py
+        - shakecam/modal.py
+        - shakecam/params.py
+        - shakecam/report.py
         - shakecam/smooth.py
-      params:
-        - metrics
+        - shakecam/steps/__init__.py
+        - shakecam/steps/metrics.py
+        - shakecam/sync.py
+        - shakecam/sysid.py
+      params:  # metrics.json records every parameter (provenance)
+        - detect
+        - sync
+        - restore
+        - measure
         - smooth
+        - sysid
+        - metrics
       metrics:
         - data/results/${item}/metrics.json
       outs:
@@ -293,8 +463,12 @@ stages:
   dataset:
     cmd: shakecam dataset --name ${deblur.dataset} --seed ${deblur.seed} --n-train ${deblur.n_train} --n-val ${deblur.n_val} --n-test ${deblur.n_test}
     deps:
+      - shakecam/__init__.py
+      - shakecam/deblur/__init__.py
       - shakecam/deblur/dataset.py
-      - shakecam/simulate/render.py
+      - shakecam/io.py
+      - shakecam/simulate
+      - shakecam/subpixel.py
     params:
       - deblur.dataset
       - deblur.seed
@@ -312,8 +486,17 @@ stages:
       --seed ${deblur.seed}
     deps:
       - data/datasets/${deblur.dataset}
+      - shakecam/__init__.py
+      - shakecam/deblur/__init__.py
+      - shakecam/deblur/dataset.py
       - shakecam/deblur/model.py
       - shakecam/deblur/train.py
+      - shakecam/detect.py
+      - shakecam/errors.py
+      - shakecam/io.py
+      - shakecam/simulate
+      - shakecam/subpixel.py
+      - shakecam/video.py
     params:
       - deblur.seed
       - deblur.max_steps

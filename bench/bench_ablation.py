@@ -28,8 +28,9 @@ from shakecam.evaluate import restoration_identity_check
 from shakecam.io import read_json, read_parquet, write_json
 from shakecam.metrics import format_ablation_table, restoration_metrics
 from shakecam.params import load_params
-from shakecam.pipeline import StagePaths, _load_raw, recording_spans
-from shakecam.restore import restore_step
+from shakecam.layout import ResultsLayout, read_raw_detections
+from shakecam.metrics import recording_spans
+from shakecam.steps.restore import restore_step
 
 
 def main() -> None:
@@ -42,7 +43,7 @@ def main() -> None:
     campaign = load_campaign(args.campaign)
     params = load_params(args.params)
     params = {**params, "restore": {**params["restore"], "ablation": True}}
-    src = StagePaths(args.results)
+    src = ResultsLayout(args.results)
     windows = read_json(src.metrics)["detection"]["windows"] if src.metrics.is_file() else None
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp) / "r"
@@ -50,11 +51,11 @@ def main() -> None:
         shutil.copytree(src.detect_dir, work / "stages" / "detect")
         for f in ("sync.json", "poses.json"):
             shutil.copy(src.root / f, work / f)
-        paths = StagePaths(work)
+        paths = ResultsLayout(work)
         t0 = time.perf_counter()
         restore_step(args.campaign, work, params)
         wall = time.perf_counter() - t0
-        raw, infos = _load_raw(campaign, paths)
+        raw, infos = read_raw_detections(campaign, paths)
         sync = read_json(paths.sync)
         dets = {}
         for c, d in raw.items():
@@ -63,10 +64,10 @@ def main() -> None:
             dets[c] = d
         if windows is None:
             windows = {"all": recording_spans(campaign, infos, sync)[campaign.sync_reference]}
-        rest = restoration_metrics(campaign, paths.restore_dir, dets, infos, sync, windows)
+        rest = restoration_metrics(campaign, paths.ablation, dets, infos, sync, windows)
         identity = None
         if campaign.truth_dir is not None and (campaign.truth_dir / "scene.json").is_file():
-            identity = restoration_identity_check(read_parquet(paths.restore_dir / "ablation.parquet"),
+            identity = restoration_identity_check(read_parquet(paths.ablation),
                                                   campaign.truth_dir)
     print(f"restore step with ablation: {wall:.0f} s (model {params['restore']['deblur_model']})")
     for line in format_ablation_table(rest, identity):

@@ -20,6 +20,9 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from shakecam.layout import ResultsLayout  # noqa: E402
 
 
 def run(*args: str) -> float:
@@ -48,9 +51,9 @@ def main() -> None:
     print("\n=== bench_demo ===")
     print(f"scenario {args.scenario}: simulate {t_sim:.0f} s, pipeline (run --evaluate) {t_run:.0f} s, "
           f"total {t_sim + t_run:.0f} s ({(t_sim + t_run) / 60:.1f} min) on {os.cpu_count()} cores")
-    for f in sorted((results / "stages" / "detect").glob("*.timing.json")):
+    for f in sorted(ResultsLayout(results).timing_dir.glob("detect-*.json")):
         s = json.loads(f.read_text())
-        print(f"  detect {f.name.split('.')[0]}: {s['frames_per_s']:.1f} frames/s ({s['n_frames']} frames, "
+        print(f"  detect {f.stem.removeprefix('detect-')}: {s['frames_per_s']:.1f} frames/s ({s['n_frames']} frames, "
               f"{s['wall_s']:.0f} s, cameras in parallel)")
     tr = m.get("truth", {})
     for cam, e in tr.get("sync_error", {}).items():

@@ -43,7 +43,7 @@ from shakecam import fill, smooth  # noqa: E402
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.evaluate import load_truth_motion  # noqa: E402
 from shakecam.params import load_params  # noqa: E402
-from shakecam.pipeline import read_displacement  # noqa: E402
+from shakecam.layout import ResultsLayout, read_displacement  # noqa: E402
 
 SPEED_BINS_MM_S = [0, 50, 200, 500, 1000, 1500, 2500, np.inf]
 
@@ -148,7 +148,7 @@ def main(argv=None) -> int:
     if campaign.truth_dir is None:
         print(f"{campaign.name}: no truth/ folder", file=sys.stderr)
         return 2
-    disp, _ = read_displacement(results)
+    disp, _ = read_displacement(ResultsLayout(results))
     truth = load_truth_motion(campaign.truth_dir)
     if not (disp["view"] == "all").any():
         print(f"{results}: no multi-view ('all') rows; these diagnostics need 2+ cameras", file=sys.stderr)

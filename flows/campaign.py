@@ -9,16 +9,11 @@ from __future__ import annotations
 from prefect import flow
 from prefect.task_runners import ThreadPoolTaskRunner
 
+from shakecam.steps import MERGE_STEPS as MERGE_STEP_NAMES
 from tasks import steps
 
 #: the merge steps after detection, in pipeline order (each one reads the previous ones' files)
-MERGE_STEPS = {
-    "sync": steps.synchronise,
-    "restore": steps.restore,
-    "measure": steps.measure,
-    "smooth": steps.smooth,
-    "sysid": steps.identify,
-}
+MERGE_STEPS = {name: steps.MERGE_TASKS[name] for name in MERGE_STEP_NAMES}
 
 
 def task_runner_for(dask_address: str | None, max_workers: int | None = None):

@@ -1,7 +1,8 @@
 """The `shakecam` command line. Parses arguments, validates input, calls flows.
 
 Bad input is reported on one line naming the file and the field (exit code 2),
-before any flow (and Prefect's temporary server) starts.
+before any flow (and Prefect's temporary server) starts. Anything else that fails is one line
+naming the step (exit code 1); ``-v`` prints the traceback too.
 """
 
 from __future__ import annotations
@@ -23,11 +24,9 @@ def _quiet_prefect_defaults() -> None:
 
 
 def _params(path: str | None):
-    from shakecam.params import load_params
+    from shakecam.params import load_params_file
 
-    if path is None and Path("params.yaml").is_file():
-        path = "params.yaml"
-    return load_params(path)
+    return load_params_file(path)
 
 
 def _runner(args):
@@ -48,7 +47,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_validate(args) -> int:
-    from shakecam.pipeline import validate_inputs
+    from shakecam.steps.validate import validate_inputs
 
     c = validate_inputs(args.campaign)
     print(f"{c.name}: OK ({len(c.cameras)} cameras, {len(c.reference_tags)} reference tags, "
@@ -57,11 +56,12 @@ def cmd_validate(args) -> int:
 
 
 def cmd_run(args) -> int:
-    from flows.campaign import process_campaign
-    from shakecam.pipeline import validate_inputs
+    from shakecam.steps.validate import validate_inputs
 
     params = _params(args.params)
-    validate_inputs(args.campaign)
+    validate_inputs(args.campaign)  # bad input: one line, before Prefect and torch are imported
+    from flows.campaign import process_campaign
+
     flow = process_campaign.with_options(task_runner=_runner(args))
     metrics_path, table = flow(str(args.campaign), str(args.out), params, args.evaluate, not args.no_progress)
     _report(args.out, metrics_path, table)
@@ -69,11 +69,12 @@ def cmd_run(args) -> int:
 
 
 def cmd_detect(args) -> int:
-    from flows.campaign import detect_flow
-    from shakecam.pipeline import validate_inputs
+    from shakecam.steps.validate import validate_inputs
 
     params = _params(args.params)
     validate_inputs(args.campaign)
+    from flows.campaign import detect_flow
+
     paths = detect_flow.with_options(task_runner=_runner(args))(str(args.campaign), str(args.out), params,
                                                                 not args.no_progress)
     print("\n".join(paths))
@@ -81,9 +82,13 @@ def cmd_detect(args) -> int:
 
 
 def cmd_step(args) -> int:
+    from shakecam.steps.validate import validate_inputs
+
+    params = _params(args.params)
+    validate_inputs(args.campaign)
     from flows.campaign import step_flow
 
-    out = step_flow(args.command, str(args.campaign), str(args.out), _params(args.params))
+    out = step_flow(args.command, str(args.campaign), str(args.out), params)
     print("\n".join(out) if isinstance(out, list) else out)
     return 0
 
@@ -96,9 +101,13 @@ def cmd_report(args) -> int:
 
 
 def cmd_evaluate(args) -> int:
+    from shakecam.steps.validate import validate_inputs
+
+    params = _params(args.params)
+    validate_inputs(args.campaign)
     from flows.campaign import evaluate_flow
 
-    metrics_path, table = evaluate_flow(str(args.campaign), str(args.results), _params(args.params), True)
+    metrics_path, table = evaluate_flow(str(args.campaign), str(args.results), params, True)
     _report(args.results, metrics_path, table)
     return 0
 
@@ -212,19 +221,25 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     _quiet_prefect_defaults()
-    from shakecam.errors import CampaignError
+    from shakecam.errors import CampaignError, StepError
 
     try:
         return args.func(args)
-    except CampaignError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except _UsageError as exc:
+    except (CampaignError, _UsageError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - a bug or a lost file: one line naming the step, not a traceback
+        if args.verbose:
+            import traceback
+
+            traceback.print_exc()
+        what = str(exc) if isinstance(exc, StepError) else f"{args.command} failed: {type(exc).__name__}: {exc}"
+        print(f"error: {what.splitlines()[0] if what else type(exc).__name__} (rerun with -v for the traceback)",
+              file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -23,10 +23,8 @@ detections are done, alongside the other campaigns. The tasks are those of
 
 from __future__ import annotations
 
-import ast
 import hashlib
 import json
-import os
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -38,55 +36,18 @@ from prefect.futures import wait
 from flows.campaign import MERGE_STEPS
 from shakecam.errors import CampaignError
 from shakecam.io import read_json, sha256_file, write_json
-from shakecam.pipeline import StagePaths
+from shakecam.layout import ResultsLayout
+from shakecam.steps import STEPS
 from tasks import steps
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGE = REPO / "shakecam"
 SUMMARY_NAME = "lab_summary.json"
 MANIFEST_VERSION = 1
 FINGERPRINT_HEAD_BYTES = 1 << 20
 
 # ------------------------------------------------------------------------------------ the steps
-#: params.yaml section(s) each step reads (the keys chain, so later steps depend on earlier ones' too)
-STEP_PARAMS: dict[str, tuple[str, ...]] = {
-    "detect": ("detect",),
-    "sync": ("sync",),
-    "restore": ("restore", "detect"),
-    "measure": ("measure",),
-    "smooth": ("smooth",),
-    "sysid": ("sysid",),
-    "metrics": ("*",),  # metrics.json records every parameter (provenance)
-    "report": (),
-}
-
-#: shakecam modules each step runs (their shakecam imports are followed; pipeline.py is hashed,
-#: not followed, since it imports every step lazily)
-STEP_CODE: dict[str, tuple[str, ...]] = {
-    "detect": ("detect", "video", "clocks", "campaign"),
-    "sync": ("sync", "video", "measure", "geometry", "clocks"),
-    "restore": ("restore",),
-    "measure": ("measure", "geometry", "clocks"),
-    "smooth": ("fill", "smooth"),
-    "sysid": ("modal", "sysid"),
-    "metrics": ("metrics", "evaluate", "fill", "modal"),
-    "report": ("report",),
-}
-
-#: what each merge step writes, relative to the campaign's results folder (folders: every file)
-STEP_OUTPUTS: dict[str, tuple[str, ...]] = {
-    "sync": ("sync.json", "poses.json"),
-    "restore": ("stages/restore",),
-    "measure": ("detections", "stages/measure"),
-    "smooth": ("displacement.parquet", "stages/smooth"),
-    "sysid": ("modal.json", "stages/sysid"),
-    "metrics": ("metrics.json",),
-    "report": ("report.html",),
-}
-
-#: the steps after detection, in order (MERGE_STEPS is the one list of merge steps)
+#: the steps after detection, in order: the registry's merge steps, then metrics and report
 LAB_STEPS: tuple[str, ...] = (*MERGE_STEPS, "metrics", "report")
-assert set(LAB_STEPS) <= set(STEP_OUTPUTS), "a merge step without declared outputs (flows/lab.py)"
 
 
 def _submit_step(step: str, campaign_dir: str, results_dir: str, params: dict, evaluate: bool):
@@ -129,60 +90,16 @@ def campaign_fingerprint(campaign_dir: str | Path) -> dict:
             if p.is_file() and not p.name.startswith(".")}
 
 
-def _module_file(name: str) -> Path | None:
-    """shakecam module ``a.b`` -> its file (module or package), None if not ours."""
-    base = PACKAGE.joinpath(*name.split("."))
-    for cand in (base.with_suffix(".py"), base / "__init__.py"):
-        if cand.is_file():
-            return cand
-    return None
-
-
-def _shakecam_imports(path: Path) -> set[str]:
-    """shakecam modules a file imports (relative or absolute; also inside functions)."""
-    pkg = path.relative_to(PACKAGE).parent.parts
-    out: set[str] = set()
-    for node in ast.walk(ast.parse(path.read_text(), str(path))):
-        if isinstance(node, ast.ImportFrom):
-            if node.level:
-                parts = list(pkg[:len(pkg) - (node.level - 1)] if node.level > 1 else pkg)
-                mod = ".".join([*parts, *(node.module.split(".") if node.module else [])])
-            elif node.module and (node.module == "shakecam" or node.module.startswith("shakecam.")):
-                mod = node.module[len("shakecam"):].lstrip(".")
-            else:
-                continue
-            if mod:
-                out.add(mod)
-            for alias in node.names:  # "from . import clocks", "from .deblur import wiener"
-                out.add(f"{mod}.{alias.name}" if mod else alias.name)
-        elif isinstance(node, ast.Import):
-            for alias in node.names:
-                if alias.name.startswith("shakecam."):
-                    out.add(alias.name[len("shakecam."):])
-    return out
-
-
 _CODE_HASHES: dict[str, str] = {}
 
 
 def code_hash(step: str) -> str:
-    """SHA-256 over the source of the step's modules and the shakecam modules they import
-    (transitively), plus shakecam/pipeline.py, tasks/steps.py and shakecam/params.py."""
+    """SHA-256 over the source the step runs (the registry's code files: its module, the
+    shakecam modules it imports, transitively, and the parameters' defaults), plus
+    tasks/steps.py (the task that calls it)."""
     if step in _CODE_HASHES:
         return _CODE_HASHES[step]
-    files: set[Path] = {PACKAGE / "pipeline.py", PACKAGE / "params.py", REPO / "tasks" / "steps.py"}
-    todo = list(STEP_CODE[step])
-    seen: set[str] = set()
-    while todo:
-        name = todo.pop()
-        if name in seen or name == "pipeline":
-            continue
-        seen.add(name)
-        f = _module_file(name)
-        if f is None:
-            continue
-        files.add(f)
-        todo.extend(_shakecam_imports(f))
+    files = {*STEPS[step].code_files(), REPO / "tasks" / "steps.py"}
     h = hashlib.sha256()
     for f in sorted(files):
         h.update(str(f.relative_to(REPO)).encode() + b"\0" + f.read_bytes() + b"\0")
@@ -191,10 +108,7 @@ def code_hash(step: str) -> str:
 
 
 def params_for(step: str, params: dict) -> dict:
-    sections = STEP_PARAMS[step]
-    if sections == ("*",):
-        return params
-    return {s: params.get(s) for s in sections}
+    return {s: params.get(s) for s in STEPS[step].params}
 
 
 def detect_key(campaign_dir: str | Path, camera: str, video: str | Path, params: dict) -> str:
@@ -206,9 +120,9 @@ def detect_key(campaign_dir: str | Path, camera: str, video: str | Path, params:
 
 
 def git_commit() -> str | None:
-    """The code version metrics.json records (shakecam.pipeline.provenance), once per process."""
+    """The code version metrics.json records (shakecam.steps.metrics.provenance), once per process."""
     if "commit" not in _CODE_HASHES:
-        from shakecam.pipeline import provenance
+        from shakecam.steps.metrics import provenance
 
         _CODE_HASHES["commit"] = provenance({})["git_commit"] or ""
     return _CODE_HASHES["commit"] or None
@@ -225,15 +139,21 @@ def step_key(step: str, campaign_fp: dict, upstream: list[str], params: dict, ev
 
 
 def detect_manifest_path(results_dir, camera: str) -> Path:
-    return StagePaths(results_dir).detect_dir / f"{camera}.done.json"
+    return ResultsLayout(results_dir).detect_dir / f"{camera}.done.json"
 
 
 def step_manifest_path(results_dir, step: str) -> Path:
-    return StagePaths(results_dir).root / "stages" / f"{step}.done.json"
+    return ResultsLayout(results_dir).stages_dir / f"{step}.done.json"
 
 
 def detect_outputs(camera: str) -> tuple[str, ...]:
-    return (f"stages/detect/{camera}.parquet", f"stages/detect/{camera}.json")
+    """One camera's share of the detect step's outputs."""
+    layout = ResultsLayout(".")
+    return (layout.relative(layout.raw_detections(camera)), layout.relative(layout.video_info(camera)))
+
+
+def step_outputs(step: str) -> tuple[str, ...]:
+    return STEPS[step].outputs
 
 
 def _output_files(results_dir: Path, outputs) -> dict[str, str]:
@@ -243,7 +163,7 @@ def _output_files(results_dir: Path, outputs) -> dict[str, str]:
         p = results_dir / rel
         files = [p] if p.is_file() else sorted(q for q in p.rglob("*") if q.is_file()) if p.is_dir() else []
         for f in files:
-            if f.name.startswith(".") or f.name.endswith((".timing.json", ".done.json")):
+            if f.name.startswith(".") or f.name.endswith(".done.json"):
                 continue
             out[str(f.relative_to(results_dir))] = sha256_file(f)
     return out
@@ -333,7 +253,7 @@ class _Campaign:
     failed_step: str | None = None
 
     def summary(self) -> dict:
-        metrics = StagePaths(self.results_dir).metrics
+        metrics = ResultsLayout(self.results_dir).metrics
         return {"campaign_dir": self.campaign_dir, "results_dir": self.results_dir, "status": self.status,
                 "error": self.error, "error_type": self.error_type, "failed_step": self.failed_step,
                 "metrics": str(metrics) if self.status == "ok" else None,
@@ -428,7 +348,7 @@ def process_lab(campaign_dirs: list[str], results_root: str, params: dict, max_c
             upstream = [c.detect_keys[k] for k in sorted(c.detect_keys)] + c.step_keys
             key = step_key(step, c.fingerprint, upstream, params, evaluate)
             manifest = step_manifest_path(c.results_dir, step)
-            if resume and manifest_matches(manifest, c.results_dir, key, STEP_OUTPUTS[step]):
+            if resume and manifest_matches(manifest, c.results_dir, key, step_outputs(step)):
                 c.steps[step] = "skipped"
                 c.step_keys.append(key)
                 c.next_step += 1
@@ -465,7 +385,7 @@ def process_lab(campaign_dirs: list[str], results_root: str, params: dict, max_c
             if not ok:
                 c.steps[what] = "failed"
                 return fail(c, what, value)
-            write_manifest(step_manifest_path(c.results_dir, what), c.results_dir, key, STEP_OUTPUTS[what],
+            write_manifest(step_manifest_path(c.results_dir, what), c.results_dir, key, step_outputs(what),
                            {"step": what})
             c.steps[what] = "ran"
             c.step_keys.append(key)

@@ -9,7 +9,6 @@ campaigns, two campaigns with the same folder name, bad params.yaml or registry)
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from pathlib import Path
@@ -18,11 +17,11 @@ from pathlib import Path
 # -------------------------------------------------------------------------------------- run-all
 def cmd_run_all(args) -> int:
     from flows.campaign import task_runner_for
-    from flows.cli import _params
+    from shakecam.params import load_params_file
     from flows.lab import campaign_names, discover_campaigns, process_lab
     from shakecam.errors import CampaignError
 
-    params = _params(args.params)
+    params = load_params_file(args.params)
     dirs = [Path(d) for d in args.campaigns]
     if args.registry:
         dirs += discover_campaigns(args.registry)
@@ -192,19 +191,3 @@ def register(subparsers) -> None:
     s.add_argument("metrics", nargs="+", metavar="METRICS",
                    help="metrics.json files, results folders or results roots")
     s.set_defaults(func=cmd_compare)
-
-
-if __name__ == "__main__":  # until registered in flows/cli.py: python -m flows.lab_cli run-all ...
-    from flows import cli
-
-    _build = cli.build_parser
-
-    def _with_lab() -> argparse.ArgumentParser:
-        p = _build()
-        sub = next(a for a in p._actions if isinstance(a, argparse._SubParsersAction))
-        if "run-all" not in sub.choices:  # not yet registered by flows/cli.py
-            register(sub)
-        return p
-
-    cli.build_parser = _with_lab
-    sys.exit(cli.main())

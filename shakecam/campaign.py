@@ -51,6 +51,8 @@ class CameraConfig:
     dist: np.ndarray  # (5,) OpenCV order k1 k2 p1 p2 k3
     exposure_s: float = 0.0
     rolling_shutter_readout_s: float = 0.0
+    # campaign.yaml named a readout (0 included: a global shutter); left out, 0 is an assumption
+    readout_given: bool = True
 
 
 @dataclass(frozen=True)
@@ -170,7 +172,8 @@ def _camera(name: str, doc, root: Path, file) -> CameraConfig:
     )
     if readout > 1.0:
         raise CampaignError(file, p + "rolling_shutter_readout_s", f"{readout} s is not a readout time (seconds)")
-    return CameraConfig(name, video, K, dist, exposure, readout)
+    return CameraConfig(name, video, K, dist, exposure, readout,
+                        readout_given=doc.get("rolling_shutter_readout_s") is not None)
 
 
 def load_campaign(path: str | Path) -> Campaign:

@@ -18,3 +18,13 @@ class CampaignError(ValueError):
 
 class VideoError(CampaignError):
     """A video file that cannot be opened, decoded or lacks a required stream."""
+
+
+class StepError(RuntimeError):
+    """A pipeline step failed on something that is not bad input (a bug, a lost file, memory):
+    names the step, so the one line a user sees says where; the cause is chained (``-v``)."""
+
+    def __init__(self, step: str, cause: BaseException):
+        self.step = step
+        text = str(cause).strip().splitlines()
+        super().__init__(f"step {step} failed: {type(cause).__name__}: {text[0] if text else ''}".rstrip(": "))

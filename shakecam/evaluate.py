@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from .io import read_json, read_parquet
+from .layout import ResultsLayout
 
 log = logging.getLogger(__name__)
 
@@ -155,14 +156,14 @@ def evaluate_results(campaign, results_dir: Path, disp: pd.DataFrame, n_referenc
     truth_dir = campaign.truth_dir
     if truth_dir is None:
         return {}
-    results_dir = Path(results_dir)
+    layout = ResultsLayout(results_dir)
     out: dict = {}
     if (truth_dir / "sync.json").is_file():
-        out["sync_error"] = sync_errors(read_json(results_dir / "sync.json"), read_json(truth_dir / "sync.json"))
+        out["sync_error"] = sync_errors(read_json(layout.sync), read_json(truth_dir / "sync.json"))
     truth = load_truth_motion(truth_dir)
     errs = displacement_errors(disp, truth, n_reference_frames)
     out["displacement_error"] = errs
-    ablation = results_dir / "stages" / "restore" / "ablation.parquet"
+    ablation = layout.ablation
     if ablation.is_file() and (truth_dir / "scene.json").is_file() and (truth_dir / "cameras.json").is_file():
         abl = read_parquet(ablation)
         if len(abl):

@@ -6,7 +6,7 @@ single-camera ray/plane intersections at each camera's own time stamps; ``cam1+c
 them, per tracked tag and axis, into one estimate with a standard deviation at every
 frame of the reference camera (docs/smoothing.md, "In the pipeline"):
 
-1. **Association.** The reference grid (:func:`shakecam.pipeline.reference_grid`: the
+1. **Association.** The reference grid (:func:`shakecam.measure.reference_grid`: the
    reference camera's mid-exposure time of the tag's row, every frame) is the output
    clock. Multi-view rows lie on it. A single-view sample belongs to the grid instant
    nearest to it (within half a reference frame period); the grid instant counts as
@@ -61,33 +61,25 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
 import pandas as pd
 from scipy import stats
 
 from . import smooth
-from .campaign import Campaign, load_campaign
+from .campaign import Campaign
 from .errors import CampaignError
-from .io import read_json, read_parquet, write_json, write_parquet
 from .measure import interpolate_track
 from .measure import nearest_sample as _nearest
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FUSED_VIEW", "AXES", "smooth_step", "fuse_and_fill", "fill_metrics", "resolve_views",
-           "smooth_summary_path", "gap_matched_heldout", "gap_matched_runs", "select_and_fit"]
+__all__ = ["FUSED_VIEW", "AXES", "fuse_and_fill", "fill_metrics", "resolve_views",
+           "gap_matched_heldout", "gap_matched_runs", "select_and_fit"]
 
 FUSED_VIEW = "fused"
 AXES = ("x", "y", "z")
 _MIN_OBS = 8  # smooth_tracks needs at least this many observed samples per series
 _MIN_EM_OBS = 5  # fewer samples of a view than this: its r is not re-estimated
-
-
-def smooth_summary_path(results_dir: str | Path) -> Path:
-    """results/stages/smooth/summary.json."""
-    return Path(results_dir) / "stages" / "smooth" / "summary.json"
 
 
 # ------------------------------------------------------------------------------------ views
@@ -1019,24 +1011,6 @@ def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], 
 
 
 # ------------------------------------------------------------------------------------- core
-def _reference_tracks(campaign: Campaign, results_dir: Path) -> tuple[pd.DataFrame, dict]:
-    """The reference camera's detections (tag_id, frame, v) and video info (stages/detect/<ref>.json)."""
-    root = Path(results_dir)
-    ref = campaign.sync_reference
-    info_path = root / "stages" / "detect" / f"{ref}.json"
-    if not info_path.is_file():
-        raise CampaignError(info_path, None, f"video info of the reference camera {ref} not found: "
-                                             "run the detect step first")
-    info = read_json(info_path)
-    for p in (root / "detections" / f"{ref}.parquet", root / "stages" / "detect" / f"{ref}.parquet"):
-        if p.is_file():
-            d = read_parquet(p)
-            return d[d["tag_id"].isin(list(campaign.tracked_tags))][["tag_id", "frame", "v"]], info
-    log.warning("smooth: no detections of %s found; grid times use the image's middle row", ref)
-    return pd.DataFrame({"tag_id": pd.Series(dtype="int64"), "frame": pd.Series(dtype="int64"),
-                         "v": pd.Series(dtype=float)}), info
-
-
 def _fill_short_gaps(t: np.ndarray, y: np.ndarray, min_fraction: float = 0.9) -> np.ndarray | None:
     """``y`` (N,) with its NaNs filled by a cubic spline through the observed samples, or None
     when fewer than ``min_fraction`` of them are observed."""
@@ -1209,7 +1183,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     measured : DataFrame
         The measure step's rows (time_s, tag_id, view, x_mm, y_mm, z_mm, n_views, ...).
     grid : DataFrame
-        (tag_id, frame, time_s): the reference grid (:func:`shakecam.pipeline.reference_grid`).
+        (tag_id, frame, time_s): the reference grid (:func:`shakecam.measure.reference_grid`).
     fps : float
         Reference camera frame rate (Hz), for the nominal fitting clock.
     sp : dict
@@ -1450,53 +1424,6 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         "tags": summary_tags,
     }
     return fused, summary
-
-
-def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
-    """The pipeline's smooth step: measured rows + fused, gap-filled rows -> displacement.parquet.
-
-    Reads ``results/stages/measure/displacement.parquet`` (the measure step),
-    ``results/stages/detect/<reference>.json`` (frame count, fps, height) and the
-    reference camera's detections (for the rolling-shutter row of each tag), writes
-    ``results/displacement.parquet`` (the measured rows unchanged, then one
-    ``view = "fused"`` row per tracked tag and reference frame with ``source``
-    "smoothed" / "filled" and ``x_std_mm``, ``y_std_mm``, ``z_std_mm``) and
-    ``results/stages/smooth/summary.json``, both atomically.
-
-    Parameters
-    ----------
-    campaign_dir : path
-        The campaign folder (campaign.yaml).
-    results_dir : path
-        The campaign's results folder.
-    params : dict
-        Pipeline parameters; uses ``params["smooth"]``.
-
-    Returns
-    -------
-    Path
-        results/displacement.parquet.
-    """
-    from .params import DEFAULT_PARAMS
-    from .pipeline import StagePaths, reference_grid
-
-    campaign = load_campaign(campaign_dir)
-    paths = StagePaths(results_dir)
-    sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
-    if not paths.measured.is_file():
-        raise CampaignError(paths.measured, None, "measured displacements not found: run the measure step first")
-    measured = read_parquet(paths.measured)
-    tracks, info = _reference_tracks(campaign, paths.root)
-    ref = campaign.sync_reference
-    grid = reference_grid(campaign, {ref: tracks}, {ref: info})
-    fused, summary = fuse_and_fill(campaign, measured, grid, float(info["fps"]), sp)
-    std_cols = ["x_std_mm", "y_std_mm", "z_std_mm"]
-    cols = list(measured.columns) + [c for c in std_cols if c not in measured.columns]
-    out = pd.concat([measured, fused], ignore_index=True)[cols]
-    if "n_views" in out:
-        out["n_views"] = out["n_views"].fillna(0).astype("int64")
-    write_json(summary, smooth_summary_path(paths.root))
-    return write_parquet(out, paths.displacement)
 
 
 # ---------------------------------------------------------------------------------- metrics

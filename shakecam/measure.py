@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from . import clocks
+from .campaign import Campaign
 from .geometry import CameraModel, ray_plane_intersection, solve_pose, triangulate_dlt
 from .smooth import second_difference
 
@@ -28,6 +30,7 @@ __all__ = [
     "table_motion",
     "single_view_displacement",
     "multi_view_displacement",
+    "reference_grid",
     "exposure_corrected",
     "interpolate_track",
     "nearest_sample",
@@ -380,3 +383,29 @@ def _empty_displacement() -> pd.DataFrame:
                          "view": pd.Series(dtype=str), "x_mm": pd.Series(dtype=float),
                          "y_mm": pd.Series(dtype=float), "z_mm": pd.Series(dtype=float),
                          "source": pd.Series(dtype=str), "n_views": pd.Series(dtype="int64")})
+
+
+def reference_grid(campaign: Campaign, tracks: dict[str, pd.DataFrame], infos: dict[str, dict]) -> pd.DataFrame:
+    """(tag_id, frame, time_s): every frame of the reference camera, per tracked tag.
+
+    The time is mid-exposure of the tag's row in the reference camera: its detected row
+    where it was detected, else the row interpolated from its track (rolling shutter).
+    """
+    ref = campaign.sync_reference
+    cam = campaign.cameras[ref]
+    info = infos[ref]
+    frames = np.arange(int(info["n_frames"]))
+    tr = tracks[ref]
+    rows = []
+    for tid in campaign.tracked_tags:
+        d = tr[tr["tag_id"] == tid]
+        if len(d) >= 2:
+            row = np.interp(frames, d["frame"].to_numpy(), d["v"].to_numpy())
+        elif len(d) == 1:
+            row = np.full(len(frames), float(d["v"].iloc[0]))
+        else:
+            row = np.full(len(frames), info["height"] / 2.0)
+        tau = clocks.exposure_mid_tau_s(frames, row, info["fps"], cam.exposure_s, cam.rolling_shutter_readout_s,
+                                        info["height"])
+        rows.append(pd.DataFrame({"tag_id": np.int64(tid), "frame": frames, "time_s": tau}))
+    return pd.concat(rows, ignore_index=True)

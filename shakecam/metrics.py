@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 
 from . import clocks
+from .campaign import Campaign
 
 log = logging.getLogger(__name__)
 
@@ -251,16 +252,16 @@ def ablation_timing(ablation: pd.DataFrame) -> dict:
     return out
 
 
-def restoration_metrics(campaign, restore_dir, detections: dict[str, pd.DataFrame], infos: dict[str, dict],
+def restoration_metrics(campaign, ablation_path, detections: dict[str, pd.DataFrame], infos: dict[str, dict],
                         sync: dict, windows: dict) -> dict | None:
     """metrics.json "restoration": ``ablation`` (:func:`ablation_table`) and ``timing_ms``
-    (:func:`ablation_timing`) from ``<restore_dir>/ablation.parquet``; None when the
-    restore step ran without ``restore.ablation``."""
+    (:func:`ablation_timing`) from the ablation table (stages/restore/ablation.parquet); None
+    when the restore step ran without ``restore.ablation``."""
     from pathlib import Path
 
     from .io import read_parquet
 
-    path = Path(restore_dir) / "ablation.parquet"
+    path = Path(ablation_path)
     if not path.is_file():
         return None
     abl = read_parquet(path)
@@ -407,4 +408,28 @@ def summary_lines(metrics_path) -> list[str]:
                      f"coverage >= {100 * b['coverage_min']:.1f}% of frames")
     if m.get("restoration"):
         lines += format_ablation_table(m["restoration"], tr.get("restoration"))
+    if m.get("warnings"):
+        lines.append(f"Warnings ({len(m['warnings'])}, also at the top of report.html):")
+        lines += [f"  - {w}" for w in m["warnings"]]
     return lines
+
+
+def recording_spans(campaign: Campaign, infos: dict[str, dict], sync: dict) -> dict[str, list[float]]:
+    """Per camera, [start, end) of its record on the reference clock (exposure start of the
+    first frame to the end of the last frame's interval)."""
+    out = {}
+    for name in campaign.cameras:
+        n, fps = infos[name]["n_frames"], infos[name]["fps"]
+        s = sync[name]
+        t = clocks.to_reference_s(np.array([0.0, n / fps]), s["offset_s"], s["drift_ppm"])
+        out[name] = [float(t[0]), float(t[1])]
+    return out
+
+
+def multiview_frames(campaign: Campaign, infos: dict[str, dict], spans: dict[str, list[float]]) -> int:
+    """Reference-camera frames during which at least two cameras were recording."""
+    ref = campaign.sync_reference
+    info = infos[ref]
+    t = np.arange(int(info["n_frames"])) / info["fps"] + 0.5 / info["fps"]
+    n_rec = sum(((t >= a) & (t < b)).astype(int) for a, b in spans.values())
+    return int(np.sum(n_rec >= 2))

@@ -217,3 +217,11 @@ def load_params(path: str | Path | None) -> dict:
     except yaml.YAMLError:
         raise CampaignError(path, None, "not valid YAML") from None
     return merge_params(doc, str(path))
+
+
+def load_params_file(path: str | Path | None) -> dict:
+    """The command line's parameters: the params.yaml named, else ./params.yaml where there is
+    one (a DVC project's), else the defaults."""
+    if path is None and Path("params.yaml").is_file():
+        path = "params.yaml"
+    return load_params(path)

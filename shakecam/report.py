@@ -66,6 +66,7 @@ tr:nth-child(even) td{background:#f7f9fb}
 img{max-width:100%;display:block;margin:8px 0;border:1px solid #ddd}
 p.missing{color:#8a5a00;background:#fff6e0;border-left:4px solid #e0a000;padding:6px 10px}
 p.error{color:#900;background:#fdecec;border-left:4px solid #c00;padding:6px 10px}
+section.warnings{background:#fff6e0;border-left:4px solid #d80;padding:2px 12px;margin-top:12px}
 p.note{color:#555;font-size:0.9em}
 nav ul{columns:3;font-size:0.9em}
 code{background:#f0f0f0;padding:0 3px}
@@ -859,10 +860,14 @@ def build_report(results_dir, campaign_dir=None) -> Path:
             content = f'<p class="error">This section could not be built: {_e(type(exc).__name__)}: {_e(exc)}</p>'
         body.append(f'<section id="{sid}"><h2>{_e(title)}</h2>\n{content}\n</section>')
     nav = "<nav><ul>" + "".join(f'<li><a href="#{sid}">{_e(t)}</a></li>' for sid, t, _ in _SECTIONS) + "</ul></nav>"
+    warnings = (ctx.json("metrics.json") or {}).get("warnings") or []
+    warn = ('<section id="warnings" class="warnings"><h2>Warnings</h2>\n<p>Conditions this run could not handle, '
+            "or handled only by assumption; the figures below hold under them.</p>\n<ul>"
+            + "".join(f"<li>{_e(w)}</li>" for w in warnings) + "</ul>\n</section>\n") if warnings else ""
     doc = (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">'
            f'<meta name="viewport" content="width=device-width, initial-scale=1">'
            f"<title>shakecam report: {_e(name)}</title><style>{_CSS}</style></head>\n<body>\n"
-           f"<h1>shakecam report: {_e(name)}</h1>\n{nav}\n" + "\n".join(body) + "\n</body></html>\n")
+           f"<h1>shakecam report: {_e(name)}</h1>\n{warn}{nav}\n" + "\n".join(body) + "\n</body></html>\n")
     out = results_dir / "report.html"
     with atomic_path(out, suffix=".html") as tmp:
         tmp.write_text(doc, encoding="utf-8")

@@ -1,10 +1,25 @@
-"""One Prefect task per pipeline step; each calls exactly one shakecam function."""
+"""One Prefect task per pipeline step; each calls exactly one shakecam function.
+
+The step functions come from the registry (shakecam.steps.STEPS), imported when the task runs,
+so that importing this module stays cheap (no torch, no OpenCV until a step needs them).
+"""
 
 from __future__ import annotations
 
 from prefect import get_run_logger, task
 
-from shakecam import pipeline
+from shakecam.errors import CampaignError, StepError
+from shakecam.steps import STEPS
+
+
+def _run(step: str, *args, **kwargs):
+    """The registry's step function, called; an error that is not bad input names the step."""
+    try:
+        return STEPS[step].load()(*args, **kwargs)
+    except CampaignError:
+        raise
+    except Exception as exc:
+        raise StepError(step, exc) from exc
 
 
 @task(name="simulate-campaign", retries=0)
@@ -17,61 +32,58 @@ def simulate(scenario: str, out_dir: str, seed: int, progress: bool = True) -> s
 
 @task(name="validate-campaign")
 def validate(campaign_dir: str) -> list[str]:
-    campaign = pipeline.validate_inputs(campaign_dir)
-    return campaign.camera_names
+    from shakecam.steps.validate import validate_inputs
+
+    return validate_inputs(campaign_dir).camera_names
 
 
 # Decoding a video is the usual transient failure (a network share hiccup): retry once.
 @task(name="detect-camera", task_run_name="detect-{camera}", retries=1, retry_delay_seconds=5)
 def detect_camera(campaign_dir: str, results_dir: str, camera: str, params: dict, progress: bool = True) -> str:
-    path = pipeline.detect_step(campaign_dir, results_dir, camera, params, progress=progress)
+    path = _run("detect", campaign_dir, results_dir, camera, params, progress=progress)
     get_run_logger().info("camera %s: detections written to %s", camera, path)
     return str(path)
 
 
 @task(name="synchronise")
 def synchronise(campaign_dir: str, results_dir: str, params: dict) -> str:
-    sync_path, _ = pipeline.sync_step(campaign_dir, results_dir, params)
+    sync_path, _ = _run("sync", campaign_dir, results_dir, params)
     return str(sync_path)
 
 
 @task(name="restore-detections")
 def restore(campaign_dir: str, results_dir: str, params: dict) -> list[str]:
-    from shakecam.restore import restore_step
-
-    return [str(p) for p in restore_step(campaign_dir, results_dir, params)]
+    return [str(p) for p in _run("restore", campaign_dir, results_dir, params)]
 
 
 @task(name="measure-displacement")
 def measure(campaign_dir: str, results_dir: str, params: dict) -> str:
-    return str(pipeline.measure_step(campaign_dir, results_dir, params))
+    return str(_run("measure", campaign_dir, results_dir, params))
 
 
 @task(name="smooth-displacement")
 def smooth(campaign_dir: str, results_dir: str, params: dict) -> str:
-    from shakecam.fill import smooth_step
-
-    return str(smooth_step(campaign_dir, results_dir, params))
+    return str(_run("smooth", campaign_dir, results_dir, params))
 
 
 @task(name="identify-modes")
 def identify(campaign_dir: str, results_dir: str, params: dict) -> str:
-    from shakecam.modal import sysid_step
-
-    return str(sysid_step(campaign_dir, results_dir, params))
+    return str(_run("sysid", campaign_dir, results_dir, params))
 
 
 @task(name="build-report")
 def report(results_dir: str, campaign_dir: str | None = None) -> str:
-    from shakecam.report import build_report
-
-    return str(build_report(results_dir, campaign_dir))
+    return str(_run("report", results_dir, campaign_dir))
 
 
 @task(name="compute-metrics")
 def metrics(campaign_dir: str, results_dir: str, params: dict, with_truth: bool) -> tuple[str, str]:
-    path, text = pipeline.metrics_step(campaign_dir, results_dir, params, with_truth=with_truth)
+    path, text = _run("metrics", campaign_dir, results_dir, params, with_truth=with_truth)
     return str(path), text
+
+
+#: the merge steps' tasks, by registry name (flows.campaign runs them in shakecam.steps.MERGE_STEPS order)
+MERGE_TASKS = {"sync": synchronise, "restore": restore, "measure": measure, "smooth": smooth, "sysid": identify}
 
 
 @task(name="make-dataset")

@@ -150,3 +150,50 @@ def test_true_image_positions_land_on_the_raw_detections(smoke_results, smoke_ca
             err.append(np.hypot(*(g[["u", "v"]].to_numpy(float) - true).T))
         err = np.concatenate(err)
         assert np.median(err) < 0.3 and np.quantile(err, 0.95) < 1.5, (path.stem, np.median(err))
+
+
+def _campaign_beside(src: Path, dst: Path) -> Path:
+    """A copy of a campaign's yaml and reference files, its videos linked (not copied)."""
+    dst.mkdir(parents=True)
+    for p in src.iterdir():
+        if p.name == "videos":
+            (dst / "videos").symlink_to(p.resolve(), target_is_directory=True)
+        elif p.is_dir():
+            shutil.copytree(p, dst / p.name)
+        else:
+            shutil.copy2(p, dst / p.name)
+    return dst
+
+
+def test_a_failing_side_check_fails_alone(smoke_results, smoke_campaign, tmp_path):
+    """An LVDT record with a wrong column: metrics.json and report.html are still written, the
+    LVDT's error named in both and in the warnings; every other figure is as before."""
+    out, _ = smoke_results
+    camp = _campaign_beside(smoke_campaign, tmp_path / "camp")
+    lvdt = camp / "reference" / "lvdt.csv"
+    lvdt.write_text(lvdt.read_text().replace("displacement_mm", "disp_mm", 1))
+    res = tmp_path / "res"
+    shutil.copytree(out, res)
+    r = run_cli("evaluate", str(camp), str(res))
+    assert r.returncode == 0, r.stderr[-3000:]
+    m, before = read_json(res / "metrics.json"), read_json(out / "metrics.json")
+    assert "displacement_mm" in m["lvdt"]["error"] and "lvdt.csv" in m["lvdt"]["error"], m["lvdt"]
+    assert any(w.startswith("lvdt: ") and "displacement_mm" in w for w in m["warnings"]), m["warnings"]
+    assert m["truth"]["base_multiview"] == before["truth"]["base_multiview"]
+    html = (res / "report.html").read_text()
+    assert 'id="warnings"' in html and "disp_mm" not in html and "displacement_mm: required column" in html
+    assert "Warnings (" in r.stdout
+
+
+def test_an_unexpected_error_is_one_line_naming_the_step(smoke_results, smoke_campaign, tmp_path):
+    out, _ = smoke_results
+    res = tmp_path / "res"
+    shutil.copytree(out, res)
+    (res / "displacement.parquet").write_bytes(b"PAR1 not really a parquet file")
+    r = run_cli("sysid", str(smoke_campaign), "--out", str(res))
+    assert r.returncode == 1, r.stderr[-3000:]
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: step sysid failed: "), r.stderr[-3000:]
+    assert "Traceback" not in r.stderr
+    r = run_cli("-v", "sysid", str(smoke_campaign), "--out", str(res))
+    assert r.returncode == 1 and "Traceback" in r.stderr

@@ -19,7 +19,9 @@ import pytest
 import yaml
 
 from shakecam import clocks
-from shakecam.fill import FUSED_VIEW, fill_metrics, smooth_step, smooth_summary_path
+from shakecam.fill import FUSED_VIEW, fill_metrics
+from shakecam.layout import ResultsLayout
+from shakecam.steps.smooth import smooth_step
 from shakecam.io import read_json, read_parquet, write_json, write_parquet
 from shakecam.params import merge_params
 
@@ -223,7 +225,7 @@ def test_measured_rows_pass_through_unchanged(smoothed):
 
 def test_summary_json(smoothed):
     camp, res, info, params, out = smoothed
-    s = read_json(smooth_summary_path(res))
+    s = read_json(ResultsLayout(res).smooth_summary)
     assert s["views"]["multi"] == ["all"] and s["views"]["single"] == ["cam1", "cam2"]
     assert s["views"]["single_view_axes"] == ["x", "z"]  # y is the plane normal
     assert s["modal_frequencies_hz"][0] == pytest.approx(2.2, rel=0.03)
@@ -247,7 +249,7 @@ def test_an_axis_no_view_measured_is_a_fill(smoothed):
     views saw, its std is the calibrated fill's band, not a measured sample's."""
     camp, res, info, params, out = smoothed
     df = read_parquet(out)
-    s = read_json(smooth_summary_path(res))
+    s = read_json(ResultsLayout(res).smooth_summary)
     n_only = 0
     for tid in TRUTH:
         g = df[(df["view"] == FUSED_VIEW) & (df["tag_id"] == tid)].sort_values("time_s")
@@ -275,8 +277,8 @@ def test_deterministic_bytes(smoothed, tmp_path):
     out2 = smooth_step(camp2, res2, params)
     digest = [hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in (out, out2)]
     assert digest[0] == digest[1]
-    assert smooth_summary_path(res).read_text().replace(str(camp), "") == \
-        smooth_summary_path(res2).read_text().replace(str(camp2), "")
+    assert ResultsLayout(res).smooth_summary.read_text().replace(str(camp), "") == \
+        ResultsLayout(res2).smooth_summary.read_text().replace(str(camp2), "")
 
 
 def test_virtual_gaps_take_the_reference_view_where_the_multi_view_row_is_missing(smoothed):
@@ -803,7 +805,7 @@ def test_fused_std_carries_the_level_accuracy(tmp_path):
         m = fill_metrics(df, info["truth"])
         cover[on] = [m["tags"][str(t)]["smoothed"]["coverage_2sigma_x"] for t in truth]
         rmse = [m["tags"][str(t)]["smoothed"]["rmse_x_mm"] for t in truth]
-        s = read_json(smooth_summary_path(res))["tags"]["0"]["axes"]["x"]
+        s = read_json(ResultsLayout(res).smooth_summary)["tags"]["0"]["axes"]["x"]
         if on:
             assert s["accuracy_std_mm"]["median"] == pytest.approx(sigma, rel=0.35), s["accuracy_std_mm"]
         else:
@@ -888,7 +890,7 @@ def test_the_plane_normal_beyond_the_last_multi_view_row_is_the_plane(tmp_path):
     m = disp[(disp["view"] == "all") & (disp["tag_id"] == tid)]
     spread = np.sqrt(np.mean(m["y_mm"].to_numpy() ** 2))  # the multi-view y about the plane (y = 0)
     assert ys == pytest.approx(np.full(ys.size, spread), rel=0.05)
-    s = read_json(smooth_summary_path(res))["tags"][str(tid)]["axes"]
+    s = read_json(ResultsLayout(res).smooth_summary)["tags"][str(tid)]["axes"]
     t_left = np.sort(m["time_s"].to_numpy())
     tg = g["time_s"].to_numpy()
     beyond = ((tg < t_left[0] - 1e-9) | (tg > t_left[-1] + 1e-9)) & (g["source"].to_numpy() == "smoothed")

@@ -193,17 +193,19 @@ def test_manifest_keys_and_outputs(tmp_path, smoke_campaign):
     res = tmp_path / "res"
     (res / "stages" / "restore").mkdir(parents=True)
     (res / "stages" / "restore" / "cam1.parquet").write_bytes(b"one")
-    (res / "stages" / "restore" / "cam1.timing.json").write_text("{}")
+    (res / "stages" / "timing").mkdir()
+    (res / "stages" / "timing" / "detect-cam1.json").write_text("{}")
+    outputs = lab.step_outputs("restore")
     m = lab.step_manifest_path(res, "restore")
-    lab.write_manifest(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
+    lab.write_manifest(m, res, "KEY", outputs)
     assert list(read_json(m)["outputs"]) == ["stages/restore/cam1.parquet"]
-    assert lab.manifest_matches(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
-    assert not lab.manifest_matches(m, res, "OTHER", lab.STEP_OUTPUTS["restore"])
-    (res / "stages" / "restore" / "cam1.timing.json").write_text('{"wall_s": 3}')  # timings don't count
-    assert lab.manifest_matches(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
+    assert lab.manifest_matches(m, res, "KEY", outputs)
+    assert not lab.manifest_matches(m, res, "OTHER", outputs)
+    (res / "stages" / "timing" / "detect-cam1.json").write_text('{"wall_s": 3}')  # timings are no output
+    assert lab.manifest_matches(m, res, "KEY", outputs)
     (res / "stages" / "restore" / "cam1.parquet").write_bytes(b"two")
-    assert not lab.manifest_matches(m, res, "KEY", lab.STEP_OUTPUTS["restore"])
-    assert not lab.manifest_matches(res / "absent.done.json", res, "KEY", lab.STEP_OUTPUTS["restore"])
+    assert not lab.manifest_matches(m, res, "KEY", outputs)
+    assert not lab.manifest_matches(res / "absent.done.json", res, "KEY", outputs)
 
 
 def test_every_merge_step_has_declared_outputs_params_and_code():
@@ -211,8 +213,7 @@ def test_every_merge_step_has_declared_outputs_params_and_code():
 
     assert lab.LAB_STEPS[:len(MERGE_STEPS)] == tuple(MERGE_STEPS)
     for step in ("detect", *lab.LAB_STEPS):
-        assert step in lab.STEP_PARAMS and step in lab.STEP_CODE
-        assert len(lab.code_hash(step)) == 64
+        assert lab.step_outputs(step) and len(lab.code_hash(step)) == 64
     assert lab.code_hash("detect") != lab.code_hash("sysid")
 
 

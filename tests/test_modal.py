@@ -10,7 +10,8 @@ from synth_results import JOLT_S, make_results
 
 def _run(tmp, **kw):
     from shakecam.io import read_json
-    from shakecam.modal import modal_truth_metrics, sysid_step
+    from shakecam.modal import modal_truth_metrics
+    from shakecam.steps.sysid import sysid_step
     from shakecam.params import load_params
 
     campaign, results = make_results(tmp, metrics=False, **kw)
@@ -52,7 +53,7 @@ def test_sysid_step_free_vibration_matches_truth(tmp_path, fused):
 def test_sysid_segment_options_and_errors(tmp_path):
     from shakecam.errors import CampaignError
     from shakecam.io import read_json
-    from shakecam.modal import sysid_step
+    from shakecam.steps.sysid import sysid_step
     from shakecam.params import merge_params
 
     campaign, results = make_results(tmp_path, fused=False, metrics=False)

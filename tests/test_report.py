@@ -22,7 +22,7 @@ EXPECTED_FIGURES = {
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
-    from shakecam.modal import sysid_step
+    from shakecam.steps.sysid import sysid_step
     from shakecam.params import load_params
     from shakecam.report import build_report
 

@@ -36,10 +36,10 @@ from shakecam.restore import (
     delinearize,
     predict_from_views,
     restore_missing,
-    restore_step,
     restore_video,
     wiener_deconvolve,
 )
+from shakecam.steps.restore import restore_step
 from synth_blur import render_blurred
 
 EXPOSURE_S = 1 / 165

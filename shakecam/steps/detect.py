@@ -1,0 +1,42 @@
+"""The detect step: one camera's video -> stages/detect/<camera>.parquet (+ the video's facts)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from .. import clocks
+from ..campaign import load_campaign
+from ..errors import CampaignError
+from ..io import write_json, write_parquet
+from ..layout import ResultsLayout
+
+
+def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: bool = True) -> Path:
+    """Detect every expected tag on every frame of one camera -> stages/detect/<camera>.parquet.
+
+    Time stamps are on the camera's own clock (``tau_s``, mid-exposure of the tag's rows);
+    the sync step maps them onto the reference clock. The wall time goes to
+    stages/timing/detect-<camera>.json, apart from the cached outputs.
+    """
+    from ..detect import DetectorConfig, detect_video
+    from ..video import probe_video
+
+    campaign = load_campaign(campaign_dir)
+    if camera not in campaign.cameras:
+        raise CampaignError(campaign.root / "campaign.yaml", f"cameras.{camera}", "no such camera")
+    cam = campaign.cameras[camera]
+    info = probe_video(cam.video)
+    config = DetectorConfig(family=campaign.tag_family, **params["detect"])
+    t0 = time.perf_counter()
+    df = detect_video(cam.video, campaign.expected_ids, config, progress=progress, desc=f"detect {camera}")
+    wall_s = time.perf_counter() - t0
+    df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), info.fps,
+                                            cam.exposure_s, cam.rolling_shutter_readout_s, info.height)
+    layout = ResultsLayout(results_dir)
+    write_json({"camera": camera, "fps": info.fps, "fps_fraction": str(info.fps_fraction),
+                "n_frames": info.n_frames, "width": info.width, "height": info.height,
+                "duration_s": info.duration_s}, layout.video_info(camera))
+    write_json({"wall_s": wall_s, "n_frames": info.n_frames, "frames_per_s": info.n_frames / max(wall_s, 1e-9),
+                "stats": df.attrs.get("detect_stats", {})}, layout.timing(f"detect-{camera}"))
+    return write_parquet(df, layout.raw_detections(camera))

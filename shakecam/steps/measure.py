@@ -1,0 +1,54 @@
+"""The measure step: contract detections (reference clock) and the measured displacements."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pandas as pd
+
+from .. import clocks
+from ..campaign import load_campaign
+from ..io import read_json, read_parquet, write_parquet
+from ..layout import ResultsLayout, read_poses, read_raw_detections
+from ..measure import exposure_corrected, multi_view_displacement, reference_grid, single_view_displacement
+
+DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
+
+
+def measure_step(campaign_dir, results_dir, params: dict) -> Path:
+    """Contract detections (time on the reference clock, raw + restored) and the measured
+    displacements (stages/measure/displacement.parquet; the smooth step completes them into
+    displacement.parquet)."""
+    campaign = load_campaign(campaign_dir)
+    layout = ResultsLayout(results_dir)
+    dets, infos = read_raw_detections(campaign, layout)
+    sync = read_json(layout.sync)
+    cameras = read_poses(layout)
+    mp = params["measure"]
+    tracked = list(campaign.tracked_tags)
+
+    tracks: dict[str, pd.DataFrame] = {}
+    parts = []
+    for name in campaign.cameras:
+        d = dets[name].copy()
+        restored = layout.restored_detections(name)
+        if restored.is_file():  # restoration of tags lost to blur (stage "restore"), when it ran
+            d = pd.concat([d, read_parquet(restored)], ignore_index=True)
+        s = sync[name]
+        d["time_s"] = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
+        d = d.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
+        write_parquet(d[[c for c in DETECTION_COLUMNS if c in d.columns]], layout.detections(name))
+        tr = d[d["tag_id"].isin(tracked)]
+        if mp.get("exposure_correction", True):  # mid-exposure positions (measure.exposure_corrected)
+            tr = exposure_corrected(tr, campaign.cameras[name].exposure_s)
+        tracks[name] = tr
+        parts.append(single_view_displacement(tr, cameras[name], name, campaign.motion_plane_point,
+                                              campaign.motion_plane_normal, campaign.rest_window_s))
+
+    grid = reference_grid(campaign, tracks, infos)
+    parts.append(multi_view_displacement(tracks, cameras, grid, campaign.rest_window_s,
+                                         max_gap_frames=mp["max_interp_gap_frames"], min_views=mp["min_views"],
+                                         max_interp_error_px=mp["max_interp_error_px"]))
+    disp = pd.concat([p for p in parts if len(p)], ignore_index=True)
+    disp = disp.sort_values(["view", "tag_id", "time_s"], kind="stable").reset_index(drop=True)
+    return write_parquet(disp, layout.measured)

@@ -1,0 +1,43 @@
+"""Conditions shakecam cannot handle become warnings (shakecam.conditions)."""
+
+from __future__ import annotations
+
+import shutil
+
+import yaml
+
+from conftest import DATA
+from shakecam.campaign import load_campaign
+from shakecam.conditions import campaign_conditions, sync_conditions
+
+
+def test_unknown_readout_exposure_and_no_sync_are_warned(tmp_path):
+    camp = tmp_path / "tiny"
+    shutil.copytree(DATA / "tiny-independent", camp)
+    assert campaign_conditions(load_campaign(camp)) == []  # readout 0 written: a global shutter
+    doc = yaml.safe_load((camp / "campaign.yaml").read_text())
+    del doc["cameras"]["cam1"]["rolling_shutter_readout_s"]
+    (camp / "campaign.yaml").write_text(yaml.safe_dump(doc))
+    w = campaign_conditions(load_campaign(camp))
+    assert len(w) == 1 and w[0].startswith("camera cam1: rolling_shutter_readout_s not given"), w
+    doc["cameras"]["cam1"]["rolling_shutter_readout_s"] = 0.012
+    doc["cameras"]["cam2"]["exposure_s"] = 0.0
+    doc["sync"]["method"] = "none"
+    (camp / "campaign.yaml").write_text(yaml.safe_dump(doc))
+    w = campaign_conditions(load_campaign(camp))
+    assert len(w) == 2 and "cam2: exposure_s" in w[0] and w[1].startswith("sync.method is none"), w
+
+
+def test_audio_and_motion_drift_disagreeing_beyond_their_stds_is_warned():
+    # the issue's case: audio 67.19 ppm, motion 17.05 +- 3.65 ppm over a 40 s record
+    sync = {"cam1": {"offset_s": 0.0, "drift_ppm": 0.0},
+            "cam2": {"offset_s": 0.1, "drift_ppm": 17.05, "details": {
+                "audio": {"drift_ppm": 67.19, "drift_std_ppm": 0.3},
+                "motion": {"drift_ppm": 17.05, "drift_std_ppm": 3.65}}}}
+    w = sync_conditions(sync, {"cam1": [0.0, 40.0], "cam2": [0.1, 40.1]})
+    assert len(w) == 1 and "50.14 ppm" in w[0] and "2.01 ms" in w[0], w
+    sync["cam2"]["details"]["motion"]["drift_ppm"] = 66.0  # within 3 std: agree
+    assert sync_conditions(sync, {"cam2": [0.0, 40.0]}) == []
+    del sync["cam2"]["details"]["audio"]["drift_std_ppm"]  # unknown audio std: the motion's alone
+    sync["cam2"]["details"]["motion"]["drift_ppm"] = 17.05
+    assert len(sync_conditions(sync, {"cam2": [0.0, 40.0]})) == 1
