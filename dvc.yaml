@@ -192,6 +192,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/conditions.py
       - shakecam/errors.py
       - shakecam/evaluate.py
       - shakecam/fill.py
@@ -429,6 +430,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/conditions.py
         - shakecam/errors.py
         - shakecam/evaluate.py
         - shakecam/fill.py

@@ -8,11 +8,125 @@ keys are an error (a typo must not silently fall back to a default).
 from __future__ import annotations
 
 import copy
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 import yaml
 
 from .errors import CampaignError
+
+# ------------------------------------------------------------------------------ typed sections
+# A section's parameters as one frozen dataclass: the one home of each parameter's default, type
+# and allowed values, built and checked once when the parameters are loaded (a wrong type or value
+# is a CampaignError naming the section and key). Steps read attributes; nothing falls back to a
+# default of its own.
+
+@dataclass(frozen=True)
+class SyncParams:
+    """params.yaml ``sync``: audio cross-correlation and the motion refinement (docs/sync.md)."""
+
+    #: the largest start offset between two cameras searched in the audio, s
+    max_offset_s: float = 60.0
+    #: audio windows for the drift, s (shorter on short records, >= 1 s)
+    audio_window_s: float = 4.0
+    #: sub-frame refinement from the table motion every camera sees (removes acoustic path delays)
+    refine_with_motion: bool = True
+    #: how far the motion refinement may move the audio offset, s
+    max_motion_shift_s: float = 0.02
+    #: above this uncertainty the drift is taken from audio and only the offset is refined, ppm
+    max_drift_std_ppm: float = 5.0
+
+    def __post_init__(self):
+        _check_types(self)
+        _positive(self, "sync", "max_offset_s", "audio_window_s", "max_motion_shift_s", "max_drift_std_ppm")
+
+
+@dataclass(frozen=True)
+class MeasureParams:
+    """params.yaml ``measure``: single- and multi-view displacement (docs/measurement.md)."""
+
+    #: multi-view: another camera's track is interpolated to the reference camera's time stamps
+    #: only across gaps up to this many frames
+    max_interp_gap_frames: int = 1
+    min_views: int = 2
+    #: ... and a camera read there by the 4-point or linear rule (it misses a frame next to the
+    #: instant, or the record ends) counts only while that reading's error estimate is at most this
+    #: (px; null: always, weighted in views of 3+)
+    max_interp_error_px: float | None = 0.2
+    #: detections are exposure-averaged positions; move them to mid-exposure by the track's
+    #: curvature (measure.exposure_corrected; needs cameras.<name>.exposure_s)
+    exposure_correction: bool = True
+
+    def __post_init__(self):
+        _check_types(self)
+        _at_least(self, "measure", 0, "max_interp_gap_frames")
+        _at_least(self, "measure", 2, "min_views")
+        if self.max_interp_error_px is not None:
+            _positive(self, "measure", "max_interp_error_px")
+
+
+@dataclass(frozen=True)
+class MetricsParams:
+    """params.yaml ``metrics``."""
+
+    #: "auto": three 1-s windows before the peak response of the uppermost level (the paper's
+    #: mild / medium / severe seconds before resonance), or a list of [name, start_s, end_s]
+    windows: str | list = "auto"
+    #: the paper's virtual gap experiment on the uppermost level's measured motion in those
+    #: windows, every tag of that level and pooled (shakecam.fill.virtual_gap_metrics; ~40 s a tag)
+    virtual_gaps: bool = True
+
+    def __post_init__(self):
+        _check_types(self)
+        w = self.windows
+        if w != "auto" and not (isinstance(w, list) and all(
+                isinstance(x, list) and len(x) == 3 and isinstance(x[0], str)
+                and all(_is_number(v) for v in x[1:]) and x[1] < x[2] for x in w)):
+            raise CampaignError("params", "metrics.windows", f'expected "auto" or [[name, start_s, end_s], ...], got {w!r}')
+
+
+#: the typed sections, by params.yaml section name
+SECTIONS = {"sync": SyncParams, "measure": MeasureParams, "metrics": MetricsParams}
+
+
+def section_params(params: dict, name: str):
+    """The typed parameters of one section (``params`` as merge_params / load_params return them)."""
+    return SECTIONS[name](**params[name])
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check_types(obj) -> None:
+    """Each field's value against its annotation (float accepts int; ``X | None`` accepts None)."""
+    kinds = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,), "list": (list,)}
+    name = _SECTION_NAMES[type(obj)]
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        allowed = [t.strip() for t in str(f.type).split("|")]
+        if value is None and "None" in allowed:
+            continue
+        ok = any(isinstance(value, kinds[t]) and not (t in ("float", "int") and isinstance(value, bool))
+                 for t in allowed if t in kinds)
+        if not ok:
+            raise CampaignError("params", f"{name}.{f.name}", f"expected {' or '.join(allowed)}, got {value!r}")
+
+
+def _positive(obj, section_name: str, *names: str) -> None:
+    for n in names:
+        if not getattr(obj, n) > 0:
+            raise CampaignError("params", f"{section_name}.{n}", f"must be > 0, got {getattr(obj, n)!r}")
+
+
+def _at_least(obj, section_name: str, low, *names: str) -> None:
+    for n in names:
+        if not getattr(obj, n) >= low:
+            raise CampaignError("params", f"{section_name}.{n}", f"must be >= {low}, got {getattr(obj, n)!r}")
+
+
+_SECTION_NAMES = {cls: name for name, cls in SECTIONS.items()}
+
 
 DEFAULT_PARAMS: dict = {
     "detect": {
@@ -28,28 +142,6 @@ DEFAULT_PARAMS: dict = {
         # corners refined by a homography fit of the tag's ideal image: removes the detector's
         # pixel-locking bias (~0.1 px; shakecam/subpixel.py, docs/detection.md); "none" to skip
         "subpixel": "template",
-    },
-    "sync": {
-        "max_offset_s": 60.0,
-        "audio_window_s": 4.0,
-        # sub-frame refinement from the table motion every camera sees (removes acoustic path delays)
-        "refine_with_motion": True,
-        "max_motion_shift_s": 0.02,
-        # above this uncertainty the drift is taken from audio and only the offset is refined
-        "max_drift_std_ppm": 5.0,
-    },
-    "measure": {
-        # multi-view: another camera's track is interpolated to the reference camera's time stamps
-        # only across gaps up to this many frames
-        "max_interp_gap_frames": 1,
-        "min_views": 2,
-        # ... and a camera read there by the 4-point or linear rule (it misses a frame next to the
-        # instant, or the record ends) counts only while that reading's error estimate is at most
-        # this (px; null: always, weighted in views of 3+; docs/measurement.md)
-        "max_interp_error_px": 0.2,
-        # detections are exposure-averaged positions; move them to mid-exposure by the track's
-        # curvature (measure.exposure_corrected; needs cameras.<name>.exposure_s)
-        "exposure_correction": True,
     },
     "restore": {
         # restoration of tags lost to motion blur (shakecam/restore.py, docs/restoration.md)
@@ -163,15 +255,6 @@ DEFAULT_PARAMS: dict = {
         # smoother's noise-only std; levels with one tag keep the smoother's std
         "level_accuracy": True,
     },
-    "metrics": {
-        # "auto": three 1-s windows before the peak response of the uppermost level (the paper's
-        # mild / medium / severe seconds before resonance), or a list of [name, start_s, end_s]
-        "windows": "auto",
-        # the paper's virtual gap experiment on the uppermost level's measured motion in those
-        # windows, every tag of that level and pooled (shakecam.fill.virtual_gap_metrics; ~40 s a tag):
-        # gap_filling.virtual_gaps
-        "virtual_gaps": True,
-    },
     "sysid": {
         # identification segment: "free" (the free vibration after the excitation, detected from
         # the base level's velocity envelope: shakecam/modal.py), "all" or [t0_s, t1_s]
@@ -190,6 +273,9 @@ DEFAULT_PARAMS: dict = {
 }
 
 
+DEFAULT_PARAMS.update({name: asdict(cls()) for name, cls in SECTIONS.items()})
+
+
 def merge_params(overrides: dict | None, source: str = "params") -> dict:
     """Defaults updated with ``overrides`` (section -> key -> value); unknown keys raise CampaignError."""
     params = copy.deepcopy(DEFAULT_PARAMS)
@@ -202,6 +288,11 @@ def merge_params(overrides: dict | None, source: str = "params") -> dict:
             if key not in params[section]:
                 raise CampaignError(source, f"{section}.{key}", f"unknown parameter; known: {sorted(params[section])}")
             params[section][key] = value
+    for name, cls in SECTIONS.items():  # types and values, once, here
+        try:
+            cls(**params[name])
+        except CampaignError as exc:
+            raise CampaignError(source, exc.field, exc.problem) from None
     return params
 
 

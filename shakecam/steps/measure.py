@@ -11,6 +11,7 @@ from ..campaign import load_campaign
 from ..io import read_json, read_parquet, write_parquet
 from ..layout import ResultsLayout, read_poses, read_raw_detections
 from ..measure import exposure_corrected, multi_view_displacement, reference_grid, single_view_displacement
+from ..params import section_params
 
 DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
 
@@ -24,7 +25,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     dets, infos = read_raw_detections(campaign, layout)
     sync = read_json(layout.sync)
     cameras = read_poses(layout)
-    mp = params["measure"]
+    mp = section_params(params, "measure")
     tracked = list(campaign.tracked_tags)
 
     tracks: dict[str, pd.DataFrame] = {}
@@ -39,7 +40,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
         d = d.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
         write_parquet(d[[c for c in DETECTION_COLUMNS if c in d.columns]], layout.detections(name))
         tr = d[d["tag_id"].isin(tracked)]
-        if mp.get("exposure_correction", True):  # mid-exposure positions (measure.exposure_corrected)
+        if mp.exposure_correction:  # mid-exposure positions (measure.exposure_corrected)
             tr = exposure_corrected(tr, campaign.cameras[name].exposure_s)
         tracks[name] = tr
         parts.append(single_view_displacement(tr, cameras[name], name, campaign.motion_plane_point,
@@ -47,8 +48,8 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
 
     grid = reference_grid(campaign, tracks, infos)
     parts.append(multi_view_displacement(tracks, cameras, grid, campaign.rest_window_s,
-                                         max_gap_frames=mp["max_interp_gap_frames"], min_views=mp["min_views"],
-                                         max_interp_error_px=mp["max_interp_error_px"]))
+                                         max_gap_frames=mp.max_interp_gap_frames, min_views=mp.min_views,
+                                         max_interp_error_px=mp.max_interp_error_px))
     disp = pd.concat([p for p in parts if len(p)], ignore_index=True)
     disp = disp.sort_values(["view", "tag_id", "time_s"], kind="stable").reset_index(drop=True)
     return write_parquet(disp, layout.measured)

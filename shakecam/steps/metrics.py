@@ -11,6 +11,7 @@ from ..conditions import campaign_conditions, sync_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
 from ..layout import ResultsLayout, read_displacement, read_raw_detections
+from ..params import section_params
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +38,8 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     levels = {t: tag.level for t, tag in campaign.tracked_tags.items()}
     spans = recording_spans(campaign, infos, sync)
     ref_span = spans[campaign.sync_reference]
-    wp = params["metrics"]["windows"]
+    mp = section_params(params, "metrics")
+    wp = mp.windows
     if wp == "auto":
         windows = auto_windows(disp, levels, ref_span)
     else:
@@ -98,7 +100,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     restoration = restoration_metrics(campaign, paths.ablation, dets, infos, sync, windows)
     if restoration:
         metrics["restoration"] = restoration
-    if params["metrics"].get("virtual_gaps", True) and all(k in windows for k in ("mild", "severe")):
+    if mp.virtual_gaps and all(k in windows for k in ("mild", "severe")):
         sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
         vg = side_check("virtual gaps", lambda: virtual_gap_metrics(
             campaign, disp, [windows["mild"][0], windows["severe"][1]], sp, truth))

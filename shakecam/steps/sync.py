@@ -14,6 +14,7 @@ from ..errors import CampaignError
 from ..io import write_json
 from ..layout import ResultsLayout, read_raw_detections
 from ..measure import fit_pose, table_motion
+from ..params import section_params
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +44,7 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     layout = ResultsLayout(results_dir)
     dets, _ = read_raw_detections(campaign, layout)
     ref = campaign.sync_reference
-    sp = params["sync"]
+    sp = section_params(params, "sync")
     sync = {name: {"offset_s": 0.0, "drift_ppm": 0.0, "confidence": 1.0} for name in campaign.cameras}
     details: dict[str, dict] = {name: {} for name in campaign.cameras}
 
@@ -55,10 +56,10 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             audio = read_audio(cam.video)
             # drift needs several windows: on a short record, shorter windows (>= 1 s)
             shortest_s = min(len(ref_audio.samples) / ref_audio.rate_hz, len(audio.samples) / audio.rate_hz)
-            window_s = float(min(sp["audio_window_s"], max(1.0, shortest_s / 6.0)))
+            window_s = float(min(sp.audio_window_s, max(1.0, shortest_s / 6.0)))
             est = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s,
                                       audio.samples, audio.rate_hz, audio.start_s,
-                                      max_offset_s=sp["max_offset_s"], window_s=window_s)
+                                      max_offset_s=sp.max_offset_s, window_s=window_s)
             sync[name] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
                           "confidence": float(est.confidence)}
             details[name]["audio"] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
@@ -82,7 +83,7 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
 
     poses = poses_for(sync)
 
-    if campaign.sync_method == "audio" and sp["refine_with_motion"] and len(campaign.cameras) > 1:
+    if campaign.sync_method == "audio" and sp.refine_with_motion and len(campaign.cameras) > 1:
         s_ref = sync[ref]
         d_ref = dets[ref]
         t_ref = clocks.to_reference_s(d_ref["tau_s"].to_numpy(), s_ref["offset_s"], s_ref["drift_ppm"])
@@ -100,12 +101,12 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                 log.warning("camera %s: too few table-motion samples to refine the sync", name)
                 continue
             ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
-                                         max_shift_s=sp["max_motion_shift_s"])
-            if ms.drift_std_ppm > sp["max_drift_std_ppm"]:
+                                         max_shift_s=sp.max_motion_shift_s)
+            if ms.drift_std_ppm > sp.max_drift_std_ppm:
                 # a short record cannot tell drift from noise: keep the audio drift, refine the offset
                 log.info("camera %s: motion drift undetermined (+-%.1f ppm); offset only", name, ms.drift_std_ppm)
                 ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
-                                             max_shift_s=sp["max_motion_shift_s"], fit_drift=False)
+                                             max_shift_s=sp.max_motion_shift_s, fit_drift=False)
             details[name]["motion"] = {"offset_s": float(ms.offset_s), "drift_ppm": float(ms.drift_ppm),
                                        "rms_mm": float(ms.rms_mm), "n_samples": int(ms.n_samples),
                                        "shift_std_s": float(ms.shift_std_s),
