@@ -5,7 +5,8 @@
 Runs, as a user would: `shakecam simulate`, then `shakecam run --evaluate` (detection of
 all cameras in parallel, sync, restoration, measurement, smoothing, identification,
 metrics, report), and prints the wall time of each, the detection frames/s per camera
-(from the detect stage's own timing) and the Done-when figures from metrics.json.
+(from the detect stage's own timing), every step's wall time and peak memory
+(stages/timing/) and the Done-when figures from metrics.json.
 """
 
 from __future__ import annotations
@@ -51,10 +52,12 @@ def main() -> None:
     print("\n=== bench_demo ===")
     print(f"scenario {args.scenario}: simulate {t_sim:.0f} s, pipeline (run --evaluate) {t_run:.0f} s, "
           f"total {t_sim + t_run:.0f} s ({(t_sim + t_run) / 60:.1f} min) on {os.cpu_count()} cores")
-    for f in sorted(ResultsLayout(results).timing_dir.glob("detect-*.json")):
+    for f in sorted(ResultsLayout(results).timing_dir.glob("*.json")):
         s = json.loads(f.read_text())
-        print(f"  detect {f.stem.removeprefix('detect-')}: {s['frames_per_s']:.1f} frames/s ({s['n_frames']} frames, "
-              f"{s['wall_s']:.0f} s, cameras in parallel)")
+        line = f"  {f.stem:<14} {s['wall_s']:7.1f} s, process peak RSS {s['process_peak_rss_mb']:7.0f} MB"
+        if "frames_per_s" in s:
+            line += f", {s['frames_per_s']:.1f} frames/s ({s['n_frames']} frames, cameras in parallel)"
+        print(line)
     tr = m.get("truth", {})
     for cam, e in tr.get("sync_error", {}).items():
         print(f"  sync {cam}: offset error {e['offset_error_ms']:+.3f} ms, drift error {e['drift_error_ppm']:+.2f} ppm")

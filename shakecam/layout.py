@@ -69,6 +69,18 @@ class ResultsLayout:
         return path.relative_to(self.root).as_posix()
 
 
+def write_timing(layout: ResultsLayout, name: str, wall_s: float, **extra) -> Path:
+    """stages/timing/<name>.json: a step's wall time and the process's peak resident memory so far
+    (one process per step under dvc repro; the whole run's peak under `shakecam run`)."""
+    import resource
+
+    from .io import write_json
+
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
+    return write_json({"wall_s": float(wall_s), "process_peak_rss_mb": round(peak_mb, 1), **extra},
+                      layout.timing(name))
+
+
 # ------------------------------------------------------------------------------------- readers
 def read_raw_detections(campaign: Campaign, layout: ResultsLayout) -> tuple[dict[str, pd.DataFrame], dict[str, dict]]:
     """Every camera's raw detections and video facts (the detect step's files)."""

@@ -6,20 +6,29 @@ so that importing this module stays cheap (no torch, no OpenCV until a step need
 
 from __future__ import annotations
 
+import time
+
 from prefect import get_run_logger, task
 
 from shakecam.errors import CampaignError, StepError
+from shakecam.layout import ResultsLayout, write_timing
 from shakecam.steps import STEPS
 
 
 def _run(step: str, *args, **kwargs):
-    """The registry's step function, called; an error that is not bad input names the step."""
+    """The registry's step function, called; an error that is not bad input names the step.
+    A merge step's wall time goes to stages/timing/<step>.json (detection times its own cameras)."""
+    t0 = time.perf_counter()
     try:
-        return STEPS[step].load()(*args, **kwargs)
+        out = STEPS[step].load()(*args, **kwargs)
     except CampaignError:
         raise
     except Exception as exc:
         raise StepError(step, exc) from exc
+    if step != "detect":
+        results_dir = args[0] if step == "report" else args[1]
+        write_timing(ResultsLayout(results_dir), step, time.perf_counter() - t0)
+    return out
 
 
 @task(name="simulate-campaign", retries=0)

@@ -46,6 +46,12 @@ def test_smoke_run_writes_the_contract(smoke_results, smoke_campaign):
     assert {"time_s", "tag_id", "view", "x_mm", "y_mm", "z_mm", "source"} <= set(disp.columns)
     assert {"all", *cams} <= set(disp["view"])
     assert "Table 2" in stdout and "mis" in stdout
+    # timings apart from the cached outputs: a rerun with identical results changes no hash DVC sees
+    timing = {p.stem for p in (out / "stages" / "timing").glob("*.json")}
+    assert timing == {*(f"detect-{c}" for c in cams), "sync", "restore", "measure", "smooth", "sysid", "metrics",
+                      "report"}, timing
+    assert read_json(out / "stages" / "timing" / "smooth.json")["wall_s"] > 0
+    assert not [p for p in (out / "stages" / "detect").iterdir() if "timing" in p.name]
 
 
 def test_smoke_sync_and_displacement_against_truth(smoke_results):

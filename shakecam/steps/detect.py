@@ -9,7 +9,7 @@ from .. import clocks
 from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json, write_parquet
-from ..layout import ResultsLayout
+from ..layout import ResultsLayout, write_timing
 
 
 def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: bool = True) -> Path:
@@ -37,6 +37,6 @@ def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: 
     write_json({"camera": camera, "fps": info.fps, "fps_fraction": str(info.fps_fraction),
                 "n_frames": info.n_frames, "width": info.width, "height": info.height,
                 "duration_s": info.duration_s}, layout.video_info(camera))
-    write_json({"wall_s": wall_s, "n_frames": info.n_frames, "frames_per_s": info.n_frames / max(wall_s, 1e-9),
-                "stats": df.attrs.get("detect_stats", {})}, layout.timing(f"detect-{camera}"))
+    write_timing(layout, f"detect-{camera}", wall_s, n_frames=info.n_frames,
+                 frames_per_s=info.n_frames / max(wall_s, 1e-9), stats=df.attrs.get("detect_stats", {}))
     return write_parquet(df, layout.raw_detections(camera))
