@@ -37,8 +37,8 @@ CONTRACT_FILES = ["displacement.parquet", "detections/cam1.parquet", "detections
 
 
 def run_lab_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    """`shakecam run-all|compare ...` in a subprocess (flows.lab_cli until flows/cli.py registers them)."""
-    return subprocess.run([sys.executable, "-m", "flows.lab_cli", *args], cwd=REPO, capture_output=True, text=True,
+    """`shakecam run-all|compare ...` in a subprocess."""
+    return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=REPO, capture_output=True, text=True,
                           timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
 
 
@@ -112,7 +112,7 @@ def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, t
     out = tmp_path / "lab"
     args = ["run-all", str(campaigns["s0"]), str(campaigns["s1"]), "--out", str(out), "--evaluate"]
     done = [out / "s0" / "stages" / "detect" / f"{cam}.done.json" for cam in ("cam1", "cam2")]
-    proc = subprocess.Popen([sys.executable, "-m", "flows.lab_cli", *args], cwd=REPO, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-m", "flows.cli", *args], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)},
                             start_new_session=True)
     try:
@@ -368,7 +368,7 @@ def test_a_dask_worker_killed_mid_run_loses_nothing(campaigns, local_run, prefec
         pids = client.run(os.getpid)  # worker address -> worker process id (the nanny is its parent)
         assert len(pids) == 2
         t0 = time.perf_counter()
-        proc = subprocess.Popen([sys.executable, "-m", "flows.lab_cli", "run-all", str(campaigns["s0"]),
+        proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "run-all", str(campaigns["s0"]),
                                  str(campaigns["s1"]), "--out", str(out), "--evaluate", "--dask-address",
                                  cluster.scheduler_address], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                 env={**os.environ, **env}, start_new_session=True)
