@@ -149,7 +149,8 @@ def step_manifest_path(results_dir, step: str) -> Path:
 def detect_outputs(camera: str) -> tuple[str, ...]:
     """One camera's share of the detect step's outputs."""
     layout = ResultsLayout(".")
-    return (layout.relative(layout.raw_detections(camera)), layout.relative(layout.video_info(camera)))
+    return tuple(layout.relative(p) for p in (layout.raw_detections(camera), layout.video_info(camera),
+                                              layout.frame_times(camera)))
 
 
 def step_outputs(step: str) -> tuple[str, ...]:

@@ -33,6 +33,22 @@ def campaign_conditions(campaign: Campaign) -> list[str]:
     return out
 
 
+def video_conditions(infos: dict[str, dict]) -> list[str]:
+    """What the videos' time stamps say (the detect step's frame_times facts)."""
+    out = []
+    for name, info in infos.items():
+        f = info.get("frame_times") or {}
+        what = [f"{f['n_dropped_frames']} dropped frames (after frames {f['dropped_after_frames'][:5]}"
+                f"{', ...' if len(f['dropped_after_frames']) > 5 else ''})"] if f.get("n_dropped_frames") else []
+        if f.get("variable_frame_rate"):
+            what.append(f"a variable frame rate (intervals {1e3 * f['frame_interval_min_s']:.1f}-"
+                        f"{1e3 * f['frame_interval_max_s']:.1f} ms)")
+        if what:
+            out.append(f"camera {name}: {' and '.join(what)}: every frame is timed by the file's time stamps "
+                       f"(resolution {1e6 * f['time_base_s']:.0f} us), not by its index")
+    return out
+
+
 def sync_conditions(sync: dict, spans_s: dict[str, list[float]]) -> list[str]:
     """Where the sync step's estimates disagree with each other (sync.json's details);
     ``spans_s``: each camera's record [start, end) on the reference clock."""

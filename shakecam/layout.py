@@ -54,6 +54,11 @@ class ResultsLayout:
         """stages/detect/<camera>.json: the video's facts (fps, frames, size)."""
         return self.detect_dir / f"{camera}.json"
 
+    def frame_times(self, camera: str) -> Path:
+        """stages/detect/<camera>.frames.parquet: each frame's start on the camera's clock, written
+        only where the file's time stamps are not k / fps (a variable frame rate, dropped frames)."""
+        return self.detect_dir / f"{camera}.frames.parquet"
+
     def restored_detections(self, camera: str) -> Path:
         return self.restore_dir / f"{camera}.parquet"
 
@@ -90,16 +95,21 @@ def read_raw_detections(campaign: Campaign, layout: ResultsLayout) -> tuple[dict
         if not p.is_file():
             raise CampaignError(p, None, f"detections of camera {name} not found: run the detect step first")
         dets[name] = read_parquet(p)
-        infos[name] = read_json(layout.video_info(name))
+        infos[name] = read_video_info(layout, name)
     return dets, infos
 
 
 def read_video_info(layout: ResultsLayout, camera: str) -> dict:
-    """One camera's video facts (stages/detect/<camera>.json)."""
+    """One camera's video facts (stages/detect/<camera>.json), with ``frame_start_s`` (N,) where
+    the detect step found the frames' time stamps off k / fps (shakecam.clocks.frame_clock)."""
     path = layout.video_info(camera)
     if not path.is_file():
         raise CampaignError(path, None, f"video info of camera {camera} not found: run the detect step first")
-    return read_json(path)
+    info = read_json(path)
+    times = layout.frame_times(camera)
+    if times.is_file():
+        info["frame_start_s"] = read_parquet(times)["start_s"].to_numpy(float)
+    return info
 
 
 def read_displacement(layout: ResultsLayout) -> tuple[pd.DataFrame, Path]:

@@ -405,7 +405,7 @@ def reference_grid(campaign: Campaign, tracks: dict[str, pd.DataFrame], infos: d
             row = np.full(len(frames), float(d["v"].iloc[0]))
         else:
             row = np.full(len(frames), info["height"] / 2.0)
-        tau = clocks.exposure_mid_tau_s(frames, row, info["fps"], cam.exposure_s, cam.rolling_shutter_readout_s,
+        tau = clocks.exposure_mid_tau_s(frames, row, clocks.frame_clock(info), cam.exposure_s, cam.rolling_shutter_readout_s,
                                         info["height"])
         rows.append(pd.DataFrame({"tag_id": np.int64(tid), "frame": frames, "time_s": tau}))
     return pd.concat(rows, ignore_index=True)

@@ -63,7 +63,7 @@ def auto_windows(disp: pd.DataFrame, tracked_levels: dict[int, int], t_span: tup
 
 def _frame_times(info: dict, cam_cfg, sync: dict) -> np.ndarray:
     frames = np.arange(int(info["n_frames"]))
-    tau = clocks.exposure_mid_tau_s(frames, np.full(len(frames), info["height"] / 2.0), info["fps"],
+    tau = clocks.exposure_mid_tau_s(frames, np.full(len(frames), info["height"] / 2.0), clocks.frame_clock(info),
                                     cam_cfg.exposure_s, cam_cfg.rolling_shutter_readout_s, info["height"])
     return clocks.to_reference_s(tau, sync["offset_s"], sync["drift_ppm"])
 
@@ -419,9 +419,10 @@ def recording_spans(campaign: Campaign, infos: dict[str, dict], sync: dict) -> d
     first frame to the end of the last frame's interval)."""
     out = {}
     for name in campaign.cameras:
-        n, fps = infos[name]["n_frames"], infos[name]["fps"]
+        n = infos[name]["n_frames"]
         s = sync[name]
-        t = clocks.to_reference_s(np.array([0.0, n / fps]), s["offset_s"], s["drift_ppm"])
+        t = clocks.to_reference_s(clocks.frame_start_s(np.array([0, n]), clocks.frame_clock(infos[name])),
+                                  s["offset_s"], s["drift_ppm"])
         out[name] = [float(t[0]), float(t[1])]
     return out
 
@@ -430,6 +431,6 @@ def multiview_frames(campaign: Campaign, infos: dict[str, dict], spans: dict[str
     """Reference-camera frames during which at least two cameras were recording."""
     ref = campaign.sync_reference
     info = infos[ref]
-    t = np.arange(int(info["n_frames"])) / info["fps"] + 0.5 / info["fps"]
+    t = clocks.frame_start_s(np.arange(int(info["n_frames"])), clocks.frame_clock(info)) + 0.5 / info["fps"]
     n_rec = sum(((t >= a) & (t < b)).astype(int) for a, b in spans.values())
     return int(np.sum(n_rec >= 2))

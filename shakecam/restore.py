@@ -769,7 +769,7 @@ def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int, max_g
 def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height_px: int, exposure_s: float,
                     readout_s: float, config: RestoreConfig, camera: CameraModel | None = None,
                     offset_s: float = 0.0, drift_ppm: float = 0.0, views: Sequence[OtherView] = (),
-                    plane_point=None, plane_normal=None) -> pd.DataFrame:
+                    plane_point=None, plane_normal=None, clock=None) -> pd.DataFrame:
     """Predictions of every missing (frame, tag) of one camera.
 
     Parameters
@@ -789,6 +789,8 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
         The other cameras.
     plane_point, plane_normal : array_like (3,), optional
         Motion plane of the tracked tags (single other view).
+    clock : optional
+        The camera's frame clock (:func:`shakecam.clocks.frame_clock`; default ``fps``).
 
     Returns
     -------
@@ -798,6 +800,7 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
     """
     out = []
     n_none = 0
+    clock = fps if clock is None else clock
     tracks = {int(tid): TrackModel.from_detections(d, fps, config) for tid, d in raw.groupby("tag_id")}
     for tid, group in missing.groupby("tag_id"):
         tr = tracks.get(int(tid))
@@ -806,11 +809,11 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
             continue
         for k in group["frame"].to_numpy(np.int64):
             # the row of the tag (rolling shutter) from the neighbours, then from the prediction
-            tau0 = float(clocks.exposure_mid_tau_s(k, np.interp(k / fps, tr.tau, tr.uv[:, 1]), fps, exposure_s,
-                                                   readout_s, height_px))
+            row = np.interp(clocks.frame_start_s(k, clock), tr.tau, tr.uv[:, 1])
+            tau0 = float(clocks.exposure_mid_tau_s(k, row, clock, exposure_s, readout_s, height_px))
             p = tr.predict(tau0)
             if p is not None:
-                tau0 = float(clocks.exposure_mid_tau_s(k, p.v, fps, exposure_s, readout_s, height_px))
+                tau0 = float(clocks.exposure_mid_tau_s(k, p.v, clock, exposure_s, readout_s, height_px))
                 p = tr.predict(tau0)
             pv = None
             if config.cross_camera and camera is not None and views:
@@ -1338,7 +1341,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
                   readout_s: float, config: RestoreConfig, det_config: DetectorConfig,
                   predictions: pd.DataFrame | None = None, fps: float | None = None,
                   height_px: int | None = None, n_frames: int | None = None,
-                  deblur_fn: DeblurFn | None = None) -> pd.DataFrame:
+                  deblur_fn: DeblurFn | None = None, clock=None) -> pd.DataFrame:
     """Restore the raw misses of one camera's video.
 
     Parameters
@@ -1360,6 +1363,8 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         Video properties (probed when not given).
     deblur_fn : callable, optional
         Learned deblurring for methods "ldd" and "gdd".
+    clock : optional
+        The camera's frame clock (:func:`shakecam.clocks.frame_clock`; default ``fps``).
 
     Returns
     -------
@@ -1376,11 +1381,12 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
     if fps is None or height_px is None or n_frames is None:
         info = probe_video(video_path)
         fps, height_px, n_frames = info.fps, info.height, info.n_frames
+    clock = fps if clock is None else clock
     stats = RestoreStats()
     if predictions is None:
         missing = find_missing(raw, tag_ids, n_frames, config.max_gap_frames)
         stats.missing = len(missing)
-        predictions = predict_missing(raw, missing, fps, height_px, exposure_s, readout_s, config)
+        predictions = predict_missing(raw, missing, fps, height_px, exposure_s, readout_s, config, clock=clock)
         stats.unpredicted = int(predictions.attrs.get("n_unpredicted", 0))
     else:
         stats.missing = len(predictions) + int(predictions.attrs.get("n_unpredicted", 0))
@@ -1461,7 +1467,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         # observations_to_frame sorts by (frame, tag_id): carry the source along the same order
         src = pd.Series(sources, index=pd.MultiIndex.from_tuples([(k, o.tag_id) for k, o in rows]))
         df["source"] = [src.loc[(f, t)] for f, t in zip(df["frame"], df["tag_id"])]
-    df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), fps, exposure_s,
+    df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), clock, exposure_s,
                                             readout_s, height_px) if len(df) else pd.Series(dtype="float64")
     df = df[RESTORED_COLUMNS]
     df.attrs["restore_stats"] = stats
@@ -1472,7 +1478,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         ok = abl["success"].to_numpy(bool)
         if ok.any():  # mid-exposure of the restored row, as for the restored detections
             abl.loc[ok, "tau_s"] = clocks.exposure_mid_tau_s(abl.loc[ok, "frame"].to_numpy(), abl.loc[ok, "v"].to_numpy(),
-                                                             fps, exposure_s, readout_s, height_px)
+                                                             clock, exposure_s, readout_s, height_px)
         df.attrs["ablation"] = abl
     log.info("restore %s: %d missing, %d attempts, restored %s, failed %s, rejected %s, %.2f ms/crop",
              Path(video_path).name, stats.missing, stats.attempts, dict(stats.restored), dict(stats.failed),

@@ -1,8 +1,9 @@
 """Video input through PyAV: probe a file, iterate grayscale frames, read the audio track.
 
 Clock convention (see docs/campaign-format.md): a camera's clock ``tau`` is 0 at the
-start of exposure of its first *decoded* video frame; frame ``k`` starts at
-``tau = k / fps``. Audio timing is taken from the container's time stamps of the
+start of exposure of its first *decoded* video frame; frame ``k`` starts at its
+presentation time stamp relative to the first frame's (:func:`frame_start_times_s`;
+``k / fps`` only for a constant frame rate without drops). Audio timing is taken from the container's time stamps of the
 decoded audio frames (AAC encoder priming samples are hidden by the MP4 edit list
 and so never appear in the decoded samples), expressed relative to the first
 decoded video frame's presentation time stamp.
@@ -206,15 +207,77 @@ def probe_video(path: str | Path) -> VideoInfo:
     return info
 
 
+def frame_start_times_s(path: str | Path) -> tuple[np.ndarray, float]:
+    """Each frame's presentation time relative to the first frame's, from the container (s).
+
+    The time line of a phone's or action camera's file: a variable frame rate or a dropped
+    frame shows here, never in ``k / fps``. Read by demuxing alone (no decoding); the packets'
+    time stamps, sorted, are the decoded frames' in display order. Exact in the stream's
+    rational time base until the final conversion to float.
+
+    Returns
+    -------
+    times : (N,) float64
+        N = the number of frames, ``[0] == 0``, strictly increasing, s.
+    tick_s : float
+        The time base: the resolution of the time stamps, s.
+
+    Raises
+    ------
+    VideoError
+        No video stream, packets without time stamps, or two frames with one time stamp.
+    """
+    path = Path(path)
+    container = _open(path)
+    try:
+        stream = _video_stream(container, path)
+        if stream.time_base is None:
+            raise VideoError(path, "video stream", "no time base: frame times unknown")
+        pts = [p.pts for p in container.demux(stream) if p.size > 0]
+        if any(t is None for t in pts):
+            raise VideoError(path, "video stream", "packets without presentation time stamps")
+        pts = np.sort(np.asarray(pts, dtype=np.int64))
+        if len(pts) and np.any(np.diff(pts) <= 0):
+            raise VideoError(path, "video stream", "two frames share a presentation time stamp")
+        tb = Fraction(stream.time_base)
+        return np.array([float((int(t) - int(pts[0])) * tb) for t in pts], dtype=np.float64), float(tb)
+    finally:
+        container.close()
+
+
+#: a frame interval longer than this many nominal frame periods is a dropped frame (a variable
+#: frame rate moves frames by a fraction of a period; a drop leaves a whole period out)
+DROP_INTERVAL_PERIODS = 1.5
+
+
+def frame_timing_facts(frame_start_s: np.ndarray, fps: float) -> dict:
+    """What the frame times say about the camera: dropped frames, a variable frame rate.
+
+    Returns ``{"n_dropped_frames", "dropped_after_frames" (indices of the frames after which
+    frames are missing), "frame_interval_min_s", "frame_interval_max_s", "variable_frame_rate"}``;
+    the frame rate is variable when an interval that is no drop differs from the nominal period
+    by more than 1 % (a container's rounding of time stamps stays far below that)."""
+    dt = np.diff(np.asarray(frame_start_s, float))
+    period = 1.0 / float(fps)
+    if dt.size == 0:
+        return {"n_dropped_frames": 0, "dropped_after_frames": [], "frame_interval_min_s": None,
+                "frame_interval_max_s": None, "variable_frame_rate": False}
+    drop = dt > DROP_INTERVAL_PERIODS * period
+    n_missing = np.rint(dt[drop] / period).astype(int) - 1
+    kept = dt[~drop]
+    return {"n_dropped_frames": int(n_missing.sum()),
+            "dropped_after_frames": [int(k) for k in np.flatnonzero(drop)],
+            "frame_interval_min_s": float(dt.min()), "frame_interval_max_s": float(dt.max()),
+            "variable_frame_rate": bool(kept.size and np.max(np.abs(kept - period)) > 0.01 * period)}
+
+
 def iter_gray_frames(
     path: str | Path, start_frame: int = 0, stop_frame: int | None = None
 ) -> Iterator[tuple[int, np.ndarray]]:
     """Decode the video's frames as 8-bit luma images.
 
-    Frame index ``k`` counts decoded frames from the first one, so ``k / fps`` is
-    the start of the frame's exposure on the camera's clock. Presentation time
-    stamps are checked against ``k / fps``; deviations over half a frame (a
-    variable-frame-rate file, dropped frames) are logged as a warning.
+    Frame index ``k`` counts decoded frames from the first one. Its time on the camera's
+    clock is the container's (:func:`frame_start_times_s`), not ``k / fps``.
 
     Parameters
     ----------
@@ -243,38 +306,18 @@ def iter_gray_frames(
     container = _open(path)
     try:
         stream = _video_stream(container, path)
-        fps_fraction = _fps_fraction(stream, path)
         stream.thread_type = "AUTO"
-        frame_ticks = None  # frame duration in stream time-base ticks
-        if stream.time_base is not None:
-            frame_ticks = 1 / (fps_fraction * stream.time_base)
-        first_pts = None
-        n_bad_pts = 0
         k = -1
         try:
             for frame in container.decode(stream):
                 k += 1
                 if stop_frame is not None and k >= stop_frame:
                     break
-                if frame.pts is not None and frame_ticks is not None:
-                    if first_pts is None:
-                        first_pts = frame.pts
-                    expected = first_pts + k * frame_ticks
-                    if abs(frame.pts - expected) > 0.5 * frame_ticks:
-                        if n_bad_pts == 0:
-                            log.warning(
-                                "%s: frame %d has pts %s, expected %.1f from k/fps "
-                                "(variable frame rate or dropped frames?)",
-                                path, k, frame.pts, float(expected),
-                            )
-                        n_bad_pts += 1
                 if k < start_frame:
                     continue
                 yield k, frame.to_ndarray(format="gray")
         except av.error.FFmpegError as exc:
             raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
-        if n_bad_pts:
-            log.warning("%s: %d frames with pts inconsistent with k/fps", path, n_bad_pts)
     finally:
         container.close()
 

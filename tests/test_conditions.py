@@ -8,7 +8,7 @@ import yaml
 
 from conftest import DATA
 from shakecam.campaign import load_campaign
-from shakecam.conditions import campaign_conditions, sync_conditions
+from shakecam.conditions import campaign_conditions, sync_conditions, video_conditions
 
 
 def test_unknown_readout_exposure_and_no_sync_are_warned(tmp_path):
@@ -41,3 +41,12 @@ def test_audio_and_motion_drift_disagreeing_beyond_their_stds_is_warned():
     del sync["cam2"]["details"]["audio"]["drift_std_ppm"]  # unknown audio std: the motion's alone
     sync["cam2"]["details"]["motion"]["drift_ppm"] = 17.05
     assert len(sync_conditions(sync, {"cam2": [0.0, 40.0]})) == 1
+
+
+def test_dropped_frames_and_a_variable_frame_rate_are_warned():
+    facts = {"time_base_s": 1 / 90000, "n_dropped_frames": 3, "dropped_after_frames": [19, 59],
+             "frame_interval_min_s": 0.0262, "frame_interval_max_s": 0.0982, "variable_frame_rate": True}
+    w = video_conditions({"cam1": {"frame_times": {**facts, "n_dropped_frames": 0, "variable_frame_rate": False}},
+                          "cam2": {"frame_times": facts}, "cam3": {}})
+    assert len(w) == 1 and w[0].startswith("camera cam2: 3 dropped frames (after frames [19, 59]) and a variable"), w
+    assert "11 us" in w[0]

@@ -96,11 +96,19 @@ def _camera_spec(p: CameraParams, sc: Scenario, rng: np.random.Generator) -> Cam
         "cx_px": float(rng.uniform(-1, 1) * e["cx_px"]),
         "cy_px": float(rng.uniform(-1, 1) * e["cx_px"]),
     }
+    frame_times = None
+    if p.frame_jitter_s > 0 or p.dropped_frames:
+        # its own generator: a camera's clock does not move any other random draw of the world
+        jitter = np.random.default_rng(np.random.SeedSequence([sc.seed, 7, int(p.name.encode().hex(), 16) % 2**32]))
+        t_nom = np.arange(n_frames) / fps + p.frame_jitter_s * jitter.uniform(-1.0, 1.0, n_frames)
+        t_nom = np.delete(t_nom, [k for k in p.dropped_frames if 0 < k < n_frames])
+        frame_times = t_nom - t_nom[0]  # the camera's clock is 0 at its first written frame
+        n_frames = len(frame_times)
     return CameraSpec(
         name=p.name, width_px=p.width_px, height_px=p.height_px, fps=p.fps, K=K, dist=np.asarray(p.dist, float), R=R, t_mm=t,
         exposure_s=p.exposure_s, rolling_shutter_readout_s=p.rolling_shutter_readout_s, offset_s=p.offset_s, drift_ppm=p.drift_ppm,
         n_frames=n_frames, full_well_e=p.full_well_e, read_noise_e=p.read_noise_e, exposure_gain=p.exposure_gain,
-        audio_gain=p.audio_gain, audio_noise_std=p.audio_noise_std, intrinsics_error=err,
+        audio_gain=p.audio_gain, audio_noise_std=p.audio_noise_std, intrinsics_error=err, frame_times_s=frame_times,
     )
 
 
@@ -131,15 +139,16 @@ def _render_camera_video(
     renderer = CameraRenderer(world.scene, cam, world.motion, world.scenario.render)
     n_frames = cam.n_frames if max_frames is None else min(cam.n_frames, int(max_frames))
     if n_frames < cam.n_frames:
-        audio_samples = audio_samples[: int(round(n_frames / float(cam.fps) * world.scenario.audio_rate_hz))]
+        audio_samples = audio_samples[: int(round((float(cam.frame_start_tau_s(n_frames - 1)) + 1.0 / float(cam.fps) if n_frames < cam.n_frames else cam.record_end_tau_s()) * world.scenario.audio_rate_hz))]
     out_path = Path(out_path)
     luma = np.empty((cam.height_px, cam.width_px), np.uint8)
     with atomic_path(out_path, suffix=".mp4") as tmp:
-        with CameraVideoWriter(tmp, cam.width_px, cam.height_px, cam.fps, audio_samples, world.scenario.audio_rate_hz, world.scenario.x264_options) as w:
+        with CameraVideoWriter(tmp, cam.width_px, cam.height_px, cam.fps, audio_samples, world.scenario.audio_rate_hz,
+                               world.scenario.x264_options, variable_frame_times=cam.frame_times_s is not None) as w:
             for k in tqdm(range(n_frames), desc=cam.name, position=position, disable=not progress, leave=True, mininterval=1.0):
                 rad = renderer.render_linear(k)
                 renderer.sensor(rad, frame_noise_rng(seed, cam_index, k), out=luma)
-                w.write(luma)
+                w.write(luma, None if cam.frame_times_s is None else float(cam.frame_times_s[k]))
         check = audio_alignment_lag_samples(tmp, audio_samples)
         os.chmod(tmp, 0o644)
     wall = time.perf_counter() - t_start
@@ -194,13 +203,13 @@ def simulate_campaign(
 
     # ---- audio: one lab sound, each camera's own recording
     t_first = min(c.offset_s for c in cams) - 0.05
-    t_last = max(c.to_reference_s(c.n_frames / float(c.fps)) for c in cams) + 0.05
+    t_last = max(c.to_reference_s(c.record_end_tau_s()) for c in cams) + 0.05
     claps = (round(sc.rest_window_s[0] - 0.15, 3), round(0.5 * (sc.rest_window_s[1] + sc.excitation_start_s), 3))
     source = audio.lab_sound(t_first, t_last - t_first, float(sc.audio_rate_hz), world.base, seed, clap_times_s=claps)
     recordings, delays = {}, {}
     for i, c in enumerate(cams):
         delays[c.name] = audio.acoustic_delay_s(scene.source_mm, c.mic_mm)
-        n_audio = int(round(c.n_frames / float(c.fps) * sc.audio_rate_hz))
+        n_audio = int(round(c.record_end_tau_s() * sc.audio_rate_hz))
         recordings[c.name] = audio.record(
             source, c.offset_s, c.drift_ppm, delays[c.name], c.audio_gain, c.audio_noise_std, n_audio, float(sc.audio_rate_hz), seed * 1000 + 17 + i
         )
@@ -262,7 +271,7 @@ def _write_campaign_yaml(out: Path, world: World) -> None:
 def _write_lvdt(out: Path, world: World) -> None:
     sc, motion = world.scenario, world.motion
     t_lo = min(c.offset_s for c in world.cameras)
-    t_hi = max(c.to_reference_s(c.n_frames / float(c.fps)) for c in world.cameras)
+    t_hi = max(c.to_reference_s(c.record_end_tau_s()) for c in world.cameras)
     t0_lvdt = max(0.0, t_lo - sc.lvdt_offset_s)  # LVDT clock starts at 0
     n = int(np.floor((t_hi - sc.lvdt_offset_s - t0_lvdt) * sc.lvdt_rate_hz)) + 1
     t_lvdt = t0_lvdt + np.arange(n) / sc.lvdt_rate_hz
@@ -281,7 +290,7 @@ def _write_truth(out: Path, world: World, delays: dict, info_by_cam: dict, claps
     truth = out / "truth"
     # motion: every tag, 1 kHz, covering every camera's recording
     t_lo = np.floor(min(c.offset_s for c in cams) * 1000.0) / 1000.0
-    t_hi = max(c.to_reference_s(c.n_frames / float(c.fps)) for c in cams) + 0.01
+    t_hi = max(c.to_reference_s(c.record_end_tau_s()) for c in cams) + 0.01
     t = np.round(t_lo + np.arange(int(np.ceil((t_hi - t_lo) * 1000.0)) + 1) / 1000.0, 6)
     levels = motion.displacement_mm(t)  # (N, L)
     ids = np.array(sorted(scene.tags))
@@ -331,6 +340,7 @@ def _write_truth(out: Path, world: World, delays: dict, info_by_cam: dict, claps
                           "check": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in info_by_cam[c.name]["audio_check"].items()}},
                 "sensor": {"full_well_e": c.full_well_e, "read_noise_e": c.read_noise_e, "exposure_gain": c.exposure_gain},
                 "intrinsics_error": c.intrinsics_error,
+                **({} if c.frame_times_s is None else {"frame_start_tau_s": [float(t) for t in c.frame_times_s]}),
             }
             for c in cams
         },

@@ -393,7 +393,7 @@ class CameraRenderer:
 
     def _frame_windows_tau(self, k) -> tuple[np.ndarray, float]:
         """Exposure start (camera clock) of frame(s) k and the span covered incl. readout."""
-        tau0 = np.asarray(k, dtype=float) / float(self.cam.fps)
+        tau0 = self.cam.frame_start_tau_s(k)
         return tau0, self.cam.exposure_s + self.cam.rolling_shutter_readout_s
 
     def _probe_all_frames(self, m: int = 9):
@@ -440,7 +440,7 @@ class CameraRenderer:
 
     def _sub_times(self, k: int, n: int, row: float) -> np.ndarray:
         """Reference-clock times (n,) of the sub-frames of frame k for image row ``row``."""
-        tau0 = k / float(self.cam.fps) + self.cam.rolling_shutter_readout_s * row / self.H
+        tau0 = float(self.cam.frame_start_tau_s(k)) + self.cam.rolling_shutter_readout_s * row / self.H
         tau = tau0 + (np.arange(n) + 0.5) / n * self.cam.exposure_s
         return self.cam.to_reference_s(tau)
 

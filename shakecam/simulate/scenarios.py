@@ -56,6 +56,11 @@ class CameraParams:
     full_well_e, read_noise_e, exposure_gain : float
         Sensor (see ``scene.CameraSpec``).
     audio_gain, audio_noise_std : float
+    frame_jitter_s : float
+        A variable frame rate (phones): each frame's exposure starts up to this far (uniform)
+        from its nominal ``k / fps``; 0: a constant frame rate.
+    dropped_frames : tuple of int
+        Nominal frames the camera never writes (the file's time stamps skip them).
     """
 
     name: str
@@ -79,6 +84,8 @@ class CameraParams:
     exposure_gain: float = 0.85
     audio_gain: float = 0.8
     audio_noise_std: float = 0.002
+    frame_jitter_s: float = 0.0
+    dropped_frames: tuple = ()
 
 
 @dataclass
@@ -207,13 +214,14 @@ def demo(seed: int = 0) -> Scenario:
     )
 
 
-def _small(seed: int, name: str, rolling: bool) -> Scenario:
+def _small(seed: int, name: str, rolling: bool, cam2_timing: dict | None = None) -> Scenario:
     f1_hz, start_s, dur_s, tail_s = 4.0, 1.0, 2.4, 0.9
     W, H, f_px = 640, 360, 600.0
     common = dict(width_px=W, height_px=H, fps=Fraction(30), f_px=f_px, exposure_s=1.0 / 120.0, target_mm=(0.0, -80.0, 240.0))
     cam2_extra = {}
     if rolling:
         cam2_extra = dict(rolling_shutter_readout_s=0.024, dist=(-0.08, 0.05, 0.0005, -0.0004, 0.0))
+    cam2_extra.update(cam2_timing or {})
     cams = [
         CameraParams("cam1", azimuth_deg=-10.0, elevation_deg=20.0, distance_mm=1250.0, roll_deg=0.5, principal_offset_px=(2.5, -1.5), **common),
         CameraParams(
@@ -261,8 +269,16 @@ def rolling(seed: int = 0) -> Scenario:
     return _small(seed, "rolling", rolling=True)
 
 
+def vfr(seed: int = 0) -> Scenario:
+    """Like :func:`smoke`, with cam2 a phone's clock: a variable frame rate (each frame up to 4 ms
+    from k / fps) and 3 dropped frames, two of them during the chirp."""
+    sc = _small(seed, "vfr", rolling=False, cam2_timing=dict(frame_jitter_s=0.004, dropped_frames=(20, 61, 62)))
+    sc.description += " (cam2 variable frame rate, 3 dropped frames)"
+    return sc
+
+
 #: name -> factory(seed) -> Scenario
-SCENARIOS: dict[str, Callable[[int], Scenario]] = {"demo": demo, "smoke": smoke, "rolling": rolling}
+SCENARIOS: dict[str, Callable[[int], Scenario]] = {"demo": demo, "smoke": smoke, "rolling": rolling, "vfr": vfr}
 
 
 def get_scenario(name: str, seed: int = 0) -> Scenario:

@@ -323,6 +323,9 @@ class CameraSpec:
     audio_noise_std: float = 0.002
     mic_offset_mm: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 40.0]))
     intrinsics_error: dict = field(default_factory=dict)
+    # (n_frames,) camera-clock exposure start of each written frame where it is not k / fps (a
+    # variable frame rate, dropped frames); None: k / fps
+    frame_times_s: np.ndarray | None = None
 
     @property
     def centre_mm(self) -> np.ndarray:
@@ -340,7 +343,15 @@ class CameraSpec:
 
     def frame_start_tau_s(self, k) -> np.ndarray:
         """Camera-clock start of exposure of frame(s) ``k`` (N,) -> (N,) s."""
+        if self.frame_times_s is not None:
+            return self.frame_times_s[np.asarray(k, dtype=np.int64)]
         return np.asarray(k, dtype=float) / float(self.fps)
+
+    def record_end_tau_s(self) -> float:
+        """Camera-clock end of the last written frame's interval, s."""
+        if self.frame_times_s is not None:
+            return float(self.frame_times_s[-1]) + 1.0 / float(self.fps)
+        return self.n_frames / float(self.fps)
 
     def to_reference_s(self, tau_s) -> np.ndarray:
         """Camera-clock times (N,) -> reference-clock times (N,) s."""

@@ -39,6 +39,10 @@ AAC_FRAME = 1024
 AAC_BIT_RATE = 160_000
 
 
+#: the time base of variable-frame-rate files, Hz: MPEG's 90 kHz clock, as phones write
+VFR_CLOCK_HZ = 90000
+
+
 class CameraVideoWriter:
     """Write luma frames and a mono audio track into one MP4, interleaved.
 
@@ -63,7 +67,8 @@ class CameraVideoWriter:
     ...     w.write(luma)  # (360, 640) uint8, limited range
     """
 
-    def __init__(self, path, width_px: int, height_px: int, fps: Fraction, audio: np.ndarray, audio_rate_hz: int = 48000, x264_options: dict | None = None):
+    def __init__(self, path, width_px: int, height_px: int, fps: Fraction, audio: np.ndarray, audio_rate_hz: int = 48000,
+                 x264_options: dict | None = None, variable_frame_times: bool = False):
         if width_px % 2 or height_px % 2:
             raise ValueError("yuv420p needs even frame sizes")
         self.path = Path(path)
@@ -76,7 +81,11 @@ class CameraVideoWriter:
         vs = self._container.add_stream("libx264", rate=self.fps)
         vs.width, vs.height = self.W, self.H
         vs.pix_fmt = "yuv420p"
-        vs.time_base = Fraction(1) / self.fps
+        # a phone's file: time stamps in 1/90000 s (MPEG's clock), each frame at its own time
+        self.time_base = Fraction(1, VFR_CLOCK_HZ) if variable_frame_times else Fraction(1) / self.fps
+        vs.time_base = self.time_base
+        if variable_frame_times:  # the encoder reads pts in its own time base: the same one
+            vs.codec_context.time_base = self.time_base
         vs.options = dict(x264_options or X264_OPTIONS)
         vs.codec_context.thread_count = 1
         vs.codec_context.color_range = 1  # MPEG / limited range
@@ -95,11 +104,12 @@ class CameraVideoWriter:
     def __exit__(self, exc_type, exc, tb):
         self.close(flush=exc_type is None)
 
-    def write(self, luma: np.ndarray) -> None:
-        """Append frame k (pts k): (H, W) uint8 limited-range luma; audio up to its end follows."""
+    def write(self, luma: np.ndarray, time_s: float | None = None) -> None:
+        """Append frame k: (H, W) uint8 limited-range luma, at pts k, or at ``time_s`` (camera clock)
+        with ``variable_frame_times``; audio up to its end follows."""
         self._buf[: self.H] = luma
         frame = av.VideoFrame.from_ndarray(self._buf, format="yuv420p")
-        frame.pts = self._k
+        frame.pts = self._k if time_s is None else int(round(time_s * VFR_CLOCK_HZ))
         frame.color_range = 1
         for pkt in self._vs.encode(frame):
             self._container.mux(pkt)

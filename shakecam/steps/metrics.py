@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 
 from ..campaign import load_campaign
-from ..conditions import campaign_conditions, sync_conditions
+from ..conditions import campaign_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
 from ..layout import ResultsLayout, read_displacement, read_raw_detections
@@ -59,7 +59,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         "n_multiview_frames": multiview_frames(campaign, infos, spans),
         "recording_spans_s": spans,
     }
-    warnings = campaign_conditions(campaign) + sync_conditions(sync, spans)
+    warnings = campaign_conditions(campaign) + video_conditions(infos) + sync_conditions(sync, spans)
 
     def side_check(name: str, check):
         """A check beside the measurement (LVDT, truth, the virtual gaps) fails alone: its error

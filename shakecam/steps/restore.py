@@ -10,11 +10,12 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
+from .. import clocks
 from ..campaign import load_campaign
 from ..detect import DetectorConfig
 from ..errors import CampaignError
-from ..io import read_json, read_parquet, write_json, write_parquet
-from ..layout import ResultsLayout, read_poses
+from ..io import read_json, write_json, write_parquet
+from ..layout import ResultsLayout, read_poses, read_raw_detections
 from ..params import DEFAULT_PARAMS
 from ..restore import (ABLATION_COLUMNS, LEARNED_METHODS, METHODS, DeblurFn, OtherView, RestoreConfig, RestoreStats,
                        TrackModel, find_missing, predict_missing, restore_video)
@@ -73,10 +74,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     sync = read_json(paths.sync)
     poses = read_poses(paths) if paths.poses.is_file() else {}
     names = list(cameras) if cameras is not None else list(campaign.cameras)
-    raws, infos = {}, {}
-    for name in campaign.cameras:
-        raws[name] = read_parquet(paths.raw_detections(name))
-        infos[name] = read_json(paths.video_info(name))
+    raws, infos = read_raw_detections(campaign, paths)
     tag_ids = sorted(campaign.tracked_tags) if cfg.tags == "tracked" else sorted(campaign.expected_ids)
     level_of = {tid: t.level for tid, t in campaign.tracked_tags.items()}
     tracks = {name: {int(t): TrackModel.from_detections(d, infos[name]["fps"], cfg)
@@ -111,12 +109,12 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
                                     cam.rolling_shutter_readout_s, cfg, camera=poses.get(name),
                                     offset_s=float(s["offset_s"]), drift_ppm=float(s["drift_ppm"]), views=views,
                                     plane_point=campaign.motion_plane_point,
-                                    plane_normal=campaign.motion_plane_normal)
+                                    plane_normal=campaign.motion_plane_normal, clock=clocks.frame_clock(info))
             if cam.exposure_s <= 0 and "ldd" not in cfg.methods:
                 log.warning("camera %s: exposure_s is 0, the blur cannot be predicted: no deconvolution", name)
             df = restore_video(cam.video, raw, tag_ids, cam.exposure_s, cam.rolling_shutter_readout_s, cfg,
                                det_config, predictions=preds, fps=info["fps"], height_px=int(info["height"]),
-                               n_frames=int(info["n_frames"]), deblur_fn=deblur_fn)
+                               n_frames=int(info["n_frames"]), deblur_fn=deblur_fn, clock=clocks.frame_clock(info))
             stats = df.attrs["restore_stats"]
             stats.missing = len(missing)
             if "ablation" in df.attrs:
