@@ -38,7 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import signal
+from scipy import signal, stats
 from scipy.optimize import linear_sum_assignment
 from threadpoolctl import threadpool_limits
 
@@ -50,6 +50,7 @@ __all__ = [
     "METHODS",
     "ModalResult",
     "StabilisationDiagram",
+    "assess_modes",
     "check_record",
     "compare_with_truth",
     "fdd",
@@ -88,6 +89,13 @@ class ModalResult:
     extra : dict
         Method-specific diagnostics for plots and provenance (spectra,
         stabilisation diagram, settings). Arrays are numpy arrays.
+    identified : numpy.ndarray or None
+        (n_modes,) bool: whether the record shows the mode (:func:`assess_modes`);
+        None until assessed.
+    reasons : list of str or None
+        Per mode, why it is not identified (None for an identified mode).
+    frequency_std_hz : numpy.ndarray or None
+        (n_modes,) standard deviation of each frequency (Hz), from :func:`assess_modes`.
     """
 
     method: str
@@ -96,6 +104,9 @@ class ModalResult:
     mode_shapes: np.ndarray
     levels: list[int]
     extra: dict[str, Any] = field(default_factory=dict)
+    identified: np.ndarray | None = None
+    reasons: list[str | None] | None = None
+    frequency_std_hz: np.ndarray | None = None
 
     @property
     def n_modes(self) -> int:
@@ -115,7 +126,10 @@ class ModalResult:
         dict
             ``{"frequencies_hz": [...], "damping_ratios": [...],
             "mode_shapes": [[...per level...], ...], "levels": [...]}``; NaN
-            damping is written as ``None`` (JSON null).
+            damping is written as ``None`` (JSON null). An assessed result
+            (:func:`assess_modes`) adds per mode ``identified`` (bool),
+            ``reason`` (why not identified, null when identified) and
+            ``frequency_std_hz``.
         """
         out: dict[str, Any] = {
             "frequencies_hz": [float(f) for f in self.frequencies_hz],
@@ -123,6 +137,11 @@ class ModalResult:
             "mode_shapes": [[float(v) for v in row] for row in np.asarray(self.mode_shapes)],
             "levels": [int(lv) for lv in self.levels],
         }
+        if self.identified is not None:
+            out["identified"] = [bool(v) for v in self.identified]
+            out["reason"] = list(self.reasons) if self.reasons is not None else [None] * self.n_modes
+        if self.frequency_std_hz is not None:
+            out["frequency_std_hz"] = [None if not np.isfinite(v) else float(v) for v in self.frequency_std_hz]
         if include_extra:
             out["extra"] = _jsonable(self.extra)
         return out
@@ -766,6 +785,7 @@ def sobi(
     f_grid = np.fft.rfftfreq(nfft, 1.0 / fs_hz)
     freqs = np.full(n_src, np.nan)
     zetas = np.full(n_src, np.nan)
+    f_corr = np.full(n_src, np.nan)
     for j in range(n_src):
         s = sources[:, j] - sources[:, j].mean()
         p = np.abs(np.fft.rfft(s, n=nfft)) ** 2
@@ -775,9 +795,9 @@ def sobi(
         # biased autocorrelation (sum over the overlap): a free decay's envelope
         # is exp(-sigma tau) without the 1/(N - tau) distortion
         r = np.fft.irfft(np.abs(np.fft.rfft(s, n=2 * nfft)) ** 2)[:n]
-        _, zetas[j] = _sdof_from_correlation(r, 1.0 / fs_hz)
+        f_corr[j], zetas[j] = _sdof_from_correlation(r, 1.0 / fs_hz)
     order = np.argsort(freqs)
-    freqs, zetas, mixing_sorted = freqs[order], zetas[order], mixing[:, order]
+    freqs, zetas, mixing_sorted, f_corr = freqs[order], zetas[order], mixing[:, order], f_corr[order]
     keep = (freqs >= f_lo) & (freqs <= f_hi)
     if not np.all(keep):
         logger.warning("sobi: dropping %d sources outside %.3g..%.3g Hz", int(np.sum(~keep)), f_lo, f_hi)
@@ -788,7 +808,8 @@ def sobi(
         damping_ratios=zetas[keep],
         mode_shapes=normalise_shapes(mixing_sorted[:, keep].T).reshape(int(keep.sum()), n_levels),
         levels=levels,
-        extra={"lags": lag_arr, "mixing_matrix": mixing_sorted, "f_range_hz": (f_lo, f_hi)},
+        extra={"lags": lag_arr, "mixing_matrix": mixing_sorted, "f_range_hz": (f_lo, f_hi),
+               "frequencies_correlation_hz": f_corr[keep]},
     )
 
 
@@ -991,6 +1012,276 @@ def _select_stable_poles(
 
 
 # ----------------------------------------------------------------------------
+# Which modes the record shows (docs/sysid.md, "Identified or not")
+# ----------------------------------------------------------------------------
+
+#: Probability that pure noise passes the spectral peak test *somewhere in the band*: the test is
+#: run at the frequency a method picked as the most prominent, so the threshold is corrected for
+#: every independent spectral cell the method could have picked (a Bonferroni bound).
+FALSE_ALARM_PROBABILITY = 0.01
+#: The mode's peak is the spectrum's highest local maximum within this many native bins of the
+#: mode's frequency: another method's frequency, or one refined between the lines, may sit a
+#: fraction of a bin off the line of the peak. No local maximum there: the frequency lies on the
+#: flank of another peak and is no mode of its own.
+PEAK_SEARCH_BINS = 1.0
+#: Window of the spectrum the peak test reads: the 4-term Blackman-Harris, sidelobes at -92 dB.
+#: A free decay's first mode stands 45-65 dB above the floor; Hann's sidelobes (-31 dB at 2.5
+#: bins, -41 dB at 3.5) then stand 20-200x above the floor and look like peaks (the paper's
+#: chirp: FDD picked them at 8.6 and 10.2 Hz, SOBI at 3.6 Hz, beside a 5.5 Hz mode 1).
+ASSESSMENT_WINDOW = "blackmanharris"
+#: The shoulders on each side of the peak start PEAK_EXCLUSION_BINS native bins plus
+#: PEAK_EXCLUSION_HALF_WIDTHS half-power half-widths (zeta f) from it. The Blackman-Harris main
+#: lobe falls 20 dB within +-1.5 bins and 40 dB within +-2.3; a damped mode's own (Lorentzian)
+#: bell is down to 10 % at 3 half-widths. So a mode does not lift its own shoulders, and the
+#: peak-to-floor ratio of a clear mode is not capped by its own bell (on a 60 s ambient record
+#: with 0.12 Hz bins mode 3's bell is 4 bins wide: shoulders at 2 half-widths capped it at 7x).
+#: Towards a neighbouring mode the shoulder stops short of the neighbour's own exclusion zone.
+PEAK_EXCLUSION_BINS = 2.0
+PEAK_EXCLUSION_HALF_WIDTHS = 3.0
+#: Width of each shoulder (native bins). Its median is that side's floor: ~13 lines at 4x
+#: zero padding (about 4 independent values), local enough to follow a coloured noise spectrum
+#: and the Lorentzian tail of a strong neighbouring mode (a decay's own spectrum falls as
+#: 1/df^2: 3000x the noise 3 Hz from the paper chirp's mode 1). The peak must stand above *both*
+#: shoulders: a wiggle on a neighbour's tail stands above the downhill side only.
+FLOOR_RING_BINS = 3.0
+#: Correlation of adjacent Blackman-Harris segments at 50 % overlap (Harris 1978, table 1: 3.8 %),
+#: for the equivalent degrees of freedom of the averaged spectrum: nu = 2 K / (1 + 2 c^2).
+WINDOW_OVERLAP_CORRELATION = 0.038
+#: An SSI mode must be stable (frequency, damping and MAC) in at least this share of the model
+#: orders: a structural mode, once the order can hold it (2 per mode), stays at every higher order,
+#: while noise poles come and go. The record's modes appear by order 2 n_modes, so a real mode is
+#: stable in nearly all orders (the analytic frame: 15-19 of 20); spurious clusters in 2-5.
+MIN_STABLE_ORDER_FRACTION = 0.5
+#: A segment whose last-quarter RMS is below this share of its first-quarter RMS is a free decay:
+#: its frequency error is set by the measurement noise alone; otherwise the response is treated as
+#: stationary random and the finite record adds its statistical error (half-power bandwidth / T).
+FREE_DECAY_RMS_RATIO = 0.5
+
+
+def _assessment_spectrum(y: np.ndarray, fs_hz: float) -> dict[str, Any]:
+    """Welch auto-spectra of the centred record (``ASSESSMENT_WINDOW``), the spectrum the peak test reads.
+
+    The segment is the FDD's: quarter-record segments on a short record (one FDD segment), the
+    FDD's Welch segment on a long one. The window's -92 dB sidelobes keep a dominant mode's
+    leakage below the noise, and the averaged segments' degrees of freedom make the noise's
+    scatter known.
+    """
+    n = y.shape[0]
+    nperseg = default_segment_samples(n, fs_hz)
+    if nperseg >= n:
+        nperseg = max(16, n // 4)
+    nperseg = int(min(nperseg, n))
+    step = nperseg - nperseg // 2
+    n_seg = 1 + (n - nperseg) // step
+    nfft = int(2 ** np.ceil(np.log2(4 * nperseg)))
+    f, p = signal.welch(y - y.mean(axis=0), fs=fs_hz, window=ASSESSMENT_WINDOW, nperseg=nperseg,
+                        noverlap=nperseg // 2, nfft=nfft, detrend="constant", scaling="density", axis=0)
+    dof = 2.0 * n_seg / (1.0 + 2.0 * WINDOW_OVERLAP_CORRELATION ** 2) if n_seg > 1 else 2.0
+    return {"f_hz": f, "trace": p.sum(axis=1), "nperseg": nperseg, "n_segments": n_seg, "dof": float(dof),
+            "bin_hz": fs_hz / nperseg, "duration_s": n / fs_hz}
+
+
+def assess_modes(
+    result: ModalResult,
+    y_mm: np.ndarray,
+    fs_hz: float,
+    f_range_hz: Sequence[float] | None = None,
+    noise_std_mm: Sequence[float] | float | None = None,
+    free_decay: bool | None = None,
+) -> ModalResult:
+    """Decide which of a result's modes the record shows, and each frequency's standard deviation.
+
+    A mode is **not identified** when (first reason that applies):
+
+    - ``no frequency``: the method gave none (NaN);
+    - ``outside the band``: the frequency lies outside ``f_range_hz``;
+    - ``below the noise floor``: the record's spectrum (trace of the Welch auto-spectra with a
+      Blackman-Harris window, ``ASSESSMENT_WINDOW``, on FDD's segments) at the mode's frequency
+      does not stand above the local
+      floor by more than pure noise would at its most prominent line in the band. The floor is
+      the median of a ring of lines around the peak (corrected from median to mean of the
+      chi-square), so it holds the measurement noise as the record has it (coloured by the
+      smoother) *and* the tails of the other modes; with ``noise_std_mm`` (the measurement
+      noise, e.g. the smoother's std or the rest window's) the floor is at least that noise's
+      white level. Threshold: the ``1 - FALSE_ALARM_PROBABILITY / n_cells`` quantile of
+      chi2(nu) / nu, n_cells the independent spectral cells in the band, nu the Welch degrees
+      of freedom;
+    - ``unstable in the stabilisation diagram`` (SSI): its cluster of stable poles holds fewer
+      than ``MIN_STABLE_ORDER_FRACTION`` of the model orders.
+
+    ``frequency_std_hz`` adds in quadrature:
+
+    - the noise term, the Cramer-Rao bound of a damped sinusoid's frequency in noise,
+      ``zeta f sqrt(2 S_n / E)`` (``zeta f`` the half-power half-width, ``E`` the mode's energy in
+      the segment, ``T`` times the spectrum's excess over the floor integrated over the peak,
+      ``S_n`` the floor; channels are treated as one, conservatively, since the relative levels
+      share the base's noise);
+    - on a stationary (not decaying) record, the statistical error of a finite record of a random
+      response, ``0.5 sqrt(2 zeta f / T)`` (the peak is seen in ``2 zeta f T`` independent cells);
+    - the method's own scatter: SSI the std of its cluster's poles over model orders, FDD half the
+      difference between its EFDD and parabolic-peak estimates.
+
+    Parameters
+    ----------
+    result : ModalResult
+        One method's modes; filled in place (``identified``, ``reasons``, ``frequency_std_hz`` and
+        ``extra["assessment"]``) and returned.
+    y_mm : array_like
+        (N, L) the record the result was identified on.
+    fs_hz : float
+        Sampling rate.
+    f_range_hz : (float, float), optional
+        The band searched (default: the result's ``extra["f_range_hz"]``, else the default band).
+    noise_std_mm : float or (L,) floats, optional
+        Measurement noise std per level (mm), a lower bound for the floor.
+    free_decay : bool, optional
+        Whether the record is a free decay (default: detected, ``FREE_DECAY_RMS_RATIO``).
+    """
+    y = check_record(y_mm, fs_hz)
+    n, n_levels = y.shape
+    if f_range_hz is None:
+        f_range_hz = result.extra.get("f_range_hz")
+    f_lo, f_hi = _default_f_range(fs_hz, n, f_range_hz)
+    sp = _assessment_spectrum(y, fs_hz)
+    f, tr, b, dof = sp["f_hz"], sp["trace"], sp["bin_hz"], sp["dof"]
+    df = float(f[1] - f[0])
+    n_cells = max(1.0, (f_hi - f_lo) / b)
+    ratio_thr = float(stats.chi2.isf(FALSE_ALARM_PROBABILITY / n_cells, dof) / dof)
+    median_to_mean = float(stats.chi2.median(dof) / dof)
+    local_max = signal.find_peaks(tr)[0]
+    white = 0.0
+    if noise_std_mm is not None:
+        sd = np.broadcast_to(np.asarray(noise_std_mm, float), (n_levels,))
+        white = float(np.sum(2.0 * sd ** 2 / fs_hz))  # one-sided PSD of white noise, summed over levels
+    if free_decay is None:
+        q = max(1, n // 4)
+        rms_first = float(np.sqrt(np.mean((y[:q] - y.mean(axis=0)) ** 2)))
+        rms_last = float(np.sqrt(np.mean((y[-q:] - y.mean(axis=0)) ** 2)))
+        free_decay = rms_last < FREE_DECAY_RMS_RATIO * rms_first
+    freqs = np.asarray(result.frequencies_hz, float)
+    zetas = np.asarray(result.damping_ratios, float)
+    finite_z = zetas[np.isfinite(zetas) & (zetas > 0)]
+    # a mode without damping: the others' median, else the resolution limit (half a bin)
+    zeta_fallback = float(np.median(finite_z)) if finite_z.size else float("nan")
+    n_orders = int(result.extra.get("max_order", 0)) // 2
+    sizes = list(result.extra.get("cluster_sizes", []))
+    diag = result.extra.get("stabilisation")
+    # the spectral peak (line index) each mode stands on: two modes on one peak are one mode
+    peak_line: dict[int, int] = {}
+    for i, f_i in enumerate(freqs):
+        if np.isfinite(f_i):
+            c = local_max[np.abs(f[local_max] - f_i) <= PEAK_SEARCH_BINS * b]
+            if c.size:
+                peak_line[i] = int(c[np.argmax(tr[c])])
+    identified, reasons, std_hz, details = [], [], [], []
+    for i, f_i in enumerate(freqs):
+        d: dict[str, Any] = {"frequency_hz": float(f_i)}
+        reason = None
+        if not np.isfinite(f_i):
+            identified.append(False)
+            reasons.append("no frequency estimate")
+            std_hz.append(float("nan"))
+            details.append(d)
+            continue
+        z_i = zetas[i] if i < zetas.size and np.isfinite(zetas[i]) and zetas[i] > 0 else zeta_fallback
+        half_width = z_i * f_i if np.isfinite(z_i) else 0.5 * b
+        excl = PEAK_EXCLUSION_BINS * b + PEAK_EXCLUSION_HALF_WIDTHS * half_width
+        inside = (f >= b) & (f <= 0.5 * fs_hz - b)
+        cand = local_max[np.abs(f[local_max] - f_i) <= PEAK_SEARCH_BINS * b]
+        k_peak = peak_line.get(i, int(np.argmin(np.abs(f - f_i))))
+        peak = float(tr[k_peak])
+        # the peak's own frequency, refined between the lines (parabola on the log spectrum)
+        f_pk = _refined_spectral_peak(f, tr, k_peak) if cand.size else float(f[k_peak])
+        sides = []
+        for sign in (-1.0, 1.0):
+            dist = sign * (f - f_pk)
+            # stop short of a neighbouring mode's peak on this side (its main lobe is no floor)
+            gaps = [sign * (f[k] - f_pk) for j, k in peak_line.items() if j != i and sign * (f[k] - f_pk) > 0]
+            excl_side = excl
+            if gaps:
+                room = min(gaps) - (PEAK_EXCLUSION_BINS + FLOOR_RING_BINS) * b
+                excl_side = max(PEAK_EXCLUSION_BINS * b, min(excl, room))
+            shoulder = inside & (dist > excl_side) & (dist <= excl_side + FLOOR_RING_BINS * b)
+            if shoulder.any():
+                sides.append(float(np.median(tr[shoulder]) / median_to_mean))
+            elif sign < 0:
+                sides = []  # no floor below it: the mode sits in the lobe of 0 Hz (the removed mean, drift)
+                break
+        # the higher shoulder is the floor: a peak must rise above both sides
+        floor = max(sides) if sides else float("nan")
+        if np.isfinite(floor):
+            floor = max(floor, white)
+        ratio = peak / floor if floor > 0 else float("nan")
+        d.update(peak_frequency_hz=f_pk, peak_psd=peak, floor_psd=floor, peak_to_floor=ratio,
+                 threshold=ratio_thr, local_maximum=bool(cand.size))
+        if not f_lo <= f_i <= f_hi:
+            reason = f"outside the band {f_lo:.3g}-{f_hi:.3g} Hz"
+        elif not np.isfinite(ratio):
+            reason = (f"no spectral floor beside it: {f_i:.3g} Hz is too close to 0 Hz or Nyquist for the "
+                      f"{b:.2g} Hz resolution of the record")
+        elif not cand.size:
+            reason = (f"no spectral peak of its own: {f_i:.3g} Hz lies on the flank of another peak "
+                      f"(resolution {b:.2g} Hz)")
+        elif any(k_peak == peak_line.get(j) and abs(freqs[j] - f_pk) <= abs(f_i - f_pk)
+                 for j in range(freqs.size) if j != i):
+            j = next(j for j in range(freqs.size) if j != i and k_peak == peak_line.get(j)
+                     and abs(freqs[j] - f_pk) <= abs(f_i - f_pk))
+            reason = (f"a duplicate: the spectral peak at {f_pk:.3g} Hz is mode {j + 1}'s "
+                      f"({freqs[j]:.3g} Hz, nearer to it)")
+        elif not ratio >= ratio_thr:
+            reason = (f"below the noise floor: the spectrum's peak at {f_pk:.3g} Hz is {ratio:.2g} x the floor "
+                      f"beside it, noise alone reaches {ratio_thr:.2g} x somewhere in the band "
+                      f"(false-alarm probability {FALSE_ALARM_PROBABILITY:g})")
+        elif result.method == "ssi" and n_orders and i < len(sizes) and \
+                sizes[i] < MIN_STABLE_ORDER_FRACTION * n_orders:
+            reason = (f"unstable in the stabilisation diagram: stable in {sizes[i]} of {n_orders} model orders "
+                      f"(needs {MIN_STABLE_ORDER_FRACTION:.0%})")
+        # the frequency's std: noise (Cramer-Rao), finite record (stationary), method scatter
+        bell = np.abs(f - f_pk) <= excl
+        energy = float(np.sum(np.maximum(tr[bell] - floor, 0.0)) * df * sp["duration_s"]) if floor > 0 else 0.0
+        var = (half_width ** 2) * 2.0 * floor / energy if energy > 0 else float("inf")
+        var_stat = 0.0 if free_decay else 0.25 * 2.0 * half_width / sp["duration_s"]
+        var_method = 0.0
+        if result.method == "ssi" and isinstance(diag, StabilisationDiagram):
+            members = diag.frequencies_hz[diag.cluster == i]
+            if members.size > 1:
+                var_method = float(np.var(members, ddof=1))
+        elif result.method in ("fdd", "sobi"):
+            # two estimates of the same frequency (FDD: EFDD and parabolic peak; SOBI: the source's
+            # spectral peak and its correlation's zero crossings): their spread is the method's own
+            if result.method == "fdd":
+                fe = np.asarray(result.extra.get("frequencies_efdd_hz", []), float)
+                fp = np.asarray(result.extra.get("frequencies_peak_hz", []), float)
+            else:
+                fe = np.asarray(result.extra.get("frequencies_correlation_hz", []), float)
+                fp = freqs
+            if i < fe.size and i < fp.size and np.isfinite(fe[i]) and np.isfinite(fp[i]):
+                var_method = (0.5 * (fe[i] - fp[i])) ** 2
+            if result.method == "fdd" and cand.size:
+                # FDD reads a one-segment spectrum, where the other modes' tails (the abrupt start of
+                # a decay) pull its peak; the low-leakage spectrum's own peak measures that pull
+                var_method = max(var_method, (f_i - f_pk) ** 2)
+        std_i = float(np.sqrt(var + var_stat + var_method))
+        d.update(energy_mm2_s=energy, std_noise_hz=float(np.sqrt(var)), std_record_hz=float(np.sqrt(var_stat)),
+                 std_method_hz=float(np.sqrt(var_method)))
+        identified.append(reason is None)
+        reasons.append(reason)
+        std_hz.append(std_i)
+        details.append(d)
+    result.identified = np.asarray(identified, dtype=bool)
+    result.reasons = reasons
+    result.frequency_std_hz = np.asarray(std_hz, dtype=float)
+    result.extra["assessment"] = {
+        "modes": details, "threshold": ratio_thr, "n_cells": n_cells, "dof": dof, "nperseg": sp["nperseg"],
+        "free_decay": bool(free_decay), "white_floor_psd": white,
+        "false_alarm_probability": FALSE_ALARM_PROBABILITY,
+    }
+    for i in np.flatnonzero(~result.identified):
+        logger.warning("%s mode %d (%.3f Hz) not identified: %s", result.method, i + 1, freqs[i], reasons[i])
+    return result
+
+
+# ----------------------------------------------------------------------------
 # Orchestration and comparisons
 # ----------------------------------------------------------------------------
 
@@ -1004,6 +1295,8 @@ def identify(
     segment_s: float | None = None,
     f_range_hz: Sequence[float] | None = None,
     time_window_s: Sequence[float] | None = None,
+    noise_std_mm: Sequence[float] | float | None = None,
+    free_decay: bool | None = None,
 ) -> dict[str, ModalResult]:
     """Run the chosen identification methods on one displacement record.
 
@@ -1027,11 +1320,17 @@ def identify(
     time_window_s : (float, float), optional
         Only samples with t0 <= t_s <= t1 are used (e.g. the free vibration after
         the excitation); default the whole record.
+    noise_std_mm : float or (L,) floats, optional
+        Measurement noise per level (mm), a lower bound of the noise floor in
+        :func:`assess_modes`.
+    free_decay : bool, optional
+        Whether the record is a free decay (default: detected; :func:`assess_modes`).
 
     Returns
     -------
     dict of str to ModalResult
-        One entry per method, in the order given.
+        One entry per method, in the order given, each assessed by :func:`assess_modes`
+        (``identified``, ``reasons``, ``frequency_std_hz``).
 
     Raises
     ------
@@ -1076,6 +1375,8 @@ def identify(
                 out[m] = sobi(y, fs_hz, n_modes, levels, f_range_hz)
             else:
                 out[m] = ssi_cov(y, fs_hz, n_modes, levels, f_range_hz)
+            assess_modes(out[m], y, fs_hz, out[m].extra.get("f_range_hz"), noise_std_mm=noise_std_mm,
+                         free_decay=free_decay)
             out[m].extra["fs_hz"] = fs_hz
             out[m].extra["t_range_s"] = (float(t[0]), float(t[-1]))
     return out

@@ -205,8 +205,12 @@ def test_modal_json_entries_follow_the_contract(free_case):
     _, _, _, _, res = free_case
     for name, r in res.items():
         d = r.to_json_dict()
-        assert set(d) == {"frequencies_hz", "damping_ratios", "mode_shapes", "levels"}
+        assert set(d) == {"frequencies_hz", "damping_ratios", "mode_shapes", "levels", "identified", "reason",
+                          "frequency_std_hz"}
         assert d["levels"] == LEVELS
+        # the tapped free vibration shows all three modes: identified, no reason, a finite std
+        assert d["identified"] == [True, True, True] and d["reason"] == [None, None, None]
+        assert all(0 < s < 0.01 * f for s, f in zip(d["frequency_std_hz"], d["frequencies_hz"]))
         assert len(d["mode_shapes"]) == len(d["frequencies_hz"]) == 3
         for row in d["mode_shapes"]:
             assert max(abs(v) for v in row) == pytest.approx(1.0)
