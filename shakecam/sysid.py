@@ -54,10 +54,12 @@ __all__ = [
     "check_record",
     "compare_with_truth",
     "fdd",
+    "identified_modes",
     "identify",
     "mac",
     "modal_assurance_table",
     "normalise_shapes",
+    "not_identified_modes",
     "sobi",
     "ssi_cov",
 ]
@@ -1024,11 +1026,17 @@ FALSE_ALARM_PROBABILITY = 0.01
 #: fraction of a bin off the line of the peak. No local maximum there: the frequency lies on the
 #: flank of another peak and is no mode of its own.
 PEAK_SEARCH_BINS = 1.0
-#: Window of the spectrum the peak test reads: the 4-term Blackman-Harris, sidelobes at -92 dB.
-#: A free decay's first mode stands 45-65 dB above the floor; Hann's sidelobes (-31 dB at 2.5
-#: bins, -41 dB at 3.5) then stand 20-200x above the floor and look like peaks (the paper's
-#: chirp: FDD picked them at 8.6 and 10.2 Hz, SOBI at 3.6 Hz, beside a 5.5 Hz mode 1).
+#: Window of the averaged spectrum the peak test reads: the 4-term Blackman-Harris, sidelobes at -92 dB. A free decay's
+#: first mode stands 45-65 dB above the floor; Hann's sidelobes (-31 dB at 2.5 bins, -41 dB at
+#: 3.5) then stand 20-200x above the floor and look like peaks (the paper's chirp: FDD picked
+#: them at 8.6 and 10.2 Hz, SOBI at 3.6 Hz, beside a 5.5 Hz mode 1).
 ASSESSMENT_WINDOW = "blackmanharris"
+#: Half-power half-width of the Blackman-Harris main lobe (native bins; 3 dB bandwidth 1.90 bins,
+#: Harris 1978 table 1): the part of a peak's width that is the window's, not the mode's damping.
+WINDOW_HALF_POWER_BINS = 0.95
+#: Correlation of adjacent Blackman-Harris segments at 50 % overlap (Harris 1978, table 1: 3.8 %),
+#: for the equivalent degrees of freedom of the averaged spectrum: nu = 2 K / (1 + 2 c^2).
+WINDOW_OVERLAP_CORRELATION = 0.038
 #: The shoulders on each side of the peak start PEAK_EXCLUSION_BINS native bins plus
 #: PEAK_EXCLUSION_HALF_WIDTHS half-power half-widths (zeta f) from it. The Blackman-Harris main
 #: lobe falls 20 dB within +-1.5 bins and 40 dB within +-2.3; a damped mode's own (Lorentzian)
@@ -1038,33 +1046,51 @@ ASSESSMENT_WINDOW = "blackmanharris"
 #: Towards a neighbouring mode the shoulder stops short of the neighbour's own exclusion zone.
 PEAK_EXCLUSION_BINS = 2.0
 PEAK_EXCLUSION_HALF_WIDTHS = 3.0
-#: Width of each shoulder (native bins). Its median is that side's floor: ~13 lines at 4x
-#: zero padding (about 4 independent values), local enough to follow a coloured noise spectrum
-#: and the Lorentzian tail of a strong neighbouring mode (a decay's own spectrum falls as
-#: 1/df^2: 3000x the noise 3 Hz from the paper chirp's mode 1). The peak must stand above *both*
-#: shoulders: a wiggle on a neighbour's tail stands above the downhill side only.
-FLOOR_RING_BINS = 3.0
-#: Correlation of adjacent Blackman-Harris segments at 50 % overlap (Harris 1978, table 1: 3.8 %),
-#: for the equivalent degrees of freedom of the averaged spectrum: nu = 2 K / (1 + 2 c^2).
-WINDOW_OVERLAP_CORRELATION = 0.038
+#: Each shoulder holds at least this many degrees of freedom (native bins x the spectrum's dof per
+#: line, 3 bins at least): its median is that side's floor, local enough to follow a coloured
+#: noise spectrum and a strong neighbour's Lorentzian tail (a decay's own spectrum falls as
+#: 1/df^2: 3000x the noise 3 Hz from the paper chirp's mode 1), yet not a noisy median of a few
+#: lines. The peak must stand above *both* shoulders: a wiggle on a neighbour's tail stands above
+#: the downhill side only.
+FLOOR_SHOULDER_DOF = 24.0
+MIN_SHOULDER_BINS = 3.0
 #: An SSI mode must be stable (frequency, damping and MAC) in at least this share of the model
-#: orders: a structural mode, once the order can hold it (2 per mode), stays at every higher order,
-#: while noise poles come and go. The record's modes appear by order 2 n_modes, so a real mode is
-#: stable in nearly all orders (the analytic frame: 15-19 of 20); spurious clusters in 2-5.
+#: orders from the first order it is stable in up to the highest: a structural mode, once the
+#: order can hold it, stays at (nearly) every higher order, while noise poles come and go. A weak
+#: mode appears late (ambient mode 3 of the analytic frame from order 14-18 on, then stable in
+#: 57-69 % of the orders); spurious clusters on the paper's chirp held 14-31 % of theirs.
 MIN_STABLE_ORDER_FRACTION = 0.5
+#: ... and in at least this many orders (a pole stable only at the top orders passes the share
+#: with 1-2 members: noise clusters held 1-5, real modes 7-20 of the default 20 orders).
+MIN_STABLE_ORDERS = 5
 #: A segment whose last-quarter RMS is below this share of its first-quarter RMS is a free decay:
 #: its frequency error is set by the measurement noise alone; otherwise the response is treated as
 #: stationary random and the finite record adds its statistical error (half-power bandwidth / T).
 FREE_DECAY_RMS_RATIO = 0.5
 
 
-def _assessment_spectrum(y: np.ndarray, fs_hz: float) -> dict[str, Any]:
-    """Welch auto-spectra of the centred record (``ASSESSMENT_WINDOW``), the spectrum the peak test reads.
+def _half_power_half_width(f: np.ndarray, p: np.ndarray, k: int) -> float:
+    """Half-width (Hz) at half the peak's power, the wider of the two sides (linear interpolation)."""
+    half = 0.5 * p[k]
+    widths = []
+    for step in (-1, 1):
+        j = k
+        while 0 <= j + step < len(p) and p[j + step] > half:
+            j += step
+        if 0 <= j + step < len(p):
+            # interpolate between j (above half) and j + step (at or below)
+            frac = (p[j] - half) / max(p[j] - p[j + step], 1e-300)
+            widths.append(abs(f[j] + frac * (f[j + step] - f[j]) - f[k]))
+        else:
+            widths.append(abs(f[j] - f[k]))
+    return float(max(widths))
+
+
+def _welch_trace(y: np.ndarray, fs_hz: float) -> dict[str, Any]:
+    """Averaged auto-spectra (``ASSESSMENT_WINDOW``) of the centred record, summed over the levels.
 
     The segment is the FDD's: quarter-record segments on a short record (one FDD segment), the
-    FDD's Welch segment on a long one. The window's -92 dB sidelobes keep a dominant mode's
-    leakage below the noise, and the averaged segments' degrees of freedom make the noise's
-    scatter known.
+    FDD's Welch segment on a long one.
     """
     n = y.shape[0]
     nperseg = default_segment_samples(n, fs_hz)
@@ -1077,8 +1103,8 @@ def _assessment_spectrum(y: np.ndarray, fs_hz: float) -> dict[str, Any]:
     f, p = signal.welch(y - y.mean(axis=0), fs=fs_hz, window=ASSESSMENT_WINDOW, nperseg=nperseg,
                         noverlap=nperseg // 2, nfft=nfft, detrend="constant", scaling="density", axis=0)
     dof = 2.0 * n_seg / (1.0 + 2.0 * WINDOW_OVERLAP_CORRELATION ** 2) if n_seg > 1 else 2.0
-    return {"f_hz": f, "trace": p.sum(axis=1), "nperseg": nperseg, "n_segments": n_seg, "dof": float(dof),
-            "bin_hz": fs_hz / nperseg, "duration_s": n / fs_hz}
+    return {"f_hz": f, "trace": p.sum(axis=1), "nperseg": nperseg, "dof": float(dof), "bin_hz": fs_hz / nperseg,
+            "window": ASSESSMENT_WINDOW, "duration_s": n / fs_hz}
 
 
 def assess_modes(
@@ -1093,33 +1119,37 @@ def assess_modes(
 
     A mode is **not identified** when (first reason that applies):
 
-    - ``no frequency``: the method gave none (NaN);
+    - ``no frequency estimate``: the method gave none (NaN);
     - ``outside the band``: the frequency lies outside ``f_range_hz``;
-    - ``below the noise floor``: the record's spectrum (trace of the Welch auto-spectra with a
-      Blackman-Harris window, ``ASSESSMENT_WINDOW``, on FDD's segments) at the mode's frequency
-      does not stand above the local
-      floor by more than pure noise would at its most prominent line in the band. The floor is
-      the median of a ring of lines around the peak (corrected from median to mean of the
-      chi-square), so it holds the measurement noise as the record has it (coloured by the
-      smoother) *and* the tails of the other modes; with ``noise_std_mm`` (the measurement
-      noise, e.g. the smoother's std or the rest window's) the floor is at least that noise's
-      white level. Threshold: the ``1 - FALSE_ALARM_PROBABILITY / n_cells`` quantile of
-      chi2(nu) / nu, n_cells the independent spectral cells in the band, nu the Welch degrees
-      of freedom;
-    - ``unstable in the stabilisation diagram`` (SSI): its cluster of stable poles holds fewer
-      than ``MIN_STABLE_ORDER_FRACTION`` of the model orders.
+    - ``a duplicate``: another of the method's modes stands on the same peak of the averaged
+      spectrum and is nearer to it;
+    - ``no spectral floor beside it``: nothing to compare with below it (it sits in 0 Hz's lobe);
+    - ``no spectral peak of its own``: the spectrum has no local maximum within
+      ``PEAK_SEARCH_BINS`` of it (it lies on another peak's flank);
+    - ``below the noise floor``: the spectrum's peak does not stand above the floor of *both* its
+      shoulders (the median of each, corrected to a mean) by more than noise would at its most
+      prominent line in the band: the ``1 - FALSE_ALARM_PROBABILITY / n_cells`` quantile of
+      F(nu, nu_shoulder), n_cells the independent lines in the band, nu the spectrum's degrees
+      of freedom (levels counted as one: their noise shares the base's). The floor is the
+      record's own (measurement noise as the smoother left it, the tails of other modes); with
+      ``noise_std_mm`` it is at least that noise's white level. The spectrum is the
+      Blackman-Harris Welch average on FDD's segments (:func:`_welch_trace`);
+    - ``unstable in the stabilisation diagram`` (SSI): its stable poles hold fewer than
+      ``MIN_STABLE_ORDER_FRACTION`` of the orders from their first one, or fewer than
+      ``MIN_STABLE_ORDERS``.
 
     ``frequency_std_hz`` adds in quadrature:
 
     - the noise term, the Cramer-Rao bound of a damped sinusoid's frequency in noise,
       ``zeta f sqrt(2 S_n / E)`` (``zeta f`` the half-power half-width, ``E`` the mode's energy in
-      the segment, ``T`` times the spectrum's excess over the floor integrated over the peak,
-      ``S_n`` the floor; channels are treated as one, conservatively, since the relative levels
-      share the base's noise);
+      the segment: ``T`` times the spectrum's excess over the floor integrated over the peak;
+      ``S_n`` the floor);
     - on a stationary (not decaying) record, the statistical error of a finite record of a random
       response, ``0.5 sqrt(2 zeta f / T)`` (the peak is seen in ``2 zeta f T`` independent cells);
-    - the method's own scatter: SSI the std of its cluster's poles over model orders, FDD half the
-      difference between its EFDD and parabolic-peak estimates.
+    - the method's own scatter: SSI the std of its cluster's poles over model orders, SOBI half
+      the difference between its spectral and correlation estimates, FDD the larger of half the
+      EFDD - peak difference and its distance from the test spectrum's own peak (the one-segment
+      spectrum FDD reads is pulled by the other modes' tails).
 
     Parameters
     ----------
@@ -1142,100 +1172,116 @@ def assess_modes(
     if f_range_hz is None:
         f_range_hz = result.extra.get("f_range_hz")
     f_lo, f_hi = _default_f_range(fs_hz, n, f_range_hz)
-    sp = _assessment_spectrum(y, fs_hz)
-    f, tr, b, dof = sp["f_hz"], sp["trace"], sp["bin_hz"], sp["dof"]
-    df = float(f[1] - f[0])
-    n_cells = max(1.0, (f_hi - f_lo) / b)
-    ratio_thr = float(stats.chi2.isf(FALSE_ALARM_PROBABILITY / n_cells, dof) / dof)
-    median_to_mean = float(stats.chi2.median(dof) / dof)
-    local_max = signal.find_peaks(tr)[0]
     white = 0.0
     if noise_std_mm is not None:
         sd = np.broadcast_to(np.asarray(noise_std_mm, float), (n_levels,))
         white = float(np.sum(2.0 * sd ** 2 / fs_hz))  # one-sided PSD of white noise, summed over levels
+    yc = y - y.mean(axis=0)
     if free_decay is None:
         q = max(1, n // 4)
-        rms_first = float(np.sqrt(np.mean((y[:q] - y.mean(axis=0)) ** 2)))
-        rms_last = float(np.sqrt(np.mean((y[-q:] - y.mean(axis=0)) ** 2)))
-        free_decay = rms_last < FREE_DECAY_RMS_RATIO * rms_first
+        free_decay = bool(np.sqrt(np.mean(yc[-q:] ** 2)) < FREE_DECAY_RMS_RATIO * np.sqrt(np.mean(yc[:q] ** 2)))
     freqs = np.asarray(result.frequencies_hz, float)
     zetas = np.asarray(result.damping_ratios, float)
     finite_z = zetas[np.isfinite(zetas) & (zetas > 0)]
-    # a mode without damping: the others' median, else the resolution limit (half a bin)
     zeta_fallback = float(np.median(finite_z)) if finite_z.size else float("nan")
+    zeta_eff = np.array([z if np.isfinite(z) and z > 0 else zeta_fallback for z in zetas]) if zetas.size \
+        else np.zeros(0)
     n_orders = int(result.extra.get("max_order", 0)) // 2
-    sizes = list(result.extra.get("cluster_sizes", []))
     diag = result.extra.get("stabilisation")
-    # the spectral peak (line index) each mode stands on: two modes on one peak are one mode
-    peak_line: dict[int, int] = {}
+    # duplicates, on the averaged spectrum: two modes on one peak are one mode (the nearer keeps it)
+    avg = _welch_trace(y, fs_hz)
+    avg_max = signal.find_peaks(avg["trace"])[0]
+    line: dict[int, int] = {}
     for i, f_i in enumerate(freqs):
         if np.isfinite(f_i):
-            c = local_max[np.abs(f[local_max] - f_i) <= PEAK_SEARCH_BINS * b]
+            c = avg_max[np.abs(avg["f_hz"][avg_max] - f_i) <= PEAK_SEARCH_BINS * avg["bin_hz"]]
             if c.size:
-                peak_line[i] = int(c[np.argmax(tr[c])])
+                line[i] = int(c[np.argmax(avg["trace"][c])])
+    duplicate_of: dict[int, int] = {}
+    for i, k in line.items():
+        rivals = [j for j, kj in line.items() if j != i and kj == k and
+                  (abs(freqs[j] - avg["f_hz"][k]), j) < (abs(freqs[i] - avg["f_hz"][k]), i)]
+        if rivals:
+            duplicate_of[i] = rivals[0]
     identified, reasons, std_hz, details = [], [], [], []
     for i, f_i in enumerate(freqs):
         d: dict[str, Any] = {"frequency_hz": float(f_i)}
-        reason = None
         if not np.isfinite(f_i):
             identified.append(False)
             reasons.append("no frequency estimate")
             std_hz.append(float("nan"))
             details.append(d)
             continue
-        z_i = zetas[i] if i < zetas.size and np.isfinite(zetas[i]) and zetas[i] > 0 else zeta_fallback
-        half_width = z_i * f_i if np.isfinite(z_i) else 0.5 * b
-        excl = PEAK_EXCLUSION_BINS * b + PEAK_EXCLUSION_HALF_WIDTHS * half_width
+        others = [j for j in range(freqs.size) if j != i and np.isfinite(freqs[j]) and j not in duplicate_of]
+        sp = avg
+        f, tr, b, dof = sp["f_hz"], sp["trace"], sp["bin_hz"], sp["dof"]
+        df = float(f[1] - f[0])
+        shoulder_bins = max(MIN_SHOULDER_BINS, FLOOR_SHOULDER_DOF / dof)
+        dof_floor = dof * shoulder_bins
+        n_cells = max(1.0, (f_hi - f_lo) / b)
+        ratio_thr = float(stats.f.isf(FALSE_ALARM_PROBABILITY / n_cells, dof, dof_floor))
+        median_to_mean = float(stats.chi2.median(dof) / dof)
+        local_max = signal.find_peaks(tr)[0]
         inside = (f >= b) & (f <= 0.5 * fs_hz - b)
         cand = local_max[np.abs(f[local_max] - f_i) <= PEAK_SEARCH_BINS * b]
-        k_peak = peak_line.get(i, int(np.argmin(np.abs(f - f_i))))
+        k_peak = int(cand[np.argmax(tr[cand])]) if cand.size else int(np.argmin(np.abs(f - f_i)))
         peak = float(tr[k_peak])
+        # the peak's own half-power half-width, less the window's (quadrature): the exclusion is the
+        # record's, not the method's damping (one peak, one verdict whichever method points at it)
+        hw_meas = _half_power_half_width(f, tr, k_peak)
+        hw_peak = float(np.sqrt(max(hw_meas ** 2 - (WINDOW_HALF_POWER_BINS * b) ** 2, 0.0)))
+        excl = PEAK_EXCLUSION_BINS * b + PEAK_EXCLUSION_HALF_WIDTHS * hw_peak
+        # the Cramer-Rao term wants the mode's true half-width: the method's damping, else the peak's
+        half_width = zeta_eff[i] * f_i if np.isfinite(zeta_eff[i]) else max(hw_peak, 0.5 * b)
         # the peak's own frequency, refined between the lines (parabola on the log spectrum)
         f_pk = _refined_spectral_peak(f, tr, k_peak) if cand.size else float(f[k_peak])
         sides = []
         for sign in (-1.0, 1.0):
             dist = sign * (f - f_pk)
-            # stop short of a neighbouring mode's peak on this side (its main lobe is no floor)
-            gaps = [sign * (f[k] - f_pk) for j, k in peak_line.items() if j != i and sign * (f[k] - f_pk) > 0]
             excl_side = excl
+            # stop short of a neighbouring mode's peak (its main lobe is no floor)
+            gaps = [sign * (freqs[j] - f_pk) for j in others if sign * (freqs[j] - f_pk) > 0]
             if gaps:
-                room = min(gaps) - (PEAK_EXCLUSION_BINS + FLOOR_RING_BINS) * b
+                room = min(gaps) - (PEAK_EXCLUSION_BINS + shoulder_bins) * b
                 excl_side = max(PEAK_EXCLUSION_BINS * b, min(excl, room))
-            shoulder = inside & (dist > excl_side) & (dist <= excl_side + FLOOR_RING_BINS * b)
+            shoulder = inside & (dist > excl_side) & (dist <= excl_side + shoulder_bins * b)
             if shoulder.any():
                 sides.append(float(np.median(tr[shoulder]) / median_to_mean))
             elif sign < 0:
                 sides = []  # no floor below it: the mode sits in the lobe of 0 Hz (the removed mean, drift)
                 break
-        # the higher shoulder is the floor: a peak must rise above both sides
-        floor = max(sides) if sides else float("nan")
+        floor = max(sides) if sides else float("nan")  # the higher shoulder: a peak rises above both
         if np.isfinite(floor):
             floor = max(floor, white)
         ratio = peak / floor if floor > 0 else float("nan")
-        d.update(peak_frequency_hz=f_pk, peak_psd=peak, floor_psd=floor, peak_to_floor=ratio,
-                 threshold=ratio_thr, local_maximum=bool(cand.size))
+        d.update(spectrum=sp["window"], peak_frequency_hz=f_pk, peak_half_width_hz=hw_peak, peak_psd=peak, floor_psd=floor,
+                 peak_to_floor=ratio, threshold=ratio_thr, local_maximum=bool(cand.size))
+        reason = None
         if not f_lo <= f_i <= f_hi:
             reason = f"outside the band {f_lo:.3g}-{f_hi:.3g} Hz"
+        elif i in duplicate_of:
+            j = duplicate_of[i]
+            reason = f"a duplicate of mode {j + 1} ({freqs[j]:.3g} Hz): both stand on one spectral peak"
         elif not np.isfinite(ratio):
             reason = (f"no spectral floor beside it: {f_i:.3g} Hz is too close to 0 Hz or Nyquist for the "
                       f"{b:.2g} Hz resolution of the record")
         elif not cand.size:
             reason = (f"no spectral peak of its own: {f_i:.3g} Hz lies on the flank of another peak "
                       f"(resolution {b:.2g} Hz)")
-        elif any(k_peak == peak_line.get(j) and abs(freqs[j] - f_pk) <= abs(f_i - f_pk)
-                 for j in range(freqs.size) if j != i):
-            j = next(j for j in range(freqs.size) if j != i and k_peak == peak_line.get(j)
-                     and abs(freqs[j] - f_pk) <= abs(f_i - f_pk))
-            reason = (f"a duplicate: the spectral peak at {f_pk:.3g} Hz is mode {j + 1}'s "
-                      f"({freqs[j]:.3g} Hz, nearer to it)")
         elif not ratio >= ratio_thr:
             reason = (f"below the noise floor: the spectrum's peak at {f_pk:.3g} Hz is {ratio:.2g} x the floor "
                       f"beside it, noise alone reaches {ratio_thr:.2g} x somewhere in the band "
                       f"(false-alarm probability {FALSE_ALARM_PROBABILITY:g})")
-        elif result.method == "ssi" and n_orders and i < len(sizes) and \
-                sizes[i] < MIN_STABLE_ORDER_FRACTION * n_orders:
-            reason = (f"unstable in the stabilisation diagram: stable in {sizes[i]} of {n_orders} model orders "
-                      f"(needs {MIN_STABLE_ORDER_FRACTION:.0%})")
+        elif result.method == "ssi" and isinstance(diag, StabilisationDiagram) and n_orders and \
+                np.any(diag.cluster == i):
+            first = int(diag.orders[diag.cluster == i].min())
+            n_from = (2 * n_orders - first) // 2 + 1  # orders first, first + 2, ..., the highest
+            n_stable = int(np.unique(diag.orders[diag.cluster == i]).size)
+            d.update(stable_orders=n_stable, orders_from_first=n_from)
+            if n_stable < max(MIN_STABLE_ORDERS, MIN_STABLE_ORDER_FRACTION * n_from):
+                reason = (f"unstable in the stabilisation diagram: stable in {n_stable} of the {n_from} model "
+                          f"orders from order {first} on (needs {MIN_STABLE_ORDER_FRACTION:.0%} and at least "
+                          f"{MIN_STABLE_ORDERS})")
         # the frequency's std: noise (Cramer-Rao), finite record (stationary), method scatter
         bell = np.abs(f - f_pk) <= excl
         energy = float(np.sum(np.maximum(tr[bell] - floor, 0.0)) * df * sp["duration_s"]) if floor > 0 else 0.0
@@ -1259,21 +1305,19 @@ def assess_modes(
                 var_method = (0.5 * (fe[i] - fp[i])) ** 2
             if result.method == "fdd" and cand.size:
                 # FDD reads a one-segment spectrum, where the other modes' tails (the abrupt start of
-                # a decay) pull its peak; the low-leakage spectrum's own peak measures that pull
+                # a decay) pull its peak; the test spectrum's own peak measures that pull
                 var_method = max(var_method, (f_i - f_pk) ** 2)
-        std_i = float(np.sqrt(var + var_stat + var_method))
         d.update(energy_mm2_s=energy, std_noise_hz=float(np.sqrt(var)), std_record_hz=float(np.sqrt(var_stat)),
                  std_method_hz=float(np.sqrt(var_method)))
         identified.append(reason is None)
         reasons.append(reason)
-        std_hz.append(std_i)
+        std_hz.append(float(np.sqrt(var + var_stat + var_method)))
         details.append(d)
     result.identified = np.asarray(identified, dtype=bool)
     result.reasons = reasons
     result.frequency_std_hz = np.asarray(std_hz, dtype=float)
     result.extra["assessment"] = {
-        "modes": details, "threshold": ratio_thr, "n_cells": n_cells, "dof": dof, "nperseg": sp["nperseg"],
-        "free_decay": bool(free_decay), "white_floor_psd": white,
+        "modes": details, "free_decay": bool(free_decay), "white_floor_psd": white,
         "false_alarm_probability": FALSE_ALARM_PROBABILITY,
     }
     for i in np.flatnonzero(~result.identified):
@@ -1382,6 +1426,40 @@ def identify(
     return out
 
 
+def identified_modes(result: ModalResult) -> ModalResult:
+    """The result restricted to its identified modes (all of them when it was never assessed).
+
+    Comparisons (truth, Table 1, MAC between methods) use only these: a mode the record does not
+    show is no result, whatever its frequency.
+    """
+    if result.identified is None:
+        return result
+    keep = np.asarray(result.identified, dtype=bool)
+    if keep.all():
+        return result
+    idx = np.flatnonzero(keep)
+    return ModalResult(
+        method=result.method,
+        frequencies_hz=np.asarray(result.frequencies_hz)[idx],
+        damping_ratios=np.asarray(result.damping_ratios)[idx],
+        mode_shapes=np.atleast_2d(np.asarray(result.mode_shapes))[idx].reshape(idx.size, len(result.levels)),
+        levels=list(result.levels),
+        extra=result.extra,
+        identified=np.ones(idx.size, dtype=bool),
+        reasons=[None] * idx.size,
+        frequency_std_hz=None if result.frequency_std_hz is None else np.asarray(result.frequency_std_hz)[idx],
+    )
+
+
+def not_identified_modes(result: ModalResult) -> list[dict[str, Any]]:
+    """``[{"mode": k (1-based), "frequency_hz", "reason"}, ...]`` for the modes not identified."""
+    if result.identified is None:
+        return []
+    reasons = result.reasons or [None] * result.n_modes
+    return [{"mode": int(i + 1), "frequency_hz": float(result.frequencies_hz[i]), "reason": reasons[i]}
+            for i in np.flatnonzero(~np.asarray(result.identified, dtype=bool))]
+
+
 def _truth_arrays(truth_modal: Mapping[str, Any] | ModalResult) -> tuple[np.ndarray, np.ndarray, list[int]]:
     if isinstance(truth_modal, ModalResult):
         return truth_modal.frequencies_hz, truth_modal.mode_shapes, list(truth_modal.levels)
@@ -1413,8 +1491,8 @@ def compare_with_truth(
 ) -> dict[str, Any]:
     """Frequency errors and MAC of each method against the truth.
 
-    Truth modes are matched one-to-one to identified modes by nearest frequency;
-    truth shapes are restricted to the levels the result covers.
+    Truth modes are matched one-to-one to the *identified* modes (:func:`identified_modes`) by
+    nearest frequency; truth shapes are restricted to the levels the result covers.
 
     Parameters
     ----------
@@ -1428,8 +1506,11 @@ def compare_with_truth(
     -------
     dict
         Per method: ``{"frequency_error_pct": [...], "mac": [...],
-        "damping_error_pct": [...], "frequencies_hz": [...], "truth_frequencies_hz": [...]}``
-        with one entry per truth mode (None where no mode was matched).
+        "damping_error_pct": [...], "frequencies_hz": [...], "truth_frequencies_hz": [...],
+        "identified": [...], "frequency_std_hz": [...], "not_identified": [...]}`` with one
+        entry per truth mode (None where no identified mode was matched; ``identified`` False
+        there) and ``not_identified`` the method's modes the record does not show
+        (:func:`not_identified_modes`), which are never compared.
     """
     f_t, phi_t, lv_t = _truth_arrays(truth_modal)
     z_t = None
@@ -1438,15 +1519,19 @@ def compare_with_truth(
     elif isinstance(truth_modal, ModalResult):
         z_t = truth_modal.damping_ratios
     out: dict[str, Any] = {}
-    for name, res in results.items():
+    for name, res_all in results.items():
+        res = identified_modes(res_all)
         n_t = f_t.size
         ferr: list[float | None] = [None] * n_t
         macs: list[float | None] = [None] * n_t
         zerr: list[float | None] = [None] * n_t
         fid: list[float | None] = [None] * n_t
+        fstd: list[float | None] = [None] * n_t
         phi_ref = _shapes_on_levels(phi_t, lv_t, res.levels)
         for i, j in _match_modes(f_t, res.frequencies_hz):
             fid[i] = float(res.frequencies_hz[j])
+            if res.frequency_std_hz is not None and np.isfinite(res.frequency_std_hz[j]):
+                fstd[i] = float(res.frequency_std_hz[j])
             ferr[i] = float(100.0 * (res.frequencies_hz[j] - f_t[i]) / f_t[i])
             macs[i] = float(mac(res.mode_shapes[j], phi_ref[i])[0, 0])
             if z_t is not None and np.isfinite(res.damping_ratios[j]) and z_t[i] > 0:
@@ -1457,6 +1542,9 @@ def compare_with_truth(
             "frequency_error_pct": ferr,
             "mac": macs,
             "damping_error_pct": zerr,
+            "identified": [v is not None for v in fid],
+            "frequency_std_hz": fstd,
+            "not_identified": not_identified_modes(res_all),
         }
     return out
 
@@ -1483,9 +1571,11 @@ def modal_assurance_table(
         {"frequency_hz", "mac"}); modes are matched by nearest frequency, NaN
         where a method has no matching mode. A reference that is not a method
         gets its own "reference" column group with its frequencies (MAC 1).
+        Only identified modes (:func:`identified_modes`) enter the table.
     """
     if not results:
         raise ValueError("no results to tabulate")
+    results = {k: identified_modes(r) for k, r in results.items()}
     if reference is None:
         reference = next(iter(results))
     if isinstance(reference, str):
