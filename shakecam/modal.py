@@ -75,7 +75,9 @@ __all__ = [
     "detect_free_vibration",
     "level_record",
     "load_modal_results",
+    "modal_summary",
     "modal_truth_metrics",
+    "record_noise",
     "sysid_paths",
     "sysid_step",
 ]
@@ -388,8 +390,10 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
              rec.levels, " relative to the base" if rec.relative else " (absolute: no base level)", int(sel.sum()),
              rec.fs_hz, t0, t1)
 
+    # the record's measurement noise: a lower bound of the noise floor in sysid.assess_modes
+    noise = record_noise(disp, campaign, rec, (t0, t1), campaign.rest_window_s)
     common = {"segment_s": [float(t0), float(t1)], "filled_fraction": filled, "n_samples": int(sel.sum()),
-              "fs_hz": rec.fs_hz}
+              "fs_hz": rec.fs_hz, "noise_floor": noise}
     modal: dict[str, Any] = {}
     stab: dict[str, Any] = {}
     f_range = sp.get("f_range_hz")
@@ -401,7 +405,7 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
         try:
             res = sysid.identify(rec.t_s, rec.y_mm, rec.levels, methods=(m,), n_modes=n_modes,
                                  segment_s=sp.get("fdd_segment_s"), f_range_hz=tuple(f_range),
-                                 time_window_s=(t0, t1))[m]
+                                 time_window_s=(t0, t1), noise_std_mm=noise["std_mm"])[m]
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.warning("sysid %s failed: %s", m, exc)
             modal[m] = {"frequencies_hz": [], "damping_ratios": [], "mode_shapes": [], "levels": rec.levels,
@@ -444,17 +448,93 @@ def load_modal_results(modal: Mapping[str, Any] | str | Path) -> dict[str, sysid
         if not isinstance(r, Mapping) or "frequencies_hz" not in r or not r["frequencies_hz"]:
             continue
         z = np.array([np.nan if v is None else v for v in r.get("damping_ratios", [])], float)
-        out[m] = sysid.ModalResult(m, np.asarray(r["frequencies_hz"], float), z,
-                                   np.atleast_2d(np.asarray(r["mode_shapes"], float)), list(r["levels"]))
+        res = sysid.ModalResult(m, np.asarray(r["frequencies_hz"], float), z,
+                                np.atleast_2d(np.asarray(r["mode_shapes"], float)), list(r["levels"]))
+        if r.get("identified") is not None:
+            res.identified = np.asarray(r["identified"], bool)
+            res.reasons = list(r.get("reason") or [None] * res.n_modes)
+        if r.get("frequency_std_hz") is not None:
+            res.frequency_std_hz = np.array([np.nan if v is None else v for v in r["frequency_std_hz"]], float)
+        out[m] = res
     return out
+
+
+def modal_summary(modal: Mapping[str, Any] | str | Path) -> dict[str, dict[str, Any]]:
+    """metrics.json's ``modal`` entry: per method the identified modes only, and the others named.
+
+    ``{method: {"frequencies_hz", "damping_ratios", "frequency_std_hz", "not_identified":
+    [{"mode", "frequency_hz", "reason"}, ...]}}``; a method that failed keeps its ``error``.
+    A modal.json written before the identification criteria (no ``identified``) passes unchanged.
+    """
+    if not isinstance(modal, Mapping):
+        modal = read_json(modal)
+    out: dict[str, dict[str, Any]] = {}
+    for m, r in modal.items():
+        if not isinstance(r, Mapping):
+            continue
+        f = list(r.get("frequencies_hz") or [])
+        ok = list(r.get("identified") or [True] * len(f))
+        z = list(r.get("damping_ratios") or [None] * len(f))
+        sd = list(r.get("frequency_std_hz") or [None] * len(f))
+        why = list(r.get("reason") or [None] * len(f))
+        out[m] = {"frequencies_hz": [v for v, k in zip(f, ok) if k],
+                  "damping_ratios": [v for v, k in zip(z, ok) if k],
+                  "frequency_std_hz": [v for v, k in zip(sd, ok) if k],
+                  "not_identified": [{"mode": i + 1, "frequency_hz": f[i], "reason": why[i]}
+                                     for i, k in enumerate(ok) if not k]}
+        if r.get("error"):
+            out[m]["error"] = r["error"]
+    return out
+
+
+def record_noise(disp: pd.DataFrame, tag_levels: Campaign | Mapping[int, int], rec: LevelRecord,
+                 window_s: Sequence[float], rest_window_s: Sequence[float] | None = None) -> dict[str, Any]:
+    """The identification record's measurement noise per level (mm), a lower bound of the noise floor.
+
+    From the record itself, first that applies:
+
+    1. ``"smoother std"``: the fused rows' ``x_std_mm`` (docs/smoothing.md: the posterior std of the
+       displacement, with the level's tag disagreement) on the segment's smoothed (not filled) rows,
+       median per tag; a level's std is its tags' mean over sqrt(n tags) (its record is their mean),
+       and, relative to the base, the base's is added in quadrature;
+    2. ``"rest window"``: the std of the level record (as identified: relative to the base when it
+       is) inside ``rest_window_s``, where the structure stands still;
+    3. none: ``{"std_mm": None, "source": None}``.
+
+    Returns ``{"std_mm": [per level] or None, "source": str or None}``.
+    """
+    levels_of = _tag_levels(tag_levels)
+    t0, t1 = float(window_s[0]), float(window_s[1])
+    if "x_std_mm" in disp.columns:
+        rows = disp[(disp["view"] == "fused") & (disp["source"] == "smoothed") & disp["tag_id"].isin(list(levels_of))
+                    & (disp["time_s"] >= t0) & (disp["time_s"] <= t1)]
+        per_tag = rows.groupby("tag_id")["x_std_mm"].median()
+        per_tag = per_tag[np.isfinite(per_tag.to_numpy(float))]
+
+        def level_std(lv):
+            sd = [float(v) for t, v in per_tag.items() if levels_of.get(int(t)) == lv]
+            return float(np.sqrt(np.mean(np.square(sd)) / len(sd))) if sd else None
+
+        stds = [level_std(lv) for lv in rec.levels]
+        base = level_std(0) if rec.relative else 0.0
+        if all(v is not None for v in stds) and base is not None:
+            return {"std_mm": [float(np.hypot(v, base)) for v in stds], "source": "smoother std"}
+    if rest_window_s is not None:
+        sel = (rec.t_s >= float(rest_window_s[0])) & (rec.t_s <= float(rest_window_s[1]))
+        if sel.sum() >= 8:
+            y = rec.y_mm[sel]
+            return {"std_mm": [float(v) for v in np.std(y - y.mean(axis=0), axis=0)], "source": "rest window"}
+    return {"std_mm": None, "source": None}
 
 
 def modal_truth_metrics(campaign_dir, results_dir) -> dict | None:
     """Frequency errors (%) and MAC per method and mode against truth/modal.json.
 
-    Returns ``{method: {"frequency_error_pct", "mac", "damping_error_pct", "frequencies_hz",
-    "truth_frequencies_hz"}}`` (one entry per truth mode, None where unmatched; see
-    :func:`shakecam.sysid.compare_with_truth`), or None without truth/modal.json or modal.json.
+    Only identified modes are compared. Returns ``{method: {"frequency_error_pct", "mac",
+    "damping_error_pct", "frequencies_hz", "truth_frequencies_hz", "identified",
+    "frequency_std_hz", "not_identified"}}`` (one entry per truth mode, None where no identified
+    mode matched; see :func:`shakecam.sysid.compare_with_truth`), or None without
+    truth/modal.json or modal.json.
     """
     campaign = campaign_dir if isinstance(campaign_dir, Campaign) else load_campaign(campaign_dir)
     paths = SysidPaths(results_dir)
@@ -470,7 +550,9 @@ def modal_truth_metrics(campaign_dir, results_dir) -> dict | None:
     truth = read_json(truth_dir / "modal.json")
     out = sysid.compare_with_truth(results, truth)
     for m, r in out.items():
-        log.info("modal vs truth %s: f err %s %%, MAC %s", m,
+        log.info("modal vs truth %s (identified modes only): f err %s %%, MAC %s%s", m,
                  [None if v is None else round(v, 3) for v in r["frequency_error_pct"]],
-                 [None if v is None else round(v, 4) for v in r["mac"]])
+                 [None if v is None else round(v, 4) for v in r["mac"]],
+                 "; not identified: " + ", ".join(f"{d['frequency_hz']:.3f} Hz" for d in r["not_identified"])
+                 if r["not_identified"] else "")
     return out

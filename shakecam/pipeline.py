@@ -375,8 +375,9 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         if vg:
             metrics.setdefault("gap_filling", {})["virtual_gaps"] = vg
     if paths.modal.is_file():
-        metrics["modal"] = {m: {"frequencies_hz": r.get("frequencies_hz"), "damping_ratios": r.get("damping_ratios")}
-                            for m, r in read_json(paths.modal).items()}
+        from .modal import modal_summary
+
+        metrics["modal"] = modal_summary(paths.modal)  # identified modes only, the others named
     if with_truth and campaign.truth_dir is not None:
         from .modal import modal_truth_metrics
 

@@ -1123,7 +1123,8 @@ def assess_modes(
     - ``outside the band``: the frequency lies outside ``f_range_hz``;
     - ``a duplicate``: another of the method's modes stands on the same peak of the averaged
       spectrum and is nearer to it;
-    - ``no spectral floor beside it``: nothing to compare with below it (it sits in 0 Hz's lobe);
+    - ``no spectral floor below it``: no shoulder between 0 Hz and the peak (it sits in the lobe of
+      0 Hz, the removed mean and drift, or its peak is as wide as the distance to 0 Hz);
     - ``no spectral peak of its own``: the spectrum has no local maximum within
       ``PEAK_SEARCH_BINS`` of it (it lies on another peak's flank);
     - ``below the noise floor``: the spectrum's peak does not stand above the floor of *both* its
@@ -1263,8 +1264,8 @@ def assess_modes(
             j = duplicate_of[i]
             reason = f"a duplicate of mode {j + 1} ({freqs[j]:.3g} Hz): both stand on one spectral peak"
         elif not np.isfinite(ratio):
-            reason = (f"no spectral floor beside it: {f_i:.3g} Hz is too close to 0 Hz or Nyquist for the "
-                      f"{b:.2g} Hz resolution of the record")
+            reason = (f"no spectral floor below it: no shoulder between 0 Hz and its peak at {f_pk:.3g} Hz "
+                      f"(half-power half-width {hw_meas:.2g} Hz, resolution {b:.2g} Hz)")
         elif not cand.size:
             reason = (f"no spectral peak of its own: {f_i:.3g} Hz lies on the flank of another peak "
                       f"(resolution {b:.2g} Hz)")

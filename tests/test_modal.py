@@ -34,16 +34,31 @@ def test_sysid_step_free_vibration_matches_truth(tmp_path, fused):
     # gaps are never silent: the filled share is reported
     ff = modal["ssi"]["filled_fraction"]
     assert (0.05 < ff < 0.3) if fused else (0 < ff < 0.05)
+    # every mode carries its verdict and a frequency std (docs/campaign-format.md, modal.json)
+    for m, r in modal.items():
+        assert len(r["identified"]) == len(r["reason"]) == len(r["frequency_std_hz"]) == 3
+        assert all((why is None) == ok for ok, why in zip(r["identified"], r["reason"]))
+        assert r["noise_floor"]["source"] == ("smoother std" if fused else "rest window")
     for m in ("fdd", "ssi"):
-        err = np.abs(cmp[m]["frequency_error_pct"])
+        # modes 1-2 ring far above the noise in both records: identified, within 1 %
+        assert cmp[m]["identified"][:2] == [True, True], (m, cmp[m])
+        # only identified modes are compared, and every one of them is right
+        err = np.abs([e for e in cmp[m]["frequency_error_pct"] if e is not None])
         assert np.all(err < 1.0), (m, err)
-        mac = np.asarray(cmp[m]["mac"])
-        assert np.all(mac[:2] >= 0.95), (m, mac)
-    # mode 3 (22.3 Hz, 2.5 % damping) decays within ~0.3 s; its shape is the hard part:
-    # SSI's stays >= 0.95 on the measured record, FDD's first singular vector is pulled by mode 2
+        mac = np.asarray(cmp[m]["mac"][:2])
+        assert np.all(mac >= 0.95), (m, mac)
+    # mode 3 (22.3 Hz, 2.5 % damping) decays within ~0.3 s. On the measured record it stands
+    # 6x above the floor: identified, SSI's shape >= 0.95, FDD's (pulled by mode 2) >= 0.8. The
+    # fused record fills 13 % of its samples with 0.3 mm noise (the synthetic smoother's band):
+    # its floor is 10x higher and mode 3's peak (1.7x the floor) is not a result there.
     if not fused:
+        assert cmp["ssi"]["identified"][2] and cmp["fdd"]["identified"][2]
         assert cmp["ssi"]["mac"][2] >= 0.95
-    assert cmp["fdd"]["mac"][2] >= 0.8
+        assert cmp["fdd"]["mac"][2] >= 0.8
+    else:
+        for m in ("fdd", "sobi", "ssi"):
+            assert modal[m]["identified"][2] is False and "below the noise floor" in modal[m]["reason"][2]
+            assert cmp[m]["frequency_error_pct"][2] is None and cmp[m]["not_identified"][0]["mode"] == 3
     assert cmp["sobi"]["frequency_error_pct"][0] is not None  # SOBI reported
     stab = (results / "stages" / "sysid" / "stabilisation.json")
     assert stab.is_file()
@@ -66,3 +81,22 @@ def test_sysid_segment_options_and_errors(tmp_path):
         sysid_step(campaign, results, merge_params({"sysid": {"segment": "quiet"}}))
     with pytest.raises(CampaignError, match="sysid.methods"):
         sysid_step(campaign, results, merge_params({"sysid": {"methods": ["fft"]}}))
+
+
+def test_modal_summary_names_the_modes_not_identified(tmp_path):
+    from shakecam.modal import load_modal_results, modal_summary
+
+    modal = {"ssi": {"frequencies_hz": [5.5, 11.1, 26.1], "damping_ratios": [0.02, 0.05, None],
+                     "mode_shapes": [[0.4, 0.8, 1.0], [1.0, 0.1, -0.5], [0.3, -1.0, 0.2]], "levels": [1, 2, 3],
+                     "identified": [True, False, False], "reason": [None, "unstable", "below the noise floor"],
+                     "frequency_std_hz": [0.001, 0.2, None]},
+             "fdd": {"frequencies_hz": [], "damping_ratios": [], "mode_shapes": [], "levels": [1, 2, 3],
+                     "error": "record too short"}}
+    s = modal_summary(modal)
+    assert s["ssi"]["frequencies_hz"] == [5.5] and s["ssi"]["frequency_std_hz"] == [0.001]
+    assert [d["mode"] for d in s["ssi"]["not_identified"]] == [2, 3]
+    assert s["ssi"]["not_identified"][1] == {"mode": 3, "frequency_hz": 26.1, "reason": "below the noise floor"}
+    assert s["fdd"]["error"] == "record too short"
+    r = load_modal_results(modal)["ssi"]
+    assert r.identified.tolist() == [True, False, False] and r.reasons[1] == "unstable"
+    assert np.isnan(r.frequency_std_hz[2])

@@ -372,3 +372,118 @@ def test_identify_gives_the_same_bits_whatever_the_callers_blas_threads():
         assert a.frequencies_hz.tobytes() == b.frequencies_hz.tobytes(), m
         assert a.damping_ratios.tobytes() == b.damping_ratios.tobytes(), m
         assert a.mode_shapes.tobytes() == b.mode_shapes.tobytes(), m
+
+
+# ----------------------------------------------------------------------------
+# Identified or not (sysid.assess_modes): the paper's chirp with and without a hammer tap
+# ----------------------------------------------------------------------------
+
+CHIRP_FREE_S = (17.05, 22.0)  # the free vibration after the demo chirp (excitation 2-17 s)
+CHIRP_NOISE_MM = 0.02  # about the fused record's error on the demo (docs/smoothing.md)
+
+
+@pytest.fixture(scope="module")
+def chirp_records():
+    """The demo's paper chirp through mode 1 of the aluminium frame: exact relative responses at
+    60 Hz without and with a hammer tap on level 1 at 17.25 s (0.6 m/s), and the frame's truth.
+
+    Without the tap modes 2 and 3 carry ~2e-4 and ~6e-6 mm in the free vibration, far below the
+    noise; with it they ring at tenths of a millimetre.
+    """
+    from shakecam.simulate import structure as st
+
+    frame = st.aluminium_three_story(f1_hz=5.5, damping_ratio=0.02)
+    base = st.demo_excitation(f1_hz=5.5, start_s=2.0, duration_s=15.0, tail_s=5.0, resonance_at_s=13.5,
+                              fs_hz=600.0)
+    motion = st.simulate_response(frame, base)
+    tapped = st.add_impacts(frame, motion, [(17.25, 1, 600.0)])
+    out = {}
+    for name, mo in (("chirp", motion), ("tap", tapped)):
+        rel = mo.levels_mm[:, 1:] - mo.levels_mm[:, :1]
+        out[name] = (mo.t_s[::10], rel[::10])  # 600 Hz -> 60 Hz
+    return out, np.asarray(frame.modes().frequencies_hz, float)
+
+
+def _identify_chirp(t, y_true, seed):
+    rng = np.random.default_rng(seed)
+    y = y_true + CHIRP_NOISE_MM * rng.standard_normal(y_true.shape)
+    f_range = (2.0 / (CHIRP_FREE_S[1] - CHIRP_FREE_S[0]), 0.95 * 30.0)  # as the sysid step sets it
+    return sysid.identify(t, y, LEVELS, n_modes=3, f_range_hz=f_range, time_window_s=CHIRP_FREE_S)
+
+
+def test_chirp_without_tap_modes_2_and_3_are_not_identified(chirp_records):
+    """Mode 1 exact and identified; whatever a method picks for modes 2-3 is flagged, with a reason."""
+    (recs, f_true) = chirp_records
+    t, y = recs["chirp"]
+    for seed in range(3):
+        for name, r in _identify_chirp(t, y, seed).items():
+            near1 = np.abs(r.frequencies_hz - f_true[0]) < 0.01 * f_true[0]
+            assert near1.sum() == 1 and r.identified[near1].all(), (seed, name, r.frequencies_hz, r.reasons)
+            assert abs(r.frequencies_hz[near1][0] - f_true[0]) < 1e-3 * f_true[0]
+            others = ~near1
+            assert not r.identified[others].any(), (seed, name, r.frequencies_hz, r.reasons)
+            assert all(why for why in np.asarray(r.reasons, object)[others])
+            d = r.to_json_dict()
+            assert d["identified"].count(True) == 1 and d["reason"].count(None) == 1
+
+
+def test_chirp_with_tap_all_three_identified_and_std_consistent(chirp_records):
+    """All three modes identified by every method; SSI within 0.5 %; errors within 3 std (most)."""
+    (recs, f_true) = chirp_records
+    t, y = recs["tap"]
+    z = []
+    for seed in range(4):
+        res = _identify_chirp(t, y, seed)
+        for name, r in res.items():
+            assert r.identified.all(), (seed, name, r.frequencies_hz, r.reasons)
+            err = r.frequencies_hz - f_true
+            assert np.all(np.abs(err) < (0.005 if name == "ssi" else 0.01) * f_true), (seed, name, err / f_true)
+            assert np.all((r.frequency_std_hz > 0) & (r.frequency_std_hz < 0.01 * f_true))
+            z.extend((err / r.frequency_std_hz).tolist())
+        cmp = sysid.compare_with_truth(res, {"frequencies_hz": f_true, "mode_shapes": np.eye(3), "levels": LEVELS})
+        assert all(c["identified"] == [True, True, True] and not c["not_identified"] for c in cmp.values())
+    z = np.abs(np.asarray(z))
+    # frequency_std_hz is a std, not a bound: most errors within 3 of it, none wildly outside
+    assert np.mean(z < 3.0) >= 0.9 and z.max() < 6.0, np.round(z, 1)
+    # and not inflated: most errors are not far inside it either
+    assert np.median(z) > 0.1, np.round(z, 1)
+
+
+def test_pure_noise_identifies_nothing():
+    """White and coloured noise without any mode: the false-alarm control holds (0 of 45 modes)."""
+    from scipy.signal import lfilter
+
+    for seed in range(5):
+        rng = np.random.default_rng(100 + seed)
+        y = NOISE_MM * rng.standard_normal((300, 3))
+        if seed % 2:
+            y = lfilter([0.3], [1.0, -0.7], y, axis=0)  # low-passed, like a smoother's output
+        res = sysid.identify(np.arange(300) / FS_HZ, y, LEVELS, n_modes=3)
+        for name, r in res.items():
+            assert not r.identified.any(), (seed, name, r.frequencies_hz, r.extra["assessment"]["modes"])
+
+
+def test_compare_with_truth_skips_modes_not_identified(free_case):
+    _, _, f, phi, res = free_case
+    r = res["ssi"]
+    flagged = sysid.ModalResult("ssi", r.frequencies_hz, r.damping_ratios, r.mode_shapes, r.levels,
+                                identified=np.array([True, False, True]),
+                                reasons=[None, "below the noise floor", None], frequency_std_hz=r.frequency_std_hz)
+    cmp = sysid.compare_with_truth({"ssi": flagged}, truth_dict(f, phi))["ssi"]
+    assert cmp["identified"] == [True, False, True]
+    assert cmp["frequency_error_pct"][1] is None and cmp["mac"][1] is None
+    assert cmp["not_identified"] == [{"mode": 2, "frequency_hz": float(r.frequencies_hz[1]),
+                                      "reason": "below the noise floor"}]
+    table = sysid.modal_assurance_table({"ssi": flagged}, truth_dict(f, phi))
+    assert np.isnan(table[("ssi", "frequency_hz")].iloc[1]) and np.isfinite(table[("ssi", "frequency_hz")].iloc[2])
+
+
+def test_a_noise_floor_from_the_record_raises_the_floor():
+    """noise_std_mm (the smoother's std / the rest window) bounds the floor from below: a weak mode
+    stands above its own spectrum's floor but not above a declared measurement noise 10x larger."""
+    t, y, f, phi = free_vibration()
+    quiet = sysid.identify(t, y, LEVELS, methods=("ssi",), n_modes=3)["ssi"]
+    loud = sysid.identify(t, y, LEVELS, methods=("ssi",), n_modes=3, noise_std_mm=10 * NOISE_MM)["ssi"]
+    assert quiet.identified.all()
+    assert loud.identified[0] and not loud.identified[2]
+    assert "below the noise floor" in loud.reasons[2]
