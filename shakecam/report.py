@@ -685,6 +685,19 @@ def _section_modal(ctx: _Context) -> str:
         except ValueError as exc:
             parts.append(_missing(f"The identification record could not be rebuilt: {exc}"))
 
+    # modes a method picked but the record does not show (sysid.assess_modes): named, never results
+    not_ident = {m: sysid.not_identified_modes(r) for m, r in results.items()}
+    rows_ni = [[_e(m.upper()), str(d["mode"]), _fmt(d["frequency_hz"]), _e(d["reason"] or "")]
+               for m, ds in not_ident.items() for d in ds]
+    if rows_ni:
+        parts.append(f'<p class="missing">{len(rows_ni)} mode(s) picked by a method are not identified: the record '
+                     'does not show them (their spectral peak is within the noise, they are unstable in the '
+                     'stabilisation diagram, ...). They are not results and are left out of the tables and '
+                     'plots below.</p>')
+        parts.append(_table([[("method", 1), ("mode", 1), ("picked at (Hz)", 1), ("why not identified", 1)]],
+                            rows_ni, left_cols=4))
+    results = {m: sysid.identified_modes(r) for m, r in results.items()}
+    results = {m: r for m, r in results.items() if r.n_modes}
     if not results:
         parts.append(_missing("modal.json holds no identified modes."))
         return "\n".join(parts)
@@ -703,8 +716,8 @@ def _section_modal(ctx: _Context) -> str:
                                                                                else 3) for m in meths]
         h2 = [("", 1)] + ([("f (Hz)", 1), ("&zeta; (%)", 1)] if truth is not None else [])
         for _ in meths:
-            h2 += [("f (Hz)", 1)] + ([("error (%)", 1)] if truth is not None else []) + [("&zeta; (%)", 1),
-                                                                                          (f"MAC vs {_e(ref_name)}", 1)]
+            h2 += [("f &plusmn; std (Hz)", 1)] + ([("error (%)", 1)] if truth is not None else []) + \
+                [("&zeta; (%)", 1), (f"MAC vs {_e(ref_name)}", 1)]
         rows = []
         for i, mode in enumerate(tab.index):
             r = [str(mode)]
@@ -717,17 +730,22 @@ def _section_modal(ctx: _Context) -> str:
                 mac = tab[(m, "mac")].iloc[i]
                 res = results[m]
                 z = None
+                f_cell = _fmt(f) if np.isfinite(f) or not not_ident.get(m) else "not identified"
                 if np.isfinite(f):
                     j = int(np.argmin(np.abs(res.frequencies_hz - f)))
                     z = res.damping_ratios[j] * 100 if np.isfinite(res.damping_ratios[j]) else None
-                r.append(_fmt(f))
+                    if res.frequency_std_hz is not None and np.isfinite(res.frequency_std_hz[j]):
+                        f_cell += f" &plusmn; {_fmt(res.frequency_std_hz[j], 4)}"
+                r.append(f_cell)
                 if truth is not None:
                     r.append(_fmt(100 * (f - truth["frequencies_hz"][i]) / truth["frequencies_hz"][i]
                                   if np.isfinite(f) else None, 2))
                 r += [_fmt(z, 2), _fmt(mac, 3)]
             rows.append(r)
         parts.append(_table([h1, h2], rows))
-        parts.append('<p class="note">Modes matched one-to-one to the reference by nearest frequency. FDD damping is '
+        parts.append('<p class="note">Identified modes only, matched one-to-one to the reference by nearest '
+                     'frequency; std: the frequency\'s standard deviation (noise, record length and the '
+                     'method\'s own scatter, docs/sysid.md). FDD damping is '
                      'an EFDD estimate; SSI is the most reliable damping on short records (docs/sysid.md).</p>')
 
     # stabilisation diagram + FDD spectrum
@@ -744,8 +762,14 @@ def _section_modal(ctx: _Context) -> str:
             ax.plot(f[un], o[un], ".", color="#bbb", ms=4, label="pole")
             ax.plot(f[sf], o[sf], "o", mfc="none", color="#1f77b4", ms=4, label="stable in frequency")
             ax.plot(f[st], o[st], "o", color="#2ca02c", ms=4, label="stable (f, ζ, MAC)")
+            ok_ssi = (modal.get("ssi") or {}).get("identified") or []
+            seen_lab = set()
             for k, fs in enumerate(s.get("selected_frequencies_hz") or []):
-                ax.axvline(fs, color="#2ca02c", lw=0.8, ls="--", label="SSI selected" if k == 0 else None)
+                ok = ok_ssi[k] if k < len(ok_ssi) else True
+                lab = "SSI selected" if ok else "SSI selected, not identified"
+                ax.axvline(fs, color="#2ca02c" if ok else "#999", lw=0.8, ls="--" if ok else ":",
+                           label=None if lab in seen_lab else lab)
+                seen_lab.add(lab)
             ax.set_ylabel("model order")
         if truth is not None:
             for k, ft in enumerate(truth["frequencies_hz"]):
@@ -758,8 +782,14 @@ def _section_modal(ctx: _Context) -> str:
             lo, hi = fsp.get("f_range_hz") or (fg[0], fg[-1])
             sel = (fg >= 0) & (fg <= max(hi * 1.1, 1e-9))
             ax2.semilogy(fg[sel], s1[sel], color="#1f77b4", lw=0.8, alpha=0.7, label="FDD first singular value")
+            ok_fdd = (modal.get("fdd") or {}).get("identified") or []
+            seen_lab = set()
             for k, fp in enumerate(fsp.get("peak_frequencies_hz") or []):
-                ax2.axvline(fp, color="#1f77b4", lw=0.8, ls="-.", alpha=0.6, label="FDD peak" if k == 0 else None)
+                ok = ok_fdd[k] if k < len(ok_fdd) else True
+                lab = "FDD peak" if ok else "FDD peak, not identified"
+                ax2.axvline(fp, color="#1f77b4" if ok else "#999", lw=0.8, ls="-." if ok else ":", alpha=0.6,
+                            label=None if lab in seen_lab else lab)
+                seen_lab.add(lab)
             top = float(np.nanmax(s1[sel])) if sel.any() else 1.0
             if top > 0:
                 ax2.set_ylim(top * 1e-6, top * 3)  # 60 dB: the mean-removed DC line would squash the peaks

@@ -92,3 +92,22 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
         assert m and len(m.group(1)) > 1000, tag[:200]
     # keep the screenshot beside the report for a person to look at
     shutil.copy(png, results / "report-screenshot.png")
+
+
+def test_report_modal_section_shows_modes_not_identified_as_such(report):
+    """The synthetic fused record's mode 3 is within its noise (13 % filled at 0.3 mm): named with
+    its reason, never as a result in Table 1; the identified modes carry their std."""
+    from shakecam.io import read_json
+
+    path, _, results = report
+    text = path.read_text()
+    sec = text[text.index('<section id="modal">'):]
+    modal = read_json(results / "modal.json")
+    assert modal["ssi"]["identified"] == [True, True, False]
+    assert "are not identified" in sec and "below the noise floor" in sec
+    assert "not identified</td>" in sec  # Table 1's cell for mode 3
+    assert "f &plusmn; std (Hz)" in sec and "&plusmn; " in sec
+    # Table 1 never prints the unidentified frequency as a result
+    table1 = sec[sec.index("MAC vs truth"):]
+    table1 = table1[:table1.index("</table>")]
+    assert f"{modal['ssi']['frequencies_hz'][2]:.3f}" not in table1
