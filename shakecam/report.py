@@ -698,17 +698,17 @@ def _section_modal(ctx: _Context) -> str:
                             rows_ni, left_cols=4))
     results = {m: sysid.identified_modes(r) for m, r in results.items()}
     results = {m: r for m, r in results.items() if r.n_modes}
-    if not results:
-        parts.append(_missing("modal.json holds no identified modes."))
-        return "\n".join(parts)
-
     truth = ctx.truth_modal
-    try:
-        ref = truth if truth is not None else ("ssi" if "ssi" in results else next(iter(results)))
-        tab = sysid.modal_assurance_table(results, ref)
-    except ValueError as exc:
-        parts.append(_missing(f"Modal table not available: {exc}"))
-        tab = None
+    tab = ref = None
+    if not results:
+        # no table, no shapes; the stabilisation diagram and spectrum below still show what was picked
+        parts.append(_missing("modal.json holds no identified modes."))
+    else:
+        try:
+            ref = truth if truth is not None else ("ssi" if "ssi" in results else next(iter(results)))
+            tab = sysid.modal_assurance_table(results, ref)
+        except ValueError as exc:
+            parts.append(_missing(f"Modal table not available: {exc}"))
     if tab is not None:
         meths = [m for m in results]
         ref_name = "truth" if truth is not None else f"{ref} (reference)"
@@ -805,6 +805,8 @@ def _section_modal(ctx: _Context) -> str:
         parts.append(_missing("No stabilisation diagram (stages/sysid/stabilisation.json) in the results."))
 
     # mode shapes
+    if not results:
+        return "\n".join(parts)
     n_modes = max(r.n_modes for r in results.values())
     if truth is not None:
         n_modes = max(n_modes, len(truth["frequencies_hz"]))

@@ -1255,7 +1255,8 @@ def assess_modes(
         if np.isfinite(floor):
             floor = max(floor, white)
         ratio = peak / floor if floor > 0 else float("nan")
-        d.update(spectrum=sp["window"], peak_frequency_hz=f_pk, peak_half_width_hz=hw_peak, peak_psd=peak, floor_psd=floor,
+        d.update(spectrum=sp["window"], peak_frequency_hz=f_pk, peak_half_width_hz=hw_peak, peak_psd=peak,
+                 floor_psd=floor,
                  peak_to_floor=ratio, threshold=ratio_thr, local_maximum=bool(cand.size))
         reason = None
         if not f_lo <= f_i <= f_hi:
