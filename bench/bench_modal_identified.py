@@ -61,7 +61,7 @@ def main() -> None:
                 ok = r.identified
                 print(f"{name:10s} seed {seed} {m:4s} f {np.round(r.frequencies_hz, 3).tolist()} identified "
                       f"{ok.astype(int).tolist()} err % {np.round(err, 3).tolist()} err/std "
-                      f"{[round(v, 1) if o else None for v, o in zip(z, ok)]}")
+                      f"{[round(float(v), 1) if o else None for v, o in zip(z, ok)]}")
                 spurious += int(sum(o and abs(e) > 1.0 for o, e in zip(ok, err)))
                 ident_all += int(ok.all() and sorted(near) == [0, 1, 2])
                 if ok.any():
