@@ -1026,10 +1026,10 @@ FALSE_ALARM_PROBABILITY = 0.01
 #: fraction of a bin off the line of the peak. No local maximum there: the frequency lies on the
 #: flank of another peak and is no mode of its own.
 PEAK_SEARCH_BINS = 1.0
-#: Window of the averaged spectrum the peak test reads: the 4-term Blackman-Harris, sidelobes at -92 dB. A free decay's
-#: first mode stands 45-65 dB above the floor; Hann's sidelobes (-31 dB at 2.5 bins, -41 dB at
-#: 3.5) then stand 20-200x above the floor and look like peaks (the paper's chirp: FDD picked
-#: them at 8.6 and 10.2 Hz, SOBI at 3.6 Hz, beside a 5.5 Hz mode 1).
+#: Window of the averaged spectrum the peak test reads: the 4-term Blackman-Harris, sidelobes at
+#: -92 dB. A free decay's first mode stands 45-65 dB above the floor; Hann's sidelobes (-31 dB at
+#: 2.5 bins, -41 dB at 3.5) then stand 20-200x above the floor and look like peaks (the paper's
+#: chirp: FDD picked them at 8.6 and 10.2 Hz, SOBI at 3.6 Hz, beside a 5.5 Hz mode 1).
 ASSESSMENT_WINDOW = "blackmanharris"
 #: Half-power half-width of the Blackman-Harris main lobe (native bins; 3 dB bandwidth 1.90 bins,
 #: Harris 1978 table 1): the part of a peak's width that is the window's, not the mode's damping.
@@ -1038,9 +1038,10 @@ WINDOW_HALF_POWER_BINS = 0.95
 #: for the equivalent degrees of freedom of the averaged spectrum: nu = 2 K / (1 + 2 c^2).
 WINDOW_OVERLAP_CORRELATION = 0.038
 #: The shoulders on each side of the peak start PEAK_EXCLUSION_BINS native bins plus
-#: PEAK_EXCLUSION_HALF_WIDTHS half-power half-widths (zeta f) from it. The Blackman-Harris main
-#: lobe falls 20 dB within +-1.5 bins and 40 dB within +-2.3; a damped mode's own (Lorentzian)
-#: bell is down to 10 % at 3 half-widths. So a mode does not lift its own shoulders, and the
+#: PEAK_EXCLUSION_HALF_WIDTHS half-power half-widths of the peak (measured on it, less the
+#: window's) from it. The Blackman-Harris main lobe is down 20 dB at 2.4 bins, 40 dB at 3.1 and
+#: 60 dB at 3.6 (a shoulder's median sits ~3.5 bins out); a damped mode's own (Lorentzian) bell
+#: is down to 10 % at 3 half-widths. So a mode does not lift its own shoulders much, and the
 #: peak-to-floor ratio of a clear mode is not capped by its own bell (on a 60 s ambient record
 #: with 0.12 Hz bins mode 3's bell is 4 bins wide: shoulders at 2 half-widths capped it at 7x).
 #: Towards a neighbouring mode the shoulder stops short of the neighbour's own exclusion zone.
