@@ -67,3 +67,17 @@ def sync_conditions(sync: dict, spans_s: dict[str, list[float]]) -> list[str]:
                        f"{abs(diff) / std:.1f} times their combined std; the motion's was used: "
                        f"{abs(diff) * (t1 - t0) * 1e-3:.2f} ms apart by the end of the record if it is wrong")
     return out
+
+
+def modal_conditions(modal_summary: dict) -> list[str]:
+    """Modes a method picked that the record cannot show (metrics.json's ``modal`` entry,
+    shakecam.modal.modal_summary): named with their reason, never given as results."""
+    out = []
+    for method, r in modal_summary.items():
+        if r.get("error"):
+            out.append(f"sysid {method}: could not run: {r['error']}")
+        for m in r.get("not_identified", []):
+            f = m.get("frequency_hz")
+            at = f" (picked at {f:.3f} Hz)" if isinstance(f, (int, float)) else ""
+            out.append(f"sysid {method}: mode {m['mode']} not identified{at}: {m.get('reason')}")
+    return out

@@ -38,7 +38,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import signal
+from scipy import signal, stats
 from scipy.optimize import linear_sum_assignment
 from threadpoolctl import threadpool_limits
 
@@ -50,13 +50,16 @@ __all__ = [
     "METHODS",
     "ModalResult",
     "StabilisationDiagram",
+    "assess_modes",
     "check_record",
     "compare_with_truth",
     "fdd",
+    "identified_modes",
     "identify",
     "mac",
     "modal_assurance_table",
     "normalise_shapes",
+    "not_identified_modes",
     "sobi",
     "ssi_cov",
 ]
@@ -88,6 +91,13 @@ class ModalResult:
     extra : dict
         Method-specific diagnostics for plots and provenance (spectra,
         stabilisation diagram, settings). Arrays are numpy arrays.
+    identified : numpy.ndarray or None
+        (n_modes,) bool: whether the record shows the mode (:func:`assess_modes`);
+        None until assessed.
+    reasons : list of str or None
+        Per mode, why it is not identified (None for an identified mode).
+    frequency_std_hz : numpy.ndarray or None
+        (n_modes,) standard deviation of each frequency (Hz), from :func:`assess_modes`.
     """
 
     method: str
@@ -96,6 +106,9 @@ class ModalResult:
     mode_shapes: np.ndarray
     levels: list[int]
     extra: dict[str, Any] = field(default_factory=dict)
+    identified: np.ndarray | None = None
+    reasons: list[str | None] | None = None
+    frequency_std_hz: np.ndarray | None = None
 
     @property
     def n_modes(self) -> int:
@@ -115,7 +128,10 @@ class ModalResult:
         dict
             ``{"frequencies_hz": [...], "damping_ratios": [...],
             "mode_shapes": [[...per level...], ...], "levels": [...]}``; NaN
-            damping is written as ``None`` (JSON null).
+            damping is written as ``None`` (JSON null). An assessed result
+            (:func:`assess_modes`) adds per mode ``identified`` (bool),
+            ``reason`` (why not identified, null when identified) and
+            ``frequency_std_hz``.
         """
         out: dict[str, Any] = {
             "frequencies_hz": [float(f) for f in self.frequencies_hz],
@@ -123,6 +139,11 @@ class ModalResult:
             "mode_shapes": [[float(v) for v in row] for row in np.asarray(self.mode_shapes)],
             "levels": [int(lv) for lv in self.levels],
         }
+        if self.identified is not None:
+            out["identified"] = [bool(v) for v in self.identified]
+            out["reason"] = list(self.reasons) if self.reasons is not None else [None] * self.n_modes
+        if self.frequency_std_hz is not None:
+            out["frequency_std_hz"] = [None if not np.isfinite(v) else float(v) for v in self.frequency_std_hz]
         if include_extra:
             out["extra"] = _jsonable(self.extra)
         return out
@@ -766,6 +787,7 @@ def sobi(
     f_grid = np.fft.rfftfreq(nfft, 1.0 / fs_hz)
     freqs = np.full(n_src, np.nan)
     zetas = np.full(n_src, np.nan)
+    f_corr = np.full(n_src, np.nan)
     for j in range(n_src):
         s = sources[:, j] - sources[:, j].mean()
         p = np.abs(np.fft.rfft(s, n=nfft)) ** 2
@@ -775,9 +797,9 @@ def sobi(
         # biased autocorrelation (sum over the overlap): a free decay's envelope
         # is exp(-sigma tau) without the 1/(N - tau) distortion
         r = np.fft.irfft(np.abs(np.fft.rfft(s, n=2 * nfft)) ** 2)[:n]
-        _, zetas[j] = _sdof_from_correlation(r, 1.0 / fs_hz)
+        f_corr[j], zetas[j] = _sdof_from_correlation(r, 1.0 / fs_hz)
     order = np.argsort(freqs)
-    freqs, zetas, mixing_sorted = freqs[order], zetas[order], mixing[:, order]
+    freqs, zetas, mixing_sorted, f_corr = freqs[order], zetas[order], mixing[:, order], f_corr[order]
     keep = (freqs >= f_lo) & (freqs <= f_hi)
     if not np.all(keep):
         logger.warning("sobi: dropping %d sources outside %.3g..%.3g Hz", int(np.sum(~keep)), f_lo, f_hi)
@@ -788,7 +810,8 @@ def sobi(
         damping_ratios=zetas[keep],
         mode_shapes=normalise_shapes(mixing_sorted[:, keep].T).reshape(int(keep.sum()), n_levels),
         levels=levels,
-        extra={"lags": lag_arr, "mixing_matrix": mixing_sorted, "f_range_hz": (f_lo, f_hi)},
+        extra={"lags": lag_arr, "mixing_matrix": mixing_sorted, "f_range_hz": (f_lo, f_hi),
+               "frequencies_correlation_hz": f_corr[keep]},
     )
 
 
@@ -991,6 +1014,321 @@ def _select_stable_poles(
 
 
 # ----------------------------------------------------------------------------
+# Which modes the record shows (docs/sysid.md, "Identified or not")
+# ----------------------------------------------------------------------------
+
+#: Probability that pure noise passes the spectral peak test *somewhere in the band*: the test is
+#: run at the frequency a method picked as the most prominent, so the threshold is corrected for
+#: every independent spectral cell the method could have picked (a Bonferroni bound).
+FALSE_ALARM_PROBABILITY = 0.01
+#: The mode's peak is the spectrum's highest local maximum within this many native bins of the
+#: mode's frequency: another method's frequency, or one refined between the lines, may sit a
+#: fraction of a bin off the line of the peak. No local maximum there: the frequency lies on the
+#: flank of another peak and is no mode of its own.
+PEAK_SEARCH_BINS = 1.0
+#: Window of the averaged spectrum the peak test reads: the 4-term Blackman-Harris, sidelobes at
+#: -92 dB. A free decay's first mode stands 45-65 dB above the floor; Hann's sidelobes (-31 dB at
+#: 2.5 bins, -41 dB at 3.5) then stand 20-200x above the floor and look like peaks (the paper's
+#: chirp: FDD picked them at 8.6 and 10.2 Hz, SOBI at 3.6 Hz, beside a 5.5 Hz mode 1).
+ASSESSMENT_WINDOW = "blackmanharris"
+#: Half-power half-width of the Blackman-Harris main lobe (native bins; 3 dB bandwidth 1.90 bins,
+#: Harris 1978 table 1): the part of a peak's width that is the window's, not the mode's damping.
+WINDOW_HALF_POWER_BINS = 0.95
+#: Correlation of adjacent Blackman-Harris segments at 50 % overlap (Harris 1978, table 1: 3.8 %),
+#: for the equivalent degrees of freedom of the averaged spectrum: nu = 2 K / (1 + 2 c^2).
+WINDOW_OVERLAP_CORRELATION = 0.038
+#: The shoulders on each side of the peak start PEAK_EXCLUSION_BINS native bins plus
+#: PEAK_EXCLUSION_HALF_WIDTHS half-power half-widths of the peak (measured on it, less the
+#: window's) from it. The Blackman-Harris main lobe is down 20 dB at 2.4 bins, 40 dB at 3.1 and
+#: 60 dB at 3.6 (a shoulder's median sits ~3.5 bins out); a damped mode's own (Lorentzian) bell
+#: is down to 10 % at 3 half-widths. So a mode does not lift its own shoulders much, and the
+#: peak-to-floor ratio of a clear mode is not capped by its own bell (on a 60 s ambient record
+#: with 0.12 Hz bins mode 3's bell is 4 bins wide: shoulders at 2 half-widths capped it at 7x).
+#: Towards a neighbouring mode the shoulder stops short of the neighbour's own exclusion zone.
+PEAK_EXCLUSION_BINS = 2.0
+PEAK_EXCLUSION_HALF_WIDTHS = 3.0
+#: Each shoulder holds at least this many degrees of freedom (native bins x the spectrum's dof per
+#: line, 3 bins at least): its median is that side's floor, local enough to follow a coloured
+#: noise spectrum and a strong neighbour's Lorentzian tail (a decay's own spectrum falls as
+#: 1/df^2: 3000x the noise 3 Hz from the paper chirp's mode 1), yet not a noisy median of a few
+#: lines. The peak must stand above *both* shoulders: a wiggle on a neighbour's tail stands above
+#: the downhill side only.
+FLOOR_SHOULDER_DOF = 24.0
+MIN_SHOULDER_BINS = 3.0
+#: An SSI mode must be stable (frequency, damping and MAC) in at least this share of the model
+#: orders from the first order it is stable in up to the highest: a structural mode, once the
+#: order can hold it, stays at (nearly) every higher order, while noise poles come and go. A weak
+#: mode appears late (ambient mode 3 of the analytic frame from order 14-18 on, then stable in
+#: 57-69 % of the orders); spurious clusters on the paper's chirp held 14-31 % of theirs.
+MIN_STABLE_ORDER_FRACTION = 0.5
+#: ... and in at least this many orders (a pole stable only at the top orders passes the share
+#: with 1-2 members: noise clusters held 1-5, real modes 7-20 of the default 20 orders).
+MIN_STABLE_ORDERS = 5
+#: A segment whose last-quarter RMS is below this share of its first-quarter RMS is a free decay:
+#: its frequency error is set by the measurement noise alone; otherwise the response is treated as
+#: stationary random and the finite record adds its statistical error (half-power bandwidth / T).
+FREE_DECAY_RMS_RATIO = 0.5
+
+
+def _half_power_half_width(f: np.ndarray, p: np.ndarray, k: int) -> float:
+    """Half-width (Hz) at half the peak's power, the wider of the two sides (linear interpolation)."""
+    half = 0.5 * p[k]
+    widths = []
+    for step in (-1, 1):
+        j = k
+        while 0 <= j + step < len(p) and p[j + step] > half:
+            j += step
+        if 0 <= j + step < len(p):
+            # interpolate between j (above half) and j + step (at or below)
+            frac = (p[j] - half) / max(p[j] - p[j + step], 1e-300)
+            widths.append(abs(f[j] + frac * (f[j + step] - f[j]) - f[k]))
+        else:
+            widths.append(abs(f[j] - f[k]))
+    return float(max(widths))
+
+
+def _welch_trace(y: np.ndarray, fs_hz: float) -> dict[str, Any]:
+    """Averaged auto-spectra (``ASSESSMENT_WINDOW``) of the centred record, summed over the levels.
+
+    The segment is the FDD's: quarter-record segments on a short record (one FDD segment), the
+    FDD's Welch segment on a long one.
+    """
+    n = y.shape[0]
+    nperseg = default_segment_samples(n, fs_hz)
+    if nperseg >= n:
+        nperseg = max(16, n // 4)
+    nperseg = int(min(nperseg, n))
+    step = nperseg - nperseg // 2
+    n_seg = 1 + (n - nperseg) // step
+    nfft = int(2 ** np.ceil(np.log2(4 * nperseg)))
+    f, p = signal.welch(y - y.mean(axis=0), fs=fs_hz, window=ASSESSMENT_WINDOW, nperseg=nperseg,
+                        noverlap=nperseg // 2, nfft=nfft, detrend="constant", scaling="density", axis=0)
+    dof = 2.0 * n_seg / (1.0 + 2.0 * WINDOW_OVERLAP_CORRELATION ** 2) if n_seg > 1 else 2.0
+    return {"f_hz": f, "trace": p.sum(axis=1), "nperseg": nperseg, "dof": float(dof), "bin_hz": fs_hz / nperseg,
+            "window": ASSESSMENT_WINDOW, "duration_s": n / fs_hz}
+
+
+def assess_modes(
+    result: ModalResult,
+    y_mm: np.ndarray,
+    fs_hz: float,
+    f_range_hz: Sequence[float] | None = None,
+    noise_std_mm: Sequence[float] | float | None = None,
+    free_decay: bool | None = None,
+) -> ModalResult:
+    """Decide which of a result's modes the record shows, and each frequency's standard deviation.
+
+    A mode is **not identified** when (first reason that applies):
+
+    - ``no frequency estimate``: the method gave none (NaN);
+    - ``outside the band``: the frequency lies outside ``f_range_hz``;
+    - ``a duplicate``: another of the method's modes stands on the same peak of the averaged
+      spectrum and is nearer to it;
+    - ``no spectral floor below it``: no shoulder between 0 Hz and the peak (it sits in the lobe of
+      0 Hz, the removed mean and drift, or its peak is as wide as the distance to 0 Hz);
+    - ``no spectral peak of its own``: the spectrum has no local maximum within
+      ``PEAK_SEARCH_BINS`` of it (it lies on another peak's flank);
+    - ``below the noise floor``: the spectrum's peak does not stand above the floor of *both* its
+      shoulders (the median of each, corrected to a mean) by more than noise would at its most
+      prominent line in the band: the ``1 - FALSE_ALARM_PROBABILITY / n_cells`` quantile of
+      F(nu, nu_shoulder), n_cells the independent lines in the band, nu the spectrum's degrees
+      of freedom (levels counted as one: their noise shares the base's). The floor is the
+      record's own (measurement noise as the smoother left it, the tails of other modes); with
+      ``noise_std_mm`` it is at least that noise's white level. The spectrum is the
+      Blackman-Harris Welch average on FDD's segments (:func:`_welch_trace`);
+    - ``unstable in the stabilisation diagram`` (SSI): its stable poles hold fewer than
+      ``MIN_STABLE_ORDER_FRACTION`` of the orders from their first one, or fewer than
+      ``MIN_STABLE_ORDERS``.
+
+    ``frequency_std_hz`` adds in quadrature:
+
+    - the noise term, the Cramer-Rao bound of a damped sinusoid's frequency in noise,
+      ``zeta f sqrt(2 S_n / E)`` (``zeta f`` the half-power half-width, ``E`` the mode's energy in
+      the segment: ``T`` times the spectrum's excess over the floor integrated over the peak;
+      ``S_n`` the floor);
+    - on a stationary (not decaying) record, the statistical error of a finite record of a random
+      response, ``0.5 sqrt(2 zeta f / T)`` (the peak is seen in ``2 zeta f T`` independent cells);
+    - the method's own scatter: SSI the std of its cluster's poles over model orders, SOBI half
+      the difference between its spectral and correlation estimates, FDD the larger of half the
+      EFDD - peak difference and its distance from the test spectrum's own peak (the one-segment
+      spectrum FDD reads is pulled by the other modes' tails).
+
+    Parameters
+    ----------
+    result : ModalResult
+        One method's modes; filled in place (``identified``, ``reasons``, ``frequency_std_hz`` and
+        ``extra["assessment"]``) and returned.
+    y_mm : array_like
+        (N, L) the record the result was identified on.
+    fs_hz : float
+        Sampling rate.
+    f_range_hz : (float, float), optional
+        The band searched (default: the result's ``extra["f_range_hz"]``, else the default band).
+    noise_std_mm : float or (L,) floats, optional
+        Measurement noise std per level (mm), a lower bound for the floor.
+    free_decay : bool, optional
+        Whether the record is a free decay (default: detected, ``FREE_DECAY_RMS_RATIO``).
+    """
+    y = check_record(y_mm, fs_hz)
+    n, n_levels = y.shape
+    if f_range_hz is None:
+        f_range_hz = result.extra.get("f_range_hz")
+    f_lo, f_hi = _default_f_range(fs_hz, n, f_range_hz)
+    white = 0.0
+    if noise_std_mm is not None:
+        sd = np.broadcast_to(np.asarray(noise_std_mm, float), (n_levels,))
+        white = float(np.sum(2.0 * sd ** 2 / fs_hz))  # one-sided PSD of white noise, summed over levels
+    yc = y - y.mean(axis=0)
+    if free_decay is None:
+        q = max(1, n // 4)
+        free_decay = bool(np.sqrt(np.mean(yc[-q:] ** 2)) < FREE_DECAY_RMS_RATIO * np.sqrt(np.mean(yc[:q] ** 2)))
+    freqs = np.asarray(result.frequencies_hz, float)
+    zetas = np.asarray(result.damping_ratios, float)
+    finite_z = zetas[np.isfinite(zetas) & (zetas > 0)]
+    zeta_fallback = float(np.median(finite_z)) if finite_z.size else float("nan")
+    zeta_eff = np.array([z if np.isfinite(z) and z > 0 else zeta_fallback for z in zetas]) if zetas.size \
+        else np.zeros(0)
+    n_orders = int(result.extra.get("max_order", 0)) // 2
+    diag = result.extra.get("stabilisation")
+    # duplicates, on the averaged spectrum: two modes on one peak are one mode (the nearer keeps it)
+    avg = _welch_trace(y, fs_hz)
+    avg_max = signal.find_peaks(avg["trace"])[0]
+    line: dict[int, int] = {}
+    for i, f_i in enumerate(freqs):
+        if np.isfinite(f_i):
+            c = avg_max[np.abs(avg["f_hz"][avg_max] - f_i) <= PEAK_SEARCH_BINS * avg["bin_hz"]]
+            if c.size:
+                line[i] = int(c[np.argmax(avg["trace"][c])])
+    duplicate_of: dict[int, int] = {}
+    for i, k in line.items():
+        rivals = [j for j, kj in line.items() if j != i and kj == k and
+                  (abs(freqs[j] - avg["f_hz"][k]), j) < (abs(freqs[i] - avg["f_hz"][k]), i)]
+        if rivals:
+            duplicate_of[i] = rivals[0]
+    identified, reasons, std_hz, details = [], [], [], []
+    for i, f_i in enumerate(freqs):
+        d: dict[str, Any] = {"frequency_hz": float(f_i)}
+        if not np.isfinite(f_i):
+            identified.append(False)
+            reasons.append("no frequency estimate")
+            std_hz.append(float("nan"))
+            details.append(d)
+            continue
+        others = [j for j in range(freqs.size) if j != i and np.isfinite(freqs[j]) and j not in duplicate_of]
+        sp = avg
+        f, tr, b, dof = sp["f_hz"], sp["trace"], sp["bin_hz"], sp["dof"]
+        df = float(f[1] - f[0])
+        shoulder_bins = max(MIN_SHOULDER_BINS, FLOOR_SHOULDER_DOF / dof)
+        dof_floor = dof * shoulder_bins
+        n_cells = max(1.0, (f_hi - f_lo) / b)
+        ratio_thr = float(stats.f.isf(FALSE_ALARM_PROBABILITY / n_cells, dof, dof_floor))
+        median_to_mean = float(stats.chi2.median(dof) / dof)
+        local_max = signal.find_peaks(tr)[0]
+        inside = (f >= b) & (f <= 0.5 * fs_hz - b)
+        cand = local_max[np.abs(f[local_max] - f_i) <= PEAK_SEARCH_BINS * b]
+        k_peak = int(cand[np.argmax(tr[cand])]) if cand.size else int(np.argmin(np.abs(f - f_i)))
+        peak = float(tr[k_peak])
+        # the peak's own half-power half-width, less the window's (quadrature): the exclusion is the
+        # record's, not the method's damping (one peak, one verdict whichever method points at it)
+        hw_meas = _half_power_half_width(f, tr, k_peak)
+        hw_peak = float(np.sqrt(max(hw_meas ** 2 - (WINDOW_HALF_POWER_BINS * b) ** 2, 0.0)))
+        excl = PEAK_EXCLUSION_BINS * b + PEAK_EXCLUSION_HALF_WIDTHS * hw_peak
+        # the Cramer-Rao term wants the mode's true half-width: the method's damping, else the peak's
+        half_width = zeta_eff[i] * f_i if np.isfinite(zeta_eff[i]) else max(hw_peak, 0.5 * b)
+        # the peak's own frequency, refined between the lines (parabola on the log spectrum)
+        f_pk = _refined_spectral_peak(f, tr, k_peak) if cand.size else float(f[k_peak])
+        sides = []
+        for sign in (-1.0, 1.0):
+            dist = sign * (f - f_pk)
+            excl_side = excl
+            # stop short of a neighbouring mode's peak (its main lobe is no floor)
+            gaps = [sign * (freqs[j] - f_pk) for j in others if sign * (freqs[j] - f_pk) > 0]
+            if gaps:
+                room = min(gaps) - (PEAK_EXCLUSION_BINS + shoulder_bins) * b
+                excl_side = max(PEAK_EXCLUSION_BINS * b, min(excl, room))
+            shoulder = inside & (dist > excl_side) & (dist <= excl_side + shoulder_bins * b)
+            if shoulder.any():
+                sides.append(float(np.median(tr[shoulder]) / median_to_mean))
+            elif sign < 0:
+                sides = []  # no floor below it: the mode sits in the lobe of 0 Hz (the removed mean, drift)
+                break
+        floor = max(sides) if sides else float("nan")  # the higher shoulder: a peak rises above both
+        if np.isfinite(floor):
+            floor = max(floor, white)
+        ratio = peak / floor if floor > 0 else float("nan")
+        d.update(spectrum=sp["window"], peak_frequency_hz=f_pk, peak_half_width_hz=hw_peak, peak_psd=peak,
+                 floor_psd=floor,
+                 peak_to_floor=ratio, threshold=ratio_thr, local_maximum=bool(cand.size))
+        reason = None
+        if not f_lo <= f_i <= f_hi:
+            reason = f"outside the band {f_lo:.3g}-{f_hi:.3g} Hz"
+        elif i in duplicate_of:
+            j = duplicate_of[i]
+            reason = f"a duplicate of mode {j + 1} ({freqs[j]:.3g} Hz): both stand on one spectral peak"
+        elif not np.isfinite(ratio):
+            reason = (f"no spectral floor below it: no shoulder between 0 Hz and its peak at {f_pk:.3g} Hz "
+                      f"(half-power half-width {hw_meas:.2g} Hz, resolution {b:.2g} Hz)")
+        elif not cand.size:
+            reason = (f"no spectral peak of its own: {f_i:.3g} Hz lies on the flank of another peak "
+                      f"(resolution {b:.2g} Hz)")
+        elif not ratio >= ratio_thr:
+            reason = (f"below the noise floor: the spectrum's peak at {f_pk:.3g} Hz is {ratio:.2g} x the floor "
+                      f"beside it, noise alone reaches {ratio_thr:.2g} x somewhere in the band "
+                      f"(false-alarm probability {FALSE_ALARM_PROBABILITY:g})")
+        elif result.method == "ssi" and isinstance(diag, StabilisationDiagram) and n_orders and \
+                np.any(diag.cluster == i):
+            first = int(diag.orders[diag.cluster == i].min())
+            n_from = (2 * n_orders - first) // 2 + 1  # orders first, first + 2, ..., the highest
+            n_stable = int(np.unique(diag.orders[diag.cluster == i]).size)
+            d.update(stable_orders=n_stable, orders_from_first=n_from)
+            if n_stable < max(MIN_STABLE_ORDERS, MIN_STABLE_ORDER_FRACTION * n_from):
+                reason = (f"unstable in the stabilisation diagram: stable in {n_stable} of the {n_from} model "
+                          f"orders from order {first} on (needs {MIN_STABLE_ORDER_FRACTION:.0%} and at least "
+                          f"{MIN_STABLE_ORDERS})")
+        # the frequency's std: noise (Cramer-Rao), finite record (stationary), method scatter
+        bell = np.abs(f - f_pk) <= excl
+        energy = float(np.sum(np.maximum(tr[bell] - floor, 0.0)) * df * sp["duration_s"]) if floor > 0 else 0.0
+        var = (half_width ** 2) * 2.0 * floor / energy if energy > 0 else float("inf")
+        var_stat = 0.0 if free_decay else 0.25 * 2.0 * half_width / sp["duration_s"]
+        var_method = 0.0
+        if result.method == "ssi" and isinstance(diag, StabilisationDiagram):
+            members = diag.frequencies_hz[diag.cluster == i]
+            if members.size > 1:
+                var_method = float(np.var(members, ddof=1))
+        elif result.method in ("fdd", "sobi"):
+            # two estimates of the same frequency (FDD: EFDD and parabolic peak; SOBI: the source's
+            # spectral peak and its correlation's zero crossings): their spread is the method's own
+            if result.method == "fdd":
+                fe = np.asarray(result.extra.get("frequencies_efdd_hz", []), float)
+                fp = np.asarray(result.extra.get("frequencies_peak_hz", []), float)
+            else:
+                fe = np.asarray(result.extra.get("frequencies_correlation_hz", []), float)
+                fp = freqs
+            if i < fe.size and i < fp.size and np.isfinite(fe[i]) and np.isfinite(fp[i]):
+                var_method = (0.5 * (fe[i] - fp[i])) ** 2
+            if result.method == "fdd" and cand.size:
+                # FDD reads a one-segment spectrum, where the other modes' tails (the abrupt start of
+                # a decay) pull its peak; the test spectrum's own peak measures that pull
+                var_method = max(var_method, (f_i - f_pk) ** 2)
+        d.update(energy_mm2_s=energy, std_noise_hz=float(np.sqrt(var)), std_record_hz=float(np.sqrt(var_stat)),
+                 std_method_hz=float(np.sqrt(var_method)))
+        identified.append(reason is None)
+        reasons.append(reason)
+        std_hz.append(float(np.sqrt(var + var_stat + var_method)))
+        details.append(d)
+    result.identified = np.asarray(identified, dtype=bool)
+    result.reasons = reasons
+    result.frequency_std_hz = np.asarray(std_hz, dtype=float)
+    result.extra["assessment"] = {
+        "modes": details, "free_decay": bool(free_decay), "white_floor_psd": white,
+        "false_alarm_probability": FALSE_ALARM_PROBABILITY,
+    }
+    for i in np.flatnonzero(~result.identified):
+        logger.warning("%s mode %d (%.3f Hz) not identified: %s", result.method, i + 1, freqs[i], reasons[i])
+    return result
+
+
+# ----------------------------------------------------------------------------
 # Orchestration and comparisons
 # ----------------------------------------------------------------------------
 
@@ -1004,6 +1342,8 @@ def identify(
     segment_s: float | None = None,
     f_range_hz: Sequence[float] | None = None,
     time_window_s: Sequence[float] | None = None,
+    noise_std_mm: Sequence[float] | float | None = None,
+    free_decay: bool | None = None,
 ) -> dict[str, ModalResult]:
     """Run the chosen identification methods on one displacement record.
 
@@ -1027,11 +1367,17 @@ def identify(
     time_window_s : (float, float), optional
         Only samples with t0 <= t_s <= t1 are used (e.g. the free vibration after
         the excitation); default the whole record.
+    noise_std_mm : float or (L,) floats, optional
+        Measurement noise per level (mm), a lower bound of the noise floor in
+        :func:`assess_modes`.
+    free_decay : bool, optional
+        Whether the record is a free decay (default: detected; :func:`assess_modes`).
 
     Returns
     -------
     dict of str to ModalResult
-        One entry per method, in the order given.
+        One entry per method, in the order given, each assessed by :func:`assess_modes`
+        (``identified``, ``reasons``, ``frequency_std_hz``).
 
     Raises
     ------
@@ -1076,9 +1422,45 @@ def identify(
                 out[m] = sobi(y, fs_hz, n_modes, levels, f_range_hz)
             else:
                 out[m] = ssi_cov(y, fs_hz, n_modes, levels, f_range_hz)
+            assess_modes(out[m], y, fs_hz, out[m].extra.get("f_range_hz"), noise_std_mm=noise_std_mm,
+                         free_decay=free_decay)
             out[m].extra["fs_hz"] = fs_hz
             out[m].extra["t_range_s"] = (float(t[0]), float(t[-1]))
     return out
+
+
+def identified_modes(result: ModalResult) -> ModalResult:
+    """The result restricted to its identified modes (all of them when it was never assessed).
+
+    Comparisons (truth, Table 1, MAC between methods) use only these: a mode the record does not
+    show is no result, whatever its frequency.
+    """
+    if result.identified is None:
+        return result
+    keep = np.asarray(result.identified, dtype=bool)
+    if keep.all():
+        return result
+    idx = np.flatnonzero(keep)
+    return ModalResult(
+        method=result.method,
+        frequencies_hz=np.asarray(result.frequencies_hz)[idx],
+        damping_ratios=np.asarray(result.damping_ratios)[idx],
+        mode_shapes=np.atleast_2d(np.asarray(result.mode_shapes))[idx].reshape(idx.size, len(result.levels)),
+        levels=list(result.levels),
+        extra=result.extra,
+        identified=np.ones(idx.size, dtype=bool),
+        reasons=[None] * idx.size,
+        frequency_std_hz=None if result.frequency_std_hz is None else np.asarray(result.frequency_std_hz)[idx],
+    )
+
+
+def not_identified_modes(result: ModalResult) -> list[dict[str, Any]]:
+    """``[{"mode": k (1-based), "frequency_hz", "reason"}, ...]`` for the modes not identified."""
+    if result.identified is None:
+        return []
+    reasons = result.reasons or [None] * result.n_modes
+    return [{"mode": int(i + 1), "frequency_hz": float(result.frequencies_hz[i]), "reason": reasons[i]}
+            for i in np.flatnonzero(~np.asarray(result.identified, dtype=bool))]
 
 
 def _truth_arrays(truth_modal: Mapping[str, Any] | ModalResult) -> tuple[np.ndarray, np.ndarray, list[int]]:
@@ -1112,8 +1494,8 @@ def compare_with_truth(
 ) -> dict[str, Any]:
     """Frequency errors and MAC of each method against the truth.
 
-    Truth modes are matched one-to-one to identified modes by nearest frequency;
-    truth shapes are restricted to the levels the result covers.
+    Truth modes are matched one-to-one to the *identified* modes (:func:`identified_modes`) by
+    nearest frequency; truth shapes are restricted to the levels the result covers.
 
     Parameters
     ----------
@@ -1127,8 +1509,11 @@ def compare_with_truth(
     -------
     dict
         Per method: ``{"frequency_error_pct": [...], "mac": [...],
-        "damping_error_pct": [...], "frequencies_hz": [...], "truth_frequencies_hz": [...]}``
-        with one entry per truth mode (None where no mode was matched).
+        "damping_error_pct": [...], "frequencies_hz": [...], "truth_frequencies_hz": [...],
+        "identified": [...], "frequency_std_hz": [...], "not_identified": [...]}`` with one
+        entry per truth mode (None where no identified mode was matched; ``identified`` False
+        there) and ``not_identified`` the method's modes the record does not show
+        (:func:`not_identified_modes`), which are never compared.
     """
     f_t, phi_t, lv_t = _truth_arrays(truth_modal)
     z_t = None
@@ -1137,15 +1522,19 @@ def compare_with_truth(
     elif isinstance(truth_modal, ModalResult):
         z_t = truth_modal.damping_ratios
     out: dict[str, Any] = {}
-    for name, res in results.items():
+    for name, res_all in results.items():
+        res = identified_modes(res_all)
         n_t = f_t.size
         ferr: list[float | None] = [None] * n_t
         macs: list[float | None] = [None] * n_t
         zerr: list[float | None] = [None] * n_t
         fid: list[float | None] = [None] * n_t
+        fstd: list[float | None] = [None] * n_t
         phi_ref = _shapes_on_levels(phi_t, lv_t, res.levels)
         for i, j in _match_modes(f_t, res.frequencies_hz):
             fid[i] = float(res.frequencies_hz[j])
+            if res.frequency_std_hz is not None and np.isfinite(res.frequency_std_hz[j]):
+                fstd[i] = float(res.frequency_std_hz[j])
             ferr[i] = float(100.0 * (res.frequencies_hz[j] - f_t[i]) / f_t[i])
             macs[i] = float(mac(res.mode_shapes[j], phi_ref[i])[0, 0])
             if z_t is not None and np.isfinite(res.damping_ratios[j]) and z_t[i] > 0:
@@ -1156,6 +1545,9 @@ def compare_with_truth(
             "frequency_error_pct": ferr,
             "mac": macs,
             "damping_error_pct": zerr,
+            "identified": [v is not None for v in fid],
+            "frequency_std_hz": fstd,
+            "not_identified": not_identified_modes(res_all),
         }
     return out
 
@@ -1182,9 +1574,11 @@ def modal_assurance_table(
         {"frequency_hz", "mac"}); modes are matched by nearest frequency, NaN
         where a method has no matching mode. A reference that is not a method
         gets its own "reference" column group with its frequencies (MAC 1).
+        Only identified modes (:func:`identified_modes`) enter the table.
     """
     if not results:
         raise ValueError("no results to tabulate")
+    results = {k: identified_modes(r) for k, r in results.items()}
     if reference is None:
         reference = next(iter(results))
     if isinstance(reference, str):

@@ -8,7 +8,7 @@ import yaml
 
 from conftest import DATA
 from shakecam.campaign import load_campaign
-from shakecam.conditions import campaign_conditions, sync_conditions, video_conditions
+from shakecam.conditions import campaign_conditions, modal_conditions, sync_conditions, video_conditions
 
 
 def test_unknown_readout_exposure_and_no_sync_are_warned(tmp_path):
@@ -50,3 +50,11 @@ def test_dropped_frames_and_a_variable_frame_rate_are_warned():
                           "cam2": {"frame_times": facts}, "cam3": {}})
     assert len(w) == 1 and w[0].startswith("camera cam2: 3 dropped frames (after frames [19, 59]) and a variable"), w
     assert "11 us" in w[0]
+
+
+def test_modes_not_identified_are_warned():
+    summary = {"fdd": {"frequencies_hz": [5.6], "not_identified": [
+                   {"mode": 2, "frequency_hz": 16.2, "reason": "below the noise floor"}]},
+               "sobi": {"frequencies_hz": [], "not_identified": [], "error": "record too short"}}
+    assert modal_conditions(summary) == ["sysid fdd: mode 2 not identified (picked at 16.200 Hz): below the noise floor",
+                                         "sysid sobi: could not run: record too short"]

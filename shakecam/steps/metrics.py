@@ -7,7 +7,7 @@ import logging
 from pathlib import Path
 
 from ..campaign import load_campaign
-from ..conditions import campaign_conditions, sync_conditions, video_conditions
+from ..conditions import campaign_conditions, modal_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
 from ..layout import ResultsLayout, read_displacement, read_raw_detections
@@ -107,8 +107,10 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         if vg:
             metrics.setdefault("gap_filling", {})["virtual_gaps"] = vg
     if paths.modal.is_file():
-        metrics["modal"] = {m: {"frequencies_hz": r.get("frequencies_hz"), "damping_ratios": r.get("damping_ratios")}
-                            for m, r in read_json(paths.modal).items()}
+        from ..modal import modal_summary
+
+        metrics["modal"] = modal_summary(paths.modal)  # identified modes only, the others named
+        warnings += modal_conditions(metrics["modal"])
     if truth is not None:
         from ..modal import modal_truth_metrics
 

@@ -13,7 +13,7 @@ from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json
 from ..layout import ResultsLayout, read_displacement
-from ..modal import choose_segment, level_record, sysid_params
+from ..modal import choose_segment, level_record, record_noise, sysid_params
 
 log = logging.getLogger(__name__)
 
@@ -49,8 +49,10 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
              rec.levels, " relative to the base" if rec.relative else " (absolute: no base level)", int(sel.sum()),
              rec.fs_hz, t0, t1)
 
+    # the record's measurement noise: a lower bound of the noise floor in sysid.assess_modes
+    noise = record_noise(disp, campaign, rec, (t0, t1), campaign.rest_window_s)
     common = {"segment_s": [float(t0), float(t1)], "filled_fraction": filled, "n_samples": int(sel.sum()),
-              "fs_hz": rec.fs_hz}
+              "fs_hz": rec.fs_hz, "noise_floor": noise}
     modal: dict[str, Any] = {}
     stab: dict[str, Any] = {}
     f_range = sp.get("f_range_hz")
@@ -62,7 +64,7 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
         try:
             res = sysid.identify(rec.t_s, rec.y_mm, rec.levels, methods=(m,), n_modes=n_modes,
                                  segment_s=sp.get("fdd_segment_s"), f_range_hz=tuple(f_range),
-                                 time_window_s=(t0, t1))[m]
+                                 time_window_s=(t0, t1), noise_std_mm=noise["std_mm"])[m]
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.warning("sysid %s failed: %s", m, exc)
             modal[m] = {"frequencies_hz": [], "damping_ratios": [], "mode_shapes": [], "levels": rec.levels,
