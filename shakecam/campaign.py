@@ -6,6 +6,7 @@ the file and the field, so the command line can print one clear line.
 
 from __future__ import annotations
 
+import logging
 import math
 import re
 from dataclasses import dataclass, field
@@ -16,7 +17,10 @@ import yaml
 
 from .errors import CampaignError
 
+log = logging.getLogger(__name__)
+
 __all__ = [
+    "check_intrinsics_fit_video",
     "CameraConfig",
     "Campaign",
     "TrackedTag",
@@ -38,6 +42,13 @@ KNOWN_TAG_FAMILIES = (
 )
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]+$")
+#: Lens models a camera may declare (intrinsics.distortion_model) -> number of coefficients
+#: (same table as shakecam.geometry.DISTORTION_MODELS, kept here so loading needs no cv2).
+DISTORTION_MODELS = {"pinhole": 5, "fisheye": 4}
+#: A principal point farther than this share of the frame size from the image centre is
+#: worth a warning: real lenses sit within a few percent; more suggests intrinsics
+#: calibrated at another resolution or crop (the error proper needs image_size).
+PRINCIPAL_POINT_WARN_SHARE = 0.15
 _VIDEO_EXTS = {".mp4", ".mov", ".m4v", ".mkv", ".avi"}
 
 
@@ -48,9 +59,11 @@ class CameraConfig:
     name: str
     video: Path
     K: np.ndarray  # (3, 3) intrinsic matrix, px
-    dist: np.ndarray  # (5,) OpenCV order k1 k2 p1 p2 k3
+    dist: np.ndarray  # (5,) OpenCV order k1 k2 p1 p2 k3; fisheye: (4,) k1 k2 k3 k4
     exposure_s: float = 0.0
     rolling_shutter_readout_s: float = 0.0
+    distortion_model: str = "pinhole"  # "pinhole" | "fisheye"
+    image_size: tuple[int, int] | None = None  # (width, height) px the intrinsics hold for, if given
 
 
 @dataclass(frozen=True)
@@ -155,12 +168,24 @@ def _camera(name: str, doc, root: Path, file) -> CameraConfig:
     fy = _num(_require(intr, "fy", file, q), file, q + "fy", positive=True)
     cx = _num(_require(intr, "cx", file, q), file, q + "cx")
     cy = _num(_require(intr, "cy", file, q), file, q + "cy")
-    dist = intr.get("distortion", [0.0] * 5)
+    model = intr.get("distortion_model", "pinhole") or "pinhole"
+    if model not in DISTORTION_MODELS:
+        raise CampaignError(file, q + "distortion_model", f"must be one of {', '.join(DISTORTION_MODELS)}, got {model!r}")
+    n_coef = DISTORTION_MODELS[model]
+    dist = intr.get("distortion", [0.0] * n_coef)
     if dist is None:
-        dist = [0.0] * 5
-    if isinstance(dist, (list, tuple)) and len(dist) in (4, 5):
+        dist = [0.0] * n_coef
+    if model == "pinhole" and isinstance(dist, (list, tuple)) and len(dist) in (4, 5):
         dist = list(dist) + [0.0] * (5 - len(dist))
-    dist = _vec(dist, 5, file, q + "distortion")
+    if model == "fisheye" and isinstance(dist, (list, tuple)) and len(dist) != 4:
+        raise CampaignError(file, q + "distortion", f"a fisheye lens has 4 coefficients (k1 k2 k3 k4), got {len(dist)}")
+    dist = _vec(dist, n_coef, file, q + "distortion")
+    image_size = None
+    if intr.get("image_size") is not None:
+        size = _vec(intr["image_size"], 2, file, q + "image_size")
+        if np.any(size <= 0) or np.any(size != np.round(size)):
+            raise CampaignError(file, q + "image_size", f"expected [width, height] in whole pixels > 0, got {intr['image_size']!r}")
+        image_size = (int(size[0]), int(size[1]))
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     exposure = _num(doc.get("exposure_s", 0.0) or 0.0, file, p + "exposure_s", nonneg=True)
     if exposure > 1.0:
@@ -170,7 +195,43 @@ def _camera(name: str, doc, root: Path, file) -> CameraConfig:
     )
     if readout > 1.0:
         raise CampaignError(file, p + "rolling_shutter_readout_s", f"{readout} s is not a readout time (seconds)")
-    return CameraConfig(name, video, K, dist, exposure, readout)
+    return CameraConfig(name, video, K, dist, exposure, readout, model, image_size)
+
+
+def check_intrinsics_fit_video(campaign: "Campaign", camera: str, width: int, height: int) -> None:
+    """Check a camera's intrinsics against its video's frame size (width x height px).
+
+    Raises CampaignError (naming the camera and both sizes) when the campaign gives
+    the calibration's ``image_size`` and it differs from the video's, and when the
+    principal point (cx, cy) lies outside the frame. A principal point far from the
+    image centre without ``image_size`` is only a warning: it may be right.
+    """
+    cam = campaign.cameras[camera]
+    file = campaign.root / "campaign.yaml"
+    q = f"cameras.{camera}.intrinsics."
+    if cam.image_size is not None and tuple(cam.image_size) != (int(width), int(height)):
+        w0, h0 = cam.image_size
+        raise CampaignError(
+            file, q + "image_size",
+            f"camera {camera}: intrinsics are for {w0}x{h0} px but the video {cam.video.name} is {width}x{height} px "
+            f"(calibrate at the resolution you film, or scale fx fy cx cy)",
+        )
+    cx, cy = float(cam.K[0, 2]), float(cam.K[1, 2])
+    # OpenCV pixel centres: the frame spans -0.5 .. width - 0.5.
+    for name, c, size in (("cx", cx, width), ("cy", cy, height)):
+        if not -0.5 <= c <= size - 0.5:
+            raise CampaignError(
+                file, q + name,
+                f"camera {camera}: {name} = {c:g} px lies outside the video's {width}x{height} px frame "
+                f"(intrinsics of another resolution?)",
+            )
+    off = max(abs(cx - (width - 1) / 2) / width, abs(cy - (height - 1) / 2) / height)
+    if off > PRINCIPAL_POINT_WARN_SHARE:
+        log.warning(
+            "camera %s: principal point (%.1f, %.1f) is %.0f %% of the frame from the centre of the %dx%d video; "
+            "were the intrinsics calibrated at another resolution? (give intrinsics.image_size to check)",
+            camera, cx, cy, 100 * off, width, height,
+        )
 
 
 def load_campaign(path: str | Path) -> Campaign:

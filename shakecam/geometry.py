@@ -7,6 +7,9 @@ Conventions (see docs/architecture.md):
 - Pixels follow OpenCV's convention: the centre of the top-left pixel is (0, 0).
 - "Distorted" pixel coordinates are those of the recorded image; "undistorted" pixel
   coordinates are those of an ideal pinhole camera with the same intrinsic matrix K.
+- Two lens models (``model``): "pinhole", OpenCV's Brown-Conrady k1 k2 p1 p2 k3
+  (the default), and "fisheye", OpenCV's equidistant model k1..k4
+  (``cv2.fisheye``: theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)).
 - Missing values are NaN: a NaN input row gives a NaN output row.
 
 Everything here is pure numpy / OpenCV and vectorised over points.
@@ -27,6 +30,7 @@ from shakecam.errors import CampaignError
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "DISTORTION_MODELS",
     "CameraModel",
     "PoseResult",
     "undistort_points",
@@ -43,6 +47,13 @@ _UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-
 _LM_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
 #: Number of Newton polishing steps after OpenCV's undistortion (see `undistort_points`).
 _UNDISTORT_NEWTON_STEPS = 1
+#: Lens models and their number of distortion coefficients.
+DISTORTION_MODELS = {"pinhole": 5, "fisheye": 4}
+#: Newton steps on theta after cv2.fisheye.undistortPoints (its own iteration stops at
+#: ~1e-8 rad and does not flag non-converged points); 1-D Newton converges in 2-3.
+_FISHEYE_NEWTON_STEPS = 4
+#: Gauss-Newton iterations of the fisheye pose refinement (OpenCV has no fisheye LM refine).
+_FISHEYE_REFINE_ITERATIONS = 30
 
 
 def _as_matrix(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -53,8 +64,24 @@ def _as_matrix(value: Any, shape: tuple[int, ...], name: str) -> np.ndarray:
     return arr
 
 
-def _as_dist(dist: Any) -> np.ndarray:
-    """Distortion coefficients as a float64 (5,) array (k1, k2, p1, p2, k3); None means none."""
+def _as_model(model: Any) -> str:
+    """The lens model name, checked against `DISTORTION_MODELS`."""
+    if model not in DISTORTION_MODELS:
+        raise ValueError(f"model: expected one of {', '.join(DISTORTION_MODELS)}, got {model!r}")
+    return str(model)
+
+
+def _as_dist(dist: Any, model: str = "pinhole") -> np.ndarray:
+    """Distortion coefficients: pinhole (5,) (k1, k2, p1, p2, k3), fisheye (4,) (k1..k4); None means none."""
+    if model == "fisheye":
+        if dist is None:
+            return np.zeros(4)
+        arr = np.asarray(dist, dtype=np.float64).ravel()
+        if arr.size != 4:
+            raise ValueError(f"dist: expected 4 fisheye coefficients (k1, k2, k3, k4), got {arr.size}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("dist: coefficients must be finite")
+        return arr
     if dist is None:
         return np.zeros(5)
     arr = np.asarray(dist, dtype=np.float64).ravel()
@@ -79,28 +106,32 @@ def _as_points(value: Any, ncols: int, name: str) -> np.ndarray:
 
 @dataclass
 class CameraModel:
-    """A calibrated, posed pinhole camera with Brown-Conrady distortion.
+    """A calibrated, posed camera: pinhole with Brown-Conrady distortion, or fisheye.
 
     Parameters
     ----------
     K : ndarray, shape (3, 3)
         Intrinsic matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]], pixels.
-    dist : ndarray, shape (5,)
-        OpenCV distortion coefficients (k1, k2, p1, p2, k3), dimensionless.
+    dist : ndarray, shape (5,) or (4,)
+        OpenCV distortion coefficients: pinhole (k1, k2, p1, p2, k3), fisheye (k1, k2, k3, k4).
     R : ndarray, shape (3, 3)
         Rotation world -> camera.
     t : ndarray, shape (3,)
         Translation world -> camera, mm: ``x_cam_mm = R @ x_world_mm + t``.
+    model : str
+        "pinhole" (default) or "fisheye" (`DISTORTION_MODELS`).
     """
 
     K: np.ndarray
     dist: np.ndarray
     R: np.ndarray
     t: np.ndarray
+    model: str = "pinhole"
 
     def __post_init__(self) -> None:
+        self.model = _as_model(self.model)
         self.K = _as_matrix(self.K, (3, 3), "K")
-        self.dist = _as_dist(self.dist)
+        self.dist = _as_dist(self.dist, self.model)
         self.R = _as_matrix(self.R, (3, 3), "R")
         self.t = _as_matrix(np.asarray(self.t, dtype=np.float64).ravel(), (3,), "t")
         for name in ("K", "R", "t"):
@@ -119,10 +150,10 @@ class CameraModel:
         return cv2.Rodrigues(self.R)[0].ravel()
 
     @classmethod
-    def from_rvec_tvec(cls, K: Any, dist: Any, rvec: Any, tvec: Any) -> "CameraModel":
+    def from_rvec_tvec(cls, K: Any, dist: Any, rvec: Any, tvec: Any, model: str = "pinhole") -> "CameraModel":
         """Build from an OpenCV rotation vector (3,) rad and translation vector (3,) mm."""
         R = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64).reshape(3, 1))[0]
-        return cls(K=K, dist=dist, R=R, t=np.asarray(tvec, dtype=np.float64).ravel())
+        return cls(K=K, dist=dist, R=R, t=np.asarray(tvec, dtype=np.float64).ravel(), model=model)
 
     def projection_matrix(self) -> np.ndarray:
         """Projection matrix ``K [R | t]``, shape (3, 4), for undistorted pixel coordinates."""
@@ -133,13 +164,20 @@ class CameraModel:
         return -self.R.T @ self.t
 
     def to_json_dict(self) -> dict[str, Any]:
-        """Plain lists for JSON: {"K": 3x3, "dist": 5, "R": 3x3, "t": 3} (mm, px)."""
-        return {
+        """Plain lists for JSON: {"K": 3x3, "dist": 5, "R": 3x3, "t": 3} (mm, px).
+
+        A fisheye camera adds "model": "fisheye" (and its 4 coefficients); a pinhole
+        camera writes no "model" key, so poses.json of pinhole campaigns is unchanged.
+        """
+        out = {
             "K": self.K.tolist(),
             "dist": self.dist.tolist(),
             "R": self.R.tolist(),
             "t": self.t.tolist(),
         }
+        if self.model != "pinhole":
+            out["model"] = self.model
+        return out
 
     @classmethod
     def from_json_dict(
@@ -150,7 +188,8 @@ class CameraModel:
         Parameters
         ----------
         data : dict
-            Mapping with keys "K" (3x3), "dist" (5), "R" (3x3), "t" (3).
+            Mapping with keys "K" (3x3), "dist" (5, or 4 for a fisheye), "R" (3x3), "t" (3),
+            and optionally "model" ("pinhole" when absent).
         file : str or Path, optional
             The file the dict came from; when given, bad input raises
             `CampaignError(file, field, problem)` instead of ValueError.
@@ -169,6 +208,8 @@ class CameraModel:
                     raise CampaignError(file, f"{field_prefix}{key}", "missing")
                 raise ValueError(f"{field_prefix}{key}: missing")
             values[key] = data[key]
+        if "model" in data:
+            values["model"] = data["model"]
         try:
             return cls(**values)
         except (ValueError, TypeError) as exc:
@@ -232,12 +273,48 @@ def _distort_jacobian(xy: np.ndarray, dist: np.ndarray) -> np.ndarray:
     return jac
 
 
-def undistort_points(uv_px: Any, K: Any, dist: Any) -> np.ndarray:
+def _fisheye_theta_d(theta: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV's fisheye radial map theta -> theta_d and its derivative (same shapes)."""
+    k1, k2, k3, k4 = dist
+    t2 = theta * theta
+    theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+    deriv = 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
+    return theta_d, deriv
+
+
+def _undistort_fisheye(uv: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """Fisheye branch of `undistort_points` on finite rows (N, 2) -> (N, 2) undistorted px.
+
+    cv2.fisheye.undistortPoints for the start, then Newton on the radial map
+    theta_d(theta) = |distorted normalised point|; rays at >= 90 deg from the axis
+    (no pinhole image) and points where the map is not invertible give NaN.
+    """
+    xy0 = cv2.fisheye.undistortPoints(uv.reshape(-1, 1, 2), K, dist.reshape(4, 1)).reshape(-1, 2)
+    Kinv = np.linalg.inv(K)
+    target = (np.column_stack([uv, np.ones(len(uv))]) @ Kinv.T)[:, :2]  # distorted normalised
+    rd = np.hypot(target[:, 0], target[:, 1])
+    theta = np.arctan(np.hypot(xy0[:, 0], xy0[:, 1]))
+    theta = np.where(np.isfinite(theta), theta, rd)
+    for _ in range(_FISHEYE_NEWTON_STEPS):
+        f, deriv = _fisheye_theta_d(theta, dist)
+        theta = theta - (f - rd) / np.where(deriv > 0, deriv, 1.0)
+    f, deriv = _fisheye_theta_d(theta, dist)
+    bad = (deriv <= 0) | (theta >= 0.5 * np.pi) | (theta < 0) | (np.abs(f - rd) > 1e-9 * np.maximum(rd, 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(rd > 1e-15, np.tan(theta) / rd, 1.0)
+    xy = target * scale[:, None]
+    xy[bad] = np.nan
+    hom = np.column_stack([xy, np.ones(len(xy))]) @ K.T
+    return hom[:, :2]
+
+
+def undistort_points(uv_px: Any, K: Any, dist: Any, model: str = "pinhole") -> np.ndarray:
     """Undistorted pixel coordinates of recorded (distorted) image points.
 
-    OpenCV's iterative undistortion run to convergence, then polished by a few Newton
-    steps on the exact distortion model, so the result reprojects (with
-    distortion) onto the input to ~1e-9 px for realistic lenses.
+    Pinhole: OpenCV's iterative undistortion run to convergence, then polished by a
+    few Newton steps on the exact distortion model, so the result reprojects (with
+    distortion) onto the input to ~1e-9 px for realistic lenses. Fisheye:
+    cv2.fisheye.undistortPoints polished by Newton steps on the radial map.
 
     Parameters
     ----------
@@ -245,23 +322,30 @@ def undistort_points(uv_px: Any, K: Any, dist: Any) -> np.ndarray:
         Distorted pixel coordinates (OpenCV convention), px. NaN rows allowed.
     K : array_like, shape (3, 3)
         Intrinsic matrix, px.
-    dist : array_like, shape (5,)
-        Distortion coefficients (k1, k2, p1, p2, k3).
+    dist : array_like, shape (5,) or (4,)
+        Distortion coefficients: pinhole (k1, k2, p1, p2, k3), fisheye (k1, k2, k3, k4).
+    model : str
+        "pinhole" or "fisheye".
 
     Returns
     -------
     ndarray, shape (N, 2)
-        Undistorted pixel coordinates with the same K, px; NaN where the input was NaN.
+        Undistorted pixel coordinates with the same K, px; NaN where the input was NaN
+        (and, fisheye, where the ray is >= 90 deg off the axis: no pinhole image).
     """
     uv = _as_points(uv_px, 2, "uv_px")
     K = _as_matrix(K, (3, 3), "K")
-    dist = _as_dist(dist)
+    model = _as_model(model)
+    dist = _as_dist(dist, model)
     out = np.full(uv.shape, np.nan)
     ok = np.all(np.isfinite(uv), axis=1)
     if not np.any(ok):
         return out
     if not np.any(dist):
         out[ok] = uv[ok]
+        return out
+    if model == "fisheye":
+        out[ok] = _undistort_fisheye(uv[ok], K, dist)
         return out
     src = uv[ok].reshape(-1, 1, 2)
     # Normalised undistorted coordinates (no P), then Newton on the forward model.
@@ -300,11 +384,49 @@ def project_points(xyz_mm: Any, camera: CameraModel) -> np.ndarray:
     out = np.full((xyz.shape[0], 2), np.nan)
     ok = np.all(np.isfinite(xyz), axis=1)
     if np.any(ok):
-        uv, _ = cv2.projectPoints(
-            xyz[ok].reshape(-1, 1, 3), camera.rvec, camera.t, camera.K, camera.dist
-        )
-        out[ok] = uv.reshape(-1, 2)
+        uv = _project(xyz[ok], camera.rvec, camera.t, camera.K, camera.dist, camera.model)
+        out[ok] = uv
     return out
+
+
+def _project(obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, K: np.ndarray, dist: np.ndarray,
+             model: str) -> np.ndarray:
+    """cv2.projectPoints or cv2.fisheye.projectPoints of finite points (N, 3) -> (N, 2) px."""
+    if model == "fisheye":
+        # cv2.fisheye wants (N, 1, 3) float64 points and (3, 1) vectors; the skew enters as alpha.
+        uv, _ = cv2.fisheye.projectPoints(
+            obj.reshape(-1, 1, 3), np.asarray(rvec, np.float64).reshape(3, 1),
+            np.asarray(tvec, np.float64).reshape(3, 1), K, dist.reshape(4, 1), alpha=K[0, 1] / K[0, 0]
+        )
+        return uv.reshape(-1, 2)
+    uv, _ = cv2.projectPoints(obj.reshape(-1, 1, 3), rvec, tvec, K, dist)
+    return uv.reshape(-1, 2)
+
+
+def _refine_pose_fisheye(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray,
+                         rvec: np.ndarray, tvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Newton on the fisheye reprojection error (distorted px) over (rvec, tvec).
+
+    The counterpart of cv2.solvePnPRefineLM, which only knows the pinhole model;
+    cv2.fisheye.projectPoints' Jacobian has om in columns 8:11 and T in 11:14.
+    """
+    rv = np.asarray(rvec, np.float64).reshape(3, 1).copy()
+    tv = np.asarray(tvec, np.float64).reshape(3, 1).copy()
+    D = dist.reshape(4, 1)
+    alpha = K[0, 1] / K[0, 0]
+    prev = np.inf
+    for _ in range(_FISHEYE_REFINE_ITERATIONS):
+        uv, jac = cv2.fisheye.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, D, alpha=alpha)
+        r = (uv.reshape(-1, 2) - img).ravel()
+        J = jac[:, 8:14]
+        cost = float(r @ r)
+        step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+        rv += step[:3, None]
+        tv += step[3:, None]
+        if not np.all(np.isfinite(step)) or abs(prev - cost) <= 1e-14 * max(cost, 1e-300):
+            break
+        prev = cost
+    return rv, tv
 
 
 def _check_non_collinear(xyz: np.ndarray, rel_tol: float = 1e-6) -> None:
@@ -324,6 +446,7 @@ def solve_pose(
     K: Any,
     dist: Any,
     ransac_threshold_px: float = 4.0,
+    model: str = "pinhole",
 ) -> PoseResult:
     """Camera pose from known world points and their recorded image positions.
 
@@ -340,10 +463,13 @@ def solve_pose(
         Their positions in the recorded (distorted) image, OpenCV pixel convention.
     K : array_like, shape (3, 3)
         Intrinsic matrix, px.
-    dist : array_like, shape (5,)
-        Distortion coefficients.
+    dist : array_like, shape (5,) or (4,)
+        Distortion coefficients (of ``model``).
     ransac_threshold_px : float
         Reprojection error above which a point is an outlier, px.
+    model : str
+        "pinhole" or "fisheye". A fisheye pose starts from SQPNP on the undistorted
+        (ideal pinhole) pixels and is refined by Gauss-Newton on the recorded pixels.
 
     Returns
     -------
@@ -361,25 +487,34 @@ def solve_pose(
             f"solve_pose: {xyz.shape[0]} world points but {uv.shape[0]} image points"
         )
     K = _as_matrix(K, (3, 3), "K")
-    dist = _as_dist(dist)
+    model = _as_model(model)
+    dist = _as_dist(dist, model)
     if not ransac_threshold_px > 0:
         raise ValueError("ransac_threshold_px: must be > 0")
     ok = np.all(np.isfinite(xyz), axis=1) & np.all(np.isfinite(uv), axis=1)
+    if model == "fisheye":
+        # The initial pose works on ideal pinhole pixels (rays >= 90 deg off the axis have none).
+        uv_init = undistort_points(uv, K, dist, "fisheye")
+        ok &= np.all(np.isfinite(uv_init), axis=1)
     n_ok = int(ok.sum())
     if n_ok < 4:
         raise ValueError(f"solve_pose: need >= 4 points with finite coordinates, got {n_ok}")
     obj = xyz[ok]
     img = uv[ok]
     _check_non_collinear(obj)
+    if model == "fisheye":
+        img_init, dist_init = uv_init[ok], np.zeros(5)
+    else:
+        img_init, dist_init = img, dist
 
     rvec = tvec = None
     if n_ok > 4:
         try:
             found, rvec, tvec, inl = cv2.solvePnPRansac(
                 obj.reshape(-1, 1, 3),
-                img.reshape(-1, 1, 2),
+                img_init.reshape(-1, 1, 2),
                 K,
-                dist,
+                dist_init,
                 iterationsCount=500,
                 reprojectionError=float(ransac_threshold_px),
                 confidence=0.999,
@@ -392,14 +527,26 @@ def solve_pose(
             rvec = tvec = None
     if rvec is None:
         found, rvec, tvec = cv2.solvePnP(
-            obj.reshape(-1, 1, 3), img.reshape(-1, 1, 2), K, dist, flags=cv2.SOLVEPNP_SQPNP
+            obj.reshape(-1, 1, 3), img_init.reshape(-1, 1, 2), K, dist_init, flags=cv2.SOLVEPNP_SQPNP
         )
         if not found:
             raise ValueError("solve_pose: no pose found (SQPNP failed)")
 
     def residuals(rv: np.ndarray, tv: np.ndarray) -> np.ndarray:
-        proj, _ = cv2.projectPoints(obj.reshape(-1, 1, 3), rv, tv, K, dist)
-        return np.linalg.norm(proj.reshape(-1, 2) - img, axis=1)
+        return np.linalg.norm(_project(obj, rv, tv, K, dist, model) - img, axis=1)
+
+    def refine(rv: np.ndarray, tv: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if model == "fisheye":
+            return _refine_pose_fisheye(obj[use], img[use], K, dist, rv, tv)
+        return cv2.solvePnPRefineLM(
+            obj[use].reshape(-1, 1, 3),
+            img[use].reshape(-1, 1, 2),
+            K,
+            dist,
+            rv.copy(),
+            tv.copy(),
+            criteria=_LM_CRITERIA,
+        )
 
     inl_mask = residuals(rvec, tvec) <= ransac_threshold_px
     if inl_mask.sum() < 4:
@@ -410,15 +557,7 @@ def solve_pose(
             n_ok,
         )
     for _ in range(5):
-        rvec, tvec = cv2.solvePnPRefineLM(
-            obj[inl_mask].reshape(-1, 1, 3),
-            img[inl_mask].reshape(-1, 1, 2),
-            K,
-            dist,
-            rvec.copy(),
-            tvec.copy(),
-            criteria=_LM_CRITERIA,
-        )
+        rvec, tvec = refine(rvec, tvec, inl_mask)
         res = residuals(rvec, tvec)
         new_mask = res <= ransac_threshold_px
         if new_mask.sum() < 4 or np.array_equal(new_mask, inl_mask):
@@ -431,7 +570,7 @@ def solve_pose(
     inliers = np.zeros(xyz.shape[0], dtype=bool)
     inliers[np.flatnonzero(ok)[inl_mask]] = True
     rms = float(np.sqrt(np.mean(res[inl_mask] ** 2)))
-    camera = CameraModel.from_rvec_tvec(K, dist, rvec, tvec)
+    camera = CameraModel.from_rvec_tvec(K, dist, rvec, tvec, model)
     n_out = int(n_ok - inl_mask.sum())
     if n_out:
         logger.info("solve_pose: %d of %d points rejected as outliers", n_out, n_ok)
@@ -473,7 +612,7 @@ def ray_plane_intersection(
     if not np.isfinite(norm) or norm == 0:
         raise ValueError("plane_normal: must be a finite, non-zero vector")
     n = n / norm
-    und = undistort_points(uv_px, camera.K, camera.dist)
+    und = undistort_points(uv_px, camera.K, camera.dist, camera.model)
     hom = np.column_stack([und, np.ones(und.shape[0])])
     d_cam = hom @ np.linalg.inv(camera.K).T  # (N, 3) ray directions, camera frame
     d_world = d_cam @ camera.R  # R^T d for each row
@@ -544,7 +683,7 @@ def triangulate_dlt(
     seen = np.zeros((V, N), dtype=bool)
     und_views = np.full((V, N, 2), np.nan)
     for v, cam in enumerate(cameras):
-        und = undistort_points(uv[v], cam.K, cam.dist)
+        und = undistort_points(uv[v], cam.K, cam.dist, cam.model)
         und_views[v] = und
         ok = np.all(np.isfinite(und), axis=1)
         seen[v] = ok

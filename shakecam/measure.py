@@ -47,11 +47,11 @@ class PoseFit:
 
 
 def fit_pose(det: pd.DataFrame, in_rest: np.ndarray, reference_tags: dict[int, np.ndarray], K, dist,
-             *, camera_name: str = "?") -> PoseFit:
+             *, camera_name: str = "?", model: str = "pinhole") -> PoseFit:
     """Solve one camera's pose from the median image position of each reference tag at rest.
 
     det: detections of one camera (tag_id, u, v, frame); in_rest: (len(det),) bool, the rows
-    whose time lies in the rest window.
+    whose time lies in the rest window. model: the lens model of ``dist`` ("pinhole" | "fisheye").
     """
     rest = det[in_rest & det["tag_id"].isin(list(reference_tags)).to_numpy()]
     med = rest.groupby("tag_id")[["u", "v"]].median()
@@ -63,7 +63,7 @@ def fit_pose(det: pd.DataFrame, in_rest: np.ndarray, reference_tags: dict[int, n
         )
     world = np.array([reference_tags[i] for i in ids], dtype=float)
     uv = med.to_numpy(float)
-    res = solve_pose(world, uv, K, dist)
+    res = solve_pose(world, uv, K, dist, model=model)
     residuals = {i: float(r) for i, r in zip(ids, np.asarray(res.residuals_px))}
     return PoseFit(res.camera, float(res.rms_px), residuals, len(ids), int(rest["frame"].nunique()))
 

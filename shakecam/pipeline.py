@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from . import clocks
-from .campaign import Campaign, load_campaign
+from .campaign import Campaign, check_intrinsics_fit_video, load_campaign
 from .errors import CampaignError
 from .geometry import CameraModel
 from .io import read_json, read_parquet, sha256_file, write_json, write_parquet
@@ -86,6 +86,7 @@ def validate_inputs(campaign_dir: str | Path) -> Campaign:
             raise CampaignError(cam.video, "video", f"only {info.n_frames} frames")
         if campaign.sync_method == "audio" and not info.has_audio:
             raise CampaignError(cam.video, "audio", f"camera {name} has no audio track but sync.method is audio")
+        check_intrinsics_fit_video(campaign, name, info.width, info.height)  # issue 22: size / cx cy
     return campaign
 
 
@@ -181,7 +182,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             s = sync_now[name]
             rest = _rest_mask(dets[name], s["offset_s"], s["drift_ppm"], campaign.rest_window_s)
             try:
-                out[name] = fit_pose(dets[name], rest, campaign.reference_tags, cam.K, cam.dist, camera_name=name)
+                out[name] = fit_pose(dets[name], rest, campaign.reference_tags, cam.K, cam.dist, camera_name=name,
+                                     model=cam.distortion_model)
             except ValueError as exc:
                 raise CampaignError(campaign.root / "campaign.yaml", "rest_window_s", str(exc)) from None
         return out
