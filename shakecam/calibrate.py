@@ -7,8 +7,7 @@ checkerboard for 10-60 s, moving and tilting it across the whole image. Then
 1. decodes the clip (every frame, or every k-th for long clips, at most
    :data:`MAX_CANDIDATE_FRAMES` frames) and detects the board's corners
    (``CharucoDetector.detectBoard`` + ``matchImagePoints``; or
-   ``findChessboardCornersSB``, falling back to ``findChessboardCorners`` +
-   ``cornerSubPix``);
+   ``findChessboardCorners`` + ``cornerSubPix``);
 2. drops blurred views: :func:`sharpness` (the smallest, over four directions, of
    the ratio of second- to first-derivative energy on the board, ~ 1 / blur^2)
    must reach :data:`SHARPNESS_KEEP_SHARE` of the clip's sharp views;
@@ -93,8 +92,18 @@ COVERAGE_GRID = 64
 #: Termination of the calibration's Levenberg-Marquardt (OpenCV's default stops at 30
 #: iterations, before the distortion terms settle on wide lenses).
 _CALIB_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
-#: Sub-pixel refinement of classic chessboard corners.
+#: Sub-pixel refinement of chessboard corners: cornerSubPix's half-window as a share of
+#: the smallest square edge seen, and its cap. Measured on the simulated 640x480
+#: clips (sharp views, corner RMS vs truth): share 0.25 -> 0.15 / 0.21 px (action /
+#: fisheye lens), 0.33 -> 0.12 / 0.16, 0.5 -> 0.10 / 0.14.
+SUBPIX_WINDOW_SHARE = 0.5
+SUBPIX_WINDOW_MAX_PX = 15
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-4)
+#: Classic chessboard detection (+ cornerSubPix). Not findChessboardCornersSB: on the same
+#: clips it took 0.6 s a frame (20x longer) and put corners of strongly tilted boards
+#: with ~12 px squares 0.25-0.3 px off (cornerSubPix: 0.10), which biased the action
+#: camera's focal length by +0.25 %.
+_CHESSBOARD_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
 
 
 # --------------------------------------------------------------------------- boards
@@ -244,17 +253,14 @@ class _Detector:
             obj, img = self._cv_board.matchImagePoints(corners, ids)
             return np.asarray(obj, np.float64).reshape(-1, 3), np.asarray(img, np.float64).reshape(-1, 2)
         size = (self.board.cols, self.board.rows)
-        found, corners = cv2.findChessboardCornersSB(gray, size, flags=cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY)
+        found, corners = cv2.findChessboardCorners(gray, size, flags=_CHESSBOARD_FLAGS)
         if not found:
-            flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
-            found, corners = cv2.findChessboardCorners(gray, size, flags=flags)
-            if not found:
-                return None
-            # Window ~ a third of the smallest square seen (the classic detector's corners are pixel-level).
-            c = corners.reshape(self.board.rows, self.board.cols, 2)
-            edge = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(), np.linalg.norm(np.diff(c, axis=1), axis=2).min())
-            win = int(np.clip(edge / 3.0, 2, 11))
-            corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), _SUBPIX_CRITERIA)
+            return None
+        # The window (half-size) follows the smallest square seen: the detector's corners are pixel-level.
+        c = corners.reshape(self.board.rows, self.board.cols, 2)
+        edge = min(np.linalg.norm(np.diff(c, axis=0), axis=2).min(), np.linalg.norm(np.diff(c, axis=1), axis=2).min())
+        win = int(np.clip(SUBPIX_WINDOW_SHARE * edge, 2, SUBPIX_WINDOW_MAX_PX))
+        corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), _SUBPIX_CRITERIA)
         return self._all_corners.copy(), np.asarray(corners, np.float64).reshape(-1, 2)
 
 

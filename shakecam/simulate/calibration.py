@@ -414,8 +414,17 @@ class _ClipRenderer:
         return out
 
 
-def _render_clip(clip: CalibrationClip, out_path: Path, seed: int, progress: bool) -> pd.DataFrame:
-    """Render and encode one clip; the board poses at mid-exposure as a table."""
+def _pose_table(clip: CalibrationClip, path) -> pd.DataFrame:
+    """The board pose (board -> camera) at every frame's mid-exposure."""
+    rows = []
+    for k in range(clip.n_frames):
+        R, t = path(k / float(clip.fps) + 0.5 * clip.exposure_s)
+        rows.append((clip.name, k, *cv2.Rodrigues(R)[0].ravel(), *t))
+    return pd.DataFrame(rows, columns=["clip", "frame", "rvec_x", "rvec_y", "rvec_z", "tvec_x_mm", "tvec_y_mm", "tvec_z_mm"])
+
+
+def _render_clip(clip: CalibrationClip, out_path: Path, seed: int, progress: bool) -> None:
+    """Render and encode one clip."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()
@@ -425,7 +434,6 @@ def _render_clip(clip: CalibrationClip, out_path: Path, seed: int, progress: boo
     n_audio = int(round(clip.n_frames / float(clip.fps) * 48000))
     audio = np.zeros(n_audio, np.float32)
     luma = np.empty((clip.height_px, clip.width_px), np.uint8)
-    rows = []
     with atomic_path(out_path, suffix=".mp4") as tmp:
         with CameraVideoWriter(tmp, clip.width_px, clip.height_px, clip.fps, audio) as w:
             for k in tqdm(range(clip.n_frames), desc=clip.name, disable=not progress, mininterval=1.0):
@@ -433,12 +441,8 @@ def _render_clip(clip: CalibrationClip, out_path: Path, seed: int, progress: boo
                 rng = np.random.default_rng(np.random.SeedSequence([seed, 13, _clip_key(clip.name), k]))
                 CameraRenderer.sensor(sensor_self, rad, rng, out=luma)
                 w.write(luma)
-                R, t = path(k / float(clip.fps) + 0.5 * clip.exposure_s)
-                rv = cv2.Rodrigues(R)[0].ravel()
-                rows.append((clip.name, k, *rv, *t))
         os.chmod(tmp, 0o644)
     log.info("%s: %d frames in %.1f s", clip.name, clip.n_frames, time.perf_counter() - t_start)
-    return pd.DataFrame(rows, columns=["clip", "frame", "rvec_x", "rvec_y", "rvec_z", "tvec_x_mm", "tvec_y_mm", "tvec_z_mm"])
 
 
 def simulate_calibration(out_dir, seed: int = 0, preset: str = "test", clips: list[str] | None = None,
@@ -454,28 +458,30 @@ def simulate_calibration(out_dir, seed: int = 0, preset: str = "test", clips: li
     preset : str
         "test" (small, fast) or "bench".
     clips : list of str or None
-        Names (e.g. "phone-charuco") to render; None: all.
+        Names (e.g. "phone-charuco") of the videos to render; None: all. The truth
+        always covers every clip of the preset (it costs nothing to compute).
     progress : bool
         tqdm bar per clip.
     """
     cv2.setNumThreads(1)  # identical bytes on reruns; the clips are small
     out = Path(out_dir)
     (out / "videos").mkdir(parents=True, exist_ok=True)
-    todo = calibration_clips(preset)
+    every = calibration_clips(preset)
+    todo = every
     if clips is not None:
-        known = {c.name for c in todo}
+        known = {c.name for c in every}
         unknown = set(clips) - known
         if unknown:
             raise ValueError(f"unknown clips {sorted(unknown)}; known: {sorted(known)}")
-        todo = [c for c in todo if c.name in clips]
-    tables = []
+        todo = [c for c in every if c.name in clips]
     for clip in todo:
-        tables.append(_render_clip(clip, out / "videos" / f"{clip.name}.mp4", seed, progress))
+        _render_clip(clip, out / "videos" / f"{clip.name}.mp4", seed, progress)
     write_json({c.name: {"model": c.lens.model, "K": c.K, "dist": c.dist, "width": c.width_px, "height": c.height_px}
-                for c in todo}, out / "truth" / "cameras.json")
+                for c in every}, out / "truth" / "cameras.json")
     write_json({c.name: {"lens": c.lens.name, "board": c.board.describe(), "fps": float(c.fps), "n_frames": c.n_frames,
                          "exposure_s": c.exposure_s, "hold_s": c.hold_s, "move_s": c.move_s, "supersample": c.supersample,
                          "seed": seed, "preset": preset}
-                for c in todo}, out / "truth" / "clips.json")
-    write_parquet(pd.concat(tables, ignore_index=True), out / "truth" / "board_poses.parquet")
+                for c in every}, out / "truth" / "clips.json")
+    write_parquet(pd.concat([_pose_table(c, board_pose(c, seed)) for c in every], ignore_index=True),
+                  out / "truth" / "board_poses.parquet")
     return out
