@@ -37,13 +37,67 @@ def _runner(args):
 
 
 def cmd_simulate(args) -> int:
+    from shakecam.simulate.calibration import SCENARIO_NAME as CALIBRATION_SCENARIO
+
+    if args.scenario == CALIBRATION_SCENARIO:  # calibration clips (issue 22): no campaign, no flow
+        from shakecam.simulate.calibration import simulate_calibration
+
+        out = simulate_calibration(args.out, seed=args.seed, progress=not args.no_progress)
+        print(f"calibration clips written to {out}")
+        return 0
+
     from flows.campaign import simulate_flow
     from shakecam.simulate import SCENARIOS
 
     if args.scenario not in SCENARIOS:
-        raise _usage(f"unknown scenario {args.scenario!r}; known: {', '.join(sorted(SCENARIOS))}")
+        raise _usage(f"unknown scenario {args.scenario!r}; known: {', '.join(sorted([*SCENARIOS, CALIBRATION_SCENARIO]))}")
     out = simulate_flow(args.scenario, str(args.out), args.seed, not args.no_progress)
     print(f"campaign written to {out}")
+    return 0
+
+
+def _size_pair(text: str, option: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise _usage(f"{option}: expected COLSxROWS (e.g. 7x5), got {text!r}") from None
+    return a, b
+
+
+def cmd_calibrate(args) -> int:
+    """Calibrate a camera from a board clip (shakecam.calibrate); no Prefect, no torch."""
+    from shakecam.calibrate import BoardSpec, calibrate_video, intrinsics_yaml_text, write_intrinsics_yaml, write_into_campaign
+
+    if args.campaign is not None and args.camera is None:
+        raise _usage("--campaign needs --camera NAME (the camera block to write into)")
+    square = args.square_mm if args.square_mm is not None else (30.0 if args.board == "charuco" else 25.0)
+    try:
+        if args.board == "charuco":
+            cols, rows = _size_pair(args.squares, "--squares")
+            board = BoardSpec("charuco", cols, rows, square, args.marker_mm, args.dictionary)
+        else:
+            cols, rows = _size_pair(args.inner, "--inner")
+            board = BoardSpec("checkerboard", cols, rows, square)
+    except ValueError as exc:
+        raise _usage(str(exc)) from None
+    result = calibrate_video(args.video, board, args.model, max_views=args.max_views, progress=not args.no_progress)
+    source = Path(args.video).name
+    if args.out is not None:
+        write_intrinsics_yaml(result, args.out, source)
+    if args.campaign is not None:
+        write_into_campaign(result, args.campaign, args.camera, source)
+    if args.out is None and args.campaign is None:
+        print(intrinsics_yaml_text(result, source), end="")
+    for w in result.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    std = result.std
+    print(f"{source}: {result.model}, {result.image_size[0]}x{result.image_size[1]} px, fx {result.fx:.2f} "
+          f"(+-{std['fx']:.2f}) fy {result.fy:.2f} cx {result.cx:.2f} (+-{std['cx']:.2f}) cy {result.cy:.2f} "
+          f"(+-{std['cy']:.2f}), RMS {result.rms_px:.3f} px, board coverage {100 * result.coverage:.0f} %, "
+          f"{len(result.frames_used)} views", file=sys.stderr)
+    for dest in (args.out, args.campaign):
+        if dest is not None:
+            print(f"written to {dest}", file=sys.stderr)
     return 0
 
 
@@ -149,6 +203,23 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_simulate)
+
+    s = sub.add_parser("calibrate", help="camera intrinsics from a clip of a ChArUco board or checkerboard")
+    s.add_argument("video", type=Path)
+    s.add_argument("--board", choices=("charuco", "checkerboard"), required=True)
+    s.add_argument("--squares", default="7x5", help="ChArUco: squares across x down (default 7x5)")
+    s.add_argument("--inner", default="9x6", help="checkerboard: inner corners across x down (default 9x6)")
+    s.add_argument("--square-mm", type=float, default=None, help="square edge, mm (default 30 ChArUco, 25 checkerboard)")
+    s.add_argument("--marker-mm", type=float, default=22.0, help="ChArUco: marker edge, mm (default 22)")
+    s.add_argument("--dictionary", default="DICT_5X5_100", help="ChArUco: OpenCV dictionary (default DICT_5X5_100)")
+    s.add_argument("--model", choices=("pinhole", "fisheye"), default="pinhole",
+                   help="pinhole: k1 k2 p1 p2 k3; fisheye: k1..k4 (OpenCV's fisheye model)")
+    s.add_argument("--max-views", type=int, default=40, help="cap on the board views calibrated (default 40)")
+    s.add_argument("--out", type=Path, default=None, help="write intrinsics.yaml here")
+    s.add_argument("--campaign", type=Path, default=None, help="write into this campaign.yaml (folder or file)")
+    s.add_argument("--camera", default=None, help="with --campaign: the camera whose intrinsics to replace")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("validate", help="check a campaign folder against the contract")
     s.add_argument("campaign", type=Path)

@@ -291,21 +291,23 @@ def sharpness(gray: np.ndarray, image_px: np.ndarray) -> float:
     sel = mask.astype(bool)
     if sel.sum() < 64:
         return float("nan")
-    gx = cv2.Sobel(roi, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(roi, cv2.CV_32F, 0, 1, ksize=3)
-    gxx = cv2.Sobel(roi, cv2.CV_32F, 2, 0, ksize=3)
-    gyy = cv2.Sobel(roi, cv2.CV_32F, 0, 2, ksize=3)
-    gxy = cv2.Sobel(roi, cv2.CV_32F, 1, 1, ksize=3)
-    gx, gy, gxx, gyy, gxy = (a[sel].astype(np.float64) for a in (gx, gy, gxx, gyy, gxy))
+    d = {}
+    for name, (ox, oy) in {"x": (1, 0), "y": (0, 1), "xx": (2, 0), "yy": (0, 2), "xy": (1, 1)}.items():
+        d[name] = cv2.Sobel(roi, cv2.CV_32F, ox, oy, ksize=3)[sel].astype(np.float64)
+    # Energies along direction (c, s) are quadratic forms in these sums: no per-direction pass.
+    # (elementwise sums, not BLAS dot: a threaded ddot on a busy machine took 10 ms a call)
+    S = {a + "," + b: float(np.sum(d[a] * d[b])) for a, b in (("x", "x"), ("x", "y"), ("y", "y"), ("xx", "xx"), ("yy", "yy"),
+                                                        ("xy", "xy"), ("xx", "yy"), ("xx", "xy"), ("yy", "xy"))}
     ratios = []
     for ang in (0.0, 0.25 * np.pi, 0.5 * np.pi, 0.75 * np.pi):
-        c, s = np.cos(ang), np.sin(ang)
-        first = c * gx + s * gy
-        second = c * c * gxx + 2 * c * s * gxy + s * s * gyy
-        e1 = float(first @ first)
+        c, s_ = np.cos(ang), np.sin(ang)
+        e1 = c * c * S["x,x"] + 2 * c * s_ * S["x,y"] + s_ * s_ * S["y,y"]
+        a, b, e = c * c, 2 * c * s_, s_ * s_  # second = a gxx + b gxy + e gyy
+        e2 = (a * a * S["xx,xx"] + b * b * S["xy,xy"] + e * e * S["yy,yy"]
+              + 2 * a * b * S["xx,xy"] + 2 * a * e * S["xx,yy"] + 2 * b * e * S["yy,xy"])
         if e1 <= 0:
             return float("nan")
-        ratios.append(float(second @ second) / e1)
+        ratios.append(e2 / e1)
     return min(ratios)
 
 

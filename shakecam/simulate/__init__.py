@@ -167,7 +167,8 @@ def simulate_campaign(
     Parameters
     ----------
     scenario : str
-        A name in :data:`SCENARIOS` ("demo", "smoke", "rolling").
+        A name in :data:`SCENARIOS` ("demo", "smoke", "rolling"), or "calibration":
+        calibration clips (shakecam.simulate.calibration; ``workers`` and ``max_frames`` unused).
     out_dir : str or Path
         The campaign folder to write (created; existing files are replaced).
     seed : int
@@ -186,6 +187,10 @@ def simulate_campaign(
     Path
         ``out_dir``.
     """
+    if scenario == "calibration":  # board clips for `shakecam calibrate` (issue 22): not a campaign
+        from .calibration import simulate_calibration
+
+        return simulate_calibration(out_dir, seed=seed, progress=progress)
     t0 = time.perf_counter()
     out = Path(out_dir)
     (out / "videos").mkdir(parents=True, exist_ok=True)

@@ -167,15 +167,15 @@ class CalibrationClip:
 
 
 def calibration_clips(preset: str = "test") -> list[CalibrationClip]:
-    """The clips of the scenario: "test" (640x480, 16 s at 5 fps) or "bench" (1280x720, 30 s at 10 fps).
+    """The clips of the scenario: "test" (640x480, 12 s at 5 fps) or "bench" (1280x720, 20 s at 6 fps).
 
     Four clips: phone + ChArUco, action + checkerboard, fisheye + ChArUco, fisheye + checkerboard.
     """
     pairs = [("phone", "charuco"), ("action", "checkerboard"), ("fisheye", "charuco"), ("fisheye", "checkerboard")]
     if preset == "test":
-        size = dict(width_px=640, height_px=480, fps=Fraction(5), duration_s=16.0)
+        size = dict(width_px=640, height_px=480, fps=Fraction(5), duration_s=12.0)
     elif preset == "bench":
-        size = dict(width_px=1280, height_px=720, fps=Fraction(10), duration_s=30.0)
+        size = dict(width_px=1280, height_px=720, fps=Fraction(6), duration_s=20.0)
     else:
         raise ValueError(f"preset: expected 'test' or 'bench', got {preset!r}")
     return [CalibrationClip(f"{lens}-{board}", LENSES[lens], BOARDS[board], **size) for lens, board in pairs]
@@ -344,18 +344,30 @@ class _ClipRenderer:
         self.outline = _card_outline_mm(clip.board, self.margin_mm)
 
     def _rays(self, ss: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Normalised undistorted (x, y) of every sample's ray, (H ss, W ss) float32 each, and validity."""
+        """Normalised undistorted (x, y) of every sample's ray, (H ss, W ss) float32 each, and validity.
+
+        Exact (shakecam.geometry.undistort_points) at every pixel centre (and a 1 px
+        border), bilinear in between: the lens map is smooth, its curvature over one
+        pixel is ~1e-4 px.
+        """
         clip = self.clip
         W, H = clip.width_px, clip.height_px
-        # Supersampled pixel centres in image px: x = (q + 0.5) / ss - 0.5.
-        xs = (np.arange(W * ss) + 0.5) / ss - 0.5
-        ys = (np.arange(H * ss) + 0.5) / ss - 0.5
+        xs = np.arange(-1, W + 1, dtype=np.float64)
+        ys = np.arange(-1, H + 1, dtype=np.float64)
         uu, vv = np.meshgrid(xs, ys)
         und = undistort_points(np.column_stack([uu.ravel(), vv.ravel()]), clip.K, clip.dist, clip.lens.model)
         xn = (und - clip.K[:2, 2]) / np.diag(clip.K)[:2]  # no skew
-        valid = np.all(np.isfinite(xn), axis=1).reshape(H * ss, W * ss)
+        valid = np.all(np.isfinite(xn), axis=1).reshape(H + 2, W + 2).astype(np.float32)
         xn = np.nan_to_num(xn, nan=0.0).astype(np.float32)
-        return xn[:, 0].reshape(H * ss, W * ss), xn[:, 1].reshape(H * ss, W * ss), valid
+        X1, Y1 = xn[:, 0].reshape(H + 2, W + 2), xn[:, 1].reshape(H + 2, W + 2)
+        # Sample q's centre is at image x = (q + 0.5) / ss - 0.5, i.e. padded-grid column x + 1.
+        mx = ((np.arange(W * ss) + 0.5) / ss + 0.5).astype(np.float32)
+        my = ((np.arange(H * ss) + 0.5) / ss + 0.5).astype(np.float32)
+        MX, MY = np.meshgrid(mx, my)
+        X = cv2.remap(X1, MX, MY, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        Y = cv2.remap(Y1, MX, MY, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        ok = cv2.remap(valid, MX, MY, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) >= 1.0 - 1e-6
+        return X, Y, ok
 
     def board_to_texture(self) -> np.ndarray:
         """(3, 3) board mm (x, y, 1) -> texture px."""
@@ -423,12 +435,11 @@ def _pose_table(clip: CalibrationClip, path) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["clip", "frame", "rvec_x", "rvec_y", "rvec_z", "tvec_x_mm", "tvec_y_mm", "tvec_z_mm"])
 
 
-def _render_clip(clip: CalibrationClip, out_path: Path, seed: int, progress: bool) -> None:
-    """Render and encode one clip."""
+def _render_clip(clip: CalibrationClip, path, out_path: Path, seed: int, progress: bool) -> None:
+    """Render and encode one clip along its hand path."""
     from tqdm import tqdm
 
     t_start = time.perf_counter()
-    path = board_pose(clip, seed)
     renderer = _ClipRenderer(clip, seed)
     sensor_self = SimpleNamespace(cam=SimpleNamespace(**clip.sensor))  # CameraRenderer.sensor reads self.cam only
     n_audio = int(round(clip.n_frames / float(clip.fps) * 48000))
@@ -474,14 +485,15 @@ def simulate_calibration(out_dir, seed: int = 0, preset: str = "test", clips: li
         if unknown:
             raise ValueError(f"unknown clips {sorted(unknown)}; known: {sorted(known)}")
         todo = [c for c in every if c.name in clips]
+    paths = {c.name: board_pose(c, seed) for c in every}
     for clip in todo:
-        _render_clip(clip, out / "videos" / f"{clip.name}.mp4", seed, progress)
+        _render_clip(clip, paths[clip.name], out / "videos" / f"{clip.name}.mp4", seed, progress)
     write_json({c.name: {"model": c.lens.model, "K": c.K, "dist": c.dist, "width": c.width_px, "height": c.height_px}
                 for c in every}, out / "truth" / "cameras.json")
     write_json({c.name: {"lens": c.lens.name, "board": c.board.describe(), "fps": float(c.fps), "n_frames": c.n_frames,
                          "exposure_s": c.exposure_s, "hold_s": c.hold_s, "move_s": c.move_s, "supersample": c.supersample,
                          "seed": seed, "preset": preset}
                 for c in every}, out / "truth" / "clips.json")
-    write_parquet(pd.concat([_pose_table(c, board_pose(c, seed)) for c in every], ignore_index=True),
+    write_parquet(pd.concat([_pose_table(c, paths[c.name]) for c in every], ignore_index=True),
                   out / "truth" / "board_poses.parquet")
     return out
