@@ -66,10 +66,13 @@ def _size_pair(text: str, option: str) -> tuple[int, int]:
 
 def cmd_calibrate(args) -> int:
     """Calibrate a camera from a board clip (shakecam.calibrate); no Prefect, no torch."""
-    from shakecam.calibrate import BoardSpec, calibrate_video, intrinsics_yaml_text, write_intrinsics_yaml, write_into_campaign
+    from shakecam.calibrate import (BoardSpec, calibrate_video, check_campaign_camera, intrinsics_yaml_text,
+                                    write_intrinsics_yaml, write_into_campaign)
 
     if args.campaign is not None and args.camera is None:
         raise _usage("--campaign needs --camera NAME (the camera block to write into)")
+    if args.campaign is not None:
+        check_campaign_camera(args.campaign, args.camera)  # before minutes of calibration
     square = args.square_mm if args.square_mm is not None else (30.0 if args.board == "charuco" else 25.0)
     try:
         if args.board == "charuco":

@@ -10,7 +10,10 @@ checkerboard for 10-60 s, moving and tilting it across the whole image. Then
    ``findChessboardCorners`` + ``cornerSubPix``);
 2. drops blurred views: :func:`sharpness` (the smallest, over four directions, of
    the ratio of second- to first-derivative energy on the board, ~ 1 / blur^2)
-   must reach :data:`SHARPNESS_KEEP_SHARE` of the clip's sharp views;
+   must reach :data:`SHARPNESS_KEEP_SHARE` of the clip's sharp views, and the
+   board must be still: its corners move <= :data:`STILL_MAX_PX` to the next (or
+   previous) frame, also detected (for long clips read every k-th frame, the
+   frame after each candidate is read too);
 3. keeps a spread of poses and image positions: farthest-point sampling over
    (board centre, apparent size, board normal) up to ``max_views``;
 4. calibrates: pinhole k1 k2 p1 p2 k3 with ``cv2.calibrateCameraExtended``
@@ -51,6 +54,7 @@ __all__ = [
     "intrinsics_yaml_text",
     "write_intrinsics_yaml",
     "write_into_campaign",
+    "check_campaign_camera",
     "PINHOLE_PARAMETERS",
     "FISHEYE_PARAMETERS",
 ]
@@ -71,6 +75,9 @@ MIN_CHARUCO_CORNERS = 6
 #: SHARPNESS_REFERENCE_PERCENTILE): sharpness ~ 1 / blur^2, so 0.6 admits blur up to
 #: ~1.3x that of the sharpest views (a still board), and rejects the moving board.
 SHARPNESS_KEEP_SHARE = 0.6
+#: Largest board motion between consecutive frames (px) for a view to count as still.
+#: At 30 fps a hand holding a board drifts ~0.1-0.5 px a frame; a moving board, tens.
+STILL_MAX_PX = 1.0
 #: Percentile of the detected views' sharpness taken as the clip's sharp reference
 #: (not the maximum: one lucky frame should not set the bar).
 SHARPNESS_REFERENCE_PERCENTILE = 90.0
@@ -225,12 +232,35 @@ class BoardView:
         (N, 2) their image positions, OpenCV pixel convention.
     sharpness : float
         :func:`sharpness` on the board (1 / px^2).
+    motion_px : float
+        Median image motion of the board's corners to the nearest detected neighbouring
+        frame (px per frame; NaN when neither neighbour shows the board). The blur of a
+        frame is at most this (the exposure is at most a frame interval).
     """
 
     frame: int
     object_mm: np.ndarray
     image_px: np.ndarray
     sharpness: float = float("nan")
+    motion_px: float = float("nan")
+
+
+def _board_motion_px(obj_a: np.ndarray, img_a: np.ndarray, obj_b: np.ndarray, img_b: np.ndarray) -> float:
+    """Median motion (px) of the corners two detections share (matched on board coordinates).
+
+    A checkerboard may come back in reverse corner order from one frame to the next
+    (the board's 180 deg symmetry): the smaller of both readings is taken.
+    """
+    key_b = {tuple(np.round(o, 3)): i for i, o in enumerate(obj_b)}
+    pairs = [(i, key_b[tuple(np.round(o, 3))]) for i, o in enumerate(obj_a) if tuple(np.round(o, 3)) in key_b]
+    if len(pairs) < 4:
+        return float("nan")
+    ia, ib = np.array(pairs).T
+    direct = float(np.median(np.linalg.norm(img_a[ia] - img_b[ib], axis=1)))
+    if len(obj_a) == len(obj_b) and len(pairs) == len(obj_a):
+        flipped = float(np.median(np.linalg.norm(img_a[ia] - img_b[ib][::-1], axis=1)))
+        return min(direct, flipped)
+    return direct
 
 
 class _Detector:
@@ -352,6 +382,16 @@ def select_views(views: list[BoardView], image_size: tuple[int, int], max_views:
         return [], {"detected": len(views), "sharp": 0, "selected": 0, "sharpness_reference": float("nan")}
     ref = float(np.percentile([v.sharpness for v in finite], SHARPNESS_REFERENCE_PERCENTILE))
     sharp = [v for v in finite if v.sharpness >= keep_share * ref]
+    # Stillness: a board that moved > STILL_MAX_PX between frames may be smeared by up to
+    # that much, whatever the sharpness says (a partly detected moving board shows its
+    # least blurred corners). Views without a detected neighbour count as moving unless
+    # too few views would be left.
+    still = [v for v in sharp if v.motion_px <= STILL_MAX_PX]
+    if len(still) >= MIN_VIEWS or not any(np.isfinite(v.motion_px) for v in sharp):
+        sharp = still if still else sharp
+    else:
+        log.warning("calibration: only %d views of a still board (<= %.1f px between frames); using %d sharp views "
+                    "that may be slightly smeared", len(still), STILL_MAX_PX, len(sharp))
     if len(sharp) <= max_views:
         chosen = sharp
     else:
@@ -596,18 +636,25 @@ def calibrate_video(path: str | Path, board: BoardSpec, model: str = "pinhole", 
     image_size = (info.width, info.height)
     stride = max(1, math.ceil(info.n_frames / MAX_CANDIDATE_FRAMES))
     detect = _Detector(board)
-    views = []
+    found: dict[int, tuple] = {}  # frame -> (object mm, image px, sharpness) of candidates and their successors
     n_read = 0
     frames = iter_gray_frames(path)
     for k, gray in tqdm(frames, total=info.n_frames, desc=f"calibrate {path.name}", disable=not progress, mininterval=1.0):
-        if k % stride:
+        candidate = k % stride == 0
+        successor = stride > 1 and k % stride == 1 and (k - 1) in found  # the next frame tells the motion
+        if not (candidate or successor):
             continue
         n_read += 1
-        found = detect(gray)
-        if found is None:
+        hit = detect(gray)
+        if hit is not None:
+            found[k] = (hit[0], hit[1], sharpness(gray, hit[1]) if candidate else float("nan"))
+    views = []
+    for k in sorted(found):
+        if k % stride:
             continue
-        obj, img = found
-        views.append(BoardView(k, obj, img, sharpness(gray, img)))
+        obj, img, sharp = found[k]
+        moves = [_board_motion_px(obj, img, *found[j][:2]) for j in (k - 1, k + 1) if j in found]
+        views.append(BoardView(k, obj, img, sharp, min(moves) if moves else float("nan")))
     chosen, counts = select_views(views, image_size, max_views)
     counts = {"frames_read": n_read, **{k: v for k, v in counts.items() if k != "sharpness_reference"}}
     log.info("calibrate %s: %d frames read (every %d), board in %d, %d sharp, %d selected", path.name, n_read, stride,
@@ -642,6 +689,29 @@ def write_intrinsics_yaml(result: CalibrationResult, path: str | Path, source: s
     return path
 
 
+def check_campaign_camera(campaign: str | Path, camera: str) -> Path:
+    """campaign.yaml (of a folder, or the file) if it lists ``camera``; CampaignError otherwise.
+
+    Cheap: lets the command line refuse a wrong --campaign/--camera before calibrating.
+    """
+    import yaml
+
+    campaign = Path(campaign)
+    file = campaign if campaign.suffix in (".yaml", ".yml") else campaign / "campaign.yaml"
+    if not file.is_file():
+        raise CampaignError(file, None, "campaign.yaml not found")
+    try:
+        doc = yaml.safe_load(file.read_text())
+    except yaml.YAMLError:
+        raise CampaignError(file, None, "not valid YAML") from None
+    cams = doc.get("cameras") if isinstance(doc, dict) else None
+    if not isinstance(cams, dict):
+        raise CampaignError(file, "cameras", "required field is missing")
+    if camera not in cams or not isinstance(cams[camera], dict):
+        raise CampaignError(file, f"cameras.{camera}", f"no such camera (known: {', '.join(map(str, cams))})")
+    return file
+
+
 def write_into_campaign(result: CalibrationResult, campaign: str | Path, camera: str, source: str = "") -> Path:
     """Replace ``cameras.<camera>.intrinsics`` in campaign.yaml, keeping the rest of the file.
 
@@ -653,10 +723,7 @@ def write_into_campaign(result: CalibrationResult, campaign: str | Path, camera:
 
     from .io import atomic_path
 
-    campaign = Path(campaign)
-    file = campaign if campaign.suffix in (".yaml", ".yml") else campaign / "campaign.yaml"
-    if not file.is_file():
-        raise CampaignError(file, None, "campaign.yaml not found")
+    file = check_campaign_camera(campaign, camera)
     ry = YAML()  # round trip
     ry.preserve_quotes = True
     ry.width = 120
