@@ -91,8 +91,6 @@ def cmd_calibrate(args) -> int:
         write_into_campaign(result, args.campaign, args.camera, source)
     if args.out is None and args.campaign is None:
         print(intrinsics_yaml_text(result, source), end="")
-    for w in result.warnings:
-        print(f"warning: {w}", file=sys.stderr)
     std = result.std
     print(f"{source}: {result.model}, {result.image_size[0]}x{result.image_size[1]} px, fx {result.fx:.2f} "
           f"(+-{std['fx']:.2f}) fy {result.fy:.2f} cx {result.cx:.2f} (+-{std['cx']:.2f}) cy {result.cy:.2f} "

@@ -389,8 +389,12 @@ class _ClipRenderer:
         M = (self.board_to_texture() @ Hinv).astype(np.float32)
         w = Hinv[2, 0] * X + Hinv[2, 1] * Y + np.float32(Hinv[2, 2])  # > 0: the plane is in front
         den = M[2, 0] * X + M[2, 1] * Y + M[2, 2]
-        mx = (M[0, 0] * X + M[0, 1] * Y + M[0, 2]) / den
-        my = (M[1, 0] * X + M[1, 1] * Y + M[1, 2]) / den
+        with np.errstate(divide="ignore", invalid="ignore"):  # rays parallel to the board: off the texture
+            mx = (M[0, 0] * X + M[0, 1] * Y + M[0, 2]) / den
+            my = (M[1, 0] * X + M[1, 1] * Y + M[1, 2]) / den
+        bad = ~(np.isfinite(mx) & np.isfinite(my))
+        mx[bad] = -1.0
+        my[bad] = -1.0
         th, tw = self.texture.shape
         inside = (mx >= -0.5) & (mx <= tw - 0.5) & (my >= -0.5) & (my <= th - 0.5) & (w > 0) & valid
         sample = cv2.remap(self.texture, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
