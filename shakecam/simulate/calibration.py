@@ -500,4 +500,6 @@ def simulate_calibration(out_dir, seed: int = 0, preset: str = "test", clips: li
                 for c in every}, out / "truth" / "clips.json")
     write_parquet(pd.concat([_pose_table(c, paths[c.name]) for c in every], ignore_index=True),
                   out / "truth" / "board_poses.parquet")
+    for f in (out / "truth").iterdir():
+        os.chmod(f, 0o644)
     return out
