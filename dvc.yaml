@@ -13,9 +13,13 @@ stages:
     cmd: shakecam simulate --scenario ${simulate.scenario} --seed ${simulate.seed} --out ${campaign} --no-progress
     deps:
       - shakecam/__init__.py
+      - shakecam/calibrate.py
+      - shakecam/errors.py
+      - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/simulate
       - shakecam/subpixel.py
+      - shakecam/video.py
     params:
       - simulate
     outs:
@@ -79,6 +83,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/calibrate.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/deblur/__init__.py
@@ -232,9 +237,13 @@ stages:
       cmd: shakecam simulate --scenario ${item.scenario} --seed ${item.seed} --out data/campaigns/${key} --no-progress
       deps:
         - shakecam/__init__.py
+        - shakecam/calibrate.py
+        - shakecam/errors.py
+        - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/simulate
         - shakecam/subpixel.py
+        - shakecam/video.py
       outs:
         - data/campaigns/${key}
 
@@ -311,6 +320,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/calibrate.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/deblur/__init__.py
@@ -466,11 +476,15 @@ stages:
     cmd: shakecam dataset --name ${deblur.dataset} --seed ${deblur.seed} --n-train ${deblur.n_train} --n-val ${deblur.n_val} --n-test ${deblur.n_test}
     deps:
       - shakecam/__init__.py
+      - shakecam/calibrate.py
       - shakecam/deblur/__init__.py
       - shakecam/deblur/dataset.py
+      - shakecam/errors.py
+      - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/simulate
       - shakecam/subpixel.py
+      - shakecam/video.py
     params:
       - deblur.dataset
       - deblur.seed
@@ -489,12 +503,14 @@ stages:
     deps:
       - data/datasets/${deblur.dataset}
       - shakecam/__init__.py
+      - shakecam/calibrate.py
       - shakecam/deblur/__init__.py
       - shakecam/deblur/dataset.py
       - shakecam/deblur/model.py
       - shakecam/deblur/train.py
       - shakecam/detect.py
       - shakecam/errors.py
+      - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/simulate
       - shakecam/subpixel.py

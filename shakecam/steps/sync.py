@@ -76,7 +76,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             s = sync_now[name]
             rest = _rest_mask(dets[name], s["offset_s"], s["drift_ppm"], campaign.rest_window_s)
             try:
-                out[name] = fit_pose(dets[name], rest, campaign.reference_tags, cam.K, cam.dist, camera_name=name)
+                out[name] = fit_pose(dets[name], rest, campaign.reference_tags, cam.K, cam.dist, camera_name=name,
+                                     model=cam.distortion_model)
             except ValueError as exc:
                 raise CampaignError(campaign.root / "campaign.yaml", "rest_window_s", str(exc)) from None
         return out

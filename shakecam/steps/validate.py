@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..campaign import Campaign, load_campaign
+from ..campaign import Campaign, check_intrinsics_fit_video, load_campaign
 from ..errors import CampaignError
 
 
@@ -19,4 +19,5 @@ def validate_inputs(campaign_dir: str | Path) -> Campaign:
             raise CampaignError(cam.video, "video", f"only {info.n_frames} frames")
         if campaign.sync_method == "audio" and not info.has_audio:
             raise CampaignError(cam.video, "audio", f"camera {name} has no audio track but sync.method is audio")
+        check_intrinsics_fit_video(campaign, name, info.width, info.height)  # size, cx / cy inside the frame
     return campaign
