@@ -78,6 +78,11 @@ class Campaign:
     motion_plane_normal: np.ndarray  # (3,) unit
     lvdt: Path | None = None
     extra: dict = field(default_factory=dict)
+    # reference_tags given as a list of ids: their positions (NaN here) come from the survey of the
+    # rest window (shakecam.survey) in the sync step
+    reference_survey: bool = False
+    # motion_plane left out (only with a survey): the survey estimates it; NaN here until then
+    motion_plane_estimated: bool = False
 
     @property
     def camera_names(self) -> list[str]:
@@ -136,6 +141,45 @@ def _tag_id(key, file, fld) -> int:
     if tid < 0:
         raise CampaignError(file, fld, f"tag id {tid} is negative")
     return tid
+
+#: Fewest reference tags a survey accepts: three non-collinear centres define the table plane.
+MIN_SURVEYED_REFERENCE_TAGS = 3
+
+
+def _reference_tags(value, file, n_cameras: int) -> tuple[dict[int, np.ndarray], bool]:
+    """reference_tags: a mapping id -> world centre (mm), or a list of ids to survey from the video.
+
+    Returns (id -> (3,) centre, NaN when surveyed; whether a survey is needed).
+    """
+    if isinstance(value, (list, tuple)):
+        ids = []
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise CampaignError(file, f"reference_tags[{i}]", f"expected an integer tag id, got {v!r}")
+            ids.append(_tag_id(v, file, f"reference_tags[{i}]"))
+        if len(set(ids)) != len(ids):
+            dup = sorted({i for i in ids if ids.count(i) > 1})
+            raise CampaignError(file, "reference_tags", f"tag ids listed twice: {dup}")
+        if len(ids) < MIN_SURVEYED_REFERENCE_TAGS:
+            raise CampaignError(file, "reference_tags", f"a survey needs at least {MIN_SURVEYED_REFERENCE_TAGS} "
+                                f"reference tags, got {len(ids)}")
+        if n_cameras < 2:
+            raise CampaignError(file, "reference_tags", "reference tags without coordinates are surveyed from "
+                                f">= 2 cameras; this campaign has {n_cameras}: give their coordinates")
+        return {tid: np.full(3, np.nan) for tid in ids}, True
+    ref_doc = _mapping(value, file, "reference_tags")
+    reference_tags = {}
+    for k, v in ref_doc.items():
+        tid = _tag_id(k, file, f"reference_tags.{k}")
+        reference_tags[tid] = _vec(v, 3, file, f"reference_tags.{k}")
+    if len(reference_tags) < 4:
+        raise CampaignError(file, "reference_tags", f"at least 4 reference tags are required, got {len(reference_tags)}")
+    pts = np.array(list(reference_tags.values()))
+    centred = pts - pts.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] < 1e-6 * max(sv[0], 1e-12):
+        raise CampaignError(file, "reference_tags", "reference tags are collinear; a camera pose needs >= 4 non-collinear tags")
+    return reference_tags, False
 
 
 def _camera(name: str, doc, root: Path, file) -> CameraConfig:
@@ -226,18 +270,7 @@ def load_campaign(path: str | Path) -> Campaign:
     if not rw[1] > rw[0]:
         raise CampaignError(file, "rest_window_s", f"end must be after start, got {rw.tolist()}")
 
-    ref_doc = _mapping(_require(doc, "reference_tags", file), file, "reference_tags")
-    reference_tags = {}
-    for k, v in ref_doc.items():
-        tid = _tag_id(k, file, f"reference_tags.{k}")
-        reference_tags[tid] = _vec(v, 3, file, f"reference_tags.{k}")
-    if len(reference_tags) < 4:
-        raise CampaignError(file, "reference_tags", f"at least 4 reference tags are required, got {len(reference_tags)}")
-    pts = np.array(list(reference_tags.values()))
-    centred = pts - pts.mean(axis=0)
-    sv = np.linalg.svd(centred, compute_uv=False)
-    if sv[1] < 1e-6 * max(sv[0], 1e-12):
-        raise CampaignError(file, "reference_tags", "reference tags are collinear; a camera pose needs >= 4 non-collinear tags")
+    reference_tags, reference_survey = _reference_tags(_require(doc, "reference_tags", file), file, len(cameras))
 
     trk_doc = _mapping(_require(doc, "tracked_tags", file), file, "tracked_tags")
     if not trk_doc:
@@ -254,12 +287,16 @@ def load_campaign(path: str | Path) -> Campaign:
             raise CampaignError(file, f"tracked_tags.{k}", "the same id is also a reference tag")
         tracked[tid] = TrackedTag(tid, label, level)
 
-    mp = _mapping(_require(doc, "motion_plane", file), file, "motion_plane")
-    point = _vec(_require(mp, "point", file, "motion_plane."), 3, file, "motion_plane.point")
-    normal = _vec(_require(mp, "normal", file, "motion_plane."), 3, file, "motion_plane.normal")
-    nn = np.linalg.norm(normal)
-    if nn < 1e-12:
-        raise CampaignError(file, "motion_plane.normal", "normal has zero length")
+    motion_plane_estimated = doc.get("motion_plane") is None and reference_survey
+    if motion_plane_estimated:
+        point, normal, nn = np.full(3, np.nan), np.full(3, np.nan), 1.0
+    else:
+        mp = _mapping(_require(doc, "motion_plane", file), file, "motion_plane")
+        point = _vec(_require(mp, "point", file, "motion_plane."), 3, file, "motion_plane.point")
+        normal = _vec(_require(mp, "normal", file, "motion_plane."), 3, file, "motion_plane.normal")
+        nn = np.linalg.norm(normal)
+        if nn < 1e-12:
+            raise CampaignError(file, "motion_plane.normal", "normal has zero length")
 
     lvdt = None
     if doc.get("lvdt"):
@@ -285,6 +322,8 @@ def load_campaign(path: str | Path) -> Campaign:
         motion_plane_normal=normal / nn,
         lvdt=lvdt,
         extra=extra,
+        reference_survey=reference_survey,
+        motion_plane_estimated=motion_plane_estimated,
     )
 
 

@@ -1479,9 +1479,11 @@ def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
     """
     from .params import DEFAULT_PARAMS
     from .pipeline import StagePaths, reference_grid
+    from .survey import campaign_as_surveyed
 
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
+    campaign = campaign_as_surveyed(campaign, paths.poses)  # surveyed reference tags / motion plane
     sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
     if not paths.measured.is_file():
         raise CampaignError(paths.measured, None, "measured displacements not found: run the measure step first")

@@ -20,6 +20,7 @@ from .campaign import Campaign, load_campaign
 from .errors import CampaignError
 from .geometry import CameraModel
 from .io import read_json, read_parquet, sha256_file, write_json, write_parquet
+from .survey import campaign_as_surveyed, campaign_with_surveyed_reference
 from .measure import exposure_corrected, fit_pose, multi_view_displacement, single_view_displacement, table_motion
 
 log = logging.getLogger(__name__)
@@ -186,6 +187,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                 raise CampaignError(campaign.root / "campaign.yaml", "rest_window_s", str(exc)) from None
         return out
 
+    # reference tags listed without coordinates: surveyed from the rest window (shakecam/survey.py)
+    campaign, survey = campaign_with_surveyed_reference(campaign, dets, sync)
     poses = poses_for(sync)
 
     if campaign.sync_method == "audio" and sp["refine_with_motion"] and len(campaign.cameras) > 1:
@@ -228,7 +231,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     write_json(sync, paths.sync)
     write_json({name: {**p.camera.to_json_dict(), "reprojection_rms_px": p.rms_px,
                        "residuals_px": {str(k): v for k, v in p.residuals_px.items()},
-                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames}
+                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames,
+                       **({"survey": survey} if survey else {})}
                 for name, p in poses.items()}, paths.poses)
     return paths.sync, paths.poses
 
@@ -247,6 +251,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     displacement.parquet)."""
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
+    campaign = campaign_as_surveyed(campaign, paths.poses)  # surveyed reference tags / motion plane
     dets, infos = _load_raw(campaign, paths)
     sync = read_json(paths.sync)
     cameras = load_poses(paths)

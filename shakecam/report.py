@@ -147,13 +147,17 @@ class _Context:
                 self.tracked[int(k)] = (str(v.get("label", f"T{k}")), int(v["level"]) if "level" in v else None)
             except (TypeError, ValueError):
                 log.warning("report: tracked tag %r in campaign.yaml not understood", k)
+        self._cache: dict[str, Any] = {}
         self.reference_tags = {}
-        for k, v in (self.campaign_doc.get("reference_tags") or {}).items():
+        ref_doc = self.campaign_doc.get("reference_tags") or {}
+        if isinstance(ref_doc, list):  # ids only: the positions the sync step surveyed (shakecam/survey.py)
+            ref_doc = next((p["survey"]["reference_tags_mm"] for p in (self.json("poses.json") or {}).values()
+                            if isinstance(p, dict) and "survey" in p), {})
+        for k, v in ref_doc.items():
             try:
                 self.reference_tags[int(k)] = np.asarray(v, float)
             except (TypeError, ValueError):
                 pass
-        self._cache: dict[str, Any] = {}
 
     def _campaign_doc(self) -> dict:
         candidates = []

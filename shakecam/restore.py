@@ -1519,8 +1519,11 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     from .io import read_json, read_parquet, write_json, write_parquet
     from .pipeline import StagePaths, load_poses
 
+    from .survey import campaign_as_surveyed
+
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
+    campaign = campaign_as_surveyed(campaign, paths.poses)  # surveyed reference tags / motion plane
     cfg = RestoreConfig.from_params(params.get("restore", {}))
     learned = [m for m in cfg.methods if m in LEARNED_METHODS]
     from .params import DEFAULT_PARAMS

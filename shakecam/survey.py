@@ -1,0 +1,544 @@
+"""Reference tags surveyed from the video itself (docs/survey.md).
+
+A campaign may list its reference tags without coordinates (``reference_tags: [10, 11, ...]``).
+Their world positions then come from the rest window of the videos:
+
+1. every tag's 4 corners at rest, per camera (median over the rest frames);
+2. initial poses: each tag's pose in a camera from its own 4 corners (IPPE square, the known
+   tag size fixes the scale); cameras chained through the tags they share (PnP on the shared
+   tags' corners), starting from the sync reference camera;
+3. bundle adjustment of every tag pose and every camera pose but the first (which fixes the
+   gauge) on all corners, robust loss, sparse Jacobian (scipy.optimize.least_squares);
+4. the world frame, fixed without a ruler: z normal to the plane of the reference tags (the
+   table), pointing to the structure standing on it; x along the direction the table tags
+   (reference tags and level-0 tracked tags) move once the excitation starts, its sign that of
+   their first large excursion; origin at the reference tags' centroid (on the table plane);
+5. the motion plane, when the campaign leaves it out: the plane through the tracked tags' rest
+   centres that contains x and z (normal y).
+
+Standard deviations come from the Jacobian's covariance scaled by the residual variance,
+carried through the frame definition (plane fit and centroid), so they are the uncertainty of
+each tag relative to the surveyed frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import pandas as pd
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
+from . import clocks
+from .errors import CampaignError
+from .geometry import CameraModel, project_points, ray_plane_intersection, solve_pose, undistort_points
+
+log = logging.getLogger(__name__)
+
+__all__ = [
+    "SurveyResult",
+    "rest_corners",
+    "survey_tags",
+    "campaign_with_surveyed_reference",
+    "campaign_as_surveyed",
+]
+
+#: Robust loss scale (px): corner noise at rest is ~0.1-0.3 px; a corner further than ~1 px
+#: from the model (a partly occluded or mis-refined tag) is down-weighted, not trusted.
+ROBUST_SCALE_PX = 1.0
+#: Fewest rest frames a tag needs in a camera for its median corners to count.
+MIN_REST_FRAMES = 3
+#: The x direction needs table motion well above the rest noise: a sample counts as moving
+#: when its displacement exceeds this many robust standard deviations of the rest noise ...
+MOTION_NOISE_FACTOR = 10.0
+#: ... and this share of the record's large excursions (99th percentile), so the sign comes
+#: from the first real swing, not from a noise spike at the start.
+MOTION_PEAK_SHARE = 0.25
+#: Fewest moving samples (camera frames) for a direction.
+MIN_MOVING_SAMPLES = 10
+#: Above this ratio of the second to the first singular value the table moves in two axes:
+#: the x direction is then ill-defined (warned).
+MAX_CROSS_MOTION_RATIO = 0.3
+#: Tracked tags further than this share of the tag size from their common plane (normal y)
+#: do not define a motion plane well (warned).
+MAX_PLANE_SPREAD_SHARE = 0.5
+
+
+@dataclass
+class SurveyResult:
+    """Surveyed tag centres in the surveyed world frame (mm) and how well they fit."""
+
+    reference_mm: dict[int, np.ndarray]  # reference tag centre at rest, (3,)
+    reference_std_mm: dict[int, np.ndarray]  # (3,) std of x, y, z
+    tracked_mm: dict[int, np.ndarray]  # tracked tags' centres at rest (those seen), (3,)
+    tracked_std_mm: dict[int, np.ndarray]
+    cameras: dict[str, CameraModel]  # bundle-adjusted poses, world -> camera
+    residual_rms_px: float  # over every corner coordinate
+    camera_rms_px: dict[str, float]
+    n_corners: int
+    frame: dict  # how the world frame was fixed (directions, sources, checks)
+    motion_plane_point: np.ndarray | None = None
+    motion_plane_normal: np.ndarray | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def to_json_dict(self) -> dict:
+        def r(v, nd=4):
+            return [round(float(x), nd) for x in v]
+
+        out = {
+            "reference_tags_mm": {str(k): r(v) for k, v in sorted(self.reference_mm.items())},
+            "reference_tags_std_mm": {str(k): r(v, 5) for k, v in sorted(self.reference_std_mm.items())},
+            "tracked_tags_rest_mm": {str(k): r(v) for k, v in sorted(self.tracked_mm.items())},
+            "tracked_tags_rest_std_mm": {str(k): r(v, 5) for k, v in sorted(self.tracked_std_mm.items())},
+            "camera_centres_mm": {c: r(m.centre_mm(), 2) for c, m in self.cameras.items()},
+            "residual_rms_px": round(float(self.residual_rms_px), 5),
+            "camera_rms_px": {c: round(float(v), 5) for c, v in self.camera_rms_px.items()},
+            "n_corners": int(self.n_corners),
+            "frame": self.frame,
+            "warnings": list(self.warnings),
+        }
+        if self.motion_plane_point is not None:
+            out["motion_plane"] = {"point": r(self.motion_plane_point),
+                                   "normal": r(self.motion_plane_normal, 6)}
+        return out
+
+
+def _corner_array(corners) -> np.ndarray:
+    return np.array([np.stack([np.asarray(p, float) for p in c]) for c in corners], dtype=float).reshape(-1, 4, 2)
+
+
+def rest_corners(det: pd.DataFrame, in_rest: np.ndarray, ids) -> dict[int, np.ndarray]:
+    """Median image corners (4, 2) of each tag in ``ids`` over one camera's rest-window rows.
+
+    det: one camera's detections (tag_id, corners); in_rest: (len(det),) bool. Tags with fewer
+    than MIN_REST_FRAMES rest detections are left out.
+    """
+    rest = det[np.asarray(in_rest, bool) & det["tag_id"].isin(list(ids)).to_numpy()]
+    out = {}
+    for tid, g in rest.groupby("tag_id"):
+        if len(g) < MIN_REST_FRAMES:
+            continue
+        out[int(tid)] = np.median(_corner_array(g["corners"]), axis=0)
+    return out
+
+
+def _tag_model(tag_size_mm: float) -> np.ndarray:
+    """The tag's corners in its own frame (OpenCV's IPPE-square order), (4, 3) mm."""
+    h = tag_size_mm / 2.0
+    return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
+
+
+def _ippe(corners_px: np.ndarray, K, dist, model: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A tag's pose in a camera from its 4 corners (rvec, tvec), on undistorted points."""
+    und = undistort_points(corners_px, K, dist)
+    ok, rvec, tvec = cv2.solvePnP(model.reshape(-1, 1, 3), und.reshape(-1, 1, 2), np.asarray(K, float), None,
+                                  flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    if not ok:
+        raise ValueError("IPPE failed")
+    return rvec.ravel(), tvec.ravel()
+
+
+def _compose(r_a, t_a, r_b, t_b):
+    """(A o B): x -> R_a (R_b x + t_b) + t_a, as rvec, tvec."""
+    Ra, Rb = Rotation.from_rotvec(r_a), Rotation.from_rotvec(r_b)
+    return (Ra * Rb).as_rotvec(), Ra.apply(t_b) + t_a
+
+
+def _invert(r, t):
+    R = Rotation.from_rotvec(r).inv()
+    return R.as_rotvec(), -R.apply(t)
+
+
+def _initial_poses(names, intr, obs, tag_ids, model):
+    """Camera poses (world-init = first camera's frame) and tag poses, by chaining cameras."""
+    cam_pose = {names[0]: (np.zeros(3), np.zeros(3))}
+    tag_pose: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def place_tags(c):
+        K, dist = intr[c]
+        rc_inv, tc_inv = _invert(*cam_pose[c])
+        for tid, cor in obs[c].items():
+            if tid in tag_pose:
+                continue
+            r, t = _ippe(cor, K, dist, model)
+            tag_pose[tid] = _compose(rc_inv, tc_inv, r, t)
+
+    place_tags(names[0])
+    todo = [c for c in names[1:]]
+    while todo:
+        # the camera sharing most placed tags next
+        shared = {c: [t for t in obs[c] if t in tag_pose] for c in todo}
+        c = max(todo, key=lambda n: (len(shared[n]), -todo.index(n)))
+        if not shared[c]:
+            raise ValueError(f"cameras {todo} share no tag at rest with camera {names[0]} (directly or through "
+                             "other cameras): their poses cannot be chained")
+        world = np.concatenate([Rotation.from_rotvec(tag_pose[t][0]).apply(model) + tag_pose[t][1]
+                                for t in shared[c]])
+        uv = np.concatenate([obs[c][t] for t in shared[c]])
+        res = solve_pose(world, uv, *intr[c])
+        cam_pose[c] = (res.camera.rvec, res.camera.t.copy())
+        place_tags(c)
+        todo.remove(c)
+    missing = [t for t in tag_ids if t not in tag_pose]
+    return cam_pose, tag_pose, missing
+
+
+def _first_swing_sign(t: np.ndarray, proj: np.ndarray, threshold: float) -> float:
+    order = np.argsort(t, kind="stable")
+    big = np.flatnonzero(np.abs(proj[order]) > threshold)
+    return float(np.sign(proj[order][big[0]])) if big.size else 0.0
+
+
+def _motion_direction(normal, cams_init, intr, motion, rest_centres):
+    """Direction (3,) in the first camera's frame along which the table tags move, or None.
+
+    motion: camera -> DataFrame (tag_id, u, v, time_s on the reference clock, frame, rest (bool)).
+    rest_centres: tag id -> rest centre (3,) in the same frame.
+    Each detection's ray meets the table-parallel plane through its tag's rest centre; the
+    displacement from that tag's rest median is averaged per camera frame.
+    """
+    parts, noise, first_signs = [], [], {}
+    for c, d in motion.items():
+        cam = cams_init[c]
+        rows = []
+        for tid, g in d.groupby("tag_id"):
+            tid = int(tid)
+            if tid not in rest_centres:
+                continue
+            xyz = ray_plane_intersection(g[["u", "v"]].to_numpy(float), cam, rest_centres[tid], normal)
+            rest = g["rest"].to_numpy(bool)
+            if rest.sum() < MIN_REST_FRAMES:
+                continue
+            disp = xyz - np.median(xyz[rest], axis=0)
+            disp -= np.outer(disp @ normal, normal)  # the table moves in its plane
+            rows.append(pd.DataFrame({"frame": g["frame"].to_numpy(), "t": g["time_s"].to_numpy(float),
+                                      "rest": rest, "dx": disp[:, 0], "dy": disp[:, 1], "dz": disp[:, 2]}))
+        if not rows:
+            continue
+        a = pd.concat(rows).groupby("frame").agg(t=("t", "mean"), rest=("rest", "all"), dx=("dx", "mean"),
+                                                 dy=("dy", "mean"), dz=("dz", "mean"))
+        a["camera"] = c
+        parts.append(a)
+    if not parts:
+        return None, {"x_source": "none", "reason": "no table tag detections"}
+    a = pd.concat(parts)
+    D = a[["dx", "dy", "dz"]].to_numpy(float)
+    ok = np.all(np.isfinite(D), axis=1)
+    rest = a["rest"].to_numpy(bool) & ok
+    after = ~a["rest"].to_numpy(bool) & ok
+    rest_end = float(a["t"][rest].max()) if rest.any() else -np.inf
+    after &= a["t"].to_numpy(float) > rest_end
+    if rest.sum() < MIN_REST_FRAMES or after.sum() < MIN_MOVING_SAMPLES:
+        return None, {"x_source": "none", "reason": f"{int(after.sum())} table samples after the rest window"}
+    mag = np.linalg.norm(D, axis=1)
+    sigma = 1.4826 * np.median(mag[rest]) + 1e-9
+    threshold = max(MOTION_NOISE_FACTOR * sigma, MOTION_PEAK_SHARE * float(np.percentile(mag[after], 99)))
+    moving = after & (mag > threshold)
+    if moving.sum() < MIN_MOVING_SAMPLES:
+        return None, {"x_source": "none",
+                      "reason": f"table motion after the rest window below {threshold:.3f} mm "
+                                f"({int(moving.sum())} samples above)"}
+    _, sv, vt = np.linalg.svd(D[moving], full_matrices=False)
+    axis = vt[0] - (vt[0] @ normal) * normal
+    axis /= np.linalg.norm(axis)
+    proj = D @ axis
+    t = a["t"].to_numpy(float)
+    sign = _first_swing_sign(t[after], proj[after], threshold)
+    cams = a["camera"].to_numpy()
+    for c in motion:
+        m = after & (cams == c)
+        if m.any():
+            first_signs[c] = _first_swing_sign(t[m], proj[m], threshold)
+    info = {"x_source": "table motion after the rest window",
+            "n_moving_samples": int(moving.sum()),
+            "threshold_mm": round(float(threshold), 4),
+            "rest_noise_mm": round(float(sigma), 5),
+            "peak_mm": round(float(np.max(np.abs(proj[after]))), 3),
+            "cross_motion_ratio": round(float(sv[1] / sv[0]), 5) if len(sv) > 1 else 0.0,
+            "first_swing_sign_per_camera": {c: int(s) for c, s in first_signs.items()}}
+    return axis * (sign if sign != 0 else 1.0), info
+
+
+def _frame(ref_centres: np.ndarray, up_hint: np.ndarray):
+    """Table plane normal (3,) oriented towards ``up_hint``, and the centroid, of (N, 3) centres."""
+    c = ref_centres.mean(axis=0)
+    _, sv, vt = np.linalg.svd(ref_centres - c)
+    n = vt[2]
+    if n @ (up_hint - c) < 0:
+        n = -n
+    return n, c, sv
+
+
+def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
+                corners: dict[str, dict[int, np.ndarray]],
+                tag_size_mm: float,
+                reference_ids,
+                tracked_levels: dict[int, int] | None = None,
+                motion: dict[str, pd.DataFrame] | None = None) -> SurveyResult:
+    """Survey tag positions by bundle adjustment over all cameras; fix the world frame.
+
+    intrinsics: camera -> (K (3, 3), dist); the first camera fixes the gauge while adjusting.
+    corners: camera -> tag id -> median rest corners (4, 2) px (:func:`rest_corners`).
+    reference_ids: the reference tags (on the table plane); tracked_levels: tracked tag id ->
+    level (level 0 = the table base). motion: camera -> detections of the table tags
+    (reference and level-0 tracked) with columns tag_id, u, v, frame, time_s (reference clock)
+    and rest (bool, in the rest window), for the x direction; None or no motion: x is the
+    first camera's image x axis projected on the table (warned).
+
+    Raises ValueError when the geometry does not allow a survey.
+    """
+    tracked_levels = dict(tracked_levels or {})
+    names = list(intrinsics)
+    if len(names) < 2:
+        raise ValueError(f"a survey needs >= 2 cameras, got {len(names)}")
+    reference_ids = [int(t) for t in reference_ids]
+    ids_all = reference_ids + [t for t in tracked_levels if t not in reference_ids]
+    obs = {c: {t: np.asarray(v, float) for t, v in corners[c].items() if t in ids_all} for c in names}
+    model = _tag_model(tag_size_mm)
+    warnings: list[str] = []
+
+    cam_pose, tag_pose, missing = _initial_poses(names, intrinsics, obs, ids_all, model)
+    missing_ref = [t for t in missing if t in reference_ids]
+    if missing_ref:
+        warnings.append(f"reference tags {missing_ref} not seen at rest by any camera: not surveyed")
+    tags = [t for t in ids_all if t in tag_pose]
+    ref_tags = [t for t in reference_ids if t in tag_pose]
+    if len(ref_tags) < 3:
+        raise ValueError(f"only {len(ref_tags)} reference tags seen at rest (need >= 3 for the table plane)")
+    multi = [t for t in ref_tags if sum(t in obs[c] for c in names) >= 2]
+    if not multi:
+        raise ValueError("no reference tag is seen at rest by two cameras")
+
+    # parameters: cameras but the first (6 each: rvec, tvec), then tags (6 each)
+    free_cams = names[1:]
+    ci = {c: k for k, c in enumerate(free_cams)}
+    ti = {t: k for k, t in enumerate(tags)}
+    n_cam = 6 * len(free_cams)
+    x0 = np.concatenate([np.concatenate(cam_pose[c]) for c in free_cams]
+                        + [np.concatenate(tag_pose[t]) for t in tags])
+    obs_list = [(c, t) for c in names for t in tags if t in obs[c]]
+    uv_obs = np.concatenate([obs[c][t] for c, t in obs_list])  # (4 * n_obs, 2)
+
+    def unpack(x):
+        cams = {names[0]: (np.zeros(3), np.zeros(3))}
+        for c in free_cams:
+            k = 6 * ci[c]
+            cams[c] = (x[k:k + 3], x[k + 3:k + 6])
+        T = x[n_cam:].reshape(-1, 6)
+        return cams, T
+
+    def corners_world(T):
+        R = Rotation.from_rotvec(T[:, :3]).as_matrix()  # (n_tags, 3, 3)
+        return np.einsum("nij,kj->nki", R, model) + T[:, None, 3:]  # (n_tags, 4, 3)
+
+    def project_all(x):
+        cams, T = unpack(x)
+        W = corners_world(T)
+        out = np.empty_like(uv_obs)
+        row = 0
+        for c in names:
+            tl = [t for t in tags if t in obs[c]]
+            if not tl:
+                continue
+            K, dist = intrinsics[c]
+            cm = CameraModel(K=K, dist=dist, R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1])
+            pts = W[[ti[t] for t in tl]].reshape(-1, 3)
+            out[row:row + len(pts)] = project_points(pts, cm)
+            row += len(pts)
+        return out
+
+    def fun(x):
+        return (project_all(x) - uv_obs).ravel()
+
+    m = uv_obs.size
+    sparsity = lil_matrix((m, x0.size), dtype=int)
+    for k, (c, t) in enumerate(obs_list):
+        rows = slice(8 * k, 8 * k + 8)
+        if c in ci:
+            sparsity[rows, 6 * ci[c]:6 * ci[c] + 6] = 1
+        sparsity[rows, n_cam + 6 * ti[t]:n_cam + 6 * ti[t] + 6] = 1
+    if m <= x0.size:
+        raise ValueError(f"{m} corner coordinates for {x0.size} unknowns: too few observations")
+    sol = least_squares(fun, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=ROBUST_SCALE_PX,
+                        x_scale="jac", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+    r = fun(sol.x)
+    dof = m - x0.size
+    s2 = float(np.sum(r ** 2) / dof)
+    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+    # least_squares returns the Jacobian weighted by the robust loss (~1 for inliers, less for
+    # down-weighted corners): the covariance of the robust estimate
+    cov = s2 * np.linalg.pinv(J.T @ J)
+    rms = float(np.sqrt(np.mean(r ** 2)))
+    per_corner = np.hypot(r[0::2], r[1::2]).reshape(-1, 4)
+    cam_rms = {}
+    for c in names:
+        sel = [k for k, (cc, _) in enumerate(obs_list) if cc == c]
+        cam_rms[c] = float(np.sqrt(np.mean(r.reshape(-1, 8)[sel] ** 2))) if sel else float("nan")
+    worst = float(per_corner.max())
+    if worst > 3 * ROBUST_SCALE_PX:
+        bad = sorted({obs_list[k] for k in np.flatnonzero(per_corner.max(axis=1) > 3 * ROBUST_SCALE_PX)})
+        warnings.append(f"corners off the bundle by up to {worst:.2f} px (camera, tag: {bad}): down-weighted")
+
+    cams, T = unpack(sol.x)
+    centres = {t: T[ti[t], 3:].copy() for t in tags}
+    cams_init = {c: CameraModel(K=intrinsics[c][0], dist=intrinsics[c][1],
+                                R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1]) for c in names}
+
+    # the frame: z from the reference tags' plane, up towards the structure (else the cameras)
+    tracked_seen = [t for t in tags if t not in ref_tags]
+    ref_xyz = np.array([centres[t] for t in ref_tags])
+    if tracked_seen:
+        up_hint, up_source = np.mean([centres[t] for t in tracked_seen], axis=0), "tracked tags (structure) above"
+    else:
+        up_hint, up_source = np.mean([m.centre_mm() for m in cams_init.values()], axis=0), "cameras above"
+    normal, origin, sv = _frame(ref_xyz, up_hint)
+    if sv[1] < 1e-3 * max(sv[0], 1e-12):
+        raise ValueError("the surveyed reference tags are collinear: they do not define the table plane")
+    flatness = float(np.sqrt(np.mean(((ref_xyz - origin) @ normal) ** 2)))
+
+    table_ids = set(ref_tags) | {t for t in tracked_seen if tracked_levels.get(t) == 0}
+    axis, motion_info = (None, {"x_source": "none", "reason": "no detections after the rest window given"})
+    if motion:
+        mot = {c: d[d["tag_id"].isin(list(table_ids))] for c, d in motion.items() if c in cams_init}
+        axis, motion_info = _motion_direction(normal, cams_init, intrinsics, mot,
+                                              {t: centres[t] for t in table_ids})
+    if axis is None:
+        img_x = cams_init[names[0]].R[0]
+        axis = img_x - (img_x @ normal) * normal
+        axis /= np.linalg.norm(axis)
+        motion_info["x_source"] = f"camera {names[0]}'s image x axis on the table plane (no table motion found)"
+        warnings.append(f"x direction: {motion_info.get('reason', 'no motion')}; x is {names[0]}'s image x axis "
+                        "projected on the table plane, not the excitation axis")
+    else:
+        if motion_info["cross_motion_ratio"] > MAX_CROSS_MOTION_RATIO:
+            warnings.append(f"the table moves in two axes (cross-motion ratio {motion_info['cross_motion_ratio']:.2f}): "
+                            "x, the principal direction, is not a single excitation axis")
+        signs = set(motion_info["first_swing_sign_per_camera"].values()) - {0}
+        if len(signs) > 1:
+            warnings.append("the cameras disagree on the sign of the table's first swing: the sign of x is uncertain")
+
+    def to_world(P, normal=normal, origin=origin):
+        z = normal
+        x = axis - (axis @ z) * z
+        x /= np.linalg.norm(x)
+        Rw = np.vstack([x, np.cross(z, x), z])
+        return (np.asarray(P) - origin) @ Rw.T, Rw
+
+    world, Rw = to_world(np.array([centres[t] for t in tags]))
+    # covariance through the frame definition (plane normal, centroid), x direction held fixed
+    sel = np.concatenate([n_cam + 6 * ti[t] + np.arange(3, 6) for t in tags])
+    cov_t = cov[np.ix_(sel, sel)]
+    p0 = np.concatenate([centres[t] for t in tags])
+    ref_rows = [tags.index(t) for t in ref_tags]
+
+    def world_of(p):
+        P = p.reshape(-1, 3)
+        n, o, _ = _frame(P[ref_rows], up_hint)
+        return to_world(P, n, o)[0].ravel()
+
+    h = 1e-4  # mm: the frame is smooth in the centres; central differences are exact to ~1e-9
+    Jf = np.empty((p0.size, p0.size))
+    for k in range(p0.size):
+        e = np.zeros_like(p0)
+        e[k] = h
+        Jf[:, k] = (world_of(p0 + e) - world_of(p0 - e)) / (2 * h)
+    cov_w = Jf @ cov_t @ Jf.T
+    std = np.sqrt(np.clip(np.diag(cov_w), 0, None)).reshape(-1, 3)
+
+    # cameras in the world frame: x_c = R_c x_init + t_c, x_init = Rw^T x_w + origin
+    cams_world = {c: CameraModel(K=m_.K, dist=m_.dist, R=m_.R @ Rw.T, t=m_.R @ origin + m_.t)
+                  for c, m_ in cams_init.items()}
+    ref_mm = {t: world[tags.index(t)] for t in ref_tags}
+    ref_std = {t: std[tags.index(t)] for t in ref_tags}
+    trk_mm = {t: world[tags.index(t)] for t in tracked_seen}
+    trk_std = {t: std[tags.index(t)] for t in tracked_seen}
+
+    plane_point = plane_normal = None
+    if trk_mm:
+        P = np.array(list(trk_mm.values()))
+        plane_point = P.mean(axis=0)
+        plane_normal = np.array([0.0, 1.0, 0.0])
+        spread = float(np.max(np.abs(P[:, 1] - plane_point[1])))
+        if spread > MAX_PLANE_SPREAD_SHARE * tag_size_mm:
+            warnings.append(f"the tracked tags lie up to {spread:.1f} mm off their common x-z plane: "
+                            "the estimated motion plane does not hold them all")
+    frame = {"z": f"normal to the reference tags' plane, towards the {up_source}",
+             "x": motion_info["x_source"], "y": "z cross x",
+             "origin": "centroid of the reference tags (on the table plane)",
+             "scale": f"tag size {tag_size_mm} mm",
+             "table_flatness_rms_mm": round(flatness, 4),
+             "motion": {k: v for k, v in motion_info.items() if k != "x_source"}}
+    for w in warnings:
+        log.warning("survey: %s", w)
+    return SurveyResult(ref_mm, ref_std, trk_mm, trk_std, cams_world, rms, cam_rms, m // 2, frame,
+                        plane_point, plane_normal, warnings)
+
+
+def campaign_with_surveyed_reference(campaign, dets: dict[str, pd.DataFrame], sync: dict[str, dict]):
+    """The campaign with its reference tags' (and motion plane's) surveyed positions, and the survey's
+    JSON for poses.json; ``(campaign, None)`` unchanged when campaign.yaml gives the coordinates.
+
+    dets: camera -> detections on the camera clock (tag_id, frame, u, v, corners, tau_s);
+    sync: camera -> {offset_s, drift_ppm} (the audio sync suffices: the rest window is long
+    against its error).
+    """
+    if not campaign.reference_survey:
+        return campaign, None
+    file = campaign.root / "campaign.yaml"
+    rw = campaign.rest_window_s
+    ids = set(campaign.reference_tags) | set(campaign.tracked_tags)
+    intr, corners, motion = {}, {}, {}
+    table = set(campaign.reference_tags) | {t for t, v in campaign.tracked_tags.items() if v.level == 0}
+    names = [campaign.sync_reference] + [c for c in campaign.cameras if c != campaign.sync_reference]
+    for name in names:
+        cam, d, s = campaign.cameras[name], dets[name], sync[name]
+        t = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
+        rest = (t >= rw[0]) & (t <= rw[1])
+        intr[name] = (cam.K, cam.dist)
+        corners[name] = rest_corners(d, rest, ids)
+        m = d["tag_id"].isin(list(table)).to_numpy() & ((t > rw[1]) | rest)
+        motion[name] = pd.DataFrame({"tag_id": d["tag_id"].to_numpy()[m], "frame": d["frame"].to_numpy()[m],
+                                     "u": d["u"].to_numpy(float)[m], "v": d["v"].to_numpy(float)[m],
+                                     "time_s": t[m], "rest": rest[m]})
+    levels = {t: v.level for t, v in campaign.tracked_tags.items()}
+    try:
+        res = survey_tags(intr, corners, campaign.tag_size_mm, sorted(campaign.reference_tags), levels, motion)
+    except ValueError as exc:
+        raise CampaignError(file, "reference_tags", f"survey from the rest window failed: {exc}") from None
+    changes = {"reference_tags": res.reference_mm}
+    if campaign.motion_plane_estimated:
+        if res.motion_plane_point is None:
+            raise CampaignError(file, "motion_plane", "left out, but no tracked tag was seen at rest to estimate it")
+        changes.update(motion_plane_point=res.motion_plane_point, motion_plane_normal=res.motion_plane_normal)
+    log.info("survey: %d reference tags, %.3f px rms over %d corners", len(res.reference_mm), res.residual_rms_px,
+             res.n_corners)
+    return dataclasses.replace(campaign, **changes), res.to_json_dict()
+
+
+def campaign_as_surveyed(campaign, poses_path):
+    """The campaign with the reference tags and motion plane the sync step surveyed (poses.json);
+    unchanged when campaign.yaml gives them. The steps after sync call this after loading the
+    campaign, so that a left-out motion plane never reaches them as NaN."""
+    if not campaign.reference_survey:
+        return campaign
+    from .io import read_json
+
+    poses = read_json(poses_path) if poses_path.is_file() else {}
+    survey = next((p["survey"] for p in poses.values() if isinstance(p, dict) and "survey" in p), None)
+    if survey is None:
+        raise CampaignError(campaign.root / "campaign.yaml", "reference_tags",
+                            f"listed without coordinates, but {poses_path} holds no survey: run the sync step first")
+    changes = {"reference_tags": {int(k): np.asarray(v, float) for k, v in survey["reference_tags_mm"].items()}}
+    if campaign.motion_plane_estimated:
+        mp = survey.get("motion_plane")
+        if mp is None:
+            raise CampaignError(campaign.root / "campaign.yaml", "motion_plane",
+                                "left out, but the survey could not estimate it (no tracked tag at rest)")
+        n = np.asarray(mp["normal"], float)
+        changes.update(motion_plane_point=np.asarray(mp["point"], float), motion_plane_normal=n / np.linalg.norm(n))
+    return dataclasses.replace(campaign, **changes)
