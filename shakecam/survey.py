@@ -254,7 +254,11 @@ def _motion_direction(normal, cams_init, intr, motion, rest_centres):
         m = after & (cams == c)
         if m.any():
             first_signs[c] = _first_swing_sign(t[m], proj[m], threshold)
+    # the direction's azimuth error: the across-axis scatter over the along-axis lever
+    across = D[moving] - np.outer(D[moving] @ axis, axis)
+    azimuth_std = float(np.sqrt(np.mean(np.sum(across ** 2, axis=1)) / np.sum(proj[moving] ** 2)))
     info = {"x_source": "table motion after the rest window",
+            "azimuth_std_deg": round(float(np.degrees(azimuth_std)), 5),
             "n_moving_samples": int(moving.sum()),
             "threshold_mm": round(float(threshold), 4),
             "rest_noise_mm": round(float(sigma), 5),
@@ -448,6 +452,10 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         e[k] = h
         Jf[:, k] = (world_of(p0 + e) - world_of(p0 - e)) / (2 * h)
     cov_w = Jf @ cov_t @ Jf.T
+    # and through the x direction's azimuth (a rotation about z moves p by dtheta * z x p)
+    az = np.radians(motion_info.get("azimuth_std_deg", 0.0))
+    zxp = np.column_stack([-world[:, 1], world[:, 0], np.zeros(len(world))]).ravel()
+    cov_w = cov_w + az ** 2 * np.outer(zxp, zxp)
     std = np.sqrt(np.clip(np.diag(cov_w), 0, None)).reshape(-1, 3)
 
     # cameras in the world frame: x_c = R_c x_init + t_c, x_init = Rw^T x_w + origin
