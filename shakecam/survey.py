@@ -194,7 +194,7 @@ def _first_swing_sign(t: np.ndarray, proj: np.ndarray, threshold: float) -> floa
     return float(np.sign(proj[order][big[0]])) if big.size else 0.0
 
 
-def _motion_direction(normal, cams_init, intr, motion, rest_centres):
+def _motion_direction(normal, cams_init, motion, rest_centres):
     """Direction (3,) in the first camera's frame along which the table tags move, or None.
 
     motion: camera -> DataFrame (tag_id, u, v, time_s on the reference clock, frame, rest (bool)).
@@ -202,7 +202,7 @@ def _motion_direction(normal, cams_init, intr, motion, rest_centres):
     Each detection's ray meets the table-parallel plane through its tag's rest centre; the
     displacement from that tag's rest median is averaged per camera frame.
     """
-    parts, noise, first_signs = [], [], {}
+    parts, first_signs = [], {}
     for c, d in motion.items():
         cam = cams_init[c]
         rows = []
@@ -264,7 +264,7 @@ def _motion_direction(normal, cams_init, intr, motion, rest_centres):
             "rest_noise_mm": round(float(sigma), 5),
             "peak_mm": round(float(np.max(np.abs(proj[after]))), 3),
             "cross_motion_ratio": round(float(sv[1] / sv[0]), 5) if len(sv) > 1 else 0.0,
-            "first_swing_sign_per_camera": {c: int(s) for c, s in first_signs.items()}}
+            "first_swing_sign_per_camera": {c: int(s * (sign or 1.0)) for c, s in first_signs.items()}}
     return axis * (sign if sign != 0 else 1.0), info
 
 
@@ -409,8 +409,7 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     axis, motion_info = (None, {"x_source": "none", "reason": "no detections after the rest window given"})
     if motion:
         mot = {c: d[d["tag_id"].isin(list(table_ids))] for c, d in motion.items() if c in cams_init}
-        axis, motion_info = _motion_direction(normal, cams_init, intrinsics, mot,
-                                              {t: centres[t] for t in table_ids})
+        axis, motion_info = _motion_direction(normal, cams_init, mot, {t: centres[t] for t in table_ids})
     if axis is None:
         img_x = cams_init[names[0]].R[0]
         axis = img_x - (img_x @ normal) * normal
@@ -420,8 +419,9 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
                         "projected on the table plane, not the excitation axis")
     else:
         if motion_info["cross_motion_ratio"] > MAX_CROSS_MOTION_RATIO:
-            warnings.append(f"the table moves in two axes (cross-motion ratio {motion_info['cross_motion_ratio']:.2f}): "
-                            "x, the principal direction, is not a single excitation axis")
+            warnings.append(f"the table moves in two axes (cross-motion ratio "
+                            f"{motion_info['cross_motion_ratio']:.2f}): x, the principal direction, "
+                            "is not a single excitation axis")
         signs = set(motion_info["first_swing_sign_per_camera"].values()) - {0}
         if len(signs) > 1:
             warnings.append("the cameras disagree on the sign of the table's first swing: the sign of x is uncertain")

@@ -17,7 +17,6 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
-from scipy.spatial.transform import Rotation
 
 from shakecam.campaign import load_campaign
 from shakecam.errors import CampaignError
@@ -262,7 +261,12 @@ def test_tiny_independent_survey_against_truth(tiny_surveyed):
     # truth's projected corners), so the survey comes out ~1.0 % large (docs/survey.md)
     scale = np.sqrt(np.sum(B0 ** 2) / np.sum(A ** 2))
     assert 0.985 < scale < 0.995, scale
-    shape = np.sqrt(np.mean(np.sum((scale * A - B0) ** 2, axis=1)))
+    # the frame: the best rotation from the survey's frame onto the truth's is small
+    U, _, Vt = np.linalg.svd(A.T @ B0)
+    R = (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt).T
+    angle = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+    assert angle < 0.2, angle
+    shape = np.sqrt(np.mean(np.sum((scale * A @ R.T - B0) ** 2, axis=1)))
     assert shape < 0.3, shape
     assert direct < 2.5, direct
     assert survey["residual_rms_px"] < 0.1
