@@ -325,6 +325,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
 
     campaign = load_campaign(campaign_dir)
     paths = StagePaths(results_dir)
+    campaign = campaign_as_surveyed(campaign, paths.poses)  # surveyed reference tags / motion plane
     _, infos = _load_raw(campaign, paths)
     sync = read_json(paths.sync)
     poses = read_json(paths.poses)

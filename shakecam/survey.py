@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "SurveyResult",
     "rest_corners",
+    "linear_light_rest_corners",
     "survey_tags",
     "campaign_with_surveyed_reference",
     "campaign_as_surveyed",
@@ -67,6 +68,27 @@ MAX_CROSS_MOTION_RATIO = 0.3
 #: Tracked tags further than this share of the tag size from their common plane (normal y)
 #: do not define a motion plane well (warned).
 MAX_PLANE_SPREAD_SHARE = 0.5
+
+
+#: The camera's transfer curve, undone before the survey refits the rest corners. A blurred
+#: edge encoded by a non-linear curve has its mid level on the dark side: the template fit then
+#: finds every black square ~0.1 px small on each side, and since the tag size is the survey's
+#: only length, a 20 px tag makes the whole survey ~1 % large (docs/survey.md). "bt709": the
+#: BT.709 OETF of video cameras (decoded gray = 255 V); "linear": the recorded values as they are.
+TRANSFER_CURVE = "bt709"
+#: Rest frames per camera whose corners are refitted on linear light (their median is used):
+#: enough to average the fit noise, few enough to decode in a second.
+MAX_REFIT_FRAMES = 15
+
+
+def _to_linear(gray: np.ndarray, curve: str) -> np.ndarray:
+    if curve == "linear":
+        return gray.astype(np.float32)
+    if curve == "bt709":
+        from .simulate.render import bt709_inverse_oetf
+
+        return (255.0 * bt709_inverse_oetf(gray / 255.0)).astype(np.float32)
+    raise ValueError(f"unknown transfer curve {curve!r} (known: bt709, linear)")
 
 
 @dataclass
@@ -125,6 +147,42 @@ def rest_corners(det: pd.DataFrame, in_rest: np.ndarray, ids) -> dict[int, np.nd
             continue
         out[int(tid)] = np.median(_corner_array(g["corners"]), axis=0)
     return out
+
+
+def linear_light_rest_corners(video, det: pd.DataFrame, in_rest: np.ndarray, ids, family: str,
+                              curve: str = TRANSFER_CURVE,
+                              max_frames: int = MAX_REFIT_FRAMES) -> tuple[dict[int, np.ndarray], int]:
+    """Like :func:`rest_corners`, with each tag's corners refitted (``subpixel.refine_corners``,
+    started at the detected ones) on rest frames converted to linear light by ``curve``.
+
+    Tags whose refit fails on every chosen frame keep their detected median corners.
+    Returns (tag id -> (4, 2) px, number of tags refitted).
+    """
+    from .subpixel import ARUCO_DICTIONARIES, refine_corners
+    from .video import iter_gray_frames
+
+    detected = rest_corners(det, in_rest, ids)
+    if curve == "linear" or family not in ARUCO_DICTIONARIES or not detected:
+        return detected, 0
+    rest = det[np.asarray(in_rest, bool) & det["tag_id"].isin(list(detected)).to_numpy()]
+    frames = np.unique(rest["frame"].to_numpy())
+    if frames.size > max_frames:
+        frames = frames[np.round(np.linspace(0, frames.size - 1, max_frames)).astype(int)]
+    by_frame = {int(f): g for f, g in rest[rest["frame"].isin(frames)].groupby("frame")}
+    fits: dict[int, list[np.ndarray]] = {}
+    for k, gray in iter_gray_frames(video, int(frames[0]), int(frames[-1]) + 1):
+        if k not in by_frame:
+            continue
+        img = _to_linear(gray, curve)
+        for tid, cor in zip(by_frame[k]["tag_id"].to_numpy(), _corner_array(by_frame[k]["corners"])):
+            refined = refine_corners(img, cor, family, int(tid))
+            if refined is not None:
+                fits.setdefault(int(tid), []).append(refined)
+    out = dict(detected)
+    for tid, f in fits.items():
+        if len(f) >= min(MIN_REST_FRAMES, len(frames)):
+            out[tid] = np.median(np.array(f), axis=0)
+    return out, sum(1 for t in fits if t in out and out[t] is not detected[t])
 
 
 def _tag_model(tag_size_mm: float) -> np.ndarray:
@@ -500,7 +558,7 @@ def campaign_with_surveyed_reference(campaign, dets: dict[str, pd.DataFrame], sy
     file = campaign.root / "campaign.yaml"
     rw = campaign.rest_window_s
     ids = set(campaign.reference_tags) | set(campaign.tracked_tags)
-    intr, corners, motion = {}, {}, {}
+    intr, corners, motion, refitted = {}, {}, {}, {}
     table = set(campaign.reference_tags) | {t for t, v in campaign.tracked_tags.items() if v.level == 0}
     names = [campaign.sync_reference] + [c for c in campaign.cameras if c != campaign.sync_reference]
     for name in names:
@@ -508,7 +566,7 @@ def campaign_with_surveyed_reference(campaign, dets: dict[str, pd.DataFrame], sy
         t = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
         rest = (t >= rw[0]) & (t <= rw[1])
         intr[name] = (cam.K, cam.dist)
-        corners[name] = rest_corners(d, rest, ids)
+        corners[name], refitted[name] = linear_light_rest_corners(cam.video, d, rest, ids, campaign.tag_family)
         m = d["tag_id"].isin(list(table)).to_numpy() & ((t > rw[1]) | rest)
         motion[name] = pd.DataFrame({"tag_id": d["tag_id"].to_numpy()[m], "frame": d["frame"].to_numpy()[m],
                                      "u": d["u"].to_numpy(float)[m], "v": d["v"].to_numpy(float)[m],
@@ -518,6 +576,10 @@ def campaign_with_surveyed_reference(campaign, dets: dict[str, pd.DataFrame], sy
         res = survey_tags(intr, corners, campaign.tag_size_mm, sorted(campaign.reference_tags), levels, motion)
     except ValueError as exc:
         raise CampaignError(file, "reference_tags", f"survey from the rest window failed: {exc}") from None
+    if not any(refitted.values()):
+        res.warnings.append(f"rest corners not refitted on linear light (family {campaign.tag_family}, curve "
+                            f"{TRANSFER_CURVE}): the survey's scale may be ~1 % large on small tags")
+    res.frame["corners"] = {"transfer_curve": TRANSFER_CURVE, "tags_refitted": refitted}
     changes = {"reference_tags": res.reference_mm}
     if campaign.motion_plane_estimated:
         if res.motion_plane_point is None:

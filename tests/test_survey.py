@@ -258,9 +258,11 @@ def test_tiny_independent_survey_against_truth(tiny_surveyed):
     # the truth's frame has the survey's convention (z up, the first swing +x): no rotation needed
     direct = np.sqrt(np.mean(np.sum((A - B0) ** 2, axis=1)))
     # scale: the detector's quads of these 17-25 px tags are ~0.9 % small (measured against the
-    # truth's projected corners), so the survey comes out ~1.0 % large (docs/survey.md)
+    # truth's projected corners); refitted on BT.709-linearised rest frames ~0.4 % small, so the
+    # survey comes out ~0.5 % large (docs/survey.md)
     scale = np.sqrt(np.sum(B0 ** 2) / np.sum(A ** 2))
-    assert 0.985 < scale < 0.995, scale
+    assert 0.990 < scale < 0.999, scale
+    assert survey["frame"]["corners"]["tags_refitted"] == {"cam1": 18, "cam2": 18}
     # the frame: the best rotation from the survey's frame onto the truth's is small
     U, _, Vt = np.linalg.svd(A.T @ B0)
     R = (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt).T
@@ -268,7 +270,7 @@ def test_tiny_independent_survey_against_truth(tiny_surveyed):
     assert angle < 0.2, angle
     shape = np.sqrt(np.mean(np.sum((scale * A @ R.T - B0) ** 2, axis=1)))
     assert shape < 0.3, shape
-    assert direct < 2.5, direct
+    assert direct < 1.3, direct
     assert survey["residual_rms_px"] < 0.1
     # the estimated motion plane: the tracked tags' face, normal y
     assert survey["motion_plane"]["normal"] == [0.0, 1.0, 0.0]
