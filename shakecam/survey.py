@@ -52,6 +52,10 @@ __all__ = [
 #: Robust loss scale (px): corner noise at rest is ~0.1-0.3 px; a corner further than ~1 px
 #: from the model (a partly occluded or mis-refined tag) is down-weighted, not trusted.
 ROBUST_SCALE_PX = 1.0
+#: Bundle adjustment tolerances (relative change of cost and parameters): 1e-10 stops at
+#: ~1e-6 px on the corners, far below their noise; tighter ones only spin in round-off.
+BA_TOL = 1e-10
+BA_MAX_NFEV = 200
 #: Fewest rest frames a tag needs in a camera for its median corners to count.
 MIN_REST_FRAMES = 3
 #: The x direction needs table motion well above the rest noise: a sample counts as moving
@@ -102,6 +106,7 @@ class SurveyResult:
     cameras: dict[str, CameraModel]  # bundle-adjusted poses, world -> camera
     residual_rms_px: float  # over every corner coordinate
     camera_rms_px: dict[str, float]
+    tag_rms_px: dict[str, dict[int, float]]  # camera -> tag -> corner residual rms
     n_corners: int
     frame: dict  # how the world frame was fixed (directions, sources, checks)
     motion_plane_point: np.ndarray | None = None
@@ -120,6 +125,8 @@ class SurveyResult:
             "camera_centres_mm": {c: r(m.centre_mm(), 2) for c, m in self.cameras.items()},
             "residual_rms_px": round(float(self.residual_rms_px), 5),
             "camera_rms_px": {c: round(float(v), 5) for c, v in self.camera_rms_px.items()},
+            "tag_rms_px": {c: {str(t): round(float(v), 4) for t, v in sorted(d.items())}
+                           for c, d in self.tag_rms_px.items()},
             "n_corners": int(self.n_corners),
             "frame": self.frame,
             "warnings": list(self.warnings),
@@ -427,7 +434,9 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     if m <= x0.size:
         raise ValueError(f"{m} corner coordinates for {x0.size} unknowns: too few observations")
     sol = least_squares(fun, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=ROBUST_SCALE_PX,
-                        x_scale="jac", method="trf", xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=200)
+                        x_scale="jac", method="trf", xtol=BA_TOL, ftol=BA_TOL, gtol=BA_TOL, max_nfev=BA_MAX_NFEV)
+    if sol.status == 0:
+        warnings.append(f"bundle adjustment stopped after {sol.nfev} evaluations before converging")
     r = fun(sol.x)
     dof = m - x0.size
     s2 = float(np.sum(r ** 2) / dof)
@@ -441,6 +450,9 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     for c in names:
         sel = [k for k, (cc, _) in enumerate(obs_list) if cc == c]
         cam_rms[c] = float(np.sqrt(np.mean(r.reshape(-1, 8)[sel] ** 2))) if sel else float("nan")
+    tag_rms: dict[str, dict[int, float]] = {c: {} for c in names}
+    for k, (c, t) in enumerate(obs_list):
+        tag_rms[c][t] = float(np.sqrt(np.mean(r[8 * k:8 * k + 8] ** 2)))
     worst = float(per_corner.max())
     if worst > 3 * ROBUST_SCALE_PX:
         bad = sorted({obs_list[k] for k in np.flatnonzero(per_corner.max(axis=1) > 3 * ROBUST_SCALE_PX)})
@@ -541,7 +553,7 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
              "motion": {k: v for k, v in motion_info.items() if k != "x_source"}}
     for w in warnings:
         log.warning("survey: %s", w)
-    return SurveyResult(ref_mm, ref_std, trk_mm, trk_std, cams_world, rms, cam_rms, m // 2, frame,
+    return SurveyResult(ref_mm, ref_std, trk_mm, trk_std, cams_world, rms, cam_rms, tag_rms, m // 2, frame,
                         plane_point, plane_normal, warnings)
 
 

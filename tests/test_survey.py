@@ -79,12 +79,13 @@ def _observe(ref, tracked, cams, direction, noise_px=0.05, seed=1, n_rest=20, n_
             corners[name][tid] = uv + rng.normal(0, noise_px / np.sqrt(n_rest), uv.shape)
             if tid not in table:
                 continue
-            for f in range(n_rest + n_move):
-                tt = f / fps
-                amp = 0.0 if f < n_rest else 8.0 * np.sin(2 * np.pi * 1.5 * (tt - n_rest / fps))
-                p = project_points((c + amp * direction)[None], cam)[0] + rng.normal(0, noise_px, 2)
-                rows.append({"tag_id": tid, "frame": f, "u": p[0], "v": p[1], "time_s": tt, "rest": f < n_rest})
-        motion[name] = pd.DataFrame(rows)
+            f = np.arange(n_rest + n_move)
+            tt = f / fps
+            amp = np.where(f < n_rest, 0.0, 8.0 * np.sin(2 * np.pi * 1.5 * (tt - n_rest / fps)))
+            p = project_points(c + amp[:, None] * direction, cam) + rng.normal(0, noise_px, (f.size, 2))
+            rows.append(pd.DataFrame({"tag_id": tid, "frame": f, "u": p[:, 0], "v": p[:, 1], "time_s": tt,
+                                      "rest": f < n_rest}))
+        motion[name] = pd.concat(rows, ignore_index=True)
     return corners, motion
 
 
