@@ -19,6 +19,7 @@ stages:
       - shakecam/io.py
       - shakecam/simulate
       - shakecam/subpixel.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - simulate
@@ -66,7 +67,10 @@ stages:
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
       - shakecam/steps/sync.py
+      - shakecam/subpixel.py
+      - shakecam/survey.py
       - shakecam/sync.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - sync
@@ -99,8 +103,11 @@ stages:
       - shakecam/restore.py
       - shakecam/simulate
       - shakecam/steps/__init__.py
+      - shakecam/steps/common.py
       - shakecam/steps/restore.py
       - shakecam/subpixel.py
+      - shakecam/survey.py
+      - shakecam/transfer.py
       - shakecam/video.py
       # the learned model's file is named by restore.deblur_model (a new version is a new
       # name), not a dep: that would make train-deblur an ancestor of the demo
@@ -129,7 +136,12 @@ stages:
       - shakecam/params.py
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
+      - shakecam/steps/common.py
       - shakecam/steps/measure.py
+      - shakecam/subpixel.py
+      - shakecam/survey.py
+      - shakecam/transfer.py
+      - shakecam/video.py
     params:
       - measure
     outs:
@@ -155,7 +167,12 @@ stages:
       - shakecam/params.py
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
+      - shakecam/steps/common.py
       - shakecam/steps/smooth.py
+      - shakecam/subpixel.py
+      - shakecam/survey.py
+      - shakecam/transfer.py
+      - shakecam/video.py
     params:
       - smooth
     outs:
@@ -211,9 +228,14 @@ stages:
       - shakecam/report.py
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
+      - shakecam/steps/common.py
       - shakecam/steps/metrics.py
+      - shakecam/subpixel.py
+      - shakecam/survey.py
       - shakecam/sync.py
       - shakecam/sysid.py
+      - shakecam/transfer.py
+      - shakecam/video.py
     params:  # metrics.json records every parameter (provenance)
       - detect
       - sync
@@ -243,6 +265,7 @@ stages:
         - shakecam/io.py
         - shakecam/simulate
         - shakecam/subpixel.py
+        - shakecam/transfer.py
         - shakecam/video.py
       outs:
         - data/campaigns/${key}
@@ -301,7 +324,10 @@ stages:
         - shakecam/smooth.py
         - shakecam/steps/__init__.py
         - shakecam/steps/sync.py
+        - shakecam/subpixel.py
+        - shakecam/survey.py
         - shakecam/sync.py
+        - shakecam/transfer.py
         - shakecam/video.py
       params:
         - sync
@@ -336,8 +362,11 @@ stages:
         - shakecam/restore.py
         - shakecam/simulate
         - shakecam/steps/__init__.py
+        - shakecam/steps/common.py
         - shakecam/steps/restore.py
         - shakecam/subpixel.py
+        - shakecam/survey.py
+        - shakecam/transfer.py
         - shakecam/video.py
       params:
         - detect
@@ -366,7 +395,12 @@ stages:
         - shakecam/params.py
         - shakecam/smooth.py
         - shakecam/steps/__init__.py
+        - shakecam/steps/common.py
         - shakecam/steps/measure.py
+        - shakecam/subpixel.py
+        - shakecam/survey.py
+        - shakecam/transfer.py
+        - shakecam/video.py
       params:
         - measure
       outs:
@@ -394,7 +428,12 @@ stages:
         - shakecam/params.py
         - shakecam/smooth.py
         - shakecam/steps/__init__.py
+        - shakecam/steps/common.py
         - shakecam/steps/smooth.py
+        - shakecam/subpixel.py
+        - shakecam/survey.py
+        - shakecam/transfer.py
+        - shakecam/video.py
       params:
         - smooth
       outs:
@@ -454,9 +493,14 @@ stages:
         - shakecam/report.py
         - shakecam/smooth.py
         - shakecam/steps/__init__.py
+        - shakecam/steps/common.py
         - shakecam/steps/metrics.py
+        - shakecam/subpixel.py
+        - shakecam/survey.py
         - shakecam/sync.py
         - shakecam/sysid.py
+        - shakecam/transfer.py
+        - shakecam/video.py
       params:  # metrics.json records every parameter (provenance)
         - detect
         - sync
@@ -484,6 +528,7 @@ stages:
       - shakecam/io.py
       - shakecam/simulate
       - shakecam/subpixel.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - deblur.dataset
@@ -514,6 +559,7 @@ stages:
       - shakecam/io.py
       - shakecam/simulate
       - shakecam/subpixel.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - deblur.seed

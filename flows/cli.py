@@ -14,7 +14,12 @@ import sys
 from pathlib import Path
 
 
-def _quiet_prefect_defaults() -> None:
+def _quiet_prefect_defaults(verbose: bool = False) -> None:
+    if not verbose:
+        # a failed task or flow is reported by main() in one line naming the step; Prefect's own
+        # ERROR records of it carry the whole traceback (shown with -v)
+        os.environ.setdefault("PREFECT_LOGGING_LOGGERS_PREFECT_TASK_RUNS_LEVEL", "CRITICAL")
+        os.environ.setdefault("PREFECT_LOGGING_LOGGERS_PREFECT_FLOW_RUNS_LEVEL", "CRITICAL")
     # Measured on 2 cores: the ephemeral server can take > 20 s to start (docs/orchestration.md).
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
@@ -292,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
-    _quiet_prefect_defaults()
+    _quiet_prefect_defaults(args.verbose)
     from shakecam.errors import CampaignError, StepError
 
     try:

@@ -52,6 +52,7 @@ import scipy.fft
 from . import clocks
 from .detect import DetectorConfig, TagObservation, detect_frame, observations_to_frame
 from .geometry import CameraModel, project_points, ray_plane_intersection, triangulate_dlt
+from .transfer import bt709_inverse_oetf
 
 log = logging.getLogger(__name__)
 
@@ -263,7 +264,7 @@ def _lut_to_linear(transfer: str, video_range: str) -> np.ndarray:
     V = (code - 16.0) / 219.0 if video_range == "limited" else code / 255.0
     V = np.clip(V, 0.0, 1.0)
     if transfer == "bt709":
-        lin = np.where(V < 0.081, V / 4.5, np.power((V + 0.099) / 1.099, 1.0 / 0.45))
+        lin = bt709_inverse_oetf(V)
     elif transfer == "srgb":
         lin = np.where(V <= 0.04045, V / 12.92, np.power((V + 0.055) / 1.055, 2.4))
     else:

@@ -17,7 +17,8 @@ import pytest
 import yaml
 
 from shakecam.simulate import SCENARIOS, build_world, frame_noise_rng, simulate_campaign
-from shakecam.simulate.render import CameraRenderer, bt709_inverse_oetf, bt709_oetf
+from shakecam.simulate.render import CameraRenderer
+from shakecam.transfer import bt709_inverse_oetf, bt709_oetf
 
 pytest.importorskip("pupil_apriltags")
 

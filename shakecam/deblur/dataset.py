@@ -51,7 +51,8 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 
-from ..simulate.render import CameraRenderer, bt709_oetf
+from ..simulate.render import CameraRenderer
+from ..transfer import bt709_oetf
 from ..simulate.writer import X264_OPTIONS
 from ..io import sha256_file
 

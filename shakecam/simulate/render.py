@@ -43,11 +43,12 @@ import cv2
 import numpy as np
 import scipy.special
 
+from ..transfer import bt709_oetf
 from .scene import CameraSpec, Face, Scene, StaticRect
 
 log = logging.getLogger(__name__)
 
-__all__ = ["RenderSettings", "CameraRenderer", "bt709_oetf", "bt709_inverse_oetf", "undistortion_map", "undistort_normalised"]
+__all__ = ["RenderSettings", "CameraRenderer", "undistortion_map", "undistort_normalised"]
 
 
 @dataclass
@@ -83,21 +84,6 @@ class RenderSettings:
     rolling_band_step_px: float = 0.05
     rolling_band_max_s: float = 0.0002
     column_subframe_step_px: float = 1.5
-
-
-# --------------------------------------------------------------------------- transfer curve
-
-
-def bt709_oetf(linear: np.ndarray) -> np.ndarray:
-    """BT.709 camera transfer curve: linear light [0, 1] -> signal V [0, 1] (same shape)."""
-    L = np.clip(np.asarray(linear, dtype=np.float64), 0.0, 1.0)
-    return np.where(L < 0.018, 4.5 * L, 1.099 * np.power(L, 0.45) - 0.099)
-
-
-def bt709_inverse_oetf(v: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`bt709_oetf`: signal V [0, 1] -> linear light (same shape)."""
-    V = np.clip(np.asarray(v, dtype=np.float64), 0.0, 1.0)
-    return np.where(V < 0.081, V / 4.5, np.power((V + 0.099) / 1.099, 1.0 / 0.45))
 
 
 _LUT_BITS = 16

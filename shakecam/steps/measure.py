@@ -7,11 +7,11 @@ from pathlib import Path
 import pandas as pd
 
 from .. import clocks
-from ..campaign import load_campaign
 from ..io import read_json, read_parquet, write_parquet
 from ..layout import ResultsLayout, read_poses, read_raw_detections
 from ..measure import exposure_corrected, multi_view_displacement, reference_grid, single_view_displacement
 from ..params import section_params
+from .common import load_campaign_as_measured
 
 DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
 
@@ -20,8 +20,8 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     """Contract detections (time on the reference clock, raw + restored) and the measured
     displacements (stages/measure/displacement.parquet; the smooth step completes them into
     displacement.parquet)."""
-    campaign = load_campaign(campaign_dir)
     layout = ResultsLayout(results_dir)
+    campaign = load_campaign_as_measured(campaign_dir, layout)
     dets, infos = read_raw_detections(campaign, layout)
     sync = read_json(layout.sync)
     cameras = read_poses(layout)

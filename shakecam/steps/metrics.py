@@ -6,12 +6,12 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from ..campaign import load_campaign
 from ..conditions import campaign_conditions, modal_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
 from ..layout import ResultsLayout, read_displacement, read_raw_detections
 from ..params import section_params
+from .common import load_campaign_as_measured
 
 log = logging.getLogger(__name__)
 
@@ -27,8 +27,8 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     from ..metrics import (auto_windows, base_displacement, format_hit_miss_table, hit_miss_table, lvdt_comparison,
                            multiview_frames, recording_spans)
 
-    campaign = load_campaign(campaign_dir)
     paths = ResultsLayout(results_dir)
+    campaign = load_campaign_as_measured(campaign_dir, paths)
     _, infos = read_raw_detections(campaign, paths)
     sync = read_json(paths.sync)
     poses = read_json(paths.poses)

@@ -11,7 +11,6 @@ import numpy as np
 import pandas as pd
 
 from .. import clocks
-from ..campaign import load_campaign
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
@@ -19,6 +18,7 @@ from ..layout import ResultsLayout, read_poses, read_raw_detections
 from ..params import DEFAULT_PARAMS
 from ..restore import (ABLATION_COLUMNS, LEARNED_METHODS, METHODS, DeblurFn, OtherView, RestoreConfig, RestoreStats,
                        TrackModel, find_missing, predict_missing, restore_video)
+from .common import load_campaign_as_measured
 
 log = logging.getLogger(__name__)
 
@@ -55,8 +55,8 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     list of Path
         The written files (one parquet per camera, [ablation.parquet,] summary.json).
     """
-    campaign = load_campaign(campaign_dir)
     paths = ResultsLayout(results_dir)
+    campaign = load_campaign_as_measured(campaign_dir, paths)
     cfg = RestoreConfig.from_params(params.get("restore", {}))
     learned = [m for m in cfg.methods if m in LEARNED_METHODS]
     model = Path(params.get("restore", {}).get("deblur_model") or DEFAULT_PARAMS["restore"]["deblur_model"])

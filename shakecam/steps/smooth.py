@@ -7,13 +7,14 @@ from pathlib import Path
 
 import pandas as pd
 
-from ..campaign import Campaign, load_campaign
+from ..campaign import Campaign
 from ..errors import CampaignError
 from ..fill import fuse_and_fill
 from ..io import read_parquet, write_json, write_parquet
 from ..layout import ResultsLayout, read_video_info
 from ..measure import reference_grid
 from ..params import DEFAULT_PARAMS
+from .common import load_campaign_as_measured
 
 log = logging.getLogger(__name__)
 
@@ -56,8 +57,8 @@ def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
     Path
         results/displacement.parquet.
     """
-    campaign = load_campaign(campaign_dir)
     paths = ResultsLayout(results_dir)
+    campaign = load_campaign_as_measured(campaign_dir, paths)
     sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
     if not paths.measured.is_file():
         raise CampaignError(paths.measured, None, "measured displacements not found: run the measure step first")

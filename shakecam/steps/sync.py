@@ -15,6 +15,7 @@ from ..io import write_json
 from ..layout import ResultsLayout, read_raw_detections
 from ..measure import fit_pose, table_motion
 from ..params import section_params
+from ..survey import campaign_with_surveyed_reference
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +83,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                 raise CampaignError(campaign.root / "campaign.yaml", "rest_window_s", str(exc)) from None
         return out
 
+    # reference tags listed without coordinates: surveyed from the rest window (shakecam/survey.py)
+    campaign, survey = campaign_with_surveyed_reference(campaign, dets, sync)
     poses = poses_for(sync)
 
     if campaign.sync_method == "audio" and sp.refine_with_motion and len(campaign.cameras) > 1:
@@ -124,6 +127,7 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     write_json(sync, layout.sync)
     write_json({name: {**p.camera.to_json_dict(), "reprojection_rms_px": p.rms_px,
                        "residuals_px": {str(k): v for k, v in p.residuals_px.items()},
-                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames}
+                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames,
+                       **({"survey": survey} if survey else {})}
                 for name, p in poses.items()}, layout.poses)
     return layout.sync, layout.poses
