@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from conftest import DATA, run_cli
+from conftest import DATA, REPO, run_cli
 from shakecam.io import read_json
 
 pytestmark = pytest.mark.slow
@@ -67,12 +67,17 @@ def test_smoke_sync_and_displacement_against_truth(smoke_results):
         assert p["reprojection_rms_px"] < 1.0, (cam, p)
 
 
-def test_smoke_rerun_of_a_step_is_byte_identical(smoke_results, smoke_campaign):
+def test_smoke_rerun_of_a_step_is_byte_identical(smoke_results, smoke_campaign, tmp_path):
+    """The measure step rerun alone (in-process: the command line's path is the smoke run's)."""
+    from shakecam.params import load_params_file
+    from shakecam.steps.measure import measure_step
+
     out, _ = smoke_results
-    before = (out / "displacement.parquet").read_bytes()
-    r = run_cli("measure", str(smoke_campaign), "--out", str(out))
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert (out / "displacement.parquet").read_bytes() == before
+    res = tmp_path / "res"
+    shutil.copytree(out, res)
+    measure_step(smoke_campaign, res, load_params_file(str(REPO / "params.yaml")))
+    for rel in ("stages/measure/displacement.parquet", *(f"detections/{c}.parquet" for c in ("cam1", "cam2"))):
+        assert (res / rel).read_bytes() == (out / rel).read_bytes(), rel
 
 
 def test_independent_campaign(tmp_path):
@@ -174,21 +179,28 @@ def _campaign_beside(src: Path, dst: Path) -> Path:
 def test_a_failing_side_check_fails_alone(smoke_results, smoke_campaign, tmp_path):
     """An LVDT record with a wrong column: metrics.json and report.html are still written, the
     LVDT's error named in both and in the warnings; every other figure is as before."""
+    from shakecam.metrics import summary_lines
+    from shakecam.params import load_params_file
+    from shakecam.report import build_report
+    from shakecam.steps.metrics import metrics_step
+
     out, _ = smoke_results
     camp = _campaign_beside(smoke_campaign, tmp_path / "camp")
     lvdt = camp / "reference" / "lvdt.csv"
     lvdt.write_text(lvdt.read_text().replace("displacement_mm", "disp_mm", 1))
     res = tmp_path / "res"
     shutil.copytree(out, res)
-    r = run_cli("evaluate", str(camp), str(res))
-    assert r.returncode == 0, r.stderr[-3000:]
-    m, before = read_json(res / "metrics.json"), read_json(out / "metrics.json")
+    params = load_params_file(str(REPO / "params.yaml"))
+    params["metrics"]["virtual_gaps"] = False  # the smoke run's; not this test's subject
+    path, _ = metrics_step(camp, res, params, with_truth=True)
+    build_report(res, camp)
+    m, before = read_json(path), read_json(out / "metrics.json")
     assert "displacement_mm" in m["lvdt"]["error"] and "lvdt.csv" in m["lvdt"]["error"], m["lvdt"]
     assert any(w.startswith("lvdt: ") and "displacement_mm" in w for w in m["warnings"]), m["warnings"]
     assert m["truth"]["base_multiview"] == before["truth"]["base_multiview"]
     html = (res / "report.html").read_text()
     assert 'id="warnings"' in html and "disp_mm" not in html and "displacement_mm: required column" in html
-    assert "Warnings (" in r.stdout
+    assert any(line.startswith("Warnings (") for line in summary_lines(path))
 
 
 def test_an_unexpected_error_is_one_line_naming_the_step(smoke_results, smoke_campaign, tmp_path):

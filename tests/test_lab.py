@@ -59,12 +59,30 @@ def campaigns(smoke_campaign, tmp_path_factory) -> dict[str, Path]:
     return {"s0": s0, "s1": Path(s1), "corrupt": corrupt}
 
 
+#: the lab tests check orchestration (parallelism, failure isolation, resume, Dask), not the
+#: figures: the project's params.yaml without the two side experiments that cost the most
+#: per campaign (the virtual gaps, the restoration ablation); every run-all here uses it
+LAB_TEST_OVERRIDES = {"metrics": {"virtual_gaps": False}, "restore": {"ablation": False}}
+
+
 @pytest.fixture(scope="module")
-def local_run(campaigns, tmp_path_factory):
+def lab_params(tmp_path_factory) -> str:
+    import yaml
+
+    doc = yaml.safe_load((REPO / "params.yaml").read_text())
+    for section, values in LAB_TEST_OVERRIDES.items():
+        doc[section].update(values)
+    path = tmp_path_factory.mktemp("lab-params") / "params.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def local_run(campaigns, lab_params, tmp_path_factory):
     out = tmp_path_factory.mktemp("lab-local")
     t0 = time.perf_counter()
     r = run_lab_cli("run-all", str(campaigns["s0"]), str(campaigns["s1"]), str(campaigns["corrupt"]),
-                    "--out", str(out), "--evaluate")
+                    "--out", str(out), "--evaluate", "--params", lab_params)
     print(f"run-all, 3 campaigns, local threads: {time.perf_counter() - t0:.1f} s")
     return out, r
 
@@ -107,10 +125,11 @@ def _wait_then_kill(proc: subprocess.Popen, ready, timeout_s: float = 300) -> No
     proc.wait(timeout=30)
 
 
-def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, tmp_path):
+def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, lab_params, tmp_path):
     ref, _ = local_run
     out = tmp_path / "lab"
-    args = ["run-all", str(campaigns["s0"]), str(campaigns["s1"]), "--out", str(out), "--evaluate"]
+    args = ["run-all", str(campaigns["s0"]), str(campaigns["s1"]), "--out", str(out), "--evaluate",
+            "--params", lab_params]
     done = [out / "s0" / "stages" / "detect" / f"{cam}.done.json" for cam in ("cam1", "cam2")]
     proc = subprocess.Popen([sys.executable, "-m", "flows.cli", *args], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)},
@@ -286,7 +305,8 @@ def prefect_server(tmp_path):
 
 
 @pytest.mark.slow
-def test_same_flow_on_a_dask_local_cluster_gives_identical_results(campaigns, local_run, prefect_server, tmp_path):
+def test_same_flow_on_a_dask_local_cluster_gives_identical_results(campaigns, local_run, lab_params, prefect_server,
+                                                                   tmp_path):
     from distributed import LocalCluster
 
     ref, _ = local_run
@@ -296,6 +316,7 @@ def test_same_flow_on_a_dask_local_cluster_gives_identical_results(campaigns, lo
                       dashboard_address=None, env=env) as cluster:
         t0 = time.perf_counter()
         r = run_lab_cli("run-all", str(campaigns["s0"]), str(campaigns["s1"]), "--out", str(out), "--evaluate",
+                        "--params", lab_params,
                         "--dask-address", cluster.scheduler_address, env=env)
         print(f"run-all, 2 campaigns, dask LocalCluster (2 workers): {time.perf_counter() - t0:.1f} s")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
@@ -337,7 +358,7 @@ def _scheduler_executions(dask_scheduler) -> dict[str, int]:
 
 
 @pytest.mark.slow
-def test_a_dask_worker_killed_mid_run_loses_nothing(campaigns, local_run, prefect_server, tmp_path):
+def test_a_dask_worker_killed_mid_run_loses_nothing(campaigns, local_run, lab_params, prefect_server, tmp_path):
     """A worker SIGKILLed while it runs a camera's detection: run-all still exits 0, both campaigns
     complete and their results are byte-identical to the unbroken run.
 
@@ -369,7 +390,8 @@ def test_a_dask_worker_killed_mid_run_loses_nothing(campaigns, local_run, prefec
         assert len(pids) == 2
         t0 = time.perf_counter()
         proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "run-all", str(campaigns["s0"]),
-                                 str(campaigns["s1"]), "--out", str(out), "--evaluate", "--dask-address",
+                                 str(campaigns["s1"]), "--out", str(out), "--evaluate", "--params", lab_params,
+                                 "--dask-address",
                                  cluster.scheduler_address], cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
                                 env={**os.environ, **env}, start_new_session=True)
         try:
