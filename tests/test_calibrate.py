@@ -52,6 +52,7 @@ def _exposure_motion_px(clip, path, frame: int) -> float:
 
 
 @pytest.mark.parametrize("name", CLIPS)
+@pytest.mark.slow
 def test_calibration_recovers_the_true_lens(clips, name):
     clip = _clip(name)
     truth = json.loads((clips / "truth" / "cameras.json").read_text())[name]
@@ -151,6 +152,7 @@ def test_campaign_fisheye_model_and_image_size(tmp_path):
         load_campaign(_campaign(tmp_path, video, {"fx": 230, "fy": 230, "cx": 320, "cy": 240, "image_size": [640.5, 480]}))
 
 
+@pytest.mark.slow
 def test_intrinsics_of_another_size_are_an_error_naming_camera_and_sizes(clips, tmp_path):
     from shakecam.steps.validate import validate_inputs
 
@@ -169,6 +171,7 @@ def test_intrinsics_of_another_size_are_an_error_naming_camera_and_sizes(clips, 
     check_intrinsics_fit_video(c, "cam1", 640, 480)  # no size given, centre inside: fine
 
 
+@pytest.mark.slow
 def test_cli_calibrate_round_trip_into_campaign(clips, tmp_path):
     video = clips / "videos" / "phone-charuco.mp4"
     camp = _campaign(tmp_path, video, {"fx": 500.0, "fy": 500.0, "cx": 320.0, "cy": 240.0})

@@ -52,6 +52,7 @@ def vfr_detections(tmp_path_factory):
     return camp, res
 
 
+@pytest.mark.slow
 def test_every_detection_is_timed_by_the_file_not_by_its_index(vfr_detections):
     camp, res = vfr_detections
     truth = read_json(camp / "truth" / "scene.json")["cameras"]
@@ -69,6 +70,7 @@ def test_every_detection_is_timed_by_the_file_not_by_its_index(vfr_detections):
     assert (res / "stages" / "detect" / "cam2.frames.parquet").is_file()
 
 
+@pytest.mark.slow
 def test_a_constant_frame_rate_keeps_k_over_fps(vfr_detections):
     camp, res = vfr_detections
     facts = read_json(res / "stages" / "detect" / "cam1.json")["frame_times"]

@@ -88,6 +88,7 @@ def local_run(campaigns, lab_params, tmp_path_factory):
 
 
 # ------------------------------------------------------------------------------------------ (a)
+@pytest.mark.slow
 def test_run_all_completes_good_campaigns_and_reports_the_corrupt_one(local_run):
     out, r = local_run
     assert r.returncode == 1, r.stdout[-3000:] + r.stderr[-5000:]
@@ -125,6 +126,7 @@ def _wait_then_kill(proc: subprocess.Popen, ready, timeout_s: float = 300) -> No
     proc.wait(timeout=30)
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, lab_params, tmp_path):
     ref, _ = local_run
     out = tmp_path / "lab"
@@ -156,6 +158,7 @@ def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, l
 
 
 # ------------------------------------------------------------------------------------------ (d)
+@pytest.mark.slow
 def test_compare_prints_a_row_per_metrics_file(local_run, tmp_path, capsys):
     from flows.lab_cli import compare_table, headline
 
@@ -183,6 +186,7 @@ def test_compare_prints_a_row_per_metrics_file(local_run, tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------------- manifests, registry
+@pytest.mark.slow
 def test_manifest_keys_and_outputs(tmp_path, smoke_campaign):
     from shakecam.params import merge_params
 
