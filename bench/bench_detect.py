@@ -1,11 +1,18 @@
-"""Benchmark detect_video: tracking strategy vs full-frame baseline, in the same run.
+"""Benchmark detect_video's default (tracking, template fit) against decoding alone and a plain detector loop.
 
 Usage::
 
-    .venv/bin/python bench/bench_detect.py [VIDEO ...] [--frames N] [--ids 0-29]
+    .venv/bin/python bench/bench_detect.py [VIDEO ...] [--frames 300] [--ids 0-26] [--repeats 2] [--compare]
     .venv/bin/python bench/bench_detect.py --blur-study
 
-Without VIDEO: every data/campaigns/demo/videos/*.mp4 if present, else a generated
+Per video, in interleaved rounds (the three share each round's machine load): decoding
+to gray alone (``iter_gray_frames``, the floor), the plain loop a user writes in 10 lines
+(PyAV decode, pupil-apriltags on every full frame at quad_decimate 2), and
+``detect_video`` with the default config; printed as frames/s and as the two ratios
+default / plain and default / decode (issue 25's goals: >= 2.5x and >= 0.5x).
+``--compare`` adds ``subpixel="none"`` and the full-frame strategy, once each.
+
+Without VIDEO: data/campaigns/demo/videos/cam1.mp4 if present, else a generated
 1920x1080 clip of 24 tags (tests/synth_tags.py) whose truth is also scored.
 ``--blur-study`` measures recall against horizontal motion blur for full-frame
 scans (quad_decimate 2) and crops (quad_decimate 1, 2, 1 with a 2 retry).
@@ -57,6 +64,36 @@ def generate_clip(out_dir: Path, n_frames: int, seed: int = 0) -> tuple[Path, pd
     return path, truth
 
 
+def render_demo_cam1(out_dir: Path, n_frames: int, seed: int = 0) -> Path:
+    """The first ``n_frames`` of the demo campaign's cam1, rendered by shakecam.simulate (1080p, 59.94 fps, 25 tags).
+
+    The same frames as ``simulate_campaign("demo", ..., max_frames=n_frames)`` writes for
+    cam1, without the other cameras; the audio track is low noise (detection ignores it).
+    """
+    from shakecam.simulate import build_world, frame_noise_rng
+    from shakecam.simulate.render import CameraRenderer
+    from shakecam.simulate.writer import CameraVideoWriter
+
+    path = out_dir / f"demo_cam1_{n_frames}.mp4"
+    if path.is_file():
+        return path
+    t0 = time.perf_counter()
+    world = build_world("demo", seed)
+    cam = world.cameras[0]
+    renderer = CameraRenderer(world.scene, cam, world.motion, world.scenario.render)
+    rate = world.scenario.audio_rate_hz
+    audio = np.random.default_rng(seed).normal(0.0, 0.002, int(n_frames / float(cam.fps) * rate)).astype(np.float32)
+    luma = np.empty((cam.height_px, cam.width_px), np.uint8)
+    tmp = path.with_suffix(".part.mp4")
+    with CameraVideoWriter(tmp, cam.width_px, cam.height_px, cam.fps, audio, rate, world.scenario.x264_options) as w:
+        for k in range(n_frames):
+            renderer.sensor(renderer.render_linear(k), frame_noise_rng(seed, 0, k), out=luma)
+            w.write(luma)
+    tmp.replace(path)
+    log.info("rendered %s in %.1f s", path, time.perf_counter() - t0)
+    return path
+
+
 def _score(df: pd.DataFrame, truth: pd.DataFrame) -> str:
     m = truth.merge(df, on=["frame", "tag_id"], how="left", suffixes=("_true", ""))
     found = m["u"].notna()
@@ -66,36 +103,82 @@ def _score(df: pd.DataFrame, truth: pd.DataFrame) -> str:
             f"std u/v {du.std():.3f}/{dv.std():.3f} px  false/extra {extra}")
 
 
-def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataFrame | None) -> None:
-    info = probe_video(path)
-    stop = info.n_frames if n_frames is None else min(n_frames, info.n_frames)
-    print(f"\n{path.name}: {info.width}x{info.height} @ {info.fps:.3f} fps, frames 0-{stop - 1}")
-    t0 = time.perf_counter()
+def _decode_alone(path: Path, stop: int) -> float:
+    """Seconds to decode frames 0..stop-1 to gray (``iter_gray_frames``: what detect_video decodes with)."""
     from shakecam.video import iter_gray_frames
 
+    t0 = time.perf_counter()
     for _ in iter_gray_frames(path, 0, stop):
         pass
-    decode_s = time.perf_counter() - t0
-    print(f"  decode only          {stop / decode_s:7.1f} frames/s ({decode_s / stop * 1e3:.1f} ms/frame)")
-    results = {}
-    for name, cfg in [("full-frame baseline", DetectorConfig(strategy="full")),
-                      ("tracking + crops", DetectorConfig(strategy="track"))]:
+    return time.perf_counter() - t0
+
+
+def _plain_loop(path: Path, family: str, stop: int) -> tuple[float, int]:
+    """Seconds for what a user writes in 10 lines: PyAV decode to gray, pupil-apriltags on every full
+    frame (quad_decimate 2, its other defaults), one process; and the detections found."""
+    import av
+
+    from shakecam.detect import get_detector
+
+    # the binding's own defaults (its decode_sharpening 0.25 is written as int 0, see docs/detection.md)
+    det = get_detector(family, quad_decimate=2.0, quad_sigma=0.0, refine_edges=True, decode_sharpening=0.0)
+    n = 0
+    t0 = time.perf_counter()
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for k, frame in enumerate(container.decode(stream)):
+            if k >= stop:
+                break
+            n += len(det.detect(frame.to_ndarray(format="gray")))
+    return time.perf_counter() - t0, n
+
+
+def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataFrame | None,
+                repeats: int = 2, family: str = "tag25h9", compare: bool = False) -> None:
+    """Decode alone, the plain pupil-apriltags loop and detect_video's default, interleaved, ``repeats`` rounds.
+
+    Every round measures the three one after the other, so that their ratios share the
+    machine's load; the ratios are printed per round and for the medians.
+    """
+    info = probe_video(path)
+    stop = info.n_frames if n_frames is None else min(n_frames, info.n_frames)
+    print(f"\n{path.name}: {info.width}x{info.height} @ {info.fps:.3f} fps, frames 0-{stop - 1}, "
+          f"{len(ids)} expected ids, {repeats} rounds")
+    cfg = DetectorConfig(family=family)
+    rounds = []
+    df = None
+    for r in range(repeats):
+        t_dec = _decode_alone(path, stop)
+        t_plain, n_plain = _plain_loop(path, family, stop)
         t0 = time.perf_counter()
         df = detect_video(path, ids, cfg, progress=False, stop_frame=stop)
-        dt = time.perf_counter() - t0
-        results[name] = df
-        st = df.attrs["detect_stats"]
-        line = (f"  {name:20s} {stop / dt:7.1f} frames/s  ({dt:.1f} s, {len(df)} detections, "
-                f"{st['full_scans']} full scans, {st['crops']} crops, {st['crop_retries']} retries)")
-        print(line)
-        det_ms = max(dt - decode_s, 1e-9) / stop * 1e3
-        print(f"  {'':20s} detection alone ~{det_ms:.1f} ms/frame ({1e3 / det_ms:.1f} frames/s; total minus decode)")
-        if truth is not None:
-            print(f"  {'':20s} {_score(df, truth[truth.frame < stop])}")
-    a, b = (results[k][["frame", "tag_id"]] for k in results)
-    both = a.merge(b, how="outer", indicator=True)["_merge"].value_counts()
-    print(f"  (frame, tag) pairs: both {both.get('both', 0)}, only full {both.get('left_only', 0)}, "
-          f"only tracking {both.get('right_only', 0)}")
+        t_det = time.perf_counter() - t0
+        rounds.append((t_dec, t_plain, t_det))
+        print(f"  round {r + 1}: decode alone {stop / t_dec:6.1f} f/s, plain pupil-apriltags {stop / t_plain:6.1f} f/s, "
+              f"detect_video default {stop / t_det:6.1f} f/s;  detect / plain {t_plain / t_det:4.2f}x, "
+              f"detect / decode {t_dec / t_det:4.2f}x")
+    t_dec, t_plain, t_det = (float(np.median(x)) for x in zip(*rounds))
+    st = df.attrs["detect_stats"]
+    print(f"  median of {repeats}: decode alone      {stop / t_dec:7.1f} frames/s ({t_dec / stop * 1e3:.1f} ms/frame)")
+    print(f"               plain pupil (dec 2)  {stop / t_plain:7.1f} frames/s ({n_plain} detections, any id)")
+    print(f"               detect_video default {stop / t_det:7.1f} frames/s ({len(df)} detections, "
+          f"{st['full_scans']} full scans, {st['crops']} crops, {st['crop_retries']} retries, "
+          f"{st['not_refined']} not refined)")
+    print(f"  RATIOS: default detection / plain pupil-apriltags = {t_plain / t_det:.2f}x (goal >= 2.5); "
+          f"/ decode alone = {t_dec / t_det:.2f}x (goal >= 0.5)")
+    if truth is not None:
+        print(f"  default detection vs truth: {_score(df, truth[truth.frame < stop])}")
+    if compare:  # the other strategies, once, for reference
+        for name, c in [("subpixel none", DetectorConfig(family=family, subpixel="none")),
+                        ("full-frame strategy", DetectorConfig(family=family, strategy="full"))]:
+            t0 = time.perf_counter()
+            other = detect_video(path, ids, c, progress=False, stop_frame=stop)
+            dt = time.perf_counter() - t0
+            pairs = df[["frame", "tag_id"]].merge(other[["frame", "tag_id"]], how="outer", indicator=True)
+            vc = pairs["_merge"].value_counts()
+            print(f"  {name:20s} {stop / dt:7.1f} frames/s; (frame, tag) pairs: both {vc.get('both', 0)}, "
+                  f"only default {vc.get('left_only', 0)}, only {name} {vc.get('right_only', 0)}")
 
 
 def blur_study(n_place: int = 60, seed: int = 0) -> None:
@@ -148,25 +231,37 @@ def blur_study(n_place: int = 60, seed: int = 0) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("videos", nargs="*", type=Path)
-    ap.add_argument("--frames", type=int, default=120, help="frames per video (default 120)")
-    ap.add_argument("--ids", default="0-63", help="expected tag ids for real videos, e.g. 0-29,40")
+    ap.add_argument("--frames", type=int, default=300, help="frames per video (default 300)")
+    ap.add_argument("--ids", default="0-26", help="expected tag ids for real videos (default 0-26: the demo's)")
+    ap.add_argument("--repeats", type=int, default=2, help="interleaved rounds (default 2)")
+    ap.add_argument("--compare", action="store_true",
+                    help="also time subpixel none and the full-frame strategy (once each)")
+    ap.add_argument("--synthetic", action="store_true",
+                    help="a generated clip of 24 tags with exact truth (tests/synth_tags.py) instead of the demo's cam1")
     ap.add_argument("--blur-study", action="store_true")
-    ap.add_argument("--keep", type=Path, default=None, help="write the generated clip here and keep it")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="write a rendered or generated clip here and keep it (reused on the next run)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.blur_study:
         blur_study()
         return 0
-    videos = list(args.videos) or sorted((REPO / "data/campaigns/demo/videos").glob("*.mp4"))
+    demo_cam1 = REPO / "data/campaigns/demo/videos/cam1.mp4"
+    videos = list(args.videos) or ([demo_cam1] if demo_cam1.is_file() and not args.synthetic else [])
     if videos:
         for path in videos:
-            bench_video(path, _parse_ids(args.ids), args.frames, None)
+            bench_video(path, _parse_ids(args.ids), args.frames, None, args.repeats, compare=args.compare)
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = args.keep or Path(tmp)
         out_dir.mkdir(parents=True, exist_ok=True)
-        path, truth = generate_clip(out_dir, args.frames)
-        bench_video(path, set(range(24)) | {40, 41}, args.frames, truth)
+        if args.synthetic:
+            path, truth = generate_clip(out_dir, args.frames)
+            bench_video(path, set(range(24)) | {40, 41}, args.frames, truth, args.repeats, compare=args.compare)
+        else:
+            print(f"{demo_cam1} not found: rendering the demo's cam1, frames 0-{args.frames - 1} (shakecam.simulate)")
+            path = render_demo_cam1(out_dir, args.frames)
+            bench_video(path, _parse_ids(args.ids), args.frames, None, args.repeats, compare=args.compare)
     return 0
 
 

@@ -23,8 +23,11 @@ at interpreter exit).
 from __future__ import annotations
 
 import logging
+import queue
+import statistics
 import threading
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -47,6 +50,8 @@ KNOWN_FAMILIES = (
 
 #: pupil corner k -> aruco corner index: aruco[j] = pupil[_PUPIL_TO_ARUCO[j]]
 _PUPIL_TO_ARUCO = np.array([1, 0, 3, 2])
+#: corner k -> corner k + 1 around the quad
+_NEXT_CORNER = np.array([1, 2, 3, 0])
 
 DETECTION_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source"]
 
@@ -273,7 +278,8 @@ class TagObservation:
     @property
     def mean_side_px(self) -> float:
         """Mean side length of the quad, px."""
-        return float(np.mean(np.linalg.norm(self.corners - np.roll(self.corners, -1, axis=0), axis=1)))
+        d = self.corners[_NEXT_CORNER] - self.corners
+        return float(np.sqrt((d * d).sum(axis=1)).mean())
 
 
 def quad_is_plausible(corners: np.ndarray, min_side_px: float, max_side_ratio: float) -> bool:
@@ -288,17 +294,40 @@ def quad_is_plausible(corners: np.ndarray, min_side_px: float, max_side_ratio: f
     max_side_ratio : float
         Largest acceptable longest/shortest side ratio.
     """
-    edges = np.roll(corners, -1, axis=0) - corners  # (4, 2)
-    sides = np.linalg.norm(edges, axis=1)
+    edges = corners[_NEXT_CORNER] - corners  # (4, 2)
+    sides = np.sqrt((edges * edges).sum(axis=1))
     if sides.min() < min_side_px or sides.max() > max_side_ratio * sides.min():
         return False
-    nxt = np.roll(edges, -1, axis=0)
+    nxt = edges[_NEXT_CORNER]
     cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
     return bool(np.all(cross > 0) or np.all(cross < 0))
 
 
+def refine_observation(gray: np.ndarray, obs: TagObservation, family: str, fit: TemplateFitSettings,
+                       start: np.ndarray | None = None) -> TagObservation:
+    """The observation with template-refined corners and their projective centre, or as it was where the fit fails.
+
+    Parameters
+    ----------
+    gray : np.ndarray
+        (H, W) uint8 image the tag was detected in (full frame).
+    obs : TagObservation
+        The detector's observation (``refined`` False).
+    family : str
+    fit : TemplateFitSettings
+    start : np.ndarray, optional
+        (4, 2) corners to start the fit from (see :func:`shakecam.subpixel.refine_corners`).
+    """
+    refined = refine_corners(gray, obs.corners, family, obs.tag_id, fit, start=start)
+    if refined is None:
+        return obs
+    centre = projective_centre(refined)
+    return TagObservation(obs.tag_id, float(centre[0]), float(centre[1]), refined, obs.decision_margin,
+                          obs.hamming, True)
+
+
 def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, int, int, int] | None = None,
-                 quad_decimate: float | None = None) -> list[TagObservation]:
+                 quad_decimate: float | None = None, refine: bool = True) -> list[TagObservation]:
     """Detect tags in a grayscale image or in a rectangular region of it.
 
     Detections failing ``config.max_hamming``, ``config.min_decision_margin`` or
@@ -316,6 +345,10 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
     quad_decimate : float, optional
         Override: default ``config.quad_decimate_crop`` for a region,
         ``config.quad_decimate_full`` for the full image.
+    refine : bool
+        Refine the corners as ``config.subpixel`` says; False returns the detector's
+        (:func:`detect_video` refines only the one detection per tag and frame it keeps,
+        with :func:`refine_observation`).
 
     Returns
     -------
@@ -336,23 +369,18 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
         quad_decimate = config.quad_decimate_crop if region is not None else config.quad_decimate_full
     det = get_detector(config.family, quad_decimate, config.quad_sigma, config.refine_edges,
                        config.decode_sharpening, config.nthreads)
-    fit = config.template_fit
+    fit = config.template_fit if refine else None
     out = []
     for d in det.detect(img):
         if d.hamming > config.max_hamming or d.decision_margin < config.min_decision_margin:
             continue
-        corners = np.asarray(d.corners, dtype=np.float64)[_PUPIL_TO_ARUCO] - 0.5
-        corners[:, 0] += x0
-        corners[:, 1] += y0
+        corners = d.corners[_PUPIL_TO_ARUCO] + (x0 - 0.5, y0 - 0.5)
         if not quad_is_plausible(corners, config.min_side_px, config.max_side_ratio):
             continue
-        refined = None if fit is None else refine_corners(gray, corners, config.family, int(d.tag_id), fit)
-        if refined is not None:
-            corners, centre = refined, projective_centre(refined)
-        else:
-            centre = corners.mean(axis=0)
-        out.append(TagObservation(int(d.tag_id), float(centre[0]), float(centre[1]), corners,
-                                  float(d.decision_margin), int(d.hamming), refined is not None))
+        centre = corners.mean(axis=0)
+        obs = TagObservation(int(d.tag_id), float(centre[0]), float(centre[1]), corners,
+                             float(d.decision_margin), int(d.hamming), False)
+        out.append(obs if fit is None else refine_observation(gray, obs, config.family, fit))
     return out
 
 
@@ -370,12 +398,16 @@ class _Track:
     max_speed_px: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) px/frame, u and v
     last_frame: int = -1
     full_scans_while_lost: int = 0  # full scans that missed the tag since it was lost
+    detector_corners: np.ndarray | None = None  # (4, 2) the detector's corners at last_frame
+    fit_corners: np.ndarray | None = None  # (4, 2) the template fit's corners there, None if not refined
 
     def __post_init__(self):
         self.frames = deque(maxlen=self.history_len)
         self.centres = deque(maxlen=self.history_len)
 
-    def add(self, k: int, obs: TagObservation) -> None:
+    def add(self, k: int, obs: TagObservation, detector_corners: np.ndarray) -> None:
+        self.detector_corners = detector_corners
+        self.fit_corners = obs.corners if obs.refined else None
         c = np.array([obs.u, obs.v])
         if self.frames:
             self.max_speed_px = np.maximum(self.max_speed_px, np.abs(c - self.centres[-1]) / (k - self.frames[-1]))
@@ -390,7 +422,7 @@ class _Track:
 
     @property
     def side_px(self) -> float:
-        return float(np.median(self.sides_px))
+        return float(statistics.median(self.sides_px))  # of <= 5 floats: 10x np.median's speed
 
     def predict(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Extrapolated centre at frame k and its motion margin.
@@ -454,7 +486,7 @@ class _TagTracker:
         self.fruitless_full = 0  # consecutive full scans that found no new tag
         self.stats = {"frames": 0, "full_scans": 0, "crops": 0, "crop_retries": 0,
                       "crop_px": 0, "rejected_size": 0, "not_refined": 0}
-        self.refining = config.template_fit is not None
+        self.fit = config.template_fit
 
     # ---- decisions -------------------------------------------------------------------
     def _needs_full(self, k: int) -> bool:
@@ -513,7 +545,7 @@ class _TagTracker:
         self.stats["frames"] += 1
         best: dict[int, TagObservation] = {}
         if self._needs_full(k):
-            self._keep_best(best, [o for o in detect_frame(gray, cfg) if self._accept(o)])
+            self._keep_best(best, [o for o in detect_frame(gray, cfg, refine=False) if self._accept(o)])
             self.last_full = k
             self.stats["full_scans"] += 1
             for tid, tr in self.tracks.items():
@@ -526,47 +558,59 @@ class _TagTracker:
             wanted = {tid: self._crop_for(tr, k) for tid, tr in self.tracks.items()
                       if tid not in best}
             if wanted:
-                rects = [r for r, _ in wanted.values()]
-                rects = [[max(r[0], 0), max(r[1], 0), min(r[2], self.width), min(r[3], self.height)]
-                         for r in _merge_rects(rects)]
-                # even origins: a quad_decimate 2 scan of a crop samples the same grid
-                # as one of the full frame
-                rects = [[2 * int(r[0] // 2), 2 * int(r[1] // 2), int(np.ceil(r[2])), int(np.ceil(r[3]))]
-                         for r in rects if r[2] > r[0] and r[3] > r[1]]
+                rects = self._scan_rects([r for r, _ in wanted.values()])
                 area = sum((r[2] - r[0]) * (r[3] - r[1]) for r in rects)
                 if area > cfg.max_crop_area_frac * self.width * self.height and self.last_full != k:
-                    self._keep_best(best, [o for o in detect_frame(gray, cfg) if self._accept(o)])
+                    self._keep_best(best, [o for o in detect_frame(gray, cfg, refine=False) if self._accept(o)])
                     self.last_full = k
                     self.stats["full_scans"] += 1
                 else:
                     for rect in rects:
                         self.stats["crops"] += 1
                         self.stats["crop_px"] += (rect[2] - rect[0]) * (rect[3] - rect[1])
-                        found = [o for o in detect_frame(gray, cfg, region=tuple(rect)) if self._accept(o)]
+                        found = [o for o in detect_frame(gray, cfg, region=tuple(rect), refine=False)
+                                 if self._accept(o)]
                         self._keep_best(best, found)
-                        if cfg.crop_retry_decimate is not None and cfg.crop_retry_decimate != cfg.quad_decimate_crop:
-                            missing = [tid for tid in wanted if tid not in best
-                                       and _rect_contains(rect, wanted[tid][0])]
-                            if missing:
-                                self.stats["crop_retries"] += 1
-                                found = [o for o in detect_frame(gray, cfg, region=tuple(rect),
-                                                                 quad_decimate=cfg.crop_retry_decimate)
-                                         if self._accept(o)]
-                                self._keep_best(best, found)
+                    if cfg.crop_retry_decimate is not None and cfg.crop_retry_decimate != cfg.quad_decimate_crop:
+                        # the retry scans only the missing tags' own crops, not the merged
+                        # rectangles they were in (a cluster of small tags merges into one
+                        # large crop, 4x dearer at decimate 1)
+                        missing = [wanted[tid][0] for tid in wanted if tid not in best]
+                        for rect in self._scan_rects(missing):
+                            self.stats["crop_retries"] += 1
+                            found = [o for o in detect_frame(gray, cfg, region=tuple(rect),
+                                                             quad_decimate=cfg.crop_retry_decimate, refine=False)
+                                     if self._accept(o)]
+                            self._keep_best(best, found)
+        fit = self.fit
         for tid, obs in best.items():
-            if self.refining and not obs.refined:
-                self.stats["not_refined"] += 1
             tr = self.tracks.get(tid)
+            detected = obs.corners
+            if fit is not None:
+                # only the one detection kept per tag is refined; a tag refined in the previous
+                # frame starts from that fit moved by the detector's motion since (closer than
+                # the detector's corners: fewer iterations), else from the detector's corners
+                start = None
+                if tr is not None and tr.fit_corners is not None and tr.last_frame == k - 1:
+                    start = tr.fit_corners + (detected - tr.detector_corners)
+                obs = refine_observation(gray, obs, cfg.family, fit, start)
+                if not obs.refined and start is not None:
+                    obs = refine_observation(gray, obs, cfg.family, fit)
+                if not obs.refined:
+                    self.stats["not_refined"] += 1
+                best[tid] = obs
             if tr is None:
                 tr = self.tracks[tid] = _Track(cfg.history_len)
-            tr.add(k, obs)
+            tr.add(k, obs, detected)
         return list(best.values())
 
-
-def _rect_contains(outer: list[int], inner: list[float]) -> bool:
-    """Whether the centre of rectangle ``inner`` lies in ``outer`` (both [x0, y0, x1, y1])."""
-    cx, cy = (inner[0] + inner[2]) / 2, (inner[1] + inner[3]) / 2
-    return outer[0] <= cx < outer[2] and outer[1] <= cy < outer[3]
+    def _scan_rects(self, rects: list[list[float]]) -> list[list[int]]:
+        """Crop rectangles merged where they overlap, clipped to the frame, with even origins."""
+        rects = [[max(r[0], 0), max(r[1], 0), min(r[2], self.width), min(r[3], self.height)]
+                 for r in _merge_rects(rects)]
+        # even origins: a quad_decimate 2 scan of a crop samples the same grid as one of the full frame
+        return [[2 * int(r[0] // 2), 2 * int(r[1] // 2), int(np.ceil(r[2])), int(np.ceil(r[3]))]
+                for r in rects if r[2] > r[0] and r[3] > r[1]]
 
 
 def observations_to_frame(rows: list[tuple[int, TagObservation]], source: str = "raw") -> pd.DataFrame:
@@ -588,6 +632,61 @@ def observations_to_frame(rows: list[tuple[int, TagObservation]], source: str = 
         "source": source,
     })
     return df.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
+
+
+#: Frames the decode thread may run ahead of detection (4 x 2 MB at 1080p): enough to
+#: absorb the frames with a full scan (~4x a crop frame's work), little memory.
+_DECODE_AHEAD_FRAMES = 4
+
+
+def decoded_ahead(frames: Iterator[tuple[int, np.ndarray]],
+                  depth: int = _DECODE_AHEAD_FRAMES) -> Iterator[tuple[int, np.ndarray]]:
+    """The items of ``frames``, produced by a background thread while the caller works on earlier ones.
+
+    PyAV decodes and converts to gray without the GIL, as pupil-apriltags and OpenCV
+    detect and fit: on two cores decoding overlaps detection instead of adding to it.
+    The thread owns the iterator (closes it at the end or when the caller stops early);
+    an exception it raises is raised here, in the caller's thread.
+    """
+    items: queue.Queue = queue.Queue(maxsize=max(int(depth), 1))
+    stop = threading.Event()
+    end = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for item in frames:
+                if not put(item):
+                    return
+            put(end)
+        except BaseException as exc:  # handed to the caller, raised there
+            put(exc)
+        finally:
+            close = getattr(frames, "close", None)
+            if close is not None:
+                close()
+
+    worker = threading.Thread(target=produce, name="shakecam-decode", daemon=True)
+    worker.start()
+    try:
+        while True:
+            item = items.get()
+            if item is end:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        worker.join()
 
 
 def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfig | None = None,
@@ -646,7 +745,7 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     stop = info.n_frames if stop_frame is None else min(stop_frame, info.n_frames)
     with tqdm(total=max(stop - start_frame, 0), desc=desc or path.name, unit="frame",
               disable=not progress, leave=False) as bar:
-        for k, gray in iter_gray_frames(path, start_frame, stop_frame):
+        for k, gray in decoded_ahead(iter_gray_frames(path, start_frame, stop_frame)):
             for obs in tracker.process(k, gray):
                 rows.append((k, obs))
             bar.update(1)
@@ -658,22 +757,37 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     return df
 
 
+#: Decimations tried for full-frame scans, coarsest first, after the configured one:
+#: libapriltag decimates by 1.5 with its own 3-to-2 filter (any other non-integer factor is
+#: truncated), which keeps the ~20 px tags decimation 2 loses at ~1.1x its cost (1080p:
+#: 2 -> 1.5 -> 1 measured 64 / 72 / 227 ms per frame, one core).
+_FINER_FULL_DECIMATES = (1.5, 1.0)
+
+
 def choose_full_frame_decimate(path: Path, expected_ids: set[int], config: DetectorConfig,
                                frame: int = 0) -> DetectorConfig:
-    """Full-frame decimation for this video: the configured one unless it loses tags.
+    """Full-frame decimation for this video: the coarsest that loses no tag.
 
-    Decimation 2 is 4x faster and finds the same tags when they are large enough in the
-    image; small tags (about < 25 px, e.g. 640x360 video) are lost by it. Both are tried
-    on the first frame; if the decimated scan finds fewer expected tags, full scans of
-    this video run at decimation 1.
+    Decimation 2 is 4x faster than 1 and finds the same tags when they are large enough
+    in the image; small tags (about < 25 px: the demo's smallest, 640x360 video) are lost
+    by it. On the first frame the configured decimation, then 1.5, are compared with
+    decimation 1; full scans of this video run at the coarsest that finds every expected
+    tag decimation 1 finds.
     """
     from dataclasses import replace
 
     for _, gray in iter_gray_frames(path, frame, frame + 1):
-        coarse = {o.tag_id for o in detect_frame(gray, config) if o.tag_id in expected_ids}
-        fine = {o.tag_id for o in detect_frame(gray, config, quad_decimate=1.0) if o.tag_id in expected_ids}
-        if len(fine - coarse) > 0:
-            log.info("%s: quad_decimate %.1f misses %d of %d tags on frame %d; full scans at 1.0",
-                     path.name, config.quad_decimate_full, len(fine - coarse), len(fine), frame)
-            return replace(config, quad_decimate_full=1.0)
+        def found(dec: float) -> set[int]:
+            return {o.tag_id for o in detect_frame(gray, config, quad_decimate=dec, refine=False)
+                    if o.tag_id in expected_ids}
+
+        fine = found(1.0)
+        for dec in (config.quad_decimate_full,) + tuple(d for d in _FINER_FULL_DECIMATES
+                                                        if d < config.quad_decimate_full):
+            missed = fine - found(dec) if dec > 1.0 else set()
+            if not missed:
+                if dec != config.quad_decimate_full:
+                    log.info("%s: quad_decimate %.1f misses tags on frame %d; full scans at %.1f",
+                             path.name, config.quad_decimate_full, frame, dec)
+                return replace(config, quad_decimate_full=dec)
     return config

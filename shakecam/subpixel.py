@@ -22,13 +22,14 @@ border inside the code; they are left as detected.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 __all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "code_cells", "projective_centre", "refine_corners",
-           "tag_template"]
+           "refine_corners_ecc", "tag_template", "ECC_REFERENCE"]
 
 #: pupil-apriltags family name -> OpenCV aruco dictionary with the same codes.
 ARUCO_DICTIONARIES = {
@@ -54,11 +55,19 @@ class TemplateFitSettings:
         White margin drawn around the tag's black border, cells (printed tags have at
         least one cell of quiet zone).
     blur_px : float
-        Gaussian blur of the template, image px (the optics' and sensor's spread).
+        Gaussian blur of the template, image px (the optics' and sensor's spread). The
+        inverse-compositional fit weighs the residual by the template's gradients, so a
+        template sharper than the image locks to the pixel grid: on exact renders of 28 px
+        tags 0.5 px gives 0.088 px peak-to-peak, 0.9 px 0.040 (ECC at 0.5: 0.040; ECC,
+        which weighs by the image's gradients, hardly depends on it).
     max_iterations : int
-        ECC iterations (it converges in about 5 from the detector's corners).
+        Iterations at most (the Gauss-Newton fit converges in 2-4 from the detector's
+        corners, ECC in about 5).
+    converged_px : float
+        The fit stops when an iteration moves no corner by more than this, px (a tenth
+        of the fit's scatter on noise-free renders).
     epsilon : float
-        ECC stops when the correlation gains less than this.
+        ECC (:func:`refine_corners_ecc`) stops when the correlation gains less than this.
     min_correlation : float
         Fits whose correlation with the image is lower are rejected.
     max_corner_shift_px : float
@@ -69,8 +78,9 @@ class TemplateFitSettings:
     min_px_per_cell: int = 8
     max_px_per_cell: int = 24
     margin_cells: float = 1.0
-    blur_px: float = 0.5
+    blur_px: float = 0.9
     max_iterations: int = 10
+    converged_px: float = 0.002
     epsilon: float = 1e-4
     min_correlation: float = 0.8
     max_corner_shift_px: float = 1.5
@@ -120,17 +130,9 @@ def tag_template(family: str, tag_id: int, side_px: float, settings: TemplateFit
         (4, 2) float32 [TL, TR, BR, BL] of the black border's outside, OpenCV pixel
         convention.
     """
-    cells = code_cells(family)
-    # The image is resampled onto the template's grid by bilinear interpolation, whose
-    # smoothing depends on the sub-pixel phase: a template finer than the image by
-    # ``oversample`` averages that out (at 1.6x the centre still locks by 0.09 px
-    # peak-to-peak, at 3x by 0.035 px; bench/bench_detection_bias.py).
-    c = int(np.clip(np.ceil(settings.oversample * side_px / cells), settings.min_px_per_cell,
-                    settings.max_px_per_cell))
-    margin = int(round(settings.margin_cells * c))
-    # sigma in template px, quantised to 0.01 px so that the cache stays small
-    sigma = settings.blur_px * cells * c / max(side_px, 1.0)
-    tmpl = _blurred(family, int(tag_id), c, margin, int(round(100 * sigma)))
+    key = _template_key(family, tag_id, side_px, settings)
+    tmpl = _blurred(*key)
+    c, margin, cells = key[2], key[3], code_cells(family)
     lo, hi = margin - 0.5, margin + cells * c - 0.5
     corners = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float32)
     return tmpl, corners
@@ -159,9 +161,144 @@ def projective_centre(corners: np.ndarray) -> np.ndarray:
     return c[0] + s * d1
 
 
+_WARP_INTERPOLATION = cv2.INTER_LINEAR
+
+
+@dataclass(frozen=True)
+class _Alignment:
+    """What the inverse-compositional fit precomputes once per template.
+
+    Attributes
+    ----------
+    size : int
+        The template is (size, size) px.
+    corners : np.ndarray
+        (4, 2) float32 outer corners of the black border, template px.
+    corners_norm : np.ndarray
+        (3, 4) the same in normalised coordinates (centre 0, half-size 1), homogeneous.
+    project : np.ndarray
+        (10, size * size) float32: rows 0-7 the steepest-descent images of the 8
+        homography parameters (normalised coordinates) with the span of {1, template}
+        projected out (the fit is invariant to brightness and contrast), row 8 the
+        template minus its mean, row 9 ones. One product with the warped image gives
+        the Gauss-Newton right-hand side, the contrast and the sum.
+    hessian_inv : np.ndarray
+        (8, 8) float64 inverse of the Gauss-Newton Hessian.
+    centred_norm2 : float
+        Squared norm of the template minus its mean.
+    to_norm, from_norm : np.ndarray
+        (3, 3) template px -> normalised coordinates, and back.
+    """
+
+    size: int
+    corners: np.ndarray
+    corners_norm: np.ndarray
+    project: np.ndarray
+    hessian_inv: np.ndarray
+    centred_norm2: float
+    to_norm: np.ndarray
+    from_norm: np.ndarray
+
+
+#: Precomputed alignments kept: one per (tag, template size, blur) in use. A tag's blur in
+#: template px follows its side in the image (quantised to 0.01 px), so a tag that moves
+#: uses a few; 256 hold ~10 variants of 25 tags (0.2-0.8 MB each for 20-35 px tags).
+_ALIGNMENT_CACHE_SIZE = 256
+
+
+@functools.lru_cache(maxsize=_ALIGNMENT_CACHE_SIZE)
+def _alignment(family: str, tag_id: int, px_per_cell: int, margin_px: int, sigma_centi: int) -> _Alignment:
+    """Template gradients and Hessian, once per template (Baker & Matthews 2004, inverse compositional)."""
+    tmpl = _blurred(family, tag_id, px_per_cell, margin_px, sigma_centi)
+    size = tmpl.shape[0]
+    cells = code_cells(family)
+    lo, hi = margin_px - 0.5, margin_px + cells * px_per_cell - 0.5
+    corners = np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float64)
+    half = (size - 1) / 2.0
+    # normalised coordinates keep the 8 parameters on one scale (a well-conditioned Hessian)
+    to_norm = np.array([[1 / half, 0, -1.0], [0, 1 / half, -1.0], [0, 0, 1]])
+    corners_norm = np.vstack([((corners - half) / half).T, np.ones((1, 4))])
+    t = tmpl.astype(np.float64)
+    gy, gx = np.gradient(t)
+    gx, gy = gx * half, gy * half  # d/d(normalised coordinate)
+    yn, xn = np.mgrid[0:size, 0:size] / half - 1.0
+    radial = gx * xn + gy * yn
+    # d(warp)/d(p) at the identity, p = the 8 entries of H - I (row-major, H[2, 2] = 1)
+    sd = np.stack([gx * xn, gx * yn, gx, gy * xn, gy * yn, gy, -radial * xn, -radial * yn]).reshape(8, -1)
+    centred = t.ravel() - t.mean()
+    basis = np.stack([np.full(centred.size, 1 / np.sqrt(centred.size)), centred / np.linalg.norm(centred)])
+    sd = sd - (sd @ basis.T) @ basis  # project out brightness and contrast
+    project = np.ascontiguousarray(np.vstack([sd, centred, np.ones(centred.size)]), np.float32)
+    out = _Alignment(size, corners.astype(np.float32), corners_norm, project, np.linalg.inv(sd @ sd.T),
+                     float(centred @ centred), to_norm, np.linalg.inv(to_norm))
+    for arr in (out.corners, out.corners_norm, out.project, out.hessian_inv, out.to_norm, out.from_norm):
+        arr.setflags(write=False)
+    return out
+
+
+def _inverse_step(dp) -> np.ndarray:
+    """inv([[1 + p0, p1, p2], [p3, 1 + p4, p5], [p6, p7, 1]]) (closed form: ~10x np.linalg.inv on 3x3)."""
+    a, b, c = 1.0 + dp[0], dp[1], dp[2]
+    d, e, f = dp[3], 1.0 + dp[4], dp[5]
+    g, h, i = dp[6], dp[7], 1.0
+    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * A + b * B + c * C
+    return np.array([[A, c * h - b * i, b * f - c * e],
+                     [B, a * i - c * g, c * d - a * f],
+                     [C, b * g - a * h, a * e - b * d]]) / det
+
+
+def _template_key(family: str, tag_id: int, side_px: float, settings: TemplateFitSettings) -> tuple:
+    """(family, id, px per cell, margin px, blur in 0.01 template px): which template fits a tag of this side.
+
+    The image is resampled onto the template's grid by bilinear interpolation, whose
+    smoothing depends on the sub-pixel phase: a template finer than the image by
+    ``oversample`` averages that out (at 1.6x the centre still locks by 0.09 px
+    peak-to-peak, at 3x by 0.035 px; bench/bench_detection_bias.py). The blur is quantised
+    to 0.01 template px so that the caches stay small.
+    """
+    cells = code_cells(family)
+    c = min(max(math.ceil(settings.oversample * side_px / cells), settings.min_px_per_cell), settings.max_px_per_cell)
+    margin = int(round(settings.margin_cells * c))
+    sigma = settings.blur_px * cells * c / max(side_px, 1.0)
+    return family, int(tag_id), int(c), margin, int(round(100 * sigma))
+
+
+def _mean_side(corners: np.ndarray) -> float:
+    d = corners - corners[[1, 2, 3, 0]]
+    return float(np.sqrt((d * d).sum(axis=1)).mean())
+
+
+def _fit_patch(gray: np.ndarray, corners: np.ndarray, side_px: float, family: str, pad_cells: float):
+    """(x0, y0, float32 patch) around the quad, or None when it is too small.
+
+    Only the tag's neighbourhood: ECC computes gradients over its whole input image, and
+    both fits resample from it.
+    """
+    pad = side_px / code_cells(family) * pad_cells + 3.0
+    h, w = gray.shape
+    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    x0 = max(math.floor(lo[0] - pad), 0)
+    y0 = max(math.floor(lo[1] - pad), 0)
+    x1 = min(math.ceil(hi[0] + pad) + 1, w)
+    y1 = min(math.ceil(hi[1] + pad) + 1, h)
+    if x1 - x0 < 8 or y1 - y0 < 8:
+        return None
+    return x0, y0, gray[y0:y1, x0:x1].astype(np.float32)
+
+
 def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int,
-                       settings: TemplateFitSettings | None = None) -> np.ndarray | None:
+                   settings: TemplateFitSettings | None = None, start: np.ndarray | None = None) -> np.ndarray | None:
     """The tag's corners from a homography fit of its ideal image, or None where it fails.
+
+    An inverse-compositional Gauss-Newton alignment (Baker & Matthews 2004) of the
+    template to the image, invariant to brightness and contrast: the template's
+    steepest-descent images and Hessian are computed once per template
+    (:func:`_alignment`), so an iteration is one bilinear warp of the image patch onto
+    the template grid and one 8 x N product. It maximises the same fit as
+    :func:`refine_corners_ecc` (OpenCV's ECC, forward additive, which recomputes image
+    gradients and the Hessian at every iteration) and agrees with it within ~0.003 px
+    (tests/test_subpixel.py).
 
     Parameters
     ----------
@@ -172,6 +309,11 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     family, tag_id : str, int
         Tag family (a key of :data:`ARUCO_DICTIONARIES`) and id.
     settings : TemplateFitSettings, optional
+    start : np.ndarray, optional
+        (4, 2) corners to start the fit from instead of the detector's (e.g. the tag's
+        refined corners in the previous frame, moved by the detector's motion since):
+        a closer start needs fewer iterations. The corner shift bound is still taken
+        from ``corners``.
 
     Returns
     -------
@@ -184,19 +326,75 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         return None
     s = settings or TemplateFitSettings()
     corners = np.asarray(corners, np.float64)
-    side = float(np.mean(np.linalg.norm(np.roll(corners, -1, axis=0) - corners, axis=1)))
-    tmpl, tc = tag_template(family, tag_id, side, s)
-    # only the tag's neighbourhood: ECC computes gradients over its whole input image
-    cells = code_cells(family)
-    pad = side / cells * (s.margin_cells + 1.0) + 3.0
-    h, w = gray.shape
-    x0 = max(int(np.floor(corners[:, 0].min() - pad)), 0)
-    y0 = max(int(np.floor(corners[:, 1].min() - pad)), 0)
-    x1 = min(int(np.ceil(corners[:, 0].max() + pad)) + 1, w)
-    y1 = min(int(np.ceil(corners[:, 1].max() + pad)) + 1, h)
-    if x1 - x0 < 8 or y1 - y0 < 8:
+    side = _mean_side(corners)
+    al = _alignment(*_template_key(family, tag_id, side, s))
+    found = _fit_patch(gray, corners, side, family, s.margin_cells + 1.0)
+    if found is None:
         return None
-    patch = gray[y0:y1, x0:x1].astype(np.float32)
+    x0, y0, patch = found
+    begin = corners if start is None else np.asarray(start, np.float64)
+    # Hn: normalised template coordinates -> patch px
+    Hn = cv2.getPerspectiveTransform(al.corners, (begin - [x0, y0]).astype(np.float32)) @ al.from_norm
+    q = Hn @ al.corners_norm
+    cur = q[:2] / q[2]
+    warped = np.empty((al.size, al.size), np.float32)
+    flat = warped.reshape(-1)
+    n_px = flat.size
+    flags = _WARP_INTERPOLATION | cv2.WARP_INVERSE_MAP
+    rho, converged = -1.0, False
+    for _ in range(s.max_iterations):
+        # the image on the template's grid: the same bilinear resampling as ECC's
+        cv2.warpPerspective(patch, Hn @ al.to_norm, (al.size, al.size), dst=warped, flags=flags,
+                            borderMode=cv2.BORDER_REPLICATE)
+        proj = al.project @ flat
+        dot, total = float(proj[8]), float(proj[9])
+        spread2 = float(flat @ flat) - total * total / n_px
+        if dot <= 0.0 or spread2 <= 0.0:
+            return None  # no tag-like contrast under the template
+        rho = dot / np.sqrt(al.centred_norm2 * spread2)
+        dp = al.hessian_inv @ proj[:8].astype(np.float64) * (al.centred_norm2 / dot)  # / contrast gain
+        Hn = Hn @ _inverse_step(dp)  # inverse compositional: W <- W o W(dp)^-1
+        q = Hn @ al.corners_norm
+        nxt = q[:2] / q[2]
+        moved = float(np.abs(nxt - cur).max())
+        cur = nxt
+        if not np.isfinite(moved) or moved > 4 * s.max_corner_shift_px:
+            return None  # diverging
+        if moved < s.converged_px:
+            converged = True
+            break
+    if not converged or rho < s.min_correlation:
+        return None
+    refined = cur.T + [x0, y0]
+    if np.max(np.linalg.norm(refined - corners, axis=1)) > s.max_corner_shift_px:
+        return None
+    return refined
+
+
+#: The template fit before issue 25: ECC with a template blurred by 0.5 px (the reference
+#: :func:`refine_corners` is measured against).
+ECC_REFERENCE = TemplateFitSettings(blur_px=0.5)
+
+
+def refine_corners_ecc(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int,
+                       settings: TemplateFitSettings | None = None) -> np.ndarray | None:
+    """The fit by ``cv2.findTransformECC`` (forward additive): the reference for :func:`refine_corners`.
+
+    The pipeline's fit until issue 25, 2-4x slower than :func:`refine_corners` (image
+    gradients, Jacobian and Hessian recomputed every iteration); kept for the tests and
+    ``bench/bench_detection_bias.py``, which compare the two. Same parameters (default
+    :data:`ECC_REFERENCE`), same failure rules, no ``start``.
+    """
+    if family not in ARUCO_DICTIONARIES:
+        return None
+    s = settings or ECC_REFERENCE
+    corners = np.asarray(corners, np.float64)
+    side = _mean_side(corners)
+    tmpl, tc = tag_template(family, tag_id, side, s)
+    found = _fit_patch(gray, corners, side, family, s.margin_cells + 1.0)
+    if found is None:
+        return None
+    x0, y0, patch = found
     local = (corners - [x0, y0]).astype(np.float32)
     H0 = cv2.getPerspectiveTransform(tc, local)
     try:

@@ -248,3 +248,57 @@ def test_detection_in_parallel_threads_does_not_crash(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-2000:]
     assert "malloc" not in r.stderr
+
+
+def test_tracked_fit_matches_the_exhaustive_fit(sharp_clip, sharp_results):
+    """detect_video refines only the detection it keeps per tag and frame, by the fast fit started
+    from the tag's previous fit. Against the exhaustive path (every detection found by the same
+    tracking without refinement, then fitted by OpenCV's ECC from the detector's corners, as before
+    issue 25) the centres agree within 0.01 px, same (frame, tag) pairs."""
+    from shakecam.subpixel import refine_corners_ecc
+    from shakecam.video import iter_gray_frames
+
+    path, _ = sharp_clip
+    fast = sharp_results["track"]
+    raw = detect_video(path, EXPECTED, DetectorConfig(strategy="track", full_frame_every=15, subpixel="none"),
+                       progress=False)
+    by_frame = {k: g for k, g in raw.groupby("frame")}
+    rows = []
+    for k, gray in iter_gray_frames(path):
+        for _, r in by_frame.get(k, raw.iloc[:0]).iterrows():
+            c = refine_corners_ecc(gray, np.stack(r["corners"]), "tag25h9", int(r["tag_id"]))
+            assert c is not None
+            rows.append((k, int(r["tag_id"]), *projective_centre(c)))
+    exhaustive = pd.DataFrame(rows, columns=["frame", "tag_id", "u", "v"])
+    m = fast.merge(exhaustive, on=["frame", "tag_id"], how="outer", suffixes=("_fast", "_ecc"), indicator=True)
+    assert (m["_merge"] == "both").all()
+    d = np.hypot(m["u_fast"] - m["u_ecc"], m["v_fast"] - m["v_ecc"])
+    assert d.max() < 0.01, d.max()
+
+
+def test_decoded_ahead_yields_in_order_raises_and_stops(sharp_clip):
+    """The decode thread: the same frames in order; an error raised in it reaches the caller;
+    a caller that stops early stops (and joins) it."""
+    import threading
+
+    from shakecam.detect import decoded_ahead
+    from shakecam.video import iter_gray_frames
+
+    path, _ = sharp_clip
+    direct = list(iter_gray_frames(path, 0, 12))
+    ahead = list(decoded_ahead(iter_gray_frames(path, 0, 12), depth=2))
+    assert [k for k, _ in ahead] == list(range(12))
+    assert all(np.array_equal(a, b) for (_, a), (_, b) in zip(direct, ahead))
+
+    def failing():
+        yield 0, np.zeros((2, 2), np.uint8)
+        raise VideoError(path, "frame 1", "decoding failed (test)")
+
+    with pytest.raises(VideoError, match="frame 1"):
+        for _ in decoded_ahead(failing()):
+            pass
+    before = threading.active_count()
+    for k, _ in decoded_ahead(iter_gray_frames(path), depth=1):
+        if k == 2:
+            break
+    assert threading.active_count() == before

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from shakecam.detect import DetectorConfig, detect_frame
-from shakecam.subpixel import TemplateFitSettings, projective_centre, refine_corners
+from shakecam.subpixel import TemplateFitSettings, projective_centre, refine_corners, refine_corners_ecc
 
 sys.path.insert(0, str(Path(__file__).parent))
 from synth_tags import SynthTag, _render_tag, _tag_fine  # noqa: E402
@@ -100,3 +100,45 @@ def test_template_fit_on_other_families(family):
         errs.append([obs[0].u - u_true, obs[0].v - v_true])
     errs = np.array(errs)
     assert np.abs(errs).max() < 0.05, errs
+
+
+@pytest.mark.parametrize("cell_px", [4, 5, 10])
+def test_fast_fit_matches_the_ecc_fit(cell_px):
+    """The inverse-compositional fit (``refine_corners``) and OpenCV's ECC (``refine_corners_ecc``,
+    the fit it replaced) maximise the same match of the same template: from the detector's
+    corners, over 20 sub-pixel offsets with noise, their centres agree within 0.01 px (measured
+    max 0.004-0.006 px) and both are within 0.05 px of the truth."""
+    diffs, errs_ic, errs_ecc = [], [], []
+    for i, du in enumerate(np.arange(20) / 20):
+        u0, v0 = 100.0 + du, 80.0 + 0.37 * du
+        gray = _render(cell_px, u0, v0, noise=2.0, seed=i)
+        obs = [o for o in detect_frame(gray, DetectorConfig(subpixel="none")) if o.tag_id == 3][0]
+        fast = refine_corners(gray, obs.corners, "tag25h9", 3)
+        ecc = refine_corners_ecc(gray, obs.corners, "tag25h9", 3)
+        assert fast is not None and ecc is not None
+        c_fast, c_ecc = projective_centre(fast), projective_centre(ecc)
+        diffs.append(c_fast - c_ecc)
+        errs_ic.append(c_fast - [u0, v0])
+        errs_ecc.append(c_ecc - [u0, v0])
+    assert np.abs(diffs).max() < 0.01, np.abs(diffs).max()
+    assert np.abs(errs_ic).max() < 0.05 and np.abs(errs_ecc).max() < 0.05
+    # the fast fit's pixel locking is no larger than ECC's (+ 0.005 px)
+    assert np.ptp(np.array(errs_ic)[:, 0]) < np.ptp(np.array(errs_ecc)[:, 0]) + 0.005
+
+
+def test_fit_from_a_warm_start_converges_to_the_same_corners():
+    """``start``: a fit started from other corners (the previous frame's fit, moved) ends where
+    the one from the detector's corners does, within 0.002 px; a start too far (the corner
+    shift bound is taken from the detector's corners) is rejected."""
+    gray = _render(5, 100.3, 80.6, noise=2.0, seed=1)
+    obs = [o for o in detect_frame(gray, DetectorConfig(subpixel="none")) if o.tag_id == 3][0]
+    ref = refine_corners(gray, obs.corners, "tag25h9", 3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        start = ref + rng.normal(0.0, 0.1, ref.shape)
+        warm = refine_corners(gray, obs.corners, "tag25h9", 3, start=start)
+        assert warm is not None
+        np.testing.assert_allclose(warm, ref, atol=0.002)
+    # a start 20 px off (where a neighbour would be): rejected, whatever it converges to
+    far = refine_corners(gray, obs.corners, "tag25h9", 3, start=ref + [20.0, 0.0])
+    assert far is None
