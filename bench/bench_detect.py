@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("videos", nargs="*", type=Path)
     ap.add_argument("--frames", type=int, default=300, help="frames per video (default 300)")
-    ap.add_argument("--ids", default="0-26", help="expected tag ids for real videos (default 0-26: the demo's)")
+    ap.add_argument("--ids", default="0-7,10-26", help="expected tag ids for real videos (default: the demo campaign's 25)")
     ap.add_argument("--repeats", type=int, default=2, help="interleaved rounds (default 2)")
     ap.add_argument("--compare", action="store_true",
                     help="also time subpixel none and the full-frame strategy (once each)")

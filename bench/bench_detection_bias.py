@@ -1,8 +1,9 @@
 """Where the demo's depth offset during motion comes from: the detector's bias at rest and in motion.
 
-Usage (after ``make demo``)::
+Usage (after ``make demo``; the third part alone without it)::
 
-    .venv/bin/python bench/bench_detection_bias.py [--campaign demo]
+    .venv/bin/python bench/bench_detection_bias.py [--campaign demo] [--noise 0]
+    .venv/bin/python bench/bench_detection_bias.py --synthetic-only [--noise 2]
 
 For every camera and tracked tag, the raw detections' image centres minus the true image
 position of the tag's centre (``shakecam.evaluate.true_image_positions``: truth/ scene,
@@ -15,16 +16,17 @@ across many pixels. Printed per camera and tag, px: mean error at rest, in motio
 their difference. (docs/measurement.md, "Left: a depth offset during motion".)
 
 Second, on each camera's own frames (tags 0-2, the rest window and every 6th frame in
-motion), the same comparison for the detector's centres and for a template fit started at
+motion), the same comparison for the detector's centres, for the template fit started at
 its corners (the pipeline's ``DetectorConfig.subpixel = "template"``,
-``shakecam.subpixel.refine_corners``: a homography fit of the tag's ideal image by
-``cv2.findTransformECC``): mean error at rest, in motion, the step, and the scatter in
-motion (takes about a minute).
+``shakecam.subpixel.refine_corners``: an inverse-compositional homography fit of the tag's
+ideal image) and for the fit before issue 25 (``refine_corners_ecc``, ``cv2.findTransformECC``):
+mean error at rest, in motion, the step, and the scatter in motion (takes about a minute).
 
-Third, a static synthetic tag (``tests/synth_tags.py``: exact pixel coverage, no noise
-unless ``--noise``) placed at 20 sub-pixel offsets in u, found by the detector alone,
-by the same with ``quad_decimate`` 1, with ``cv2.cornerSubPix`` on its corners, and with the
-template fit: the centre's error against the offset, per tag size (mean and peak-to-peak,
+Third (alone with ``--synthetic-only``, no campaign needed), a static synthetic tag
+(``tests/synth_tags.py``: exact pixel coverage, no noise unless ``--noise``) placed at 20
+sub-pixel offsets in u, found by the detector alone, by the same with ``quad_decimate`` 1,
+with ``cv2.cornerSubPix`` on its corners, with the template fit, and with the fit before
+issue 25 (OpenCV's ECC, ``refine_corners_ecc``), whose peak-to-peak it prints side by side: the centre's error against the offset, per tag size (mean and peak-to-peak,
 px) and the time per tag. A bias that changes with where the edges fall within a pixel
 ("pixel locking") is the detector's, not the simulator's.
 """
@@ -48,18 +50,23 @@ sys.path.insert(0, str(ROOT / "tests"))
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
 from shakecam.evaluate import load_truth_motion, true_image_positions  # noqa: E402
-from shakecam.subpixel import TemplateFitSettings, projective_centre, refine_corners  # noqa: E402
+from shakecam.subpixel import (ECC_REFERENCE, TemplateFitSettings, projective_centre, refine_corners,  # noqa: E402
+                               refine_corners_ecc)
 from shakecam.video import iter_gray_frames  # noqa: E402
 
 
-VARIANTS = ("detector", "quad_decimate 1", "cornerSubPix", "template fit")
+VARIANTS = ("detector", "quad_decimate 1", "cornerSubPix", "template fit", "ECC fit (before)")
 #: the detector without the pipeline's template fit
 DETECTOR_ONLY = dict(subpixel="none")
 
 
-def template_centre(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int) -> np.ndarray:
-    """The pipeline's refined centre (``shakecam.subpixel.refine_corners``, then where the diagonals cross); NaN where it fails."""
-    c = refine_corners(gray, corners, family, tag_id, TemplateFitSettings())
+def template_centre(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int, ecc: bool = False) -> np.ndarray:
+    """The pipeline's refined centre (``shakecam.subpixel.refine_corners``, then where the diagonals cross); NaN where it fails.
+
+    ``ecc``: the fit before issue 25 instead (``refine_corners_ecc``, OpenCV's ECC, template blur 0.5 px).
+    """
+    c = (refine_corners_ecc(gray, corners, family, tag_id, ECC_REFERENCE) if ecc
+         else refine_corners(gray, corners, family, tag_id, TemplateFitSettings()))
     return np.full(2, np.nan) if c is None else projective_centre(c)
 
 
@@ -88,13 +95,14 @@ def ecc_on_video(campaign, results: Path, camera: str, tags: list[int], motion, 
                 continue
             o = found[0]
             c = template_centre(gray, o.corners, campaign.tag_family, o.tag_id)
-            rows.append((o.tag_id, r["time_s"], r["tau_s"], o.u, o.v, c[0], c[1]))
-    df = pd.DataFrame(rows, columns=["tag_id", "t", "tau", "u", "v", "u_ecc", "v_ecc"])
+            e = template_centre(gray, o.corners, campaign.tag_family, o.tag_id, ecc=True)
+            rows.append((o.tag_id, r["time_s"], r["tau_s"], o.u, o.v, c[0], c[1], e[0], e[1]))
+    df = pd.DataFrame(rows, columns=["tag_id", "t", "tau", "u", "v", "u_fit", "v_fit", "u_ecc", "v_ecc"])
     for tid, g in df.groupby("tag_id"):
         true = true_image_positions(campaign.truth_dir, camera, [tid], g["tau"].to_numpy(float), motion)[int(tid)]
         rest = ((g["t"] >= r0) & (g["t"] <= r1)).to_numpy()
         moving = (g["t"] > r1 + 0.7).to_numpy()
-        for name, cols in (("detector", ["u", "v"]), ("template", ["u_ecc", "v_ecc"])):
+        for name, cols in (("detector", ["u", "v"]), ("template", ["u_fit", "v_fit"]), ("ECC", ["u_ecc", "v_ecc"])):
             e = g[cols].to_numpy(float) - true
             er, em = np.nanmean(e[rest], axis=0), np.nanmean(e[moving], axis=0)
             sd = np.sqrt(np.nanmean((e[moving] - em) ** 2, axis=0))
@@ -132,21 +140,44 @@ def subpixel_sweep(cell_px: int, family: str, variant: str = "detector", n: int 
             c = cv2.cornerSubPix(gray, obs[0].corners.astype(np.float32).reshape(-1, 1, 2), (2, 2), (-1, -1),
                                  (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 40, 1e-4))
             u = float(c[:, 0, 0].mean())
-        elif variant == "template fit":
-            u = float(template_centre(gray, obs[0].corners, family, 3)[0])
+        elif variant in ("template fit", "ECC fit (before)"):
+            u = float(template_centre(gray, obs[0].corners, family, 3, ecc=variant != "template fit")[0])
         err.append(u - tag.u0_px)
     return np.array(err)
+
+
+def synthetic_sweep(noise: float) -> None:
+    """Third part: the static synthetic tag at 20 sub-pixel offsets, every variant (no campaign needed)."""
+    print(f"\nstatic synthetic tag (tests/synth_tags.py, tag25h9, noise {noise:g}), 20 sub-pixel offsets in u")
+    print("edge (px)  detector           centre error u: mean   peak-to-peak (px)   ms per tag (render + detect + fit)")
+    ptp = {}
+    for cell in (4, 5, 6, 10):
+        for variant in VARIANTS:
+            t0 = time.perf_counter()
+            e = subpixel_sweep(cell, "tag25h9", variant, noise=noise)
+            ms = 1e3 * (time.perf_counter() - t0) / max(e.size, 1)
+            ptp[cell, variant] = np.ptp(e)
+            print(f"{7 * cell:9d}  {variant:17s}  {e.mean():+19.3f}  {np.ptp(e):8.3f}   {ms:8.1f}   ({e.size} detected)")
+    print("\ntemplate fit peak-to-peak, now (inverse compositional, blur 0.9 px) vs before issue 25 (ECC, blur 0.5 px):")
+    for cell in (4, 5, 6, 10):
+        now, before = ptp[cell, "template fit"], ptp[cell, "ECC fit (before)"]
+        print(f"  {7 * cell:3d} px tag: {now:.3f} vs {before:.3f} px ({100 * (now / before - 1):+.0f} %)")
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--campaign", default="demo")
     ap.add_argument("--noise", type=float, default=0.0, help="noise of the synthetic sweep (8-bit levels)")
+    ap.add_argument("--synthetic-only", action="store_true", help="only the synthetic sweep (no campaign needed)")
     a = ap.parse_args(argv)
+    if a.synthetic_only:
+        synthetic_sweep(a.noise)
+        return 0
     campaign = load_campaign(ROOT / "data" / "campaigns" / a.campaign)
     results = ROOT / "data" / "results" / a.campaign / "detections"
     if campaign.truth_dir is None or not results.is_dir():
-        print(f"{a.campaign}: needs truth/ and {results} (run `make demo` first)", file=sys.stderr)
+        print(f"{a.campaign}: needs truth/ and {results} (run `make demo` first; --synthetic-only runs the rest)",
+              file=sys.stderr)
         return 2
     motion = load_truth_motion(campaign.truth_dir)
     tags = sorted(t for t in campaign.tracked_tags if t in motion)
@@ -177,14 +208,7 @@ def main(argv=None) -> int:
     print("camera  tag  centre    at rest           in motion         step              std in motion")
     for cam in sorted(campaign.cameras):
         ecc_on_video(campaign, results, cam, tags[:3], motion)
-    print(f"\nstatic synthetic tag (tests/synth_tags.py, tag25h9, noise {a.noise:g}), 20 sub-pixel offsets in u")
-    print("edge (px)  detector           centre error u: mean   peak-to-peak (px)   ms per tag (render + detect + fit)")
-    for cell in (4, 5, 6):
-        for variant in VARIANTS:
-            t0 = time.perf_counter()
-            e = subpixel_sweep(cell, "tag25h9", variant, noise=a.noise)
-            ms = 1e3 * (time.perf_counter() - t0) / max(e.size, 1)
-            print(f"{7 * cell:9d}  {variant:17s}  {e.mean():+19.3f}  {np.ptp(e):8.3f}   {ms:8.1f}   ({e.size} detected)")
+    synthetic_sweep(a.noise)
     return 0
 
 

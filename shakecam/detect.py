@@ -588,11 +588,12 @@ class _TagTracker:
             detected = obs.corners
             if fit is not None:
                 # only the one detection kept per tag is refined; a tag refined in the previous
-                # frame starts from that fit moved by the detector's motion since (closer than
-                # the detector's corners: fewer iterations), else from the detector's corners
+                # frame starts from that fit translated by the detector's mean corner motion
+                # since (closer than the detector's corners, whose noise the mean of 4 halves:
+                # 2.8 instead of 3.8 iterations on the demo), else from the detector's corners
                 start = None
                 if tr is not None and tr.fit_corners is not None and tr.last_frame == k - 1:
-                    start = tr.fit_corners + (detected - tr.detector_corners)
+                    start = tr.fit_corners + (detected - tr.detector_corners).mean(axis=0)
                 obs = refine_observation(gray, obs, cfg.family, fit, start)
                 if not obs.refined and start is not None:
                     obs = refine_observation(gray, obs, cfg.family, fit)

@@ -64,8 +64,9 @@ class TemplateFitSettings:
         Iterations at most (the Gauss-Newton fit converges in 2-4 from the detector's
         corners, ECC in about 5).
     converged_px : float
-        The fit stops when an iteration moves no corner by more than this, px (a tenth
-        of the fit's scatter on noise-free renders).
+        The fit stops when an iteration moves no corner by more than this, px (steps
+        shrink ~5x per iteration: what is left is ~0.001 px, 1/40 of the centre's
+        pixel locking; 0.002 costs 0.5 iteration more for no change measurable).
     epsilon : float
         ECC (:func:`refine_corners_ecc`) stops when the correlation gains less than this.
     min_correlation : float
@@ -80,7 +81,7 @@ class TemplateFitSettings:
     margin_cells: float = 1.0
     blur_px: float = 0.9
     max_iterations: int = 10
-    converged_px: float = 0.002
+    converged_px: float = 0.005
     epsilon: float = 1e-4
     min_correlation: float = 0.8
     max_corner_shift_px: float = 1.5
@@ -161,7 +162,8 @@ def projective_centre(corners: np.ndarray) -> np.ndarray:
     return c[0] + s * d1
 
 
-_WARP_INTERPOLATION = cv2.INTER_LINEAR
+#: consecutive steps with a larger ratio are not extrapolated (no geometric convergence yet)
+_MAX_STEP_RATIO = 0.7
 
 
 @dataclass(frozen=True)
@@ -340,19 +342,26 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     warped = np.empty((al.size, al.size), np.float32)
     flat = warped.reshape(-1)
     n_px = flat.size
-    flags = _WARP_INTERPOLATION | cv2.WARP_INVERSE_MAP
-    rho, converged = -1.0, False
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    rho, converged, prev_dp = -1.0, False, None
     for _ in range(s.max_iterations):
         # the image on the template's grid: the same bilinear resampling as ECC's
         cv2.warpPerspective(patch, Hn @ al.to_norm, (al.size, al.size), dst=warped, flags=flags,
                             borderMode=cv2.BORDER_REPLICATE)
         proj = al.project @ flat
-        dot, total = float(proj[8]), float(proj[9])
-        spread2 = float(flat @ flat) - total * total / n_px
-        if dot <= 0.0 or spread2 <= 0.0:
+        dot = float(proj[8])
+        if dot <= 0.0:
             return None  # no tag-like contrast under the template
-        rho = dot / np.sqrt(al.centred_norm2 * spread2)
         dp = al.hessian_inv @ proj[:8].astype(np.float64) * (al.centred_norm2 / dot)  # / contrast gain
+        if prev_dp is not None:
+            # The template's gradients differ from the image's (its blur is the larger),
+            # so the steps overshoot and shrink geometrically (ratio ~ -0.2 on sharp
+            # renders) instead of quadratically: Aitken's sum of the rest of the series
+            # (steps along the previous one, |ratio| < 0.7) saves ~1 of 4 iterations.
+            ratio = float(dp @ prev_dp) / float(prev_dp @ prev_dp)
+            if abs(ratio) < _MAX_STEP_RATIO:
+                dp = dp / (1.0 - ratio)
+        prev_dp = dp
         Hn = Hn @ _inverse_step(dp)  # inverse compositional: W <- W o W(dp)^-1
         q = Hn @ al.corners_norm
         nxt = q[:2] / q[2]
@@ -363,6 +372,10 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         if moved < s.converged_px:
             converged = True
             break
+    if converged:  # correlation of the last warped image (within converged_px of the result)
+        total = float(proj[9])
+        spread2 = float(flat @ flat) - total * total / n_px
+        rho = dot / np.sqrt(al.centred_norm2 * spread2) if spread2 > 0.0 else -1.0
     if not converged or rho < s.min_correlation:
         return None
     refined = cur.T + [x0, y0]
