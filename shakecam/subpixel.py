@@ -156,9 +156,12 @@ def projective_centre(corners: np.ndarray) -> np.ndarray:
         (2,) px.
     """
     c = np.asarray(corners, np.float64)
-    d1, d2 = c[2] - c[0], c[3] - c[1]
-    # c0 + s d1 = c1 + t d2
-    s, _ = np.linalg.solve(np.column_stack([d1, -d2]), c[1] - c[0])
+    d1, d2, r = c[2] - c[0], c[3] - c[1], c[1] - c[0]
+    # c0 + s d1 = c1 + t d2, by Cramer's rule (np.linalg.solve costs 10x on a 2 x 2)
+    det = d2[0] * d1[1] - d1[0] * d2[1]
+    if det == 0.0:
+        raise np.linalg.LinAlgError("degenerate quad: its diagonals are parallel")
+    s = (d2[0] * r[1] - r[0] * d2[1]) / det
     return c[0] + s * d1
 
 
@@ -201,6 +204,12 @@ class _Alignment:
     to_norm: np.ndarray
     from_norm: np.ndarray
 
+
+#: Quantum of the template's blur, 0.01 template px: 0.1 template px (~0.03 image px of a
+#: 0.9 px blur, no measurable change of the centre) keeps a tag whose side changes by a
+#: pixel on 1-2 templates; at 0.01 px the demo's 25 tags needed 91 in 150 frames, each
+#: ~5 ms to precompute.
+_BLUR_STEP_CENTI = 10
 
 #: Precomputed alignments kept: one per (tag, template size, blur) in use. A tag's blur in
 #: template px follows its side in the image (quantised to 0.01 px), so a tag that moves
@@ -257,13 +266,13 @@ def _template_key(family: str, tag_id: int, side_px: float, settings: TemplateFi
     smoothing depends on the sub-pixel phase: a template finer than the image by
     ``oversample`` averages that out (at 1.6x the centre still locks by 0.09 px
     peak-to-peak, at 3x by 0.035 px; bench/bench_detection_bias.py). The blur is quantised
-    to 0.01 template px so that the caches stay small.
+    (:data:`_BLUR_STEP_CENTI`) so that a tag whose side changes a little keeps its template.
     """
     cells = code_cells(family)
     c = min(max(math.ceil(settings.oversample * side_px / cells), settings.min_px_per_cell), settings.max_px_per_cell)
     margin = int(round(settings.margin_cells * c))
     sigma = settings.blur_px * cells * c / max(side_px, 1.0)
-    return family, int(tag_id), int(c), margin, int(round(100 * sigma))
+    return family, int(tag_id), int(c), margin, _BLUR_STEP_CENTI * int(round(100 * sigma / _BLUR_STEP_CENTI))
 
 
 def _mean_side(corners: np.ndarray) -> float:
@@ -314,15 +323,17 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     start : np.ndarray, optional
         (4, 2) corners to start the fit from instead of the detector's (e.g. the tag's
         refined corners in the previous frame, moved by the detector's motion since):
-        a closer start needs fewer iterations. The corner shift bound is still taken
-        from ``corners``.
+        a closer start needs fewer iterations. The corner shift bound is then taken from
+        ``start``: a previous fit is a better reference than a detector corner that blur
+        or a coarse scan put 1.5-2 px off (a wrong place fails the correlation test).
 
     Returns
     -------
     np.ndarray or None
         (4, 2) float64 refined corners; None when the family has no template, the fit
         does not converge, its correlation is below ``min_correlation`` or a corner
-        moves more than ``max_corner_shift_px`` (the detector's corners are then kept).
+        moves more than ``max_corner_shift_px`` from where it started (the detector's
+        corners are then kept).
     """
     if family not in ARUCO_DICTIONARIES:
         return None
@@ -379,7 +390,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     if not converged or rho < s.min_correlation:
         return None
     refined = cur.T + [x0, y0]
-    if np.max(np.linalg.norm(refined - corners, axis=1)) > s.max_corner_shift_px:
+    if np.max(np.linalg.norm(refined - begin, axis=1)) > s.max_corner_shift_px:
         return None
     return refined
 
