@@ -364,6 +364,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         if dot <= 0.0:
             return None  # no tag-like contrast under the template
         dp = al.hessian_inv @ proj[:8].astype(np.float64) * (al.centred_norm2 / dot)  # / contrast gain
+        ratio = None
         if prev_dp is not None:
             # The template's gradients differ from the image's (its blur is the larger),
             # so the steps overshoot and shrink geometrically (ratio ~ -0.2 on sharp
@@ -372,6 +373,8 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
             ratio = float(dp @ prev_dp) / float(prev_dp @ prev_dp)
             if abs(ratio) < _MAX_STEP_RATIO:
                 dp = dp / (1.0 - ratio)
+            else:
+                ratio = None
         prev_dp = dp
         Hn = Hn @ _inverse_step(dp)  # inverse compositional: W <- W o W(dp)^-1
         q = Hn @ al.corners_norm
@@ -380,7 +383,9 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         cur = nxt
         if not np.isfinite(moved) or moved > 4 * s.max_corner_shift_px:
             return None  # diverging
-        if moved < s.converged_px:
+        # converged: this step was small, or it summed a geometric tail whose next term
+        # (|ratio| x this step, the error of that sum at most) is
+        if moved < s.converged_px or (ratio is not None and abs(ratio) * moved < s.converged_px):
             converged = True
             break
     if converged:  # correlation of the last warped image (within converged_px of the result)
