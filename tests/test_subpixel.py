@@ -128,17 +128,19 @@ def test_fast_fit_matches_the_ecc_fit(cell_px):
 
 def test_fit_from_a_warm_start_converges_to_the_same_corners():
     """``start``: a fit started from other corners (the previous frame's fit, moved) ends where
-    the one from the detector's corners does, within 0.002 px; a start too far (the corner
-    shift bound is taken from the detector's corners) is rejected."""
+    a fit run to full convergence does, within ``converged_px`` (0.005 px; measured 0.0003-0.003),
+    as the fit from the detector's corners does; a start far off is rejected."""
     gray = _render(5, 100.3, 80.6, noise=2.0, seed=1)
     obs = [o for o in detect_frame(gray, DetectorConfig(subpixel="none")) if o.tag_id == 3][0]
+    settings = TemplateFitSettings()
+    tight = refine_corners(gray, obs.corners, "tag25h9", 3, TemplateFitSettings(converged_px=1e-5))
     ref = refine_corners(gray, obs.corners, "tag25h9", 3)
+    np.testing.assert_allclose(ref, tight, atol=settings.converged_px)
     rng = np.random.default_rng(0)
     for _ in range(5):
         start = ref + rng.normal(0.0, 0.1, ref.shape)
         warm = refine_corners(gray, obs.corners, "tag25h9", 3, start=start)
         assert warm is not None
-        np.testing.assert_allclose(warm, ref, atol=0.002)
+        np.testing.assert_allclose(warm, tight, atol=settings.converged_px)
     # a start 20 px off (where a neighbour would be): rejected, whatever it converges to
-    far = refine_corners(gray, obs.corners, "tag25h9", 3, start=ref + [20.0, 0.0])
-    assert far is None
+    assert refine_corners(gray, obs.corners, "tag25h9", 3, start=ref + [20.0, 0.0]) is None
