@@ -17,6 +17,7 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
+import cv2
 import numpy as np
 
 from shakecam.errors import VideoError
@@ -206,6 +207,57 @@ def probe_video(path: str | Path) -> VideoInfo:
     return info
 
 
+#: 8-bit planar YUV formats whose gray image is a function of the luma plane alone (the
+#: camera formats of H.264 / H.265 files), converted through a lookup table.
+_LUT_GRAY_FORMATS = ("yuv420p", "yuvj420p")
+
+
+class _GrayConverter:
+    """Decoded frame -> (H, W) uint8 gray, bit-identical to ``frame.to_ndarray(format="gray")``.
+
+    libswscale's gray conversion of limited-range luma (16-235 -> 0-255) costs 4-8 ms per
+    1080p frame, a third of decoding; it is a per-pixel function of the luma byte, so for
+    the formats in :data:`_LUT_GRAY_FORMATS` its table is taken once per stream from a ramp
+    frame of the same format, range and width (through swscale itself) and applied with
+    ``cv2.LUT`` (~0.5 ms). The first frame of each kind is converted both ways and compared;
+    any difference, or another format, falls back to ``to_ndarray``.
+    """
+
+    def __init__(self):
+        self._kind = None
+        self._lut = None
+
+    def __call__(self, frame) -> np.ndarray:
+        kind = (frame.format.name, frame.color_range, frame.width, frame.height)
+        if kind != self._kind:
+            self._kind, self._lut = kind, self._table(frame)
+        if self._lut is None:
+            return frame.to_ndarray(format="gray")
+        return cv2.LUT(self._luma(frame), self._lut)
+
+    @staticmethod
+    def _luma(frame) -> np.ndarray:
+        plane = frame.planes[0]
+        return np.frombuffer(plane, np.uint8).reshape(-1, plane.line_size)[: frame.height, : frame.width]
+
+    def _table(self, frame) -> np.ndarray | None:
+        if frame.format.name not in _LUT_GRAY_FORMATS or frame.width < 16 or frame.height < 2:
+            return None
+        rows = -(-256 // frame.width) + 1
+        rows += rows % 2
+        ramp = np.full((rows * 3 // 2, frame.width), 128, np.uint8)
+        ramp[:rows] = (np.arange(rows * frame.width) % 256).reshape(rows, frame.width)
+        probe = av.VideoFrame.from_ndarray(ramp, format="yuv420p")
+        probe.color_range = frame.color_range
+        if frame.format.name != "yuv420p":
+            probe = probe.reformat(format=frame.format.name)
+        lut = np.ascontiguousarray(probe.to_ndarray(format="gray").reshape(-1)[:256])
+        if not np.array_equal(cv2.LUT(self._luma(frame), lut), frame.to_ndarray(format="gray")):
+            log.debug("gray conversion of %s frames is not a table of luma: to_ndarray", frame.format.name)
+            return None
+        return lut
+
+
 def iter_gray_frames(
     path: str | Path, start_frame: int = 0, stop_frame: int | None = None
 ) -> Iterator[tuple[int, np.ndarray]]:
@@ -245,6 +297,7 @@ def iter_gray_frames(
         stream = _video_stream(container, path)
         fps_fraction = _fps_fraction(stream, path)
         stream.thread_type = "AUTO"
+        to_gray = _GrayConverter()
         frame_ticks = None  # frame duration in stream time-base ticks
         if stream.time_base is not None:
             frame_ticks = 1 / (fps_fraction * stream.time_base)
@@ -270,7 +323,7 @@ def iter_gray_frames(
                         n_bad_pts += 1
                 if k < start_frame:
                     continue
-                yield k, frame.to_ndarray(format="gray")
+                yield k, to_gray(frame)
         except av.error.FFmpegError as exc:
             raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
         if n_bad_pts:

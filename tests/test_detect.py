@@ -302,3 +302,42 @@ def test_decoded_ahead_yields_in_order_raises_and_stops(sharp_clip):
         if k == 2:
             break
     assert threading.active_count() == before
+
+
+@pytest.mark.parametrize("color_range", [1, 2])
+def test_gray_frames_are_swscale_s_bit_for_bit(tmp_path, color_range):
+    """iter_gray_frames converts luma to gray by a table (shakecam.video._GrayConverter): the same
+    bytes as PyAV's ``to_ndarray(format="gray")`` (libswscale), for limited (1) and full (2) range,
+    every luma value."""
+    import av
+
+    from shakecam.video import _GrayConverter, iter_gray_frames
+
+    path = tmp_path / f"range{color_range}.mp4"
+    rng = np.random.default_rng(color_range)
+    with av.open(str(path), mode="w") as out:
+        stream = out.add_stream("libx264", rate=30)
+        stream.width, stream.height, stream.pix_fmt = 64, 48, "yuv420p"
+        stream.options = {"crf": "0"}
+        stream.codec_context.color_range = color_range
+        for k in range(4):
+            buf = np.full((72, 64), 128, np.uint8)
+            buf[:48] = rng.integers(0, 256, (48, 64), dtype=np.uint8)
+            buf[:4] = np.arange(256, dtype=np.uint8).reshape(4, 64)  # every luma value
+            frame = av.VideoFrame.from_ndarray(buf, format="yuv420p")
+            frame.pts, frame.color_range = k, color_range
+            for packet in stream.encode(frame):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    with av.open(str(path)) as container:
+        frames = list(container.decode(video=0))
+        reference = [f.to_ndarray(format="gray") for f in frames]
+        converter = _GrayConverter()
+        converter(frames[0])
+        assert converter._lut is not None  # the table, not the fallback
+    ours = [g for _, g in iter_gray_frames(path)]
+    assert len(ours) == len(reference) == 4
+    for a, b in zip(ours, reference):
+        assert a.dtype == np.uint8 and a.shape == (48, 64) and a.flags["C_CONTIGUOUS"]
+        np.testing.assert_array_equal(a, b)

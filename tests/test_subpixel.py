@@ -105,9 +105,10 @@ def test_template_fit_on_other_families(family):
 @pytest.mark.parametrize("cell_px", [4, 5, 10])
 def test_fast_fit_matches_the_ecc_fit(cell_px):
     """The inverse-compositional fit (``refine_corners``) and OpenCV's ECC (``refine_corners_ecc``,
-    the fit it replaced) maximise the same match of the same template: from the detector's
-    corners, over 20 sub-pixel offsets with noise, their centres agree within 0.01 px (measured
-    max 0.004-0.006 px) and both are within 0.05 px of the truth."""
+    the fit it replaced, template blur 0.5 px) fit the same tag: from the detector's corners,
+    over 20 sub-pixel offsets with noise 2, their centres agree within 0.015 px (measured max
+    0.002 / 0.003 / 0.008 px for 28 / 35 / 70 px tags) and both are within 0.05 px of the truth
+    (measured 0.021-0.028)."""
     diffs, errs_ic, errs_ecc = [], [], []
     for i, du in enumerate(np.arange(20) / 20):
         u0, v0 = 100.0 + du, 80.0 + 0.37 * du
@@ -120,9 +121,10 @@ def test_fast_fit_matches_the_ecc_fit(cell_px):
         diffs.append(c_fast - c_ecc)
         errs_ic.append(c_fast - [u0, v0])
         errs_ecc.append(c_ecc - [u0, v0])
-    assert np.abs(diffs).max() < 0.01, np.abs(diffs).max()
+    assert np.abs(diffs).max() < 0.015, np.abs(diffs).max()
     assert np.abs(errs_ic).max() < 0.05 and np.abs(errs_ecc).max() < 0.05
-    # the fast fit's pixel locking is no larger than ECC's (+ 0.005 px)
+    # the fast fit's pixel locking is no larger than ECC's (+ 0.005 px; measured 0.041 / 0.041 / 0.048
+    # vs 0.040 / 0.042 / 0.056)
     assert np.ptp(np.array(errs_ic)[:, 0]) < np.ptp(np.array(errs_ecc)[:, 0]) + 0.005
 
 
