@@ -5,11 +5,12 @@ Usage::
     .venv/bin/python bench/bench_detect.py [VIDEO ...] [--frames 300] [--ids 0-26] [--repeats 2] [--compare]
     .venv/bin/python bench/bench_detect.py --blur-study
 
-Per video, in interleaved rounds (the three share each round's machine load): decoding
-to gray alone (``iter_gray_frames``, the floor), the plain loop a user writes in 10 lines
-(PyAV decode, pupil-apriltags on every full frame at quad_decimate 2), and
-``detect_video`` with the default config; printed as frames/s and as the two ratios
-default / plain and default / decode (issue 25's goals: >= 2.5x and >= 0.5x).
+Per video, in interleaved rounds (all share each round's machine load): decoding to gray
+alone, both by ``iter_gray_frames`` (detect_video's own decoding: a luma lookup table) and
+by PyAV's ``to_ndarray(format="gray")`` (libswscale, what a user writes), the plain loop a
+user writes in 10 lines (PyAV decode to gray, pupil-apriltags on every full frame at
+quad_decimate 2), and ``detect_video`` with the default config; printed as frames/s and
+as ratios default / plain and default / decode (issue 25's goals: >= 2.5x and >= 0.5x).
 ``--compare`` adds ``subpixel="none"`` and the full-frame strategy, once each.
 
 Without VIDEO: data/campaigns/demo/videos/cam1.mp4 if present, else a generated
@@ -113,6 +114,21 @@ def _decode_alone(path: Path, stop: int) -> float:
     return time.perf_counter() - t0
 
 
+def _pyav_gray_alone(path: Path, stop: int) -> float:
+    """Seconds to decode frames 0..stop-1 with PyAV and ``to_ndarray(format="gray")`` (libswscale), as a user would."""
+    import av
+
+    t0 = time.perf_counter()
+    with av.open(str(path)) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        for k, frame in enumerate(container.decode(stream)):
+            if k >= stop:
+                break
+            frame.to_ndarray(format="gray")
+    return time.perf_counter() - t0
+
+
 def _plain_loop(path: Path, family: str, stop: int) -> tuple[float, int]:
     """Seconds for what a user writes in 10 lines: PyAV decode to gray, pupil-apriltags on every full
     frame (quad_decimate 2, its other defaults), one process; and the detections found."""
@@ -146,27 +162,46 @@ def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataF
     print(f"\n{path.name}: {info.width}x{info.height} @ {info.fps:.3f} fps, frames 0-{stop - 1}, "
           f"{len(ids)} expected ids, {repeats} rounds")
     cfg = DetectorConfig(family=family)
-    rounds = []
+    rounds, cpu = [], []
     df = None
     for r in range(repeats):
+        c0 = time.process_time()
         t_dec = _decode_alone(path, stop)
+        c1 = time.process_time()
+        t_av = _pyav_gray_alone(path, stop)
+        c2 = time.process_time()
         t_plain, n_plain = _plain_loop(path, family, stop)
+        c3 = time.process_time()
         t0 = time.perf_counter()
         df = detect_video(path, ids, cfg, progress=False, stop_frame=stop)
         t_det = time.perf_counter() - t0
-        rounds.append((t_dec, t_plain, t_det))
-        print(f"  round {r + 1}: decode alone {stop / t_dec:6.1f} f/s, plain pupil-apriltags {stop / t_plain:6.1f} f/s, "
-              f"detect_video default {stop / t_det:6.1f} f/s;  detect / plain {t_plain / t_det:4.2f}x, "
-              f"detect / decode {t_dec / t_det:4.2f}x")
-    t_dec, t_plain, t_det = (float(np.median(x)) for x in zip(*rounds))
+        c4 = time.process_time()
+        rounds.append((t_dec, t_av, t_plain, t_det))
+        cpu.append((c1 - c0, c2 - c1, c3 - c2, c4 - c3))
+        print(f"  round {r + 1}: decode alone {stop / t_dec:6.1f} f/s (PyAV to_ndarray {stop / t_av:6.1f}), "
+              f"plain pupil-apriltags {stop / t_plain:6.1f} f/s, detect_video default {stop / t_det:6.1f} f/s;  "
+              f"detect / plain {t_plain / t_det:4.2f}x, detect / decode {t_dec / t_det:4.2f}x "
+              f"(/ PyAV to_ndarray {t_av / t_det:4.2f}x)")
+    t_dec, t_av, t_plain, t_det = (float(np.median(x)) for x in zip(*rounds))
     st = df.attrs["detect_stats"]
-    print(f"  median of {repeats}: decode alone      {stop / t_dec:7.1f} frames/s ({t_dec / stop * 1e3:.1f} ms/frame)")
+    print(f"  median of {repeats}: decode alone      {stop / t_dec:7.1f} frames/s ({t_dec / stop * 1e3:.1f} ms/frame; "
+          f"shakecam.video.iter_gray_frames, detect_video's own decoding)")
+    print(f"               PyAV to_ndarray gray {stop / t_av:7.1f} frames/s ({t_av / stop * 1e3:.1f} ms/frame; "
+          f"decode + libswscale gray, as a user writes it)")
     print(f"               plain pupil (dec 2)  {stop / t_plain:7.1f} frames/s ({n_plain} detections, any id)")
     print(f"               detect_video default {stop / t_det:7.1f} frames/s ({len(df)} detections, "
           f"{st['full_scans']} full scans, {st['crops']} crops, {st['crop_retries']} retries, "
           f"{st['not_refined']} not refined)")
-    print(f"  RATIOS: default detection / plain pupil-apriltags = {t_plain / t_det:.2f}x (goal >= 2.5); "
-          f"/ decode alone = {t_dec / t_det:.2f}x (goal >= 0.5)")
+    print(f"  RATIOS (medians): default detection / plain pupil-apriltags = {t_plain / t_det:.2f}x (goal >= 2.5); "
+          f"/ decode alone = {t_dec / t_det:.2f}x, / PyAV to_ndarray decode = {t_av / t_det:.2f}x (goal >= 0.5)")
+    per_round = np.array([(p / d, a / d, av / d) for a, av, p, d in rounds])
+    print(f"  per-round ratios, median: / plain {np.median(per_round[:, 0]):.2f}x, / decode alone "
+          f"{np.median(per_round[:, 1]):.2f}x, / PyAV decode {np.median(per_round[:, 2]):.2f}x")
+    c_dec, c_av, c_plain, c_det = (float(np.median(x)) for x in zip(*cpu))
+    print(f"  CPU time per frame (all threads, less sensitive to the machine's load): decode alone "
+          f"{c_dec / stop * 1e3:.1f} ms, PyAV decode {c_av / stop * 1e3:.1f} ms, plain {c_plain / stop * 1e3:.1f} ms, "
+          f"default {c_det / stop * 1e3:.1f} ms; plain / default {c_plain / c_det:.2f}x, "
+          f"decode alone / default {c_dec / c_det:.2f}x")
     if truth is not None:
         print(f"  default detection vs truth: {_score(df, truth[truth.frame < stop])}")
     if compare:  # the other strategies, once, for reference
@@ -233,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("videos", nargs="*", type=Path)
     ap.add_argument("--frames", type=int, default=300, help="frames per video (default 300)")
     ap.add_argument("--ids", default="0-7,10-26", help="expected tag ids for real videos (default: the demo campaign's 25)")
-    ap.add_argument("--repeats", type=int, default=2, help="interleaved rounds (default 2)")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds (default 3)")
     ap.add_argument("--compare", action="store_true",
                     help="also time subpixel none and the full-frame strategy (once each)")
     ap.add_argument("--synthetic", action="store_true",
