@@ -204,7 +204,7 @@ def main(argv=None) -> int:
     if steps:
         s = np.abs(np.array(steps))
         print(f"\n|step| over cameras and tags: median {np.median(s):.3f} px, max {s.max():.3f} px")
-    print(f"\nthe detector and a template fit on the campaign's frames (rest, every 6th frame in motion), px u / v")
+    print("\nthe detector and a template fit on the campaign's frames (rest, every 6th frame in motion), px u / v")
     print("camera  tag  centre    at rest           in motion         step              std in motion")
     for cam in sorted(campaign.cameras):
         ecc_on_video(campaign, results, cam, tags[:3], motion)

@@ -188,8 +188,9 @@ class DetectorConfig:
         When the crops cover more than this fraction of the frame, scan the full
         frame instead.
     subpixel : str
-        "template": refine every accepted detection's corners by a homography fit of the
-        tag's ideal image (:func:`shakecam.subpixel.refine_corners`; families without
+        "template": refine the corners of the detection kept per tag and frame (of every
+        accepted detection in :func:`detect_frame`) by a homography fit of the tag's ideal
+        image (:func:`shakecam.subpixel.refine_corners`; families without
         an OpenCV dictionary stay as detected); "none": the detector's corners.
     template_min_correlation : float
         Template fits with a lower correlation keep the detector's corners.

@@ -10,10 +10,13 @@ Neither ``quad_decimate`` 1 nor ``cv2.cornerSubPix`` removes it.
 
 A template fit uses every pixel of the tag, not only its edges: the family's code
 (OpenCV's aruco dictionaries hold the same AprilTag codes) is drawn with a white margin,
-blurred by half an image pixel (the optics' and sensor's spread), and warped onto the
-image by the homography that maximises the enhanced correlation coefficient
-(``cv2.findTransformECC``, brightness and contrast invariant), started at the detector's
-corners. The refined corners are the homography's images of the template's corners.
+blurred by 0.9 image px (the optics' and sensor's spread, with margin: see
+``TemplateFitSettings.blur_px``), and aligned with the image by an inverse-compositional
+Gauss-Newton homography fit (Baker & Matthews 2004; brightness and contrast invariant),
+started at the detector's corners or at the tag's previous fit. The refined corners are
+the homography's images of the template's corners. ``refine_corners_ecc`` is the same fit
+by ``cv2.findTransformECC`` (the pipeline's until issue 25), the reference it is tested
+against.
 
 Families without an OpenCV dictionary (tagStandard41h12, tagCircle21h7, ...) have their
 border inside the code; they are left as detected.
