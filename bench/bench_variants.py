@@ -111,9 +111,12 @@ def report(results: Path) -> None:
           f"filled frames {m['gap_filling']['all']['n_filled']}")
     for cam, e in (m["truth"].get("sync_error") or {}).items():
         print(f"  sync {cam}: offset error {e['offset_error_ms']:+.3f} ms, drift error {e['drift_error_ppm']:+.2f} ppm")
+    def r(values, digits):  # a truth mode with no identified match is None
+        return [None if x is None else round(x, digits) for x in values]
+
     for meth, v in (m["truth"].get("modal") or {}).items():
-        print(f"  modes {meth}: f {[round(f, 3) for f in v['frequencies_hz']]} Hz, error "
-              f"{[round(e, 1) for e in v['frequency_error_pct']]} %, MAC {[round(x, 3) for x in v['mac']]}")
+        print(f"  modes {meth}: f {r(v['frequencies_hz'], 3)} Hz, error {r(v['frequency_error_pct'], 1)} %, "
+              f"MAC {r(v['mac'], 3)}")
 
 
 def main() -> int:
