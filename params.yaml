@@ -22,42 +22,18 @@ measure:
   min_views: 2
   max_interp_error_px: 0.2
   exposure_correction: true
-smooth:
-  views: [all, single]
-  single_views: always
-  model: auto
+smooth:  # fusion and gap filling (docs/smoothing.md); internal settings: shakecam/fill.py constants
+  views: [all, single]  # fused views: multi-view names and/or cameras; single = every camera
+  single_views: always  # always: every single-camera sample; gaps: only where no multi-view row
+  model: auto  # auto (held-out selection among candidates) | paper_cv | wna | wnj | oscillators
   candidates: [wna, wnj, oscillators]
-  modal_frequencies_hz: null
-  n_modes: 1
-  damping_ratio: 0.02
-  fit_modal: false
-  offset: false
-  base_input: true
-  base_input_min_r2: 0.5
-  base_input_modes: 3
-  heldout_fraction: 0.1
-  heldout_near_gaps_s: 0.5
-  heldout_near_gaps_periods: 1.0
-  seed: 0
-  maxiter: 40
-  process_noise_profile: residual
-  process_noise_window_periods: 1.0
-  process_noise_iterations: 10
-  measurement_noise_profile: false
-  em_iterations: 5
-  min_r_mm2: 1.0e-4
-  gap_std_scale_range: [1.0, 20.0]
-  calibration_phase_tolerance: 0.3
-  calibration_max_periods: null
-  calibration_replicates: 1
-  calibration_min_samples: 21
-  calibration_max_replicates: 8
-  calibration_forcing_ratio: 2.0
-  calibration_context_periods: null
-  gap_std_scale_relative: true
-  gap_std_scale_method: conformal
-  gap_std_scale_quantile: 0.05
-  level_accuracy: true
+  modal_frequencies_hz: null  # oscillator bank, Hz; null: Lomb-Scargle peaks of the data
+  n_modes: 1  # oscillators when the frequencies come from the data
+  damping_ratio: 0.02  # the oscillators' starting damping ratio
+  fit_modal: false  # also fit f and zeta by ML (about 4x slower)
+  offset: false  # oscillators: a drifting offset state
+  base_input: true  # the base tags' motion as the input (a shake table)
+  level_accuracy: true  # measured frames' std also carries the spread of a level's tags
 metrics:
   windows: auto
   virtual_gaps: true

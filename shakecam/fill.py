@@ -13,10 +13,10 @@ frame of the reference camera (docs/smoothing.md, "In the pipeline"):
    *measured* when at least one used view has a sample there (``source = "smoothed"``),
    else it is *filled*.
 2. **Views as measurements.** Each used view is one observation column with its own
-   noise variance ``r_v``. By default (``single_views: gaps``) a single-camera sample is
-   used only at instants where no multi-view row exists, because the triangulation
-   already contains that camera's pixels (fusing both would count the same pixels twice
-   and make the bands too narrow). Single-view samples keep their own time stamps (no
+   noise variance ``r_v``. By default (``single_views: always``) every single-camera
+   sample is a measurement; with ``single_views: gaps`` one is used only at instants where
+   no multi-view row exists (the triangulation already contains that camera's pixels).
+   Single-view samples keep their own time stamps (no
    interpolation): the state-space clock of a tag is the union of its grid instants and
    those stamps, with the exact per-step ``dt``. A single view measures in the motion
    plane, so its component along the plane normal is the plane assumption, not a
@@ -61,25 +61,88 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass
+
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from . import smooth
 from .campaign import Campaign
 from .errors import CampaignError
 from .measure import interpolate_track
 from .measure import nearest_sample as _nearest
+from .params import SmoothParams
 
 log = logging.getLogger(__name__)
 
 __all__ = ["FUSED_VIEW", "AXES", "fuse_and_fill", "fill_metrics", "resolve_views",
-           "gap_matched_heldout", "gap_matched_runs", "select_and_fit"]
+           "gap_matched_heldout", "select_and_fit"]
 
 FUSED_VIEW = "fused"
 AXES = ("x", "y", "z")
 _MIN_OBS = 8  # smooth_tracks needs at least this many observed samples per series
 _MIN_EM_OBS = 5  # fewer samples of a view than this: its r is not re-estimated
+
+# The smoother's internal settings (params.yaml ``smooth`` holds only what a lab user has a reason
+# to change: shakecam.params.SmoothParams). Figures: docs/smoothing.md.
+
+# ---- held-out model selection (select_and_fit)
+#: share of each series' observed samples held out: a score over tens of samples on a 4 s record,
+#: and a training fit that is still the record's
+HELDOUT_FRACTION = 0.1
+#: held-out runs start near the real gaps, the preference decaying over this many periods of the
+#: lowest oscillator frequency (decaying over 0.5 s instead, the bench's medium mask picked WNJ
+#: over the oscillator, with twice the RMSE) ...
+HELDOUT_NEAR_GAPS_PERIODS = 1.0
+#: ... or over this many seconds when no oscillator frequency is known (a period at 2 Hz)
+HELDOUT_NEAR_GAPS_S = 0.5
+#: seed of the held-out draws (series ``b`` draws with ``SEED + b``): reruns give identical bytes
+SEED = 0
+#: Newton iterations of each ML fit (the fits converge well within it; one that does not keeps its
+#: best point, logged at debug level)
+ML_MAXITER = 40
+
+# ---- the process noise's time profile (docs/smoothing.md, "A forcing that varies in time").
+# Only for the residuals about the base-excitation mean: on a plain variant's quiet axis it took
+# the measurement noise's growth at resonance for forcing (the demo's tag 1 y: 0.030 -> 0.106 mm),
+# and stationary the `+base` variants lost the selection (-9 to -28 nats/sample held out)
+#: the level is constant over +-this many periods of the lowest oscillator frequency (15 frames
+#: without one): 0.5 and 2 moved the demo's selection or calibration either way, never better
+PROCESS_NOISE_WINDOW_PERIODS = 1.0
+#: EM iterations of the profile, before and after the ML refit given it
+PROCESS_NOISE_ITERATIONS = 10
+
+# ---- per-view noise on the exact clock (_group_pass)
+#: EM iterations for the per-view noise variances (closed-form updates from a good start: the
+#: selection's ML noise; the log-likelihood is in summary.json, em_loglik)
+EM_ITERATIONS = 5
+#: floor of every noise variance, mm^2 (0.01 mm): ML otherwise drives r to its 1e-8 bound on a
+#: smooth record, and the bands then ignore the measurement noise
+MIN_R_MM2 = 1.0e-4
+
+# ---- calibration of the filled samples' std (gap_std_scale; docs/smoothing.md, "Calibrated std")
+#: the factor's range: held out among observed neighbours, runs are easier to fill than gaps in a
+#: dense mask, so they may widen the model's band, never narrow it (floor 0.05 until session 7:
+#: under-covered); 20 is far above every factor measured (at most 3.2 on the bench)
+GAP_STD_SCALE_RANGE = (1.0, 20.0)
+#: calibration runs mirror the gaps' phase in the oscillation within this tolerance (local RMS
+#: units): runs at other phases than the gaps are easier or harder to fill and bias the factor
+CALIBRATION_PHASE_TOLERANCE = 0.3
+#: held-out sets are added until each series holds out this many samples: the split-conformal
+#: 95.45 % rank exists from 21 (a 4 s record holds out 9-12 in one set) ...
+CALIBRATION_MIN_SAMPLES = 21
+#: ... up to this many sets (each a refit of the chosen kind)
+CALIBRATION_MAX_REPLICATES = 8
+#: with a forcing profile, only runs whose forcing level lies within this factor of the gaps'
+#: 5-95 % range count (a run at a hammer tap set the demo's severe factor: 1.26 -> 1.17)
+CALIBRATION_FORCING_RATIO = 2.0
+
+# ---- the base-excitation mean (base_excitation_mean; docs/smoothing.md, "The shake table as the input")
+#: at most this many modes in the forced response (each one after the first must also pass a
+#: blocked cross-validation, so more are tried than a record usually keeps)
+BASE_INPUT_MODES = 3
+#: the mean is used only where the forced response explains at least this share of the motion
+#: relative to the base (below it the series is left to the plain models)
+BASE_INPUT_MIN_R2 = 0.5
 
 
 # ------------------------------------------------------------------------------------ views
@@ -323,12 +386,12 @@ def _mad_variance(v: np.ndarray) -> np.ndarray:
     return (1.4826 * np.median(np.abs(v - np.median(v, axis=0)), axis=0)) ** 2
 
 
-def rest_noise_mm2(y_rest: np.ndarray, sp: dict) -> float:
+def rest_noise_mm2(y_rest: np.ndarray, floor_mm2: float = MIN_R_MM2) -> float:
     """Noise variance of a series at rest (mm^2): ``(1.4826 MAD)^2`` of its finite samples (at least 5),
-    floored at ``smooth.min_r_mm2``; the floor alone when there are too few."""
+    floored at ``floor_mm2``; the floor alone when there are too few."""
     v = np.asarray(y_rest, float)
     v = v[np.isfinite(v)]
-    floor = float(sp["min_r_mm2"])
+    floor = float(floor_mm2)
     return max(float(_mad_variance(v)), floor) if v.size >= 5 else floor
 
 
@@ -347,18 +410,7 @@ def _runs(mask: np.ndarray) -> np.ndarray:
 
 def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
                         near_gaps_samples: float = 0.0, y_mm: np.ndarray | None = None,
-                        phase_tolerance: float = 0.0, half_window: int = 15,
-                        max_distance_samples: float | None = None) -> np.ndarray:
-    """Held-out runs of observed steps like the record's own gaps (see :func:`gap_matched_runs`)."""
-    return gap_matched_runs(observed, fraction, seed, near_gaps_samples, y_mm, phase_tolerance, half_window,
-                            max_distance_samples)[0]
-
-
-def gap_matched_runs(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
-                     near_gaps_samples: float = 0.0, y_mm: np.ndarray | None = None,
-                     phase_tolerance: float = 0.0, half_window: int = 15,
-                     max_distance_samples: float | None = None,
-                     context_half_width: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                        phase_tolerance: float = 0.0, half_window: int = 15) -> np.ndarray:
     """Held-out runs of observed steps like the record's own gaps: their lengths, and near them.
 
     :func:`shakecam.smooth.heldout_mask` holds out runs of 1-8 samples anywhere; a model
@@ -399,33 +451,17 @@ def gap_matched_runs(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
         Width of the phase match (units of local RMS); 0 = no phase matching.
     half_window : int
         Half-width (steps) of the local mean and RMS.
-    max_distance_samples : float, optional
-        Runs start at most this many steps from a real gap (with interior gaps only): the
-        held-out set then stops short of ``fraction`` where the gaps' surroundings are full.
-    context_half_width : int
-        With phase matching: each run also copies the real gaps within this many steps of
-        the gap it mirrors, at the same offsets (the *context*, held out of the fit but not
-        scored). A gap in a dense cluster of gaps is filled from a sparser neighbourhood
-        than a lone run among observed samples, and a model's forcing level, fitted over a
-        window, grows with the local density of gaps (docs/smoothing.md); a run held out
-        with its gap's neighbourhood is filled under the same conditions as the gap.
-        Context never covers a run or a run's neighbours. 0 = no context.
 
     Returns
     -------
-    held : (N,) bool
-        Held-out steps to score (a subset of ``observed``).
-    context : (N,) bool
-        Held-out steps not to score (observed, disjoint from ``held``; all False without
-        context).
+    (N,) bool
+        Held-out steps (a subset of ``observed``).
     """
     obs = np.asarray(observed, bool)
     held = np.zeros(obs.size, bool)
-    context = np.zeros(obs.size, bool)
-    ctx = max(int(context_half_width), 0)
     idx = np.flatnonzero(obs)
     if idx.size < 3:
-        return held, context
+        return held
     first, last = int(idx[0]), int(idx[-1])
     lengths = _runs(~obs[first:last + 1])
     starts = np.arange(first + 1, last)
@@ -437,10 +473,8 @@ def gap_matched_runs(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
         j = np.clip(np.searchsorted(miss, starts), 1, miss.size) if miss.size > 1 else np.ones(starts.size, int)
         dist = np.minimum(np.abs(starts - miss[j - 1]), np.abs(miss[np.minimum(j, miss.size - 1)] - starts))
         w = np.exp(-dist / float(near_gaps_samples)) if near_gaps_samples > 0 else np.ones(starts.size)
-        if max_distance_samples is not None:
-            w = np.where(dist <= float(max_distance_samples), w, 0.0)
     if not w.sum() > 0:
-        return held, context
+        return held
     w = w / w.sum()
     weights = lengths / lengths.sum()
     rng = np.random.default_rng(seed)
@@ -454,49 +488,32 @@ def gap_matched_runs(observed: np.ndarray, fraction: float = 0.1, seed: int = 0,
         gap_feat = _phase_feature(z[g_start - 1], z[g_start + g_len])
         ok = np.all(np.isfinite(gap_feat), axis=1)
         if ok.any():
-            g_len, gap_feat, g_start = g_len[ok], gap_feat[ok], g_start[ok]
+            g_len, gap_feat = g_len[ok], gap_feat[ok]
             cand = {}
             for L in np.unique(g_len):
                 after = np.minimum(starts + L, obs.size - 1)
                 cand[int(L)] = _phase_feature(z[starts - 1], z[after])
-            phase = (g_len, gap_feat, g_len / g_len.sum(), cand, g_start)
-    misses = 0
+            phase = (g_len, gap_feat, g_len / g_len.sum(), cand)
     for _ in range(50 * max(target, 1)):
-        if held.sum() >= target or (max_distance_samples is not None and misses > 400):  # no room left near the gaps
+        if held.sum() >= target:
             break
         if phase is None:
             L = int(rng.choice(lengths, p=weights))
             p = w
         else:
-            g_len, gap_feat, g_w, cand, g_start = phase
+            g_len, gap_feat, g_w, cand = phase
             g = int(rng.choice(g_len.size, p=g_w))
             L = int(g_len[g])
             d2 = np.sum((cand[L] - gap_feat[g]) ** 2, axis=1)
             p = w * np.exp(-0.5 * np.where(np.isfinite(d2), d2, np.inf) / phase_tolerance ** 2)
             if not p.sum() > 0:
-                misses += 1
                 continue
             p = p / p.sum()
         start = int(rng.choice(starts, p=p))
         win = slice(start - 1, start + L + 1)
-        if start + L <= last and obs[win].all() and not held[win].any() and not context[win].any():
+        if start + L <= last and obs[win].all() and not held[win].any():
             held[start:start + L] = True
-            misses = 0
-            if ctx and phase is not None:
-                # the mirrored gap's neighbourhood: the real gaps within +-ctx steps of it, moved
-                # with the run, where observed
-                gs = int(g_start[g])
-                lo, hi = max(gs - ctx, first), min(gs + L + ctx, last + 1)
-                src = np.arange(lo, hi)
-                src = src[~obs[src] & ((src < gs) | (src >= gs + L))]
-                dst = src + (start - gs)
-                dst = dst[(dst >= 0) & (dst < obs.size)]
-                protected = np.convolve(held, np.ones(3), mode="same") > 0  # the runs and their neighbours
-                dst = dst[obs[dst] & ~protected[dst]]
-                context[dst] = True
-        else:
-            misses += 1
-    return held, context
+    return held
 
 
 def _local_mean_std(y: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray]:
@@ -522,7 +539,7 @@ def _phase_feature(z_before: np.ndarray, z_after: np.ndarray) -> np.ndarray:
     return np.column_stack([np.abs(z_before + z_after) / 2, np.abs(z_before - z_after) / 2])
 
 
-def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, sp: dict,
+def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, sp: SmoothParams,
                    r_floor_mm2: np.ndarray | None = None, mean_mm: np.ndarray | None = None,
                    mean_freqs=None) -> tuple[list[smooth.SmoothResult], list[dict]]:
     """Model kind per series by held-out predictive likelihood on gap-like runs, then ML on all data.
@@ -548,8 +565,8 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
         Candidate kinds (one: no selection).
     freqs : (M,) or None
         Oscillator frequencies (Hz).
-    sp : dict
-        The ``smooth`` parameters.
+    sp : SmoothParams
+        The ``smooth`` parameters (the oscillators' damping, modes, offset, fit_modal).
     r_floor_mm2 : (B,), optional
         Lower bounds of each series' noise variance (mm^2), e.g. its noise at rest.
     mean_mm : (B, N), optional
@@ -574,13 +591,12 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     obs = np.isfinite(y_mm)
     dt = float(np.median(np.diff(t_s)))
     half = _motion_window(freqs, dt)
-    periods = sp.get("heldout_near_gaps_periods")
     f_lo = _lowest_frequency(freqs)
-    if periods and f_lo is not None:
-        near = float(periods) / (f_lo * dt)  # periods of the lowest oscillator frequency
+    if f_lo is not None:
+        near = HELDOUT_NEAR_GAPS_PERIODS / (f_lo * dt)  # periods of the lowest oscillator frequency
     else:
-        near = float(sp["heldout_near_gaps_s"]) / dt
-    frac, seed = float(sp["heldout_fraction"]), int(sp["seed"])
+        near = HELDOUT_NEAR_GAPS_S / dt
+    frac, seed = HELDOUT_FRACTION, SEED
     # variants: the series itself, and its residual about the mean model where one is given
     with_mean = mean_mm is not None and bool(np.any(np.asarray(mean_mm) != 0))
     variants = {"": (y_mm, freqs)}
@@ -589,23 +605,15 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
         variants["+base"] = (y_mm - mean_mm, freqs if mean_freqs is None else mean_freqs)
     cands = [(v, k) for v in variants for k in kinds]
 
-    # a process noise whose level varies in time, constant over +-this many periods (None: stationary),
-    # for the residuals about the mean model ("residual") or for every variant ("all")
-    q_periods = sp.get("process_noise_window_periods")
-    q_window = max(int(round(float(q_periods) * half)), 1) if q_periods else None
-    q_where = sp.get("process_noise_profile", "residual")
-    if q_where not in ("none", "residual", "all"):
-        raise CampaignError("params", "smooth.process_noise_profile",
-                            f"expected 'none', 'residual' or 'all', got {q_where!r}")
+    # the residuals about the mean model get a process noise whose level varies in time, constant over
+    # +-PROCESS_NOISE_WINDOW_PERIODS periods
+    q_window = max(int(round(PROCESS_NOISE_WINDOW_PERIODS * half)), 1)
 
     def kw(v: str) -> dict:
-        profiled = q_where == "all" or (q_where == "residual" and bool(v))
-        return dict(modal_frequencies_hz=variants[v][1], damping_ratios=float(sp["damping_ratio"]),
-                    n_modes=int(sp["n_modes"]), offset=bool(sp["offset"]), fit_modal=bool(sp["fit_modal"]),
-                    seed=int(sp["seed"]), maxiter=int(sp["maxiter"]),
-                    q_window_steps=q_window if profiled else None,
-                    q_iterations=int(sp.get("process_noise_iterations", 10)),
-                    r_profile=bool(sp.get("measurement_noise_profile", False)))
+        return dict(modal_frequencies_hz=variants[v][1], damping_ratios=float(sp.damping_ratio),
+                    n_modes=int(sp.n_modes), offset=bool(sp.offset), fit_modal=bool(sp.fit_modal),
+                    maxiter=ML_MAXITER, q_window_steps=q_window if v else None,
+                    q_iterations=PROCESS_NOISE_ITERATIONS)
 
     scores: dict[tuple, np.ndarray] = {}
     sel_fits: dict[tuple, list] = {}
@@ -658,34 +666,16 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     else:
         best = [cands[0]] * B
     # Calibration of the filled samples' std: on runs that mirror the gaps (length, phase), with
-    # the chosen kind fitted without them (the selection's runs when phase matching is off).
-    tol = float(sp.get("calibration_phase_tolerance", 0.0) or 0.0)
-    calibrate = sp.get("gap_std_scale_range") is not None
-    # Optionally independent replicate sets within ``calibration_max_periods`` of the real gaps
-    # (docs/smoothing.md: a quota of runs spilling far from the gaps, into the free vibration
-    # after a test, measures another regime's errors; confined, they measure too few).
-    max_p = sp.get("calibration_max_periods")
-    max_d = None if max_p is None else float(max_p) * half  # half: one period in steps
-    n_rep = max(int(sp.get("calibration_replicates", 1) or 1), 1)
-    # each run with its gap's neighbourhood of gaps (``calibration_context_periods``, periods of
-    # the lowest frequency): a gap in a dense cluster is filled from fewer neighbours, under a
-    # forcing level raised by the cluster, than a lone run among observed samples
-    ctx_p = sp.get("calibration_context_periods")
-    ctx = int(round(float(ctx_p) * half)) if ctx_p and tol > 0 else 0
-    held_c, ctx_c = [held], [np.zeros_like(held)]
-    if calibrate and (tol > 0 or len(cands) == 1 or max_d is not None or n_rep > 1):
-        def draw(i: int) -> list:
-            return [gap_matched_runs(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b], phase_tolerance=tol,
-                                     half_window=half, max_distance_samples=max_d, context_half_width=ctx)
-                    for b in range(B)]
-        runs_c = [draw(0)]
-        # a short record holds out few samples per set (the 4 s lab campaigns: 9-11 in 2-5 runs), and
-        # with fewer than 3 runs left by the guards the model's own band stayed (2x too narrow on
-        # an independent simulator's 4 s campaign): more sets until the 95.45 % conformal rank exists
-        n_rep = max(n_rep, _calibration_sets([hb for hb, _ in runs_c[0]], sp))
-        runs_c += [draw(i) for i in range(1, n_rep)]
-        held_c = [np.array([hb for hb, _ in rc]) for rc in runs_c]
-        ctx_c = [np.array([cb for _, cb in rc]) for rc in runs_c]
+    # the chosen kind fitted without them.
+    def draw(i: int) -> np.ndarray:
+        return np.array([gap_matched_heldout(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b],
+                                             phase_tolerance=CALIBRATION_PHASE_TOLERANCE, half_window=half)
+                         for b in range(B)])
+    held_c = [draw(0)]
+    # a short record holds out few samples per set (the 4 s lab campaigns: 9-11 in 2-5 runs), and
+    # with fewer than 3 runs left by the guards the model's own band stayed (2x too narrow on
+    # an independent simulator's 4 s campaign): more sets until the 95.45 % conformal rank exists
+    held_c += [draw(i) for i in range(1, _calibration_sets(list(held_c[0])))]
     results: list = [None] * B
     for c in cands:
         v, k = c
@@ -694,15 +684,10 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
             continue
         yv = variants[v][0][sel]
         fl, ce = r_bounds(v, sel)
-        scale = np.ones(sel.size)
-        if calibrate:
-            if held_c[0] is held and c in sel_fits:
-                cal = [[sel_fits[c][b] for b in sel]]
-            else:
-                cal = [smooth.smooth_tracks(t_s, np.where(hc[sel] | cc[sel], np.nan, yv), model=k, r_floor_mm2=fl,
-                                            r_ceiling_mm2=ce, **kw(v)) for hc, cc in zip(held_c, ctx_c)]
-            scale = np.array([gap_std_scale(yv[j], [cc[j] for cc in cal], [hc[b] for hc in held_c], sp,
-                                            half_window=half) for j, b in enumerate(sel)])
+        cal = [smooth.smooth_tracks(t_s, np.where(hc[sel], np.nan, yv), model=k, r_floor_mm2=fl, r_ceiling_mm2=ce,
+                                    **kw(v)) for hc in held_c]
+        scale = np.array([gap_std_scale(yv[j], [cc[j] for cc in cal], [hc[b] for hc in held_c], half_window=half)
+                          for j, b in enumerate(sel)])
         final = smooth.smooth_tracks(t_s, yv, model=k, r_floor_mm2=fl, r_ceiling_mm2=ce, **kw(v))
         for j, (b, r) in enumerate(zip(sel, final)):
             r.gap_std_scale = float(scale[j])
@@ -717,16 +702,15 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     return results, [{k + v: float(scores[(v, k)][b]) for v, k in cands} if scores else {} for b in range(B)]
 
 
-def _calibration_sets(held: list[np.ndarray], sp: dict) -> int:
+def _calibration_sets(held: list[np.ndarray]) -> int:
     """Held-out sets for the calibration: enough that each series holds out at least
-    ``smooth.calibration_min_samples`` (the split-conformal 95.45 % quantile needs 21),
-    at most ``smooth.calibration_max_replicates``; 1 when off (null) or nothing is held out."""
-    need, cap = sp.get("calibration_min_samples"), sp.get("calibration_max_replicates")
+    CALIBRATION_MIN_SAMPLES (the split-conformal 95.45 % quantile needs 21), at most
+    CALIBRATION_MAX_REPLICATES; 1 when nothing is held out."""
     counts = [int(np.sum(h)) for h in held if np.any(h)]
-    if not need or not counts:
+    if not counts:
         return 1
-    sets = int(np.ceil(float(need) / min(counts)))
-    return int(np.clip(sets, 1, int(cap) if cap else sets))
+    sets = int(np.ceil(float(CALIBRATION_MIN_SAMPLES) / min(counts)))
+    return int(np.clip(sets, 1, CALIBRATION_MAX_REPLICATES))
 
 
 def _spread(profile: np.ndarray | None) -> dict | None:
@@ -823,8 +807,9 @@ def _runs_forced_like_the_gaps(y_mm: np.ndarray, fit, held: np.ndarray, ratio: f
     return out if kept >= 3 else held
 
 
-def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
-                  half_window: int | None = None) -> float:
+def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, half_window: int | None = None,
+                  scale_range: tuple[float, float] = GAP_STD_SCALE_RANGE,
+                  forcing_ratio: float | None = CALIBRATION_FORCING_RATIO) -> float:
     """Calibration factor for the std of filled samples, from held-out gap-like runs.
 
     The model's smoother std on a gap assumes its process noise is white and stationary.
@@ -832,28 +817,25 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
     gap than white forcing of the same power): in the paper's virtual experiment on the
     demo roof the +-2 sigma band covered 100 % of the truth with a std 3-7x the actual
     error. On the held-out runs ``e = y - m`` has ``E[e^2] = c^2 s^2 + r`` (truth error
-    scaled by c, plus measurement noise), so ``c^2 = (sum e^2 - n r) / sum s^2``.
+    scaled by c, plus measurement noise).
 
-    * ``smooth.gap_std_scale_relative``: the error of a fill across a gap grows with the
-      motion's amplitude there (an amplitude or phase error of the model is a share of
-      the motion), while held-out runs lie where it moves less than in the gaps (the
-      gaps are where it moves most). Each run's fill error (its ``e^2 - r``) is scaled
-      by ``g = (gaps' level / run's level)^2`` (clipped to 1/4..4), level = local std.
-    * ``smooth.gap_std_scale_method``: ``"conformal"`` (default) takes ``c`` so that
-      the band on the measurement, ``+-2 sqrt(c^2 s^2 / g + r)`` (under the model as
-      likely to cover ``y`` as ``+-2 c s`` the truth), covers 95.45 % of the held-out
-      samples (split-conformal: the ``ceil((n + 1) 0.9545)``-th smallest score
-      ``sqrt(g (e^2 / 4 - r)) / s``, the least ``c`` that covers the sample; with fewer
-      than 21 samples that rank is past the last, and the model's band is only ever
-      widened, to the largest score, never narrowed). It aims at the coverage
-      itself, so heavy tails (a few runs over a peak filled badly) widen the band as
-      they should; the RMS estimate below does not see them. ``"chi2"``: ``c^2`` from the
-      RMS, taken at quantile ``smooth.gap_std_scale_quantile`` of its chi-square
-      confidence distribution with one degree of freedom per run (errors within a run
-      are correlated; 0.5: median-unbiased, 0.05: the one-sided 95 % upper bound).
+    * Motion level: the error of a fill across a gap grows with the motion's amplitude
+      there (an amplitude or phase error of the model is a share of the motion), while
+      held-out runs lie where it moves less than in the gaps (the gaps are where it moves
+      most). Each run's fill error (its ``e^2 - r``) is scaled by ``g = (gaps' level /
+      run's level)^2`` (clipped to 1/4..4), level = local std.
+    * Conformal factor: ``c`` is taken so that the band on the measurement,
+      ``+-2 sqrt(c^2 s^2 / g + r)`` (under the model as likely to cover ``y`` as ``+-2 c s``
+      the truth), covers 95.45 % of the held-out samples (split-conformal: the
+      ``ceil((n + 1) 0.9545)``-th smallest score ``sqrt(g (e^2 / 4 - r)) / s``, the least
+      ``c`` that covers the sample; with fewer than 21 samples that rank is past the last,
+      and the model's band is only ever widened, to the largest score, never narrowed). It
+      aims at the coverage itself, so heavy tails (a few runs over a peak filled badly)
+      widen the band as they should. (A chi-square bound on the RMS and the unscaled
+      errors were measured and lost: docs/smoothing.md, session 11.)
 
-    Clipped to ``smooth.gap_std_scale_range``. Never by truth. (Pooling the estimate
-    over a campaign's series was tried: worse, because the quiet axes' runs pull it down.)
+    Clipped to ``scale_range``. Never by truth. (Pooling the estimate over a campaign's
+    series was tried: worse, because the quiet axes' runs pull it down.)
 
     Parameters
     ----------
@@ -863,27 +845,26 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
         The fit on the series minus the held-out samples (one per held-out set).
     held : (N,) bool, or (R, N) with a list of R fits
         Held-out steps (replicate sets are pooled).
-    sp : dict
-        The ``smooth`` parameters (``gap_std_scale_range``: (lo, hi); null = no calibration).
     half_window : int, optional
         Half-width (steps) of the local motion level (default 15).
+    scale_range : (lo, hi)
+        The factor's range (default GAP_STD_SCALE_RANGE: widen, never narrow).
+    forcing_ratio : float or None
+        :func:`_runs_forced_like_the_gaps`' ratio (None: every run, whatever its forcing).
 
     Returns
     -------
     float
-        The factor (1.0 when nothing was held out or calibration is off).
+        The factor (1.0 when nothing was held out).
     """
-    rng_c = sp.get("gap_std_scale_range")
     fits = list(fit) if isinstance(fit, (list, tuple)) else [fit]
     helds = [np.asarray(h, bool) for h in (held if isinstance(fit, (list, tuple)) else [held])]
-    if rng_c is None or not any(h.any() for h in helds):
+    if not any(h.any() for h in helds):
         return 1.0
     half = int(half_window) if half_window else 15
-    relative = bool(sp.get("gap_std_scale_relative", False))
-    scores, sums, n_runs = [], [0.0, 0.0], 0  # conformal scores; chi2: sum g (e^2 - r), sum s^2
-    ratio = sp.get("calibration_forcing_ratio")
+    scores, n_runs = [], 0
     for f, h in zip(fits, helds):
-        h = _runs_forced_like_the_gaps(y_mm, f, _runs_moving_like_the_gaps(y_mm, h, half), ratio)
+        h = _runs_forced_like_the_gaps(y_mm, f, _runs_moving_like_the_gaps(y_mm, h, half), forcing_ratio)
         runs = _run_slices(h)
         if not runs:
             continue
@@ -892,36 +873,29 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, sp: dict,
         r = _noise_mm2(f)
         if not (np.all(np.isfinite(e2[h])) and np.all(np.isfinite(s2[h]))) or np.sum(s2[h]) <= 0:
             continue
-        if relative:
-            level, ref = _gap_level(y_mm, h, half)
-            gain = [np.clip((ref / np.nanmean(level[sl])) ** 2, 0.25, 4.0) if np.isfinite(ref) else 1.0
-                    for sl in runs]
-        else:
-            gain = [1.0] * len(runs)
+        level, ref = _gap_level(y_mm, h, half)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ratio2 = [(ref / np.nanmean(level[sl])) ** 2 for sl in runs]
+        # no motion about the run nor the gaps (0 / 0): no evidence for a gain
+        gain = [np.clip(g, 0.25, 4.0) if np.isfinite(ref) and not np.isnan(g) else 1.0 for g in ratio2]
         n_runs += len(runs)
         for g, sl in zip(gain, runs):
             # the smallest c whose band on y, +-2 sqrt(c^2 s^2 / g + r), covers the sample (noise
             # subtracted after the halving: sqrt(e^2 - r) / 2 would leave 3/4 of it in the score,
             # and c 1.5-2.6x too large where r is of the order of s^2, on short gaps)
             scores.append(np.sqrt(g * np.maximum(e2[sl] / 4.0 - r[sl], 0.0) / np.maximum(s2[sl], 1e-300)))
-            sums[0] += g * (float(np.sum(e2[sl])) - float(np.sum(r[sl])))
-        sums[1] += float(np.sum(s2[h]))
     if n_runs < 3:
         return 1.0  # no held-out run where the structure moves as it does in the gaps: keep the model's std
-    if sp.get("gap_std_scale_method", "chi2") == "conformal":
-        # split-conformal: the factor that makes +-2 c s cover 95.4 % of the held-out samples
-        score = np.sort(np.concatenate(scores))
-        k = int(np.ceil((score.size + 1) * 0.9545)) - 1
-        if k >= score.size:
-            # under 21 samples the 95.45 % quantile is unbounded (the conformal rule's +inf):
-            # too little evidence to narrow the model's band, only to widen it
-            c2 = max(1.0, float(score[-1])) ** 2
-        else:
-            c2 = float(score[k]) ** 2
+    # split-conformal: the factor that makes +-2 c s cover 95.4 % of the held-out samples
+    score = np.sort(np.concatenate(scores))
+    k = int(np.ceil((score.size + 1) * 0.9545)) - 1
+    if k >= score.size:
+        # under 21 samples the 95.45 % quantile is unbounded (the conformal rule's +inf):
+        # too little evidence to narrow the model's band, only to widen it
+        c2 = max(1.0, float(score[-1])) ** 2
     else:
-        q = float(sp.get("gap_std_scale_quantile", 0.05))
-        c2 = sums[0] / sums[1] * n_runs / float(stats.chi2.ppf(q, n_runs))
-    lo, hi = float(rng_c[0]), float(rng_c[1])
+        c2 = float(score[k]) ** 2
+    lo, hi = float(scale_range[0]), float(scale_range[1])
     return float(np.clip(np.sqrt(max(c2, 0.0)), lo, hi))
 
 
@@ -1052,8 +1026,8 @@ def _base_at(data: dict, base_ids: list[int], axis: int, t: np.ndarray) -> np.nd
     return _splined_mean([(data[b].grid_t, data[b].fit[:, axis]) for b in base_ids], t)
 
 
-def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray | None, f0_hz: float | None,
-                         sp: dict) -> tuple[np.ndarray, list]:
+def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray | None,
+                         f0_hz: float | None) -> tuple[np.ndarray, list]:
     """The base-excitation mean model of series on a shake table (:func:`shakecam.smooth.fit_base_excitation`).
 
     :func:`select_and_fit` then scores every kind also on ``y - mean`` and keeps, per series,
@@ -1070,8 +1044,6 @@ def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray 
         its gaps when at least 90 % of it is observed).
     f0_hz : float or None
         The record's dominant frequency (centre of the search).
-    sp : dict
-        The ``smooth`` parameters (``base_input``, ``base_input_min_r2``).
 
     Returns
     -------
@@ -1081,13 +1053,13 @@ def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray 
     """
     y = np.atleast_2d(np.asarray(y_mm, float))
     zero = np.zeros_like(y)
-    if not sp.get("base_input", True) or base_mm is None or f0_hz is None or not np.isfinite(f0_hz) or f0_hz <= 0:
+    if base_mm is None or f0_hz is None or not np.isfinite(f0_hz) or f0_hz <= 0:
         return zero, [None] * y.shape[0]
     base = _fill_short_gaps(np.asarray(t_s, float), np.asarray(base_mm, float))
     if base is None:
         return zero, [None] * y.shape[0]
-    fits, mean = smooth.fit_base_excitation(t_s, y, base, float(f0_hz), n_modes=int(sp.get("base_input_modes", 3)),
-                                            min_r2=float(sp.get("base_input_min_r2", 0.5)))
+    fits, mean = smooth.fit_base_excitation(t_s, y, base, float(f0_hz), n_modes=BASE_INPUT_MODES,
+                                            min_r2=BASE_INPUT_MIN_R2)
     return np.where(np.isfinite(mean), mean, 0.0), fits
 
 
@@ -1174,7 +1146,7 @@ def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list
 
 
 def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame, fps: float,
-                  sp: dict) -> tuple[pd.DataFrame, dict]:
+                  sp: SmoothParams) -> tuple[pd.DataFrame, dict]:
     """Fused, gap-filled displacement of every tracked tag at every reference frame.
 
     Parameters
@@ -1186,8 +1158,8 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         (tag_id, frame, time_s): the reference grid (:func:`shakecam.measure.reference_grid`).
     fps : float
         Reference camera frame rate (Hz), for the nominal fitting clock.
-    sp : dict
-        The ``smooth`` parameters (shakecam.params.DEFAULT_PARAMS["smooth"]).
+    sp : SmoothParams
+        The ``smooth`` parameters.
 
     Returns
     -------
@@ -1199,12 +1171,10 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         Models, parameters, per-view noise and filled fractions per tag (JSON-ready).
     """
     t_start = time.perf_counter()
-    multi, single = resolve_views(sp["views"], campaign, measured["view"].unique())
+    multi, single = resolve_views(sp.views, campaign, measured["view"].unique())
     if not multi and not single:
-        raise CampaignError("params", "smooth.views", f"none of {sp['views']} in the measured rows "
+        raise CampaignError("params", "smooth.views", f"none of {sp.views} in the measured rows "
                                                        f"(views: {sorted(measured['view'].unique())})")
-    if sp["single_views"] not in ("gaps", "always"):
-        raise CampaignError("params", "smooth.single_views", "expected 'gaps' or 'always'")
     view_cols = multi + single
     tags = sorted(campaign.tracked_tags)
     single_axes = _single_view_axes(campaign, multi)
@@ -1217,7 +1187,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     for tid in tags:
         g = grid[grid["tag_id"] == tid].sort_values("frame", kind="stable")
         data[tid] = _associate(measured, tid, g["time_s"].to_numpy(float), multi, single, single_axes,
-                               sp["single_views"])
+                               sp.single_views)
     rest_r = {tid: _rest_noise_mm2(measured, tid, view_cols, campaign.rest_window_s) for tid in tags}
 
     # ---- model selection + process noise: batched smooth_tracks calls on the nominal frame clock
@@ -1233,14 +1203,14 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             else:
                 log.warning("smooth: tag %d axis %s has %d observed frames: not estimated", tid, AXES[a],
                             int(np.sum(np.isfinite(col))))
-    kinds = list(sp["candidates"]) if sp["model"] == "auto" else [sp["model"]]
-    freqs = sp["modal_frequencies_hz"]
+    kinds = list(sp.candidates) if sp.model == "auto" else [sp.model]
+    freqs = sp.modal_frequencies_hz
     if freqs is None and "oscillators" in kinds and series:
         # once per campaign: the periodogram of the series that moves most (x of the top floor)
         with np.errstate(all="ignore"):
             spread = [np.nanstd(c) for c in fit_cols]
         ib = int(np.nanargmax(spread))
-        freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=int(sp["n_modes"]))
+        freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=sp.n_modes)
         log.info("smooth: modal frequencies %s Hz (Lomb-Scargle of tag %d axis %s)", np.round(freqs, 3).tolist(),
                  series[ib][0], AXES[series[ib][1]])
     # ---- base-excitation mean (the shake table's measured motion as the input), per axis
@@ -1248,7 +1218,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     base_fits: dict[tuple, object] = {}
     base_ids = [t for t in tags if campaign.tracked_tags[t].level == 0 and data[t].grid_t.size == n_frames]
     moving = [i for i, (tid, _) in enumerate(series) if campaign.tracked_tags[tid].level != 0]
-    if sp.get("base_input", True) and base_ids and moving:
+    if sp.base_input and base_ids and moving:
         f0 = _lowest_frequency(freqs)
         if f0 is None:  # no oscillator frequencies yet: the periodogram of the most moving series
             with warnings.catch_warnings():
@@ -1259,7 +1229,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             tid, a = series[i]
             # the base at this tag's own instants (a rolling shutter exposes rows at different times)
             base = _base_at(data, base_ids, a, data[tid].grid_t)
-            m, fits = base_excitation_mean(t_nom, fit_cols[i][None], base, f0, sp)
+            m, fits = base_excitation_mean(t_nom, fit_cols[i][None], base, f0)
             base_fits[series[i]] = fits[0]
             if fits[0] is not None and fits[0].used:
                 mean_grid[series[i]] = m[0]
@@ -1268,18 +1238,18 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                  len(moving))
     any_mean = any(np.any(m != 0) for m in mean_grid.values())
     mean_freqs = None
-    if any_mean and sp["modal_frequencies_hz"] is None and "oscillators" in kinds:
+    if any_mean and sp.modal_frequencies_hz is None and "oscillators" in kinds:
         # the residuals' frequencies: the periodogram of the most moving series' residual
         with_m = [i for i, s in enumerate(series) if np.any(mean_grid[s] != 0)]
         with np.errstate(all="ignore"):
             ib = with_m[int(np.nanargmax([np.nanstd(fit_cols[i] - mean_grid[series[i]]) for i in with_m]))]
         mean_freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib] - mean_grid[series[ib]],
-                                                   n_modes=int(sp["n_modes"]))
+                                                   n_modes=sp.n_modes)
     results: list[smooth.SmoothResult] = []
     heldout: list[dict] = []
     if series:
         # noise floor of each fitted series: its views' noise at rest (ML otherwise lets r -> 0)
-        min_r = float(sp["min_r_mm2"])
+        min_r = MIN_R_MM2
         r_floor = np.array([max(float(np.nanmin(rest_r[tid][:, a])), min_r) if np.isfinite(rest_r[tid][:, a]).any()
                             else min_r for tid, a in series])
         # per series, the held-out selection decides between the series and its residual about the mean
@@ -1318,10 +1288,10 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         r0 = np.stack([models[i].params["r_mm2"] for i in members])
         # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
         # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
-        floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], float(sp["min_r_mm2"])) for i in members])
+        floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], MIN_R_MM2) for i in members])
         qw = [at_stamps(i, results[i].q_weight) for i in members]
         rw = [at_stamps(i, results[i].r_weight) for i in members]
-        mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, int(sp["em_iterations"]), floor,
+        mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, EM_ITERATIONS, floor,
                                        q_weights=qw, r_weights=rw)
         for j, i in enumerate(members):
             s = series[i]
@@ -1333,7 +1303,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
 
     # ---- accuracy of the measured motion: the spread of the tags of each level (a rigid floor)
     accuracy: dict[tuple, np.ndarray] = {}
-    if sp.get("level_accuracy", True):
+    if sp.level_accuracy:
         half = _motion_window(freqs, 1.0 / float(fps))
         by_level: dict[tuple, list[tuple]] = {}
         for s in series:
@@ -1415,9 +1385,9 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
              len(tags), len(series), t_fit, t_all - t_fit)
     summary = {
         "campaign": campaign.name,
-        "views": {"multi": multi, "single": single, "single_views": sp["single_views"],
+        "views": {"multi": multi, "single": single, "single_views": sp.single_views,
                   "single_view_axes": [AXES[a] for a in range(3) if single_axes[a]]},
-        "model": sp["model"], "candidates": kinds,
+        "model": sp.model, "candidates": kinds,
         "modal_frequencies_hz": None if freqs is None else [float(f) for f in np.atleast_1d(freqs)],
         "n_reference_frames": int(n_frames),
         "filled_fraction": float(np.mean(fused["source"] == "filled")) if len(fused) else None,
@@ -1537,7 +1507,7 @@ def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> t
     return inside & (a > thr), thr
 
 
-def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, truth_mm: np.ndarray | None = None,
+def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: SmoothParams, truth_mm: np.ndarray | None = None,
                       freqs=None, fractions: dict | None = None, base_mm: np.ndarray | None = None,
                       rest_window_s=None) -> dict:
     """The paper's virtual gap experiment on a measured series: mask its peaks, fill, score.
@@ -1554,7 +1524,7 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
         A measured series (s, mm), NaN = not measured.
     window_s : (t0, t1)
         Where to mask (the last 3 s of the excitation).
-    sp : dict
+    sp : SmoothParams
         The ``smooth`` parameters.
     truth_mm : (N,), optional
         True displacement at ``t_s`` (mm).
@@ -1564,7 +1534,8 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
         Default :data:`PAPER_MASK_FRACTIONS`.
     base_mm : (N,), optional
         The base's measured displacement on the same axis at ``t_s``: the smooth step's
-        base-excitation mean (:func:`base_excitation_mean`) is fitted on the masked series.
+        base-excitation mean (:func:`base_excitation_mean`) is fitted on the masked series
+        (with ``sp.base_input``).
     rest_window_s : (t0, t1), optional
         The campaign's rest window (reference clock); default: the series' first second.
 
@@ -1582,7 +1553,8 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
     y_rest = _rest_samples(t, y, rest_window_s)
     rest = float(np.nanmedian(y_rest)) if np.isfinite(y_rest).any() else 0.0
     ref = y if truth_mm is None else np.asarray(truth_mm, float)
-    kinds = list(sp["candidates"]) if sp["model"] == "auto" else [sp["model"]]
+    kinds = list(sp.candidates) if sp.model == "auto" else [sp.model]
+    base = base_mm if sp.base_input else None
     out = {}
     for name, frac in (fractions or PAPER_MASK_FRACTIONS).items():
         mask, thr = peak_mask(t, y - rest, window_s, frac)
@@ -1591,13 +1563,13 @@ def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: dict, tru
             out[name] = {"n": 0}
             continue
         ym = np.where(mask, np.nan, y)
-        f = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym, n_modes=int(sp["n_modes"]))
-        mean, (bfit,) = base_excitation_mean(t, ym[None], base_mm, _lowest_frequency(f), sp)
+        f = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym, n_modes=sp.n_modes)
+        mean, (bfit,) = base_excitation_mean(t, ym[None], base, _lowest_frequency(f))
         f_res = None
         if bfit is not None and bfit.used:  # the residual's own frequencies
             f_res = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym - mean[0],
-                                                                                  n_modes=int(sp["n_modes"]))
-        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y_rest, sp)],
+                                                                                  n_modes=sp.n_modes)
+        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y_rest)],
                                  mean_mm=mean if f_res is not None else None, mean_freqs=f_res)
         e = r.mean_mm[mask] - ref[mask]
         sd = r.std_mm[mask] * r.gap_std_scale
@@ -1674,7 +1646,7 @@ def pool_virtual_gaps(records: list[dict]) -> dict:
             "mean_std_mm": float(np.sum(w * np.array([r["mean_std_mm"] for r in recs])))}
 
 
-def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp: dict) -> tuple | None:
+def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp: SmoothParams) -> tuple | None:
     """One tag's record for the virtual gaps: (t (N,), xyz (N, 3), view) on its reference grid (the
     fused rows' instants), as :func:`_associate` has the smooth views there: the first multi-view
     row, else a single view's row at the grid instant itself (the reference camera; none
@@ -1684,7 +1656,7 @@ def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp
         return None
     measured = displacement[(displacement["source"] == "measured") & (displacement["view"] != FUSED_VIEW)]
     try:
-        multi, single = resolve_views(sp["views"], campaign, measured["view"].unique())
+        multi, single = resolve_views(sp.views, campaign, measured["view"].unique())
     except CampaignError:
         return None
     if not multi and not single:
@@ -1699,7 +1671,7 @@ def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp
     return t, xyz, (multi[0] if multi else single[0])
 
 
-def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict, truth: dict | None,
+def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: SmoothParams, truth: dict | None,
                       tid: int) -> dict:
     """:func:`virtual_gap_check` on one tag's record ({} when it has none).
 
@@ -1746,7 +1718,7 @@ def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, 
     return {"tag_id": int(tid), "view": view, "axis": AXES[a], **res}
 
 
-def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: dict,
+def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: SmoothParams,
                         truth: dict | None = None, tag_id: int | None = None) -> dict:
     """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
 

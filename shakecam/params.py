@@ -8,7 +8,7 @@ keys are an error (a typo must not silently fall back to a default).
 from __future__ import annotations
 
 import copy
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import yaml
@@ -85,8 +85,66 @@ class MetricsParams:
             raise CampaignError("params", "metrics.windows", f'expected "auto" or [[name, start_s, end_s], ...], got {w!r}')
 
 
+@dataclass(frozen=True)
+class SmoothParams:
+    """params.yaml ``smooth``: multi-view fusion and gap filling (docs/smoothing.md, "In the pipeline").
+
+    Only what a lab user has a reason to change; the smoother's internal settings (held-out runs,
+    calibration, iteration counts, seeds, noise floor) are named constants of shakecam/fill.py
+    and shakecam/smooth.py, each with why its value.
+    """
+
+    #: views fused as measurements with their own noise: multi-view names ("all", "cam1+cam2")
+    #: and/or camera names; "single" = every camera
+    views: list = field(default_factory=lambda: ["all", "single"])
+    #: "always": every single-camera sample is a measurement; "gaps": only where no multi-view row
+    #: exists (its pixels are already in the triangulation)
+    single_views: str = "always"
+    #: "auto" (held-out predictive likelihood among the candidates) or one kind: paper_cv | wna |
+    #: wnj | oscillators
+    model: str = "auto"
+    candidates: list = field(default_factory=lambda: ["wna", "wnj", "oscillators"])
+    #: the oscillator bank's frequencies, Hz (e.g. from system identification); null: Lomb-Scargle
+    #: peaks of the most moving series, once per campaign
+    modal_frequencies_hz: list | None = None
+    #: modes of the oscillator bank when its frequencies are found from the data
+    n_modes: int = 1
+    #: the oscillators' (starting) damping ratio
+    damping_ratio: float = 0.02
+    #: also fit the oscillators' frequencies and damping by ML (about 4x slower)
+    fit_modal: bool = False
+    #: oscillators: add a slowly drifting offset state (random walk)
+    offset: bool = False
+    #: the base tags' (level 0) measured motion as the input: each model is also tried on the series
+    #: minus the modes' forced response to the base acceleration (a shake table; off for a structure
+    #: not driven through its base)
+    base_input: bool = True
+    #: the measured frames' std also carries the spread of the tags of one level (a rigid floor moves
+    #: as one), in quadrature with the smoother's noise-only std (fill.level_accuracy)
+    level_accuracy: bool = True
+
+    def __post_init__(self):
+        _check_types(self)
+        kinds = ("paper_cv", "wna", "wnj", "oscillators")  # shakecam.smooth.MODEL_KINDS
+        if not self.views or not all(isinstance(v, str) for v in self.views):
+            raise CampaignError("params", "smooth.views", f"expected a list of view names, got {self.views!r}")
+        if self.single_views not in ("gaps", "always"):
+            raise CampaignError("params", "smooth.single_views", f"expected 'gaps' or 'always', got {self.single_views!r}")
+        if self.model not in ("auto",) + kinds:
+            raise CampaignError("params", "smooth.model", f"expected 'auto' or one of {list(kinds)}, got {self.model!r}")
+        if not self.candidates or not all(c in kinds for c in self.candidates):
+            raise CampaignError("params", "smooth.candidates", f"expected a list of {list(kinds)}, got {self.candidates!r}")
+        f = self.modal_frequencies_hz
+        if f is not None and not (f and all(_is_number(v) and v > 0 for v in f)):
+            raise CampaignError("params", "smooth.modal_frequencies_hz",
+                                f"expected null or a list of frequencies > 0 (Hz), got {f!r}")
+        _at_least(self, "smooth", 1, "n_modes")
+        if not 0 < self.damping_ratio < 1:
+            raise CampaignError("params", "smooth.damping_ratio", f"must be in (0, 1), got {self.damping_ratio!r}")
+
+
 #: the typed sections, by params.yaml section name
-SECTIONS = {"sync": SyncParams, "measure": MeasureParams, "metrics": MetricsParams}
+SECTIONS = {"sync": SyncParams, "measure": MeasureParams, "smooth": SmoothParams, "metrics": MetricsParams}
 
 
 def section_params(params: dict, name: str):
@@ -176,84 +234,6 @@ DEFAULT_PARAMS: dict = {
         "min_blur_px": 2.0,
         "max_blur_px": 80.0,
         "output_encoding": "linear",
-    },
-    "smooth": {
-        # docs/smoothing.md, "In the pipeline". Views fused as measurements with their own noise:
-        # multi-view names ("all", "cam1+cam2") and/or camera names; "single" = every camera
-        "views": ["all", "single"],
-        # "gaps": a single-camera sample only where no multi-view row exists (its pixels are
-        # already in the triangulation); "always": every sample (counts pixels twice)
-        "single_views": "always",
-        # "auto" (held-out predictive likelihood among candidates) | paper_cv | wna | wnj | oscillators
-        "model": "auto",
-        "candidates": ["wna", "wnj", "oscillators"],
-        # oscillator bank: null = Lomb-Scargle peaks of the most moving series, once per campaign
-        "modal_frequencies_hz": None,
-        "n_modes": 1,
-        "damping_ratio": 0.02,
-        # also fit f and zeta by ML (about 4x slower)
-        "fit_modal": False,
-        "offset": False,
-        # the base tags' (level 0) measured motion as the input: each kind is also tried on the
-        # series minus the modes' forced response to the base acceleration (up to base_input_modes,
-        # smooth.fit_base_excitation), where that response explains at least base_input_min_r2 of
-        # the motion relative to the base; the held-out selection keeps the better variant
-        "base_input": True,
-        "base_input_min_r2": 0.5,
-        "base_input_modes": 3,
-        # model selection: held-out runs as long as the record's gaps, starting near them
-        # (preference decaying over this many seconds; 0 = anywhere)
-        "heldout_fraction": 0.1,
-        "heldout_near_gaps_s": 0.5,
-        # ... or over this many periods of the lowest oscillator frequency when one is known
-        # (null: heldout_near_gaps_s)
-        "heldout_near_gaps_periods": 1.0,
-        "seed": 0,
-        "maxiter": 40,
-        # the process noise's level varies in time (quiet, driven, ringing down, struck): its time
-        # profile by EM, constant over +-this many periods of the lowest oscillator frequency (15
-        # frames without one), for the residuals about the base-excitation mean ("residual"), every
-        # variant ("all") or none; null window: stationary (docs/smoothing.md, "A forcing that varies
-        # in time")
-        "process_noise_profile": "residual",
-        "process_noise_window_periods": 1.0,
-        "process_noise_iterations": 10,
-        # with it, also try a time profile of the measurement noise (never below r), kept per series
-        # where the likelihood is higher; off: on the bench it took a growing forcing for noise
-        "measurement_noise_profile": False,
-        # EM iterations for the per-view noise variances, and their floor (mm^2)
-        "em_iterations": 5,
-        "min_r_mm2": 1.0e-4,
-        # +-2 sigma calibration of filled samples on held-out gap-like runs (fill.gap_std_scale);
-        # null: the model's own std. Floor 1: runs held out among observed neighbours are easier
-        # to fill than gaps in a dense mask, so they may widen the model's band, never narrow it
-        "gap_std_scale_range": [1.0, 20.0],
-        # calibration runs mirror the gaps' phase in the oscillation within this tolerance
-        # (local RMS units; 0: the selection's runs), errors scaled to the gaps' motion level,
-        # "conformal" (95.45 % of held-out samples inside +-2 std) or "chi2" (RMS at a quantile)
-        "calibration_phase_tolerance": 0.3,
-        # ... starting at most this many periods of the lowest oscillator frequency from a real gap
-        # (null: anywhere), in this many independent sets (each a refit), pooled. Off by default:
-        # confined near the demo's gaps they under-covered (docs/smoothing.md)
-        "calibration_max_periods": None,
-        "calibration_replicates": 1,
-        # ... and more sets where one holds out fewer than this many samples of a series (short
-        # records), up to calibration_max_replicates (null: calibration_replicates sets)
-        "calibration_min_samples": 21,
-        "calibration_max_replicates": 8,
-        # ... and, for fits with a forcing profile, only runs whose forcing level is within this
-        # factor of the gaps' 5-95 % range (null: any; fill._runs_forced_like_the_gaps)
-        "calibration_forcing_ratio": 2.0,
-        # ... each run with the real gaps within this many periods of the gap it mirrors, moved with
-        # it (held out, not scored: a run then has its gap's sparse neighbourhood; null: none)
-        "calibration_context_periods": None,
-        "gap_std_scale_relative": True,
-        "gap_std_scale_method": "conformal",
-        "gap_std_scale_quantile": 0.05,
-        # the measured frames' std also carries the measurement's accuracy: the spread of the tags
-        # of one level (a rigid floor moves as one; fill.level_accuracy), in quadrature with the
-        # smoother's noise-only std; levels with one tag keep the smoother's std
-        "level_accuracy": True,
     },
     "sysid": {
         # identification segment: "free" (the free vibration after the excitation, detected from

@@ -1338,40 +1338,6 @@ def _windowed_mean(x: np.ndarray, valid: np.ndarray, half_window: int) -> np.nda
     return np.where(den > 0, num / np.maximum(den, 1e-300), np.nan)
 
 
-def _noise_level_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
-                        half_window: int, n_iter: int, q_weight: np.ndarray | None = None) -> np.ndarray:
-    """(B, N) time profile of the measurement noise (step ``k``: ``rho_k r``), the process model fixed.
-
-    A tag's localisation noise grows with its motion (blur, timing): the y axis of a roof
-    tag at resonance scatters by 0.35 mm where it scatters by 0.05 mm at rest. Moment
-    estimate from the filter's innovations ``v_k`` (``E[v_k^2] = h P^-_k h + rho_k r``),
-    windowed over ``+-half_window`` steps (triangular kernel), never below 1 (the noise
-    at rest is the floor of the noise in motion); iterated with a damped (geometric-mean)
-    step, which the plain fixed point overshoots. Estimated before the forcing's profile
-    (``q_weight``), then again given it: estimated jointly by EM, such a burst is
-    explained as forcing and the smoother follows the noise (3x the error on that axis).
-    """
-    M = p["f_hz"].shape[1] if kind == "oscillators" else 0
-    h = _h_row(kind, M, offset)
-    obs = np.isfinite(y)
-    anyo = obs.any(axis=2)
-    r = np.asarray(p["r_mm2"], float)[:, None, :]
-    center, scale = _data_scale(y)
-    rho = np.ones(y.shape[:2])
-    for _ in range(max(int(n_iter), 1)):
-        res = _run_batch(kind, offset, p, t_s, y, center=center, scale=scale, r_weight=rho, smooth=False,
-                         q_weight=q_weight)
-        hm = res.m_pred @ h
-        hph = np.einsum("i,bnij,j->bn", h, res.P_pred, h)
-        # innovations: E[v^2] = h P^- h + rho r
-        z = np.where(obs, (np.nan_to_num(y) - hm[:, :, None]) ** 2 - hph[:, :, None], 0.0) / r
-        zs = z.sum(axis=2) / np.maximum(obs.sum(axis=2), 1)
-        est = np.fmax(_windowed_mean(zs, anyo, half_window), 1.0)  # NaN (no sample near): 1
-        # damped (geometric mean): the plain fixed-point step overshoots and alternates
-        rho = np.sqrt(rho * est)
-    return rho
-
-
 def process_noise_weight(model: StateSpaceModel, t_s: np.ndarray, y_mm: np.ndarray, half_window: int,
                          n_iter: int = 10) -> np.ndarray:
     """Time profile of a model's process noise by EM (``w_k``: step ``k`` has noise ``w_k Q_k``).
@@ -1687,14 +1653,13 @@ def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float 
 
 def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None, damping, offset: bool,
               fit_modal: bool, maxiter: int, start: list | None = None, r_floor_mm2: np.ndarray | None = None,
-              r_ceiling_mm2: np.ndarray | None = None, q_window: int | None = None, q_iterations: int = 10,
-              r_profile: bool = False):
+              r_ceiling_mm2: np.ndarray | None = None, q_window: int | None = None, q_iterations: int = 10):
     """Fit one model kind to a batch y (B, N, V); freqs (B, M) or None; ``start``: (B,) models
     to warm-start from (no data-driven initial guess). With ``q_window`` (steps) the process
     noise also gets a time profile (:func:`_process_noise_weight`): ML with w = 1, EM for w,
-    ML again given w, EM again; with ``r_profile`` the measurement noise's profile first
-    (:func:`_noise_level_weight`). Returns (B,) models, (B,) loglik, ((B, N) w, (B, N) rho),
-    each None when not estimated."""
+    ML again given w, EM again. Returns (B,) models, (B,) loglik, ((B, N) w, (B, N) rho),
+    each None when not estimated (rho, a measurement noise's time profile, never is: it lost,
+    docs/smoothing.md)."""
     B, N, V = y.shape
     tmpl = _template(kind, V, freqs[0] if freqs is not None else None, damping, offset)
     p = _batch_params(tmpl, B)
@@ -1713,35 +1678,16 @@ def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None,
         return [tmpl] * B, ll, (None, None)
     pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=start is None, maxiter=maxiter,
                         r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2)
-    w = rw = None
+    w = None
     if q_window:
-        def profiled(with_noise: bool):
-            """ML and the profiles: the forcing's (and first the noise's, with_noise), ML given them,
-            the profiles again given the new parameters."""
-            rho = _noise_level_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations) if with_noise else None
-            wq = _process_noise_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations, r_weight=rho)
-            pp, _ = _fit_batch(kind, tmpl.offset, pf, t, y, free, init=False, maxiter=maxiter,
-                               r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2, q_weight=wq, r_weight=rho)
-            if with_noise:
-                rho = _noise_level_weight(kind, tmpl.offset, pp, t, y, q_window, q_iterations, q_weight=wq)
-            wq = _process_noise_weight(kind, tmpl.offset, pp, t, y, q_window, q_iterations, q_weight=wq,
-                                       r_weight=rho)
-            return pp, wq, rho, _run_batch(kind, tmpl.offset, pp, t, y, store=False, q_weight=wq,
-                                           r_weight=rho).loglik
-
-        pf_q, w, _, ll = profiled(False)
-        pf = pf_q
-        if r_profile:
-            # a burst of noise and a burst of forcing both raise the residuals; with the noise's
-            # profile first, a forcing that grows is taken for noise, so per series the likelier wins
-            pf_r, w_r, rw_r, ll_r = profiled(True)
-            use = ll_r > ll
-            pf = {k: np.where(use[:, None], pf_r[k], pf_q[k]) for k in pf_q}
-            w = np.where(use[:, None], w_r, w)
-            rw = np.where(use[:, None], rw_r, 1.0)
-            ll = np.where(use, ll_r, ll)
+        # ML with w = 1, EM for w, ML given w (warm start), EM for w again
+        wq = _process_noise_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations)
+        pf, _ = _fit_batch(kind, tmpl.offset, pf, t, y, free, init=False, maxiter=maxiter,
+                           r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2, q_weight=wq)
+        w = _process_noise_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations, q_weight=wq)
+        ll = _run_batch(kind, tmpl.offset, pf, t, y, store=False, q_weight=w).loglik
     models = [tmpl.with_params(**{k: v[b] for k, v in pf.items()}) for b in range(B)]
-    return models, ll, (w, rw)
+    return models, ll, (w, None)
 
 
 def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
@@ -1750,8 +1696,7 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
                   candidates: Sequence[str] = ("wna", "wnj", "oscillators"), heldout_fraction: float = 0.1,
                   seed: int = 0, maxiter: int = 40, r_floor_mm2: Sequence[float] | np.ndarray | None = None,
                   r_ceiling_mm2: Sequence[float] | np.ndarray | None = None,
-                  q_window_steps: int | None = None, q_iterations: int = 10, r_profile: bool = False
-                  ) -> list[SmoothResult]:
+                  q_window_steps: int | None = None, q_iterations: int = 10) -> list[SmoothResult]:
     """Fit, select and smooth many series on one clock in a single batched pass.
 
     Parameters
@@ -1797,10 +1742,6 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         ``+-q_window_steps`` (EM, :func:`process_noise_weight`); None: stationary.
     q_iterations : int
         EM iterations of that profile (twice: before and after the ML refit).
-    r_profile : bool
-        With ``q_window_steps``: also try a time profile of the measurement noise (never
-        below ``r``, from the innovations, :func:`_noise_level_weight`) estimated before
-        the forcing's; kept per series where the log-likelihood is higher.
 
     Returns
     -------
@@ -1848,7 +1789,7 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         for k in kinds:
             models, ll_train, (w_train, rw_train) = _fit_kind(
                 k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter, r_floor_mm2=floor,
-                r_ceiling_mm2=ceiling, q_window=q_window_steps, q_iterations=q_iterations, r_profile=r_profile)
+                r_ceiling_mm2=ceiling, q_window=q_window_steps, q_iterations=q_iterations)
             train_fit[k] = models
             p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
             ll_all = _run_batch(k, models[0].offset, p, t, y, store=False, q_weight=w_train,
@@ -1869,7 +1810,7 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         models, ll, (w, rw) = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter,
                                         start=start, r_floor_mm2=None if floor is None else floor[sel],
                                         r_ceiling_mm2=None if ceiling is None else ceiling[sel],
-                                        q_window=q_window_steps, q_iterations=q_iterations, r_profile=r_profile)
+                                        q_window=q_window_steps, q_iterations=q_iterations)
         p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
         res = _run_batch(k, models[0].offset, p, t, y[sel], q_weight=w, r_weight=rw)
         h = models[0].h_row()

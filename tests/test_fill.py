@@ -23,7 +23,7 @@ from shakecam.fill import FUSED_VIEW, fill_metrics
 from shakecam.layout import ResultsLayout
 from shakecam.steps.smooth import smooth_step
 from shakecam.io import read_json, read_parquet, write_json, write_parquet
-from shakecam.params import merge_params
+from shakecam.params import SmoothParams, merge_params, section_params
 
 FPS = 30.0
 EXPOSURE_S = 1.0 / 120.0
@@ -293,7 +293,7 @@ def test_virtual_gaps_take_the_reference_view_where_the_multi_view_row_is_missin
     df = read_parquet(out)
     campaign = load_campaign(camp)
     tid = 0
-    t, xyz, view = _record_on_grid(campaign, df, tid, params["smooth"])
+    t, xyz, view = _record_on_grid(campaign, df, tid, section_params(params, "smooth"))
     assert view == "all"
     m = df[(df["tag_id"] == tid) & (df["source"] == "measured")]
     a = m[m["view"] == "all"].set_index("time_s")["x_mm"]
@@ -307,13 +307,13 @@ def test_virtual_gaps_take_the_reference_view_where_the_multi_view_row_is_missin
     assert np.all(np.isnan(xyz[only_cam1, 1]))  # the normal: single views do not measure it
     # the experiment masks the peaks of that record: the window's samples include the cam1 rows
     window = (1.0, 4.0)
-    vg = virtual_gap_metrics(campaign, df, window, params["smooth"], info["truth"], tag_id=tid)
+    vg = virtual_gap_metrics(campaign, df, window, section_params(params, "smooth"), info["truth"], tag_id=tid)
     inside = (t >= window[0]) & (t < window[1]) & np.isfinite(xyz[:, 0])
     assert vg["medium"]["n"] == pytest.approx(0.1222 * inside.sum(), abs=2)
     # on the `all` rows alone (no fused rows: the former record) the peaks lay beside the blur's gaps
     # of `all`, filled across them: 10 mm off where the reference view measured the motion (2 mm here)
-    only_all = virtual_gap_metrics(campaign, df[df["view"] != FUSED_VIEW], window, params["smooth"], info["truth"],
-                                   tag_id=tid)
+    only_all = virtual_gap_metrics(campaign, df[df["view"] != FUSED_VIEW], window, section_params(params, "smooth"),
+                                   info["truth"], tag_id=tid)
     for k in ("medium", "severe"):
         assert vg[k]["rmse_mm"] < 0.4 * only_all[k]["rmse_mm"]
 
@@ -340,10 +340,9 @@ def test_gap_matched_heldout_runs_like_the_gaps():
 
 
 def test_gap_std_scale_recovers_a_known_miscalibration():
-    """Held-out errors drawn with std c * s (+ noise r): the estimate is c times the 95 % run bound."""
+    """Held-out errors drawn with std c * s (+ noise r): the conformal factor is c (+-2 c s then covers
+    95.45 % of the fill's errors); clipped to the range, 1 with nothing held out."""
     from types import SimpleNamespace
-
-    from scipy import stats
 
     from shakecam.fill import gap_std_scale
 
@@ -356,14 +355,12 @@ def test_gap_std_scale_recovers_a_known_miscalibration():
     mean = np.zeros(n)
     y = c_true * std * rng.standard_normal(n) + np.sqrt(r) * rng.standard_normal(n)
     fit = SimpleNamespace(mean_mm=mean, std_mm=std, model=SimpleNamespace(params={"r_mm2": np.array([r])}))
-    sp = {"gap_std_scale_range": [0.05, 20.0]}
-    n_runs = 99
-    bound = np.sqrt(n_runs / stats.chi2.ppf(0.05, n_runs))
-    c = gap_std_scale(y, fit, held, sp)
-    assert c == pytest.approx(c_true * bound, rel=0.08)
-    assert gap_std_scale(y, fit, held, {"gap_std_scale_range": None}) == 1.0
-    assert gap_std_scale(y, fit, np.zeros(n, bool), sp) == 1.0
-    assert gap_std_scale(100 * y, fit, held, sp) == 20.0  # clipped
+    wide = (0.05, 20.0)
+    c = gap_std_scale(y, fit, held, scale_range=wide)
+    assert c == pytest.approx(c_true, rel=0.1)
+    assert gap_std_scale(y, fit, held) == 1.0  # the default range: widen, never narrow
+    assert gap_std_scale(y, fit, np.zeros(n, bool), scale_range=wide) == 1.0
+    assert gap_std_scale(100 * y, fit, held, scale_range=wide) == 20.0  # clipped
 
 
 def test_gap_std_scale_ignores_runs_held_out_at_rest():
@@ -381,11 +378,11 @@ def test_gap_std_scale_ignores_runs_held_out_at_rest():
         held[start:start + 5] = True
     fit = SimpleNamespace(mean_mm=np.nan_to_num(y), std_mm=np.full(n, 1.0),
                           model=SimpleNamespace(params={"r_mm2": np.array([1e-4])}))
-    sp = {"gap_std_scale_range": [0.05, 20.0]}
-    assert gap_std_scale(y, fit, held, sp) == 1.0
+    wide = (0.05, 20.0)
+    assert gap_std_scale(y, fit, held, scale_range=wide) == 1.0
     # the same runs where it moves: calibrated (errors 0 -> the lower clip)
     held_moving = np.roll(held, 300)
-    assert gap_std_scale(y, fit, held_moving & np.isfinite(y), sp) == 0.05
+    assert gap_std_scale(y, fit, held_moving & np.isfinite(y), scale_range=wide) == 0.05
 
 
 def test_gap_matched_heldout_mirrors_the_gaps_phase():
@@ -412,39 +409,6 @@ def test_gap_matched_heldout_mirrors_the_gaps_phase():
                                                                phase_tolerance=0.3, half_window=12))
 
 
-def test_gap_matched_runs_carry_their_gaps_neighbourhood():
-    """With context, each run takes the real gaps around the gap it mirrors along: the context holes
-    are observed steps, off every run and its neighbours, and the runs' neighbourhoods are as sparse
-    as a clustered gap's."""
-    from shakecam.fill import _run_slices, gap_matched_heldout, gap_matched_runs
-
-    t = np.arange(2400) / 60.0
-    y = 30.0 * np.sin(2 * np.pi * 5.0 * t)  # 12 samples per period
-    obs = np.ones(t.size, bool)
-    # a dense cluster: every peak masked over 30-34 s, three observed samples between gaps
-    obs[np.flatnonzero((np.abs(y) > 15.0) & (t > 30.0) & (t < 34.0))] = False
-    ym = np.where(obs, y, np.nan)
-    kw = dict(near_gaps_samples=600.0, y_mm=ym, phase_tolerance=0.3, half_window=12)
-    held, context = gap_matched_runs(obs, 0.05, seed=4, context_half_width=12, **kw)
-    assert held.sum() > 0 and context.sum() > held.sum()
-    assert not (context & ~obs).any() and not (context & held).any()
-    near_runs = np.convolve(held, np.ones(3), mode="same").astype(bool)
-    assert not (context & near_runs & ~held).any()  # a run's neighbours stay observed
-    # each run's +-12 steps miss about as much as a cluster gap's (which miss ~2/3 of their steps)
-    cluster = obs[1800:2040]
-    share_gap = 1.0 - cluster.mean()
-    for sl in _run_slices(held):
-        around = np.r_[max(sl.start - 12, 0):sl.start, sl.stop:min(sl.stop + 12, obs.size)]
-        missing = (~obs | held | context)[around].mean()
-        assert missing > 0.5 * share_gap, (sl, missing, share_gap)
-    no_ctx, none = gap_matched_runs(obs, 0.05, seed=4, **kw)
-    assert not none.any()
-    np.testing.assert_array_equal(no_ctx, gap_matched_heldout(obs, 0.05, seed=4, **kw))
-    again = gap_matched_runs(obs, 0.05, seed=4, context_half_width=12, **kw)
-    np.testing.assert_array_equal(held, again[0])
-    np.testing.assert_array_equal(context, again[1])
-
-
 def test_gap_std_scale_conformal_and_motion_level():
     """Conformal c: +-2 c s covers 95.45 % of held-out errors drawn with a known c (Student-t tails too);
     with errors proportional to the motion and runs held out where it moves 3/5 as much, the level
@@ -469,9 +433,7 @@ def test_gap_std_scale_conformal_and_motion_level():
         err = c_true * (amp / 20.0) * dist(n)  # the error grows with the motion
         y = np.where(gaps, np.nan, signal + err)
         fit = SimpleNamespace(mean_mm=signal, std_mm=std, model=SimpleNamespace(params={"r_mm2": np.array([r])}))
-        sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal",
-              "gap_std_scale_relative": True}
-        c = gap_std_scale(y, fit, held, sp, half_window=30)
+        c = gap_std_scale(y, fit, held, half_window=30, scale_range=(0.05, 20.0))
         # 95.45 % of |e| / s below 2 c at the gaps' level: c = c_true for a normal, wider for t tails
         q = np.quantile(np.abs(err[held] * 20.0 / 12.0), 0.9545) / 2.0
         assert c == pytest.approx(q, rel=0.05)
@@ -479,9 +441,6 @@ def test_gap_std_scale_conformal_and_motion_level():
             assert c == pytest.approx(c_true, rel=0.1)
         else:  # same variance, heavier tails: a wider band
             assert c > 1.1 * c_true
-        # without the level scaling the runs moving less say 3/5 of it
-        c_plain = gap_std_scale(y, fit, held, dict(sp, gap_std_scale_relative=False), half_window=30)
-        assert c_plain == pytest.approx(c * 0.6, rel=0.05)
 
 
 def test_gap_std_scale_conformal_subtracts_the_measurement_noise():
@@ -502,13 +461,12 @@ def test_gap_std_scale_conformal_subtracts_the_measurement_noise():
     for r in (0.0, 0.04 ** 2, 2 * 0.04 ** 2):
         e = c_true * s * rng.standard_normal(n) + np.sqrt(r) * rng.standard_normal(n)
         fit = SimpleNamespace(mean_mm=np.zeros(n), std_mm=s, model=SimpleNamespace(params={"r_mm2": np.array([r])}))
-        c = gap_std_scale(np.where(gaps, np.nan, e), fit, held, {"gap_std_scale_range": [0.05, 20.0],
-                                                                 "gap_std_scale_method": "conformal"})
+        c = gap_std_scale(np.where(gaps, np.nan, e), fit, held, scale_range=(0.05, 20.0))
         # (the noise inside the halved score, sqrt(e^2 - r) / 2, gave 1.0 and 1.3 at the two noisy levels)
         assert c == pytest.approx(c_true, rel=0.1)
         # the default range's floor: held-out runs may widen the model's band, never narrow it
-        assert gap_std_scale(np.where(gaps, np.nan, e), fit, held, merge_params(None)["smooth"]) == 1.0
-        assert gap_std_scale(np.where(gaps, np.nan, 3 * e), fit, held, merge_params(None)["smooth"]) > 1.0
+        assert gap_std_scale(np.where(gaps, np.nan, e), fit, held) == 1.0
+        assert gap_std_scale(np.where(gaps, np.nan, 3 * e), fit, held) > 1.0
 
 
 def test_smooth_tracks_noise_floor():
@@ -533,7 +491,7 @@ def test_virtual_gap_check_splits_the_error_against_truth():
     truth = np.where(t > 2.0, 20.0 * np.sin(2 * np.pi * 2.0 * t), 0.0)
     rng = np.random.default_rng(4)
     y = 1.01 * truth + 0.02 * rng.standard_normal(t.size)
-    sp = merge_params(None)["smooth"]
+    sp = SmoothParams()
     out = virtual_gap_check(t, y, (12.0, 15.0), sp, truth_mm=truth)
     for name, frac in PAPER_MASK_FRACTIONS.items():
         v = out[name]
@@ -555,7 +513,7 @@ def test_virtual_gap_check_takes_rest_from_the_rest_window():
     t = 0.9 + np.arange(480) / 60.0  # the view starts at 0.9 s, the table at 1.0 s
     truth = np.clip((t - 1.0) / 2.0, 0.0, 1.0) * 20.0 * np.sin(2 * np.pi * 2.0 * (t - 1.0))
     y = truth + 0.02 * np.random.default_rng(4).standard_normal(t.size)
-    sp = merge_params(None)["smooth"]
+    sp = SmoothParams()
     first_second = virtual_gap_check(t, y, (5.0, 8.0), sp, truth_mm=truth)
     windowed = virtual_gap_check(t, y, (5.0, 8.0), sp, truth_mm=truth, rest_window_s=(0.3, 0.95))
     for name in ("medium", "severe"):
@@ -599,19 +557,21 @@ def test_gap_std_scale_conformal_needs_21_samples_to_narrow():
     gaps = np.zeros(n, bool)
     gaps[500:505] = True
     fit = SimpleNamespace(mean_mm=np.zeros(n), std_mm=np.ones(n), model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
-    sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal"}
+    wide = (0.05, 20.0)
     small = np.where(gaps, np.nan, 0.3 * np.sin(np.arange(n)))
-    assert gap_std_scale(small, fit, held, sp) == 1.0
+    assert gap_std_scale(small, fit, held, scale_range=wide) == 1.0
+    # (within the motion-level gain: the runs' surroundings move within a few % as much as the gap's)
     large = np.where(gaps, np.nan, 6.0 * np.sin(np.arange(n)))
-    assert gap_std_scale(large, fit, held, sp) == pytest.approx(np.max(np.abs(large[held])) / 2.0)
+    assert gap_std_scale(large, fit, held, scale_range=wide) == pytest.approx(np.max(np.abs(large[held])) / 2.0,
+                                                                              rel=0.03)
     held[450:451] = True  # 21 samples: the 21st smallest, now allowed to narrow
-    assert gap_std_scale(small, fit, held, sp) == pytest.approx(np.max(np.abs(small[held])) / 2.0)
+    assert gap_std_scale(small, fit, held, scale_range=wide) == pytest.approx(np.max(np.abs(small[held])) / 2.0,
+                                                                              rel=0.03)
 
 
 def test_base_excitation_mean_selected_and_fills_a_table_driven_roof():
     from shakecam import smooth
     from shakecam.fill import base_excitation_mean, select_and_fit
-    from shakecam.params import DEFAULT_PARAMS
 
     fps = 59.94
     t = np.arange(1300) / fps
@@ -631,42 +591,23 @@ def test_base_excitation_mean_selected_and_fills_a_table_driven_roof():
     win = (t > t[-1] - 5.3) & (t < t[-1] - 3.3)
     gaps = win & (v > np.quantile(v[win], 0.85))
     ym = np.where(gaps, np.nan, y)
-    sp = dict(DEFAULT_PARAMS["smooth"])
+    sp = SmoothParams()
     f = smooth.find_modal_frequencies(t, ym, n_modes=1)
-    mean, (bfit,) = base_excitation_mean(t, ym[None], base + 0.02 * rng.standard_normal(t.size), f[0], sp)
+    mean, (bfit,) = base_excitation_mean(t, ym[None], base + 0.02 * rng.standard_normal(t.size), f[0])
     assert bfit.used and bfit.gamma[0] == pytest.approx(1.25, rel=0.05)
     f_res = smooth.find_modal_frequencies(t, ym - mean[0], n_modes=1)
     floor = [0.02 ** 2]
-    (with_base,), (scores,) = select_and_fit(t, ym[None], list(sp["candidates"]), f, sp, r_floor_mm2=floor,
+    (with_base,), (scores,) = select_and_fit(t, ym[None], sp.candidates, f, sp, r_floor_mm2=floor,
                                              mean_mm=mean, mean_freqs=f_res)
-    (plain,), _ = select_and_fit(t, ym[None], list(sp["candidates"]), f, sp, r_floor_mm2=floor)
+    (plain,), _ = select_and_fit(t, ym[None], sp.candidates, f, sp, r_floor_mm2=floor)
     assert with_base.model_name.endswith("+base") and with_base.mean_model_mm is not None
-    assert set(scores) == {k + v for k in sp["candidates"] for v in ("", "+base")}
+    assert set(scores) == {k + v for k in sp.candidates for v in ("", "+base")}
     err_base = np.sqrt(np.mean((with_base.mean_mm - truth)[gaps] ** 2))
     err_plain = np.sqrt(np.mean((plain.mean_mm - truth)[gaps] ** 2))
     assert err_base < 0.5 * err_plain
-    # the forcing's time profile is fitted for the residual about the mean only (process_noise_profile)
+    # the forcing's time profile is fitted for the residual about the mean only
     assert with_base.q_weight is not None and with_base.q_weight.shape == t.shape
     assert plain.q_weight is None
-    from shakecam.errors import CampaignError
-
-    with pytest.raises(CampaignError, match="process_noise_profile"):
-        select_and_fit(t, ym[None], ["wna"], f, {**sp, "process_noise_profile": "sometimes"}, r_floor_mm2=floor)
-
-
-def test_gap_matched_heldout_stays_within_the_radius():
-    from shakecam.fill import _run_slices, gap_matched_heldout
-
-    n = 600
-    obs = np.ones(n, bool)
-    for s in (200, 230, 260):
-        obs[s:s + 3] = False
-    held = gap_matched_heldout(obs, 0.1, seed=2, near_gaps_samples=10.0, max_distance_samples=12.0)
-    assert held.any() and not np.any(held & ~obs)
-    starts = [sl.start for sl in _run_slices(held)]
-    miss = np.flatnonzero(~obs)
-    assert max(np.min(np.abs(miss - s)) for s in starts) <= 12
-    assert held.sum() < 0.1 * obs.sum()  # no room for the quota there: fewer, not farther
 
 
 def test_gap_std_scale_pools_replicate_sets():
@@ -687,12 +628,13 @@ def test_gap_std_scale_pools_replicate_sets():
                             model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
     fit_b = SimpleNamespace(mean_mm=np.full(n, 0.05), std_mm=np.full(n, 0.5),
                             model=SimpleNamespace(params={"r_mm2": np.array([0.0])}))
-    sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal"}
+    wide = (0.05, 20.0)
     y = np.where(gaps, np.nan, 0.3 * np.sin(np.arange(n)))
-    assert gap_std_scale(y, fit_a, held_a, sp) == 1.0  # 12 samples: may not narrow
+    assert gap_std_scale(y, fit_a, held_a, scale_range=wide) == 1.0  # 12 samples: may not narrow
     scores = np.sort(np.r_[np.abs(y[held_a]) / 1.0, np.abs(y[held_b] - 0.05) / 0.5])
     k = int(np.ceil(25 * 0.9545)) - 1
-    assert gap_std_scale(y, [fit_a, fit_b], [held_a, held_b], sp) == pytest.approx(scores[k] / 2.0)
+    assert gap_std_scale(y, [fit_a, fit_b], [held_a, held_b], scale_range=wide) == pytest.approx(scores[k] / 2.0,
+                                                                                                rel=0.03)  # the motion-level gain
 
 
 def test_gap_std_scale_keeps_runs_forced_like_the_gaps():
@@ -725,10 +667,12 @@ def test_gap_std_scale_keeps_runs_forced_like_the_gaps():
     few = np.zeros(n, bool)
     few[200:205] = few[720:725] = few[760:765] = True  # one run in the regime: too few, all kept
     assert np.array_equal(_runs_forced_like_the_gaps(y, fit, few, 2.0), few)
-    sp = {"gap_std_scale_range": [0.05, 20.0], "gap_std_scale_method": "conformal"}
-    assert gap_std_scale(y, fit, held, sp) == pytest.approx(4.0)  # the impact's run: 8 / 2
-    c = gap_std_scale(y, fit, held, dict(sp, calibration_forcing_ratio=2.0))
-    assert c == pytest.approx(np.max(np.abs(e[held & kept])) / 2.0) and c <= 0.25
+    wide = (0.05, 20.0)
+    # the impact's run sets c without the guard (|e| / 2 s = 4, times the motion-level gain's root,
+    # 1/2..2); with it (the default ratio, 2) the runs in the gaps' regime do (|e| / 2 s <= 0.25)
+    c_all = gap_std_scale(y, fit, held, scale_range=wide, forcing_ratio=None)
+    c = gap_std_scale(y, fit, held, scale_range=wide)
+    assert c_all >= 2.0 and c <= 0.5 and np.isfinite(c)
 
 
 def _correlated_error(rng, n: int, sigma: float, span: int = 9) -> np.ndarray:
@@ -829,12 +773,12 @@ def test_short_record_calibrates_on_enough_held_out_samples(monkeypatch):
     seen = []
     real = fill.gap_std_scale
 
-    def spy(y_mm, fit, held, sp, half_window=None):
+    def spy(y_mm, fit, held, half_window=None):
         seen.append([np.asarray(h, bool) for h in held])
-        return real(y_mm, fit, held, sp, half_window=half_window)
+        return real(y_mm, fit, held, half_window=half_window)
 
     monkeypatch.setattr(fill, "gap_std_scale", spy)
-    sp = merge_params(None)["smooth"]
+    sp = SmoothParams()
     rng = np.random.default_rng(3)
 
     def record(seconds):
@@ -856,10 +800,6 @@ def test_short_record_calibrates_on_enough_held_out_samples(monkeypatch):
             assert len(helds) == int(np.ceil(21 / per_set[0]))
         else:
             assert len(helds) == sets and per_set[0] >= 21, per_set
-    seen.clear()
-    t, y = record(4.0)
-    fill.select_and_fit(t, y[None], ["oscillators"], [4.0], {**sp, "calibration_min_samples": None})
-    assert len(seen[0]) == 1
 
 
 def test_the_plane_normal_beyond_the_last_multi_view_row_is_the_plane(tmp_path):
@@ -907,3 +847,24 @@ def test_the_plane_normal_beyond_the_last_multi_view_row_is_the_plane(tmp_path):
     g0 = read_parquet(res / "displacement.parquet")
     g0 = g0[(g0["view"] == FUSED_VIEW) & (g0["tag_id"] == tid)].sort_values("time_s")
     assert np.max(np.abs(g0["y_mm"].to_numpy()[single_only])) > 1.0
+
+
+@pytest.mark.parametrize("overrides, field", [
+    ({"model": "kalman"}, "smooth.model"),
+    ({"candidates": ["wna", "kalman"]}, "smooth.candidates"),
+    ({"single_views": "sometimes"}, "smooth.single_views"),
+    ({"modal_frequencies_hz": [4.0, 0.0]}, "smooth.modal_frequencies_hz"),
+    ({"n_modes": 0}, "smooth.n_modes"),
+    ({"damping_ratio": 1.5}, "smooth.damping_ratio"),
+    ({"base_input": "yes"}, "smooth.base_input"),
+    ({"heldout_fraction": 0.2}, "smooth.heldout_fraction"),  # an internal constant now (fill.HELDOUT_FRACTION)
+])
+def test_smooth_params_are_checked_when_loaded(overrides, field):
+    """A bad or unknown smooth parameter fails when params.yaml is loaded, naming the file and the key."""
+    from shakecam.errors import CampaignError
+
+    with pytest.raises(CampaignError) as e:
+        merge_params({"smooth": overrides}, "params.yaml")
+    assert str(e.value).startswith(f"params.yaml: {field}: "), str(e.value)
+    assert section_params(merge_params({"smooth": {"model": "wna", "modal_frequencies_hz": [4.0]}}),
+                          "smooth") == SmoothParams(model="wna", modal_frequencies_hz=[4.0])

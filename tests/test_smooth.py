@@ -337,7 +337,7 @@ def test_process_noise_profile_recovers_a_change_of_forcing_level():
     mask = _gap_runs(t.size, [3, 8, 5], 20, 12)
     y[mask] = np.nan
     kw = dict(model="oscillators", modal_frequencies_hz=[5.5], damping_ratios=0.03, fit_modal=False)
-    tv = S.smooth_track(t, y, q_window_steps=22, r_profile=True, **kw)
+    tv = S.smooth_track(t, y, q_window_steps=22, **kw)
     st = S.smooth_track(t, y, **kw)
     q = tv.model.params["q_mm2_s3"][0] * tv.q_weight
     quiet, driven = np.arange(t.size) < 1900, np.arange(t.size) >= 2100
@@ -351,32 +351,6 @@ def test_process_noise_profile_recovers_a_change_of_forcing_level():
 
     assert 0.90 <= cover(tv, quiet) <= 0.98 and 0.90 <= cover(tv, driven) <= 0.98
     assert cover(st, quiet) > 0.99 and cover(st, driven) < cover(tv, driven) - 0.05
-
-
-def test_noise_burst_is_not_taken_for_forcing():
-    # a stationary forcing, but the measurements scatter 5x more for 5 s (blur at resonance): with
-    # the noise's own profile the forcing's profile stays flat and the smoother does not follow
-    # the noise
-    t = np.arange(3000) / FPS
-    true = S.white_noise_acceleration(500.0, r_mm2=0.0004)
-    d, y = _sim_model(true, t, seed=29)
-    burst = (t > 20.0) & (t < 25.0)
-    y[burst, 0] = d[burst] + 0.1 * np.random.default_rng(30).standard_normal(burst.sum())
-    kw = dict(model="wna", q_window_steps=15)
-    only_q = S.smooth_track(t, y, **kw)
-    both = S.smooth_track(t, y, r_profile=True, **kw)
-
-    def rmse(r):
-        return float(np.sqrt(np.mean((r.mean_mm[burst] - d[burst]) ** 2)))
-
-    stationary = S.smooth_track(t, y, model="wna")
-    r = both.model.params["r_mm2"][0]
-    assert np.median(r * both.r_weight[burst]) == pytest.approx(0.01, rel=0.3)
-    assert np.median(r * both.r_weight[~burst]) == pytest.approx(0.0004, rel=0.5)
-    assert np.median(both.q_weight[burst]) < 1.5 * np.median(both.q_weight[~burst])
-    assert np.median(only_q.q_weight[burst]) > 10 * np.median(only_q.q_weight[~burst])
-    assert rmse(both) < 0.7 * rmse(only_q)
-    assert rmse(both) < rmse(stationary)
 
 
 # --------------------------------------------------------------------------- selection and experiment

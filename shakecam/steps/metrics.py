@@ -85,7 +85,6 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         metrics["lvdt"] = side_check("lvdt", lvdt_check)
     from ..fill import fill_metrics, virtual_gap_metrics
     from ..metrics import restoration_metrics
-    from ..params import DEFAULT_PARAMS
 
     truth = None
     if with_truth and campaign.truth_dir is not None:
@@ -101,9 +100,8 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     if restoration:
         metrics["restoration"] = restoration
     if mp.virtual_gaps and all(k in windows for k in ("mild", "severe")):
-        sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
         vg = side_check("virtual gaps", lambda: virtual_gap_metrics(
-            campaign, disp, [windows["mild"][0], windows["severe"][1]], sp, truth))
+            campaign, disp, [windows["mild"][0], windows["severe"][1]], section_params(params, "smooth"), truth))
         if vg:
             metrics.setdefault("gap_filling", {})["virtual_gaps"] = vg
     if paths.modal.is_file():

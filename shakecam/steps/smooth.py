@@ -13,7 +13,7 @@ from ..fill import fuse_and_fill
 from ..io import read_parquet, write_json, write_parquet
 from ..layout import ResultsLayout, read_video_info
 from ..measure import reference_grid
-from ..params import DEFAULT_PARAMS
+from ..params import section_params
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +49,7 @@ def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
     results_dir : path
         The campaign's results folder.
     params : dict
-        Pipeline parameters; uses ``params["smooth"]``.
+        Pipeline parameters (shakecam.params.merge_params); uses the ``smooth`` section.
 
     Returns
     -------
@@ -58,7 +58,7 @@ def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
     """
     campaign = load_campaign(campaign_dir)
     paths = ResultsLayout(results_dir)
-    sp = {**DEFAULT_PARAMS["smooth"], **params.get("smooth", {})}
+    sp = section_params(params, "smooth")
     if not paths.measured.is_file():
         raise CampaignError(paths.measured, None, "measured displacements not found: run the measure step first")
     measured = read_parquet(paths.measured)
