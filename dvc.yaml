@@ -53,13 +53,13 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
-      - shakecam/smooth.py
       - shakecam/steps/__init__.py
       - shakecam/steps/sync.py
       - shakecam/sync.py
@@ -116,13 +116,13 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
-      - shakecam/smooth.py
       - shakecam/steps/__init__.py
       - shakecam/steps/measure.py
     params:
@@ -141,6 +141,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/fill.py
       - shakecam/geometry.py
@@ -193,6 +194,7 @@ stages:
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/evaluate.py
       - shakecam/fill.py
@@ -283,13 +285,13 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
-        - shakecam/smooth.py
         - shakecam/steps/__init__.py
         - shakecam/steps/sync.py
         - shakecam/sync.py
@@ -348,13 +350,13 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
-        - shakecam/smooth.py
         - shakecam/steps/__init__.py
         - shakecam/steps/measure.py
       params:
@@ -375,6 +377,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/fill.py
         - shakecam/geometry.py
@@ -431,6 +434,7 @@ stages:
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/evaluate.py
         - shakecam/fill.py

@@ -3,7 +3,7 @@
 Usage::
 
     .venv/bin/python bench/bench_gap_model.py [--campaign demo] [--seed 0] [--kind wna]
-    .venv/bin/python bench/bench_gap_model.py --smooth process_noise_iterations=40
+    .venv/bin/python bench/bench_gap_model.py --smooth base_input=false   # a params.yaml smooth key
 
 1. **Measurement noise against speed.** The white part of each tracked tag's multi-view
    x error against the simulator's truth (second differences of ``measured - truth`` on
@@ -42,7 +42,7 @@ sys.path.insert(0, str(ROOT))
 from shakecam import fill, smooth  # noqa: E402
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.evaluate import load_truth_motion  # noqa: E402
-from shakecam.params import load_params  # noqa: E402
+from shakecam.params import load_params, merge_params, section_params  # noqa: E402
 from shakecam.layout import ResultsLayout, read_displacement  # noqa: E402
 
 SPEED_BINS_MM_S = [0, 50, 200, 500, 1000, 1500, 2500, np.inf]
@@ -94,13 +94,13 @@ def forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, kind: str, seed: 
         for name, frac in (("none", 0.0), *fill.PAPER_MASK_FRACTIONS.items()):
             mask = fill.peak_mask(t, y - rest, window_s, frac)[0] if frac else np.zeros(t.size, bool)
             ym = np.where(mask, np.nan, y)
-            mean, _ = fill.base_excitation_mean(t, (y if fixed else ym)[None], base, f0, sp)
+            mean, _ = fill.base_excitation_mean(t, (y if fixed else ym)[None], base if sp.base_input else None, f0)
             yv = ym - mean[0]
             f_res = smooth.find_modal_frequencies(t, yv, n_modes=1)
             (res,) = smooth.smooth_tracks(t, yv[None], model=kind, modal_frequencies_hz=f_res, fit_modal=False,
                                           r_floor_mm2=[noise_mm ** 2], r_ceiling_mm2=[noise_mm ** 2],
                                           q_window_steps=fill._motion_window(f_res, dt),
-                                          q_iterations=int(sp["process_noise_iterations"]))
+                                          q_iterations=fill.PROCESS_NOISE_ITERATIONS)
             q = float(np.sum(res.model.params["q_mm2_s5" if kind == "wnj" else "q_mm2_s3"]))
             at = mask if mask.any() else last
             e = res.mean_mm[at] + mean[0][at] - true[at]
@@ -154,12 +154,11 @@ def main(argv=None) -> int:
         print(f"{results}: no multi-view ('all') rows; these diagnostics need 2+ cameras", file=sys.stderr)
         return 2
     window_s = json.loads(metrics.read_text())["gap_filling"]["virtual_gaps"]["window_s"]
-    sp = load_params(ROOT / "params.yaml")["smooth"]
+    overrides = {**load_params(ROOT / "params.yaml")["smooth"]}
     for kv in a.smooth:
         key, _, value = kv.partition("=")
-        if key not in sp:
-            ap.error(f"--smooth {kv}: no smooth parameter {key!r}")
-        sp[key] = yaml.safe_load(value)
+        overrides[key] = yaml.safe_load(value)
+    sp = section_params(merge_params({"smooth": overrides}, "--smooth"), "smooth")  # CampaignError names the key
     noise_against_speed(campaign, disp, truth)
     forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, a.kind, a.seed)
     virtual_gaps_per_roof_tag(campaign, disp, truth, window_s, sp)

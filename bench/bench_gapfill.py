@@ -2,11 +2,11 @@
 
 Usage::
 
-    .venv/bin/python bench/bench_gapfill.py [--noise-mm 0.05] [--seed 0] [--fast]
+    .venv/bin/python bench/bench_gapfill.py [--noise-mm 0.05] [--seed 0]
     .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6   # calibration spread over noise seeds
     .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --mask-by velocity   # gaps on the zero crossings
     .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --impact   # + the demo's hammer tap at 17.25 s
-    .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --impact --smooth calibration_forcing_ratio=null
+    .venv/bin/python bench/bench_gapfill.py --coverage-seeds 6 --smooth base_input=false   # a params.yaml smooth key
 
 The demo frame (``structure.aluminium_three_story()``, f1 = 5.5 Hz, 2 % damping) is
 driven by the demo excitation (``structure.demo_excitation()``: 15 s velocity-limited
@@ -26,9 +26,7 @@ its KF (causal) and RTS (smoothed) estimates are scored against the truth on the
 samples (:func:`shakecam.smooth.masked_experiment`). Models: linear interpolation
 (baseline), the paper's constant-velocity settings, WNA / WNJ with ML noise, the
 oscillator bank with Lomb-Scargle frequencies refined by ML and with f1 given (as
-system identification would), ``smooth_track(model="auto")`` (joint held-out
-likelihood on 1-8 sample runs) with the Lomb-Scargle frequency fixed and with ML-refined
-frequency and damping, and the smooth step's own selection
+system identification would), and the smooth step's own selection
 (:func:`shakecam.fill.select_and_fit`: marginal held-out density on runs as long as the
 record's gaps, near them; Lomb-Scargle frequency fixed), without and with the table's
 motion (observed with the same noise) as the input (the base-excitation mean,
@@ -55,7 +53,7 @@ sys.path.insert(0, str(REPO))
 from shakecam import smooth  # noqa: E402
 from shakecam.fill import (PAPER_MASK_FRACTIONS, PAPER_VIRTUAL_GAP_RMSE_MM, base_excitation_mean,  # noqa: E402
                            peak_mask, rest_noise_mm2, select_and_fit)
-from shakecam.params import DEFAULT_PARAMS  # noqa: E402
+from shakecam.params import SmoothParams, merge_params, section_params  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
 log = logging.getLogger("bench_gapfill")
@@ -113,20 +111,20 @@ def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np
 
 
 def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, f_hz,
-                 base_obs: np.ndarray | None = None, sp: dict | None = None) -> dict:
+                 base_obs: np.ndarray | None = None, sp: SmoothParams | None = None) -> dict:
     """The smooth step's own choice (:func:`shakecam.fill.select_and_fit`, default parameters:
     held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed; with
     ``base_obs``, the table's measured motion as the input: each kind also on the residual about
     the base-excitation mean, :func:`shakecam.fill.base_excitation_mean`), scored like
     :func:`shakecam.smooth.masked_experiment` rows. ``sp``: the smooth parameters (default: the defaults)."""
-    sp = DEFAULT_PARAMS["smooth"] if sp is None else sp
-    floor = rest_noise_mm2(y_obs[t_s < 1.0], sp)  # the first second is at rest, like the smooth step's
+    sp = SmoothParams() if sp is None else sp
+    floor = rest_noise_mm2(y_obs[t_s < 1.0])  # the first second is at rest, like the smooth step's
     mean, f_res = None, None
-    if base_obs is not None:
-        m, (bfit,) = base_excitation_mean(t_s, y_obs[None], base_obs, float(np.min(f_hz)), sp)
+    if base_obs is not None and sp.base_input:
+        m, (bfit,) = base_excitation_mean(t_s, y_obs[None], base_obs, float(np.min(f_hz)))
         if bfit is not None and bfit.used:
-            mean, f_res = m, smooth.find_modal_frequencies(t_s, y_obs - m[0], n_modes=int(sp["n_modes"]))
-    (r,), (scores,) = select_and_fit(t_s, y_obs[None], list(sp["candidates"]), f_hz, sp, r_floor_mm2=[floor],
+            mean, f_res = m, smooth.find_modal_frequencies(t_s, y_obs - m[0], n_modes=sp.n_modes)
+    (r,), (scores,) = select_and_fit(t_s, y_obs[None], sp.candidates, f_hz, sp, r_floor_mm2=[floor],
                                      mean_mm=mean, mean_freqs=f_res)
     e_kf = r.filtered_mean_mm[mask] - truth_mm[mask]
     e = r.mean_mm[mask] - truth_mm[mask]
@@ -148,7 +146,7 @@ def _table_measurement(base_mm: np.ndarray, noise_mm: float, seed: int) -> np.nd
     return base_mm + noise_mm * np.random.default_rng(seed + 10_000).standard_normal(base_mm.size)
 
 
-def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
+def run(noise_mm: float, seed: int) -> pd.DataFrame:
     t, d, window, f1, base = roof_record()
     base_obs = _table_measurement(base, noise_mm, seed)
     log.info("roof: %d samples at %.2f fps, peak |d| %.1f mm, window %.1f-%.1f s, f1 %.3f Hz", t.size, FPS_HZ,
@@ -166,11 +164,7 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
             "oscillator (LS f, ML f/zeta/q/r)": {"model": "oscillators", "fit_modal": True},
             "oscillator (f1 given, ML q/r)": {"model": "oscillators", "modal_frequencies_hz": [f1],
                                               "fit_modal": False},
-            "auto, smooth.py joint held-out (LS f fixed)": {"model": "auto", "modal_frequencies_hz": f_ls,
-                                                            "fit_modal": False},
         }
-        if not fast:
-            models["auto (LS f, ML f/zeta)"] = {"model": "auto", "fit_modal": True}
         t0 = time.perf_counter()
         tab = smooth.masked_experiment(t, d, mask, models=models, noise_std_mm=noise_mm, seed=seed)
         tab = pd.concat([tab, pd.DataFrame([pipeline_row(t, d, y_obs, mask, f_ls),
@@ -186,7 +180,7 @@ def run(noise_mm: float, seed: int, fast: bool) -> pd.DataFrame:
 
 
 def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacement",
-                        with_base: bool = True, impact: bool = False, sp: dict | None = None) -> pd.DataFrame:
+                        with_base: bool = True, impact: bool = False, sp: SmoothParams | None = None) -> pd.DataFrame:
     """The smooth step's own selection and calibration on the paper-fraction masks, noise seeds 0..n-1:
     RTS RMSE, +-2 std coverage and the std scale per seed (the calibration's spread), and the coverage
     of an oracle band (the model's std scaled to the true RMSE: what a perfect scale factor gives on
@@ -248,7 +242,6 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--noise-mm", type=float, default=0.05, help="measurement noise std (mm)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--fast", action="store_true", help="skip the slowest model (auto with ML frequencies)")
     ap.add_argument("--csv", type=Path, default=None, help="also write the full table as CSV")
     ap.add_argument("--coverage-seeds", type=int, default=0, metavar="N",
                     help="instead: the pipeline selection's RMSE and coverage over noise seeds 0..N-1")
@@ -259,19 +252,18 @@ def main(argv=None) -> int:
     ap.add_argument("--impact", action="store_true",
                     help="with --coverage-seeds: the demo's hammer tap on level 1 after the table stops")
     ap.add_argument("--smooth", action="append", default=[], metavar="KEY=VALUE",
-                    help="with --coverage-seeds: override a smooth parameter (YAML value), repeatable")
+                    help="with --coverage-seeds: override a params.yaml smooth parameter (YAML value), repeatable")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("shakecam.smooth").setLevel(logging.WARNING)
     logging.getLogger("shakecam.fill").setLevel(logging.WARNING)
     t0 = time.perf_counter()
     if args.coverage_seeds:
-        sp = dict(DEFAULT_PARAMS["smooth"])
+        overrides = {}
         for kv in args.smooth:
             key, _, value = kv.partition("=")
-            if key not in sp:
-                ap.error(f"--smooth {kv}: no smooth parameter {key!r}")
-            sp[key] = yaml.safe_load(value)
+            overrides[key] = yaml.safe_load(value)
+        sp = section_params(merge_params({"smooth": overrides}, "--smooth"), "smooth")  # CampaignError names the key
         tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by, not args.no_table_input,
                                   args.impact, sp)
         print(tab.to_markdown(index=False, floatfmt=".3f") if _has_tabulate() else tab.to_string(index=False))
@@ -280,7 +272,7 @@ def main(argv=None) -> int:
                   f"(min {g['coverage_2sigma'].min():.3f}, max {g['coverage_2sigma'].max():.3f})")
         print(f"\n({time.perf_counter() - t0:.0f} s; noise {args.noise_mm} mm)")
         return 0
-    tab = run(args.noise_mm, args.seed, args.fast)
+    tab = run(args.noise_mm, args.seed)
     print(format_table(tab))
     if args.csv:
         tab.to_csv(args.csv, index=False)

@@ -65,7 +65,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from . import smooth
+from . import dynamics, smooth
 from .campaign import Campaign
 from .errors import CampaignError
 from .measure import interpolate_track
@@ -80,7 +80,6 @@ __all__ = ["FUSED_VIEW", "AXES", "fuse_and_fill", "fill_metrics", "resolve_views
 FUSED_VIEW = "fused"
 AXES = ("x", "y", "z")
 _MIN_OBS = 8  # smooth_tracks needs at least this many observed samples per series
-_MIN_EM_OBS = 5  # fewer samples of a view than this: its r is not re-estimated
 
 # The smoother's internal settings (params.yaml ``smooth`` holds only what a lab user has a reason
 # to change: shakecam.params.SmoothParams). Figures: docs/smoothing.md.
@@ -111,7 +110,7 @@ PROCESS_NOISE_WINDOW_PERIODS = 1.0
 #: EM iterations of the profile, before and after the ML refit given it
 PROCESS_NOISE_ITERATIONS = 10
 
-# ---- per-view noise on the exact clock (_group_pass)
+# ---- per-view noise on the exact clock (shakecam.smooth.em_view_noise)
 #: EM iterations for the per-view noise variances (closed-form updates from a good start: the
 #: selection's ML noise; the log-likelihood is in summary.json, em_loglik)
 EM_ITERATIONS = 5
@@ -413,8 +412,8 @@ def gap_matched_heldout(observed: np.ndarray, fraction: float = 0.1, seed: int =
                         phase_tolerance: float = 0.0, half_window: int = 15) -> np.ndarray:
     """Held-out runs of observed steps like the record's own gaps: their lengths, and near them.
 
-    :func:`shakecam.smooth.heldout_mask` holds out runs of 1-8 samples anywhere; a model
-    that wins on those (a polynomial, in the slow parts of a record) can lose badly
+    On runs of 1-8 samples held out anywhere (the former ``smooth.heldout_mask``) a model
+    that wins (a polynomial, in the slow parts of a record) can lose badly
     across the record's real gaps, which happen where the motion is fastest (blur near
     resonance) and last a good part of a period there. Here run lengths are drawn from
     the lengths of the record's interior gaps, length-biased (a missing sample lies in a
@@ -549,7 +548,7 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     predictive log-density of the held-out samples given the training samples,
     ``log N(y_k; m^s_k, (s^s_k)^2 + r)`` with the RTS mean and std of the training fit:
     the distribution the step reports for a filled sample. (The joint density
-    ``log p(y_held | y_train)`` that ``smooth_tracks(model="auto")`` scores factorises
+    ``log p(y_held | y_train)`` that the former ``smooth_tracks(model="auto")`` scored factorises
     along each held-out run into one-step-ahead terms that every smooth model predicts
     well, so across gaps of ~10 frames near resonance it preferred a polynomial model
     whose gap fill was 10 mm off over the oscillator's 0.1 mm.) The best kind of each
@@ -722,10 +721,9 @@ def _spread(profile: np.ndarray | None) -> dict | None:
 
 
 def _noise_mm2(fit: smooth.SmoothResult) -> np.ndarray:
-    """(N,) measurement noise variance of a fit at each step (mm^2): r, times its time profile if any."""
+    """(N,) measurement noise variance of a fit at each step (mm^2): its r."""
     r = float(np.mean(fit.model.params["r_mm2"]))
-    rho = getattr(fit, "r_weight", None)
-    return r * (np.ones(np.shape(fit.mean_mm)) if rho is None else rho)
+    return r * np.ones(np.shape(fit.mean_mm))
 
 
 def _motion_window(freqs, dt_s: float) -> int:
@@ -899,91 +897,6 @@ def gap_std_scale(y_mm: np.ndarray, fit, held: np.ndarray, half_window: int | No
     return float(np.clip(np.sqrt(max(c2, 0.0)), lo, hi))
 
 
-# ------------------------------------------------------------------------- exact-clock pass
-def _group_pass(models: list[smooth.StateSpaceModel], stamps: list[np.ndarray], y: list[np.ndarray],
-                r0: np.ndarray, em_iterations: int, min_r_mm2: np.ndarray,
-                q_weights: list[np.ndarray | None] | None = None,
-                r_weights: list[np.ndarray | None] | None = None):
-    """EM for the per-view noise and the final KF + RTS pass of series sharing a model structure.
-
-    Parameters
-    ----------
-    models : list of B StateSpaceModel
-        One kind / number of modes / offset; process parameters fixed.
-    stamps : list of B (S_b,) arrays
-        Each series' clock (s), increasing.
-    y : list of B (S_b, V) arrays
-        Observations (mm), NaN = missing.
-    r0 : (B, V)
-        Starting noise variances (mm^2).
-    em_iterations : int
-        EM iterations for ``r`` (0: keep ``r0``).
-    min_r_mm2 : (B, V)
-        Floor of every ``r_v`` (mm^2).
-    q_weights : list of B (S_b,) arrays or None, optional
-        The process noise's time profile at each stamp (``SmoothResult.q_weight``).
-    r_weights : list of B (S_b,) arrays or None, optional
-        The measurement noise's time profile at each stamp (``SmoothResult.r_weight``):
-        every view's ``r_v`` times it.
-
-    Returns
-    -------
-    mean, std : list of B (S_b,) arrays
-        RTS smoothed displacement and its standard deviation (mm).
-    r : (B, V)
-        Noise variances used in the final pass (mm^2).
-    loglik : (B, em_iterations + 1)
-        Log-likelihood of each series at every pass (nats): non-decreasing under EM.
-    """
-    B = len(models)
-    V = y[0].shape[1]
-    S = max(s.size for s in stamps)
-    n = models[0].n_state
-    h = models[0].h_row()
-    A = np.broadcast_to(np.eye(n), (B, S, n, n)).copy()  # padding steps: identity, no noise
-    Q = np.zeros((B, S, n, n))
-    Y = np.full((B, S, V), np.nan)
-    qm = smooth._q_mask(models[0].kind, models[0].n_modes, models[0].offset)
-    for b, (mdl, t, yb) in enumerate(zip(models, stamps, y)):
-        if t.size > 1:
-            Ab, Qb = smooth.discretize(mdl, np.diff(t))
-            if q_weights is not None and q_weights[b] is not None:
-                Qb = smooth._forcing_scaled(Qb, q_weights[b][1:], qm)
-            A[b, 1:t.size], Q[b, 1:t.size] = Ab, Qb
-        Y[b, :t.size] = yb
-    p = {k: np.stack([m.params[k] for m in models]) for k in models[0].params}
-    # the library's priors (docs/smoothing.md, "Priors at the first stamp")
-    center, scale = smooth._data_scale(Y)
-    m0, P0 = smooth._prior_batch(models[0].kind, models[0].offset, p, center, scale)
-    H = np.broadcast_to(h, (V, n))
-    idx = np.arange(S)
-    obs = np.isfinite(Y)
-    cnt = obs.sum(axis=1)  # (B, V)
-    floor = np.asarray(min_r_mm2, float)
-    r = np.maximum(np.asarray(r0, float), floor)
-    rho = np.ones((B, S))
-    for b in range(B):
-        if r_weights is not None and r_weights[b] is not None:
-            rho[b, :stamps[b].size] = r_weights[b]
-    lls = []
-    for it in range(em_iterations + 1):
-        kf = smooth.kalman_filter(Y, A, Q, H, r, m0, P0, idx=idx, store=True, r_weight=rho)
-        smooth.rts_smoother(kf, A, idx=idx)
-        lls.append(kf.loglik)
-        if it == em_iterations:
-            break
-        hm = kf.m_smooth @ h  # (B, S)
-        hph = np.einsum("i,bsij,j->bs", h, kf.P_smooth, h)
-        e2 = np.where(obs, (np.nan_to_num(Y) - hm[:, :, None]) ** 2 + hph[:, :, None], 0.0) / rho[:, :, None]
-        r_new = e2.sum(axis=1) / np.maximum(cnt, 1)
-        r = np.where(cnt >= _MIN_EM_OBS, np.maximum(r_new, floor), r)
-    hm = kf.m_smooth @ h
-    sd = np.sqrt(np.maximum(np.einsum("i,bsij,j->bs", h, kf.P_smooth, h), 0.0))
-    mean = [hm[b, :stamps[b].size] for b in range(B)]
-    std = [sd[b, :stamps[b].size] for b in range(B)]
-    return mean, std, r, np.array(lls).T
-
-
 # ------------------------------------------------------------------------------------- core
 def _fill_short_gaps(t: np.ndarray, y: np.ndarray, min_fraction: float = 0.9) -> np.ndarray | None:
     """``y`` (N,) with its NaNs filled by a cubic spline through the observed samples, or None
@@ -1028,7 +941,7 @@ def _base_at(data: dict, base_ids: list[int], axis: int, t: np.ndarray) -> np.nd
 
 def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray | None,
                          f0_hz: float | None) -> tuple[np.ndarray, list]:
-    """The base-excitation mean model of series on a shake table (:func:`shakecam.smooth.fit_base_excitation`).
+    """The base-excitation mean model of series on a shake table (:func:`shakecam.dynamics.fit_base_excitation`).
 
     :func:`select_and_fit` then scores every kind also on ``y - mean`` and keeps, per series,
     the better variant; with the mean, the estimate is the mean plus the residual's fill.
@@ -1049,7 +962,7 @@ def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray 
     -------
     mean : (B, N)
         The mean model (mm); 0 where not used.
-    fits : list of B (BaseExcitationFit or None)
+    fits : list of B (shakecam.dynamics.BaseExcitationFit or None)
     """
     y = np.atleast_2d(np.asarray(y_mm, float))
     zero = np.zeros_like(y)
@@ -1058,7 +971,7 @@ def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray 
     base = _fill_short_gaps(np.asarray(t_s, float), np.asarray(base_mm, float))
     if base is None:
         return zero, [None] * y.shape[0]
-    fits, mean = smooth.fit_base_excitation(t_s, y, base, float(f0_hz), n_modes=BASE_INPUT_MODES,
+    fits, mean = dynamics.fit_base_excitation(t_s, y, base, float(f0_hz), n_modes=BASE_INPUT_MODES,
                                             min_r2=BASE_INPUT_MIN_R2)
     return np.where(np.isfinite(mean), mean, 0.0), fits
 
@@ -1139,7 +1052,7 @@ def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list
         dev2 = (d[i] - np.mean(others, axis=0)) ** 2 * (n - 1) / n
         valid = ok & np.isfinite(dev2)
         any_ok |= bool(valid.any())
-        w = smooth._windowed_mean(dev2[None], valid[None], half_window)[0]
+        w = smooth.windowed_mean(dev2[None], valid[None], half_window)[0]
         w = np.where(np.isfinite(w), w, np.nanmedian(w) if np.isfinite(w).any() else 0.0)
         out.append(np.sqrt(w))
     return out if any_ok else None
@@ -1290,9 +1203,8 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
         floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], MIN_R_MM2) for i in members])
         qw = [at_stamps(i, results[i].q_weight) for i in members]
-        rw = [at_stamps(i, results[i].r_weight) for i in members]
-        mean, std, r, ll = _group_pass([models[i] for i in members], st, ys, r0, EM_ITERATIONS, floor,
-                                       q_weights=qw, r_weights=rw)
+        mean, std, r, ll = smooth.em_view_noise([models[i] for i in members], st, ys, r0, EM_ITERATIONS, floor,
+                                                q_weights=qw)
         for j, i in enumerate(members):
             s = series[i]
             gp = data[s[0]].grid_pos
@@ -1350,7 +1262,6 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
                 "fit_loglik": res.loglik, "em_loglik": em_ll[s], "gap_std_scale": res.gap_std_scale,
                 # the process noise's time profile w (noise w q): its spread over the record
                 "process_noise_weight": _spread(res.q_weight),
-                "measurement_noise_weight": _spread(res.r_weight),
                 "base_excitation": None if base_fits.get(s) is None else {**base_fits[s].to_dict(),
                                                                            "selected": res.mean_model_mm is not None},
                 "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},

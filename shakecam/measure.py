@@ -19,8 +19,8 @@ import pandas as pd
 
 from . import clocks
 from .campaign import Campaign
+from .dynamics import second_difference
 from .geometry import CameraModel, ray_plane_intersection, solve_pose, triangulate_dlt
-from .smooth import second_difference
 
 log = logging.getLogger(__name__)
 

@@ -29,9 +29,10 @@ Process models (see docs/smoothing.md for the equations):
 Noise parameters (``q`` values, ``r`` per view, optionally modal frequencies and damping)
 are estimated by exact maximum likelihood (batched Newton on log-parameters, the likelihood
 from the Kalman filter's innovations over the observed samples only);
-:func:`em_observation_noise` is the closed-form EM update for ``R``. The model for a
-track is chosen by held-out predictive likelihood (:func:`heldout_score`), never by
-truth.
+:func:`em_view_noise` is the closed-form EM update for the per-view ``R`` of a batch of
+series, each on its own clock. The model kind of a track is chosen by held-out predictive
+likelihood on runs like its gaps, never by truth: :func:`shakecam.fill.select_and_fit`.
+The base-excitation mean model (the shake table as the input) is :mod:`shakecam.dynamics`.
 
 The numerical core is vectorised over a leading batch axis (series x parameter sets)
 so that all tags and axes of a campaign are filtered in one Python loop over time.
@@ -40,12 +41,11 @@ so that all tags and axes of a campaign are filtered in one Python loop over tim
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
-import scipy.interpolate
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
@@ -54,10 +54,6 @@ log = logging.getLogger(__name__)
 
 __all__ = [
     "StateSpaceModel",
-    "BaseExcitationFit",
-    "fit_base_excitation",
-    "forced_response",
-    "base_unit_responses",
     "KalmanResult",
     "SmoothResult",
     "MODEL_KINDS",
@@ -72,9 +68,8 @@ __all__ = [
     "filter_smooth",
     "log_likelihood",
     "fit_ml",
-    "em_observation_noise",
-    "heldout_mask",
-    "heldout_score",
+    "em_view_noise",
+    "windowed_mean",
     "find_modal_frequencies",
     "smooth_track",
     "smooth_tracks",
@@ -86,6 +81,7 @@ _LOG_2PI = float(np.log(2.0 * np.pi))
 
 # Parameters that are arrays per mode / per view; everything else is a scalar.
 _PER_MODE = ("f_hz", "zeta", "q_mm2_s3")
+_MIN_EM_OBS = 5  # fewer samples of a view than this: em_view_noise does not re-estimate its r
 # Default parameters estimated by fit_ml for each kind.
 _DEFAULT_FREE = {
     "paper_cv": (),
@@ -510,275 +506,6 @@ def _prior_batch(kind: str, offset: bool, p: Mapping[str, np.ndarray], center_mm
         m0[:, -1] = center_mm
         P0[:, -1, -1] = s ** 2
     return m0, P0
-
-
-# --------------------------------------------------------------------------- base excitation
-def forced_response(t_s: np.ndarray, base_acc_mm_s2: np.ndarray, f_hz: np.ndarray, zeta: np.ndarray) -> np.ndarray:
-    """Relative displacement of unit-participation oscillators driven by a base acceleration.
-
-    ``x'' + 2 zeta w x' + w^2 x = -a_base(t)``, at rest at ``t_s[0]``, with the input
-    linear between samples (first-order hold): exact per step, through the matrix
-    exponential of the system augmented by the input and its slope. Irregular steps
-    are allowed (one exponential per distinct step).
-
-    Parameters
-    ----------
-    t_s : (N,)
-        Strictly increasing time stamps (s).
-    base_acc_mm_s2 : (N,)
-        Base acceleration at ``t_s`` (mm/s^2), finite.
-    f_hz, zeta : (G,)
-        Natural frequencies (Hz) and damping ratios of the oscillators.
-
-    Returns
-    -------
-    (G, N)
-        Each oscillator's relative displacement (mm) per unit participation.
-    """
-    t = np.asarray(t_s, float)
-    u = np.asarray(base_acc_mm_s2, float)
-    f = np.atleast_1d(np.asarray(f_hz, float))
-    z = np.broadcast_to(np.atleast_1d(np.asarray(zeta, float)), f.shape)
-    G, N = f.size, t.size
-    dts, idx = _prepare_time(t)
-    # one exponential per distinct step, the steps taken to 1 ns (a phase error of ~3e-8 rad per step)
-    dq, iq = np.unique(np.round(dts, 9), return_inverse=True)
-    idx = iq[idx]
-    w = 2.0 * np.pi * f
-    M = np.zeros((dq.size, G, 4, 4))
-    M[..., 0, 1] = 1.0
-    M[..., 1, 0], M[..., 1, 1], M[..., 1, 2] = -w ** 2, -2.0 * z * w, -1.0  # the input: -a_base
-    M[..., 2, 3] = 1.0  # the input's slope on the step
-    E = scipy.linalg.expm(M * dq[:, None, None, None])[..., :2, :]
-    out = np.zeros((G, N))
-    x = np.zeros((G, 2))
-    for k in range(1, N):
-        e = E[idx[k]]
-        slope = (u[k] - u[k - 1]) / dq[idx[k]]
-        x = np.einsum("gij,gj->gi", e[:, :, :2], x) + e[:, :, 2] * u[k - 1] + e[:, :, 3] * slope
-        out[:, k] = x[:, 0]
-    return out
-
-
-def second_difference(t_s: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Three-point second derivative of ``y`` (..., N) on the clock ``t_s`` (N,); the ends copy their neighbour."""
-    t = np.asarray(t_s, float)
-    y = np.asarray(y, float)
-    h1, h2 = np.diff(t)[:-1], np.diff(t)[1:]
-    out = np.empty_like(y)
-    out[..., 1:-1] = 2.0 * ((y[..., 2:] - y[..., 1:-1]) / h2 - (y[..., 1:-1] - y[..., :-2]) / h1) / (h1 + h2)
-    out[..., 0], out[..., -1] = out[..., 1], out[..., -2]
-    return out
-
-
-@dataclass
-class BaseExcitationFit:
-    """A base-excitation mean model of one series: ``base(t) + sum_j gamma_j x_j(t)``.
-
-    Attributes
-    ----------
-    gamma : (M,)
-        Participation of each oscillator in the series (mm per mm of unit response).
-    f_hz, zeta : (M,)
-        Their natural frequencies (Hz) and damping ratios.
-    r2 : float
-        Share of the variance of ``y - base`` (observed samples) the forced response explains.
-    used : bool
-        Whether the mean model is applied (``r2 >= min_r2``).
-    """
-
-    gamma: np.ndarray
-    f_hz: np.ndarray
-    zeta: np.ndarray
-    r2: float
-    used: bool
-
-    def to_dict(self) -> dict:
-        return {"gamma": [float(g) for g in self.gamma], "f_hz": [float(f) for f in self.f_hz],
-                "zeta": [float(z) for z in self.zeta], "r2": float(self.r2), "used": bool(self.used)}
-
-
-def base_unit_responses(t_s: np.ndarray, base_mm: np.ndarray, f_hz: np.ndarray, zeta: np.ndarray,
-                        upsample: int = 4) -> np.ndarray:
-    """Unit-participation relative responses to a sampled base displacement (:func:`forced_response`).
-
-    The base is a band-limited signal between its samples, not a piecewise-linear one: it is
-    interpolated by a cubic spline onto a grid ``upsample`` times finer, differentiated
-    twice there, and the oscillators run on that grid. With the second difference of the
-    samples themselves (``upsample=1``) the modelled table acceleration has the
-    three-point difference's gain ``sinc^2(f / fps)`` and the linear hold's again: a mode
-    at 10.5 Hz filmed at 30 fps came out 2.3x too small and 9 % off in shape (a 4 Hz
-    mode: 10 %; at 60 fps 3.7 %), against 1.15x and 2.4 % (1.4 %; 1.0 %) on a 4x grid
-    (measured against an ODE solution, tests/test_smooth.py).
-
-    Parameters
-    ----------
-    t_s : (N,)
-        Strictly increasing time stamps (s).
-    base_mm : (N,)
-        Base displacement at ``t_s`` (mm), finite.
-    f_hz, zeta : (G,)
-        Natural frequencies (Hz) and damping ratios.
-    upsample : int
-        Fine steps per sample (1: the samples' own second difference).
-
-    Returns
-    -------
-    (G, N)
-        Relative displacement (mm) per unit participation at ``t_s``.
-    """
-    t = np.asarray(t_s, float)
-    b = np.asarray(base_mm, float)
-    L = max(int(upsample), 1)
-    if L == 1 or t.size < 4:
-        return forced_response(t, second_difference(t, b), f_hz, zeta)
-    tf = np.interp(np.arange((t.size - 1) * L + 1) / L, np.arange(t.size), t)
-    bf = scipy.interpolate.make_interp_spline(t, b, k=3)(tf)
-    return forced_response(tf, second_difference(tf, bf), f_hz, zeta)[:, ::L]
-
-
-def _blocked_cv_ss(C: np.ndarray, y: np.ndarray, obs: np.ndarray, folds: int) -> float:
-    """Sum of squared errors of ``y ~ C gamma`` on each of ``folds`` contiguous blocks of the
-    observed samples, fitted on the others."""
-    idx = np.flatnonzero(obs)
-    ss = 0.0
-    for blk in np.array_split(idx, folds):
-        train = np.ones(idx.size, bool)
-        train[np.searchsorted(idx, blk)] = False
-        g = np.linalg.lstsq(C[idx[train]], y[idx[train]], rcond=None)[0]
-        e = y[blk] - C[blk] @ g
-        ss += float(e @ e)
-    return ss
-
-
-def fit_base_excitation(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray, f0_hz: float, n_modes: int = 3,
-                        zetas: Sequence[float] = (0.005, 0.01, 0.02, 0.03, 0.05, 0.08),
-                        f_span: float = 0.15, f_step: float = 0.005, min_gain: float = 0.1,
-                        min_r2: float = 0.5, cv_folds: int = 5) -> tuple[list[BaseExcitationFit], np.ndarray]:
-    """Least-squares base-excitation mean of series moving with a measured base (shake table).
-
-    A structure on a shake table is driven by the table: its floors' motion relative to
-    the table is, mode by mode, the response of a damped oscillator to the table's
-    acceleration. Modelled as white forcing (the state-space models alone), that response
-    is predictable only a fraction of a period ahead; with the table's measured motion
-    as the input it is predictable across any gap, including where the excitation
-    changes (the ramp-down and stop of a test, where white forcing fails most). Here
-    the modes' forced responses are the series' mean: ``m(t) = base(t) + sum_j gamma_j
-    x_j(t)``, ``x_j`` the unit response to ``base''`` (:func:`base_unit_responses`: the
-    base splined onto a 4x finer grid). Modes are added greedily: the first near ``f0``
-    (``f0 (1 +- f_span)``), each further one above 1.5 x the highest so far, up to 0.4 x
-    the sampling rate; each by a coarse grid in ``(f, zeta)`` (steps of ``f_step`` in
-    relative frequency, ``zetas``), refined twice by 10x finer grids around the best (near
-    resonance the fit is sharp in ``f``: 0.13 % of ``f`` moved the demo roof's residual by
-    40 %), the ``gamma`` jointly by least squares. A mode is kept only where it lowers the
-    residual sum of squares by at least ``min_gain`` of it, and each mode after the first
-    only where it also lowers by ``min_gain`` the error on ``cv_folds`` contiguous blocks of
-    the record, each predicted with ``gamma`` fitted on the others. (Fitted on a record
-    whose peaks are gaps, a light second mode passed the in-sample test and followed the
-    rest, then missed the gaps: the demo's severe virtual gaps went from 0.15 to 0.30 mm.)
-    What the mean leaves
-    (nonlinearity, the response's start, noise) is for the state-space model of ``y - m``.
-
-    Parameters
-    ----------
-    t_s : (N,)
-        Clock (s).
-    y_mm : (B, N)
-        Series (mm), NaN = missing.
-    base_mm : (N,)
-        The base's displacement on the same axis at ``t_s`` (mm), finite.
-    f0_hz : float
-        Centre of the first mode's search (the record's dominant frequency).
-    n_modes : int
-        Most modes in the mean.
-    min_r2 : float
-        The mean is applied only where the forced response explains at least this share
-        of the relative motion's variance (else ``mean = NaN`` row and ``used = False``).
-    cv_folds : int
-        Blocks of the blocked cross-validation of further modes (< 2: in-sample test only).
-
-    Returns
-    -------
-    fits : list of B BaseExcitationFit
-    mean : (B, N)
-        The mean model at ``t_s`` (mm); NaN rows where not used.
-    """
-    t = np.asarray(t_s, float)
-    y = np.atleast_2d(np.asarray(y_mm, float))
-    base = np.asarray(base_mm, float)
-    B, N = y.shape
-    obs = np.isfinite(y)
-    rel = np.where(obs, y - base, 0.0)
-    zg = np.asarray(zetas, float)
-    f_max = 0.4 / float(np.median(np.diff(t)))
-
-    def best_of(X: np.ndarray, rows: np.ndarray, target: np.ndarray):
-        """Per series b: the best of the candidates rows[b] (indices into X) for target[b], gamma, SS."""
-        Xc = X[rows] * obs[:, None, :]  # (B, C, N)
-        xx = np.einsum("bcn,bcn->bc", Xc, Xc)
-        xy = np.einsum("bcn,bn->bc", Xc, target)
-        gam = np.where(xx > 0, xy / np.where(xx > 0, xx, 1.0), 0.0)
-        ss = np.sum(target * target, axis=1)[:, None] - gam * xy
-        j = np.argmin(ss, axis=1)
-        return rows[np.arange(B), j]
-
-    cols: list[list[np.ndarray]] = [[] for _ in range(B)]
-    modes: list[list[tuple[float, float]]] = [[] for _ in range(B)]
-    gam = [np.zeros(0) for _ in range(B)]
-    resid = rel.copy()
-    ss_now = np.sum(resid * resid, axis=1)
-    active = np.ones(B, bool)
-    for m in range(max(int(n_modes), 1)):
-        if m == 0:
-            fs = f0_hz * (1.0 + np.arange(-f_span, f_span + 0.5 * f_step, f_step))
-        else:
-            lo = 1.5 * max((max(f for f, _ in md) for md in modes if md), default=f0_hz)
-            if lo >= f_max:
-                break
-            fs = lo * (1.0 + 2 * f_step) ** np.arange(int(np.log(f_max / lo) / np.log1p(2 * f_step)) + 1)
-        ff, zz = (v.ravel() for v in np.meshgrid(fs, zg, indexing="ij"))
-        g = best_of(base_unit_responses(t, base, ff, zz), np.broadcast_to(np.arange(ff.size), (B, ff.size)), resid)
-        fb, zb = ff[g], zz[g]
-        for width_f, width_z in ((f_step * (1 if m == 0 else 2), 0.5), (0.1 * f_step, 0.05)):
-            # 10x finer grids around each series' best (21 frequencies x 11 damping ratios)
-            df = np.linspace(-width_f, width_f, 21)
-            dz = np.exp(np.linspace(-width_z, width_z, 11))
-            f2 = (fb[:, None, None] * (1.0 + df)[None, :, None] * np.ones_like(dz)).reshape(B, -1)
-            z2 = (zb[:, None, None] * np.ones_like(df)[None, :, None] * dz).reshape(B, -1)
-            X2 = base_unit_responses(t, base, f2.ravel(), z2.ravel())
-            j = best_of(X2, np.arange(f2.size).reshape(B, -1), resid)
-            fb, zb = f2.ravel()[j], z2.ravel()[j]
-        for b in np.flatnonzero(active):
-            C = np.column_stack(cols[b] + [X2[j[b]]])
-            sol = np.linalg.lstsq(C[obs[b]], rel[b, obs[b]], rcond=None)[0]
-            r = np.where(obs[b], rel[b] - C @ sol, 0.0)
-            ss = float(r @ r)
-            gains = ss <= (1.0 - min_gain) * ss_now[b]
-            if gains and m > 0 and cv_folds > 1:
-                # a further mode must also predict blocks of the record it was not fitted on: fitted
-                # where gaps took the peaks, a light mode can follow the rest and miss the gaps
-                cv_new = _blocked_cv_ss(C, rel[b], obs[b], cv_folds)
-                cv_old = _blocked_cv_ss(np.column_stack(cols[b]), rel[b], obs[b], cv_folds)
-                gains = cv_new <= (1.0 - min_gain) * cv_old
-            if gains:
-                cols[b].append(X2[j[b]])
-                modes[b].append((float(f2.ravel()[j[b]]), float(z2.ravel()[j[b]])))
-                gam[b], resid[b], ss_now[b] = sol, r, ss
-            else:
-                active[b] = False
-        if not active.any():
-            break
-    fits, mean = [], np.full(y.shape, np.nan)
-    for b in range(B):
-        ro = rel[b, obs[b]]
-        tot = float(np.sum((ro - ro.mean()) ** 2)) if ro.size else 0.0
-        r2 = 1.0 - float(ss_now[b]) / tot if tot > 0 and cols[b] else 0.0
-        used = bool(r2 >= min_r2 and obs[b].sum() >= 8)
-        fits.append(BaseExcitationFit(np.asarray(gam[b], float), np.array([f for f, _ in modes[b]]),
-                                      np.array([z for _, z in modes[b]]), r2, used))
-        if used:
-            mean[b] = base + np.column_stack(cols[b]) @ gam[b]
-    return fits, mean
 
 
 # --------------------------------------------------------------------------- filter / smoother
@@ -1317,7 +1044,7 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
         E = E[:, :, sub[:, None], sub[None, :]]
         u = np.einsum("bkij,bkji->bk", Qinv[:, step], E) / sub.size
         valid = ok[:, step] & np.isfinite(u)
-        w_new = _windowed_mean(np.maximum(u, 0.0), valid, half_window)
+        w_new = windowed_mean(np.maximum(u, 0.0), valid, half_window)
         w_new = np.concatenate([w_new[:, :1], w_new], axis=1)  # step 0 has no transition: its neighbour's
         fill_v = np.nanmedian(w_new, axis=1, keepdims=True)
         w_new = np.where(np.isfinite(w_new), w_new, fill_v)
@@ -1326,7 +1053,7 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
     return w
 
 
-def _windowed_mean(x: np.ndarray, valid: np.ndarray, half_window: int) -> np.ndarray:
+def windowed_mean(x: np.ndarray, valid: np.ndarray, half_window: int) -> np.ndarray:
     """(B, K) mean of ``x`` over the ``valid`` steps within +-``half_window`` (triangular kernel);
     NaN where there are none."""
     from scipy.ndimage import convolve1d
@@ -1409,113 +1136,86 @@ def fit_ml(model: StateSpaceModel, t_s: np.ndarray, y_mm: np.ndarray, free: Sequ
     return model.with_params(**{k: v[0] for k, v in p.items()}), float(ll[0])
 
 
-def em_observation_noise(model: StateSpaceModel, t_s: np.ndarray, y_mm: np.ndarray, n_iter: int = 100,
-                         tol: float = 1e-9) -> tuple[StateSpaceModel, np.ndarray]:
-    """EM for the observation noise variances ``r_v`` with the process model held fixed.
+def em_view_noise(models: list[StateSpaceModel], stamps: list[np.ndarray], y: list[np.ndarray],
+                  r0: np.ndarray, em_iterations: int, min_r_mm2: np.ndarray,
+                  q_weights: list[np.ndarray | None] | None = None):
+    """EM for the per-view noise variances, then the final KF + RTS pass, of series sharing a model structure.
 
-    E-step: RTS smoother. M-step (closed form, per view ``v`` over its observed samples
-    ``K_v``): ``r_v = mean_{k in K_v} [(y_kv - h m_k^s)^2 + h P_k^s h^T]``.
-    Each iteration cannot decrease the log-likelihood.
+    The process model is held fixed. E-step: the RTS smoother; M-step (closed form, per
+    series and view ``v`` over its observed samples ``K_v``): ``r_v = mean_{k in K_v}
+    [(y_kv - h m_k^s)^2 + h P_k^s h^T]``, floored at ``min_r_mm2`` (a view with fewer than
+    5 samples keeps its ``r``). Each iteration cannot decrease the log-likelihood. Each series
+    has its own clock (the smooth step's union of grid instants and single-view stamps).
 
     Parameters
     ----------
-    model : StateSpaceModel
-    t_s : (N,)
-        Time stamps (s).
-    y_mm : (N,) or (N, V)
-        Observations (mm); NaN = missing.
-    n_iter : int
-        Maximum number of EM iterations.
-    tol : float
-        Stop when the log-likelihood gain per observed sample is below this (nats).
+    models : list of B StateSpaceModel
+        One kind / number of modes / offset; process parameters fixed.
+    stamps : list of B (S_b,) arrays
+        Each series' clock (s), increasing.
+    y : list of B (S_b, V) arrays
+        Observations (mm), NaN = missing.
+    r0 : (B, V)
+        Starting noise variances (mm^2).
+    em_iterations : int
+        EM iterations for ``r`` (0: keep ``r0``).
+    min_r_mm2 : (B, V)
+        Floor of every ``r_v`` (mm^2).
+    q_weights : list of B (S_b,) arrays or None, optional
+        The process noise's time profile at each stamp (``SmoothResult.q_weight``).
 
     Returns
     -------
-    model : StateSpaceModel
-        With the EM estimate of ``r_mm2``.
-    loglik : (n_done,)
-        Log-likelihood before each M-step (nats), non-decreasing.
+    mean, std : list of B (S_b,) arrays
+        RTS smoothed displacement and its standard deviation (mm).
+    r : (B, V)
+        Noise variances used in the final pass (mm^2).
+    loglik : (B, em_iterations + 1)
+        Log-likelihood of each series at every pass (nats): non-decreasing under EM.
     """
-    y = _as_views(y_mm, len(t_s))
-    obs = ~np.isnan(y)
-    n_obs = max(int(obs.sum()), 1)
-    h = model.h_row()
-    hist = []
-    for _ in range(n_iter):
-        res = filter_smooth(model, t_s, y)
-        hist.append(float(res.loglik[0]))
-        if len(hist) > 1 and hist[-1] - hist[-2] < tol * n_obs:
+    B = len(models)
+    V = y[0].shape[1]
+    S = max(s.size for s in stamps)
+    n = models[0].n_state
+    h = models[0].h_row()
+    A = np.broadcast_to(np.eye(n), (B, S, n, n)).copy()  # padding steps: identity, no noise
+    Q = np.zeros((B, S, n, n))
+    Y = np.full((B, S, V), np.nan)
+    qm = _q_mask(models[0].kind, models[0].n_modes, models[0].offset)
+    for b, (mdl, t, yb) in enumerate(zip(models, stamps, y)):
+        if t.size > 1:
+            Ab, Qb = discretize(mdl, np.diff(t))
+            if q_weights is not None and q_weights[b] is not None:
+                Qb = _forcing_scaled(Qb, q_weights[b][1:], qm)
+            A[b, 1:t.size], Q[b, 1:t.size] = Ab, Qb
+        Y[b, :t.size] = yb
+    p = {k: np.stack([m.params[k] for m in models]) for k in models[0].params}
+    # the library's priors (docs/smoothing.md, "Priors at the first stamp")
+    center, scale = _data_scale(Y)
+    m0, P0 = _prior_batch(models[0].kind, models[0].offset, p, center, scale)
+    H = np.broadcast_to(h, (V, n))
+    idx = np.arange(S)
+    obs = np.isfinite(Y)
+    cnt = obs.sum(axis=1)  # (B, V)
+    floor = np.asarray(min_r_mm2, float)
+    r = np.maximum(np.asarray(r0, float), floor)
+    lls = []
+    for it in range(em_iterations + 1):
+        kf = kalman_filter(Y, A, Q, H, r, m0, P0, idx=idx, store=True)
+        rts_smoother(kf, A, idx=idx)
+        lls.append(kf.loglik)
+        if it == em_iterations:
             break
-        d = res.m_smooth[0] @ h
-        var = np.einsum("i,nij,j->n", h, res.P_smooth[0], h)
-        resid2 = (y - d[:, None]) ** 2 + var[:, None]
-        r = np.array([resid2[obs[:, v], v].mean() if obs[:, v].any() else model.params["r_mm2"][v]
-                      for v in range(y.shape[1])])
-        model = model.with_params(r_mm2=r)
-    return model, np.array(hist)
-
-
-# --------------------------------------------------------------------------- model selection
-
-
-def heldout_mask(observed: np.ndarray, fraction: float = 0.1, max_run: int = 8,
-                 seed: int = 0) -> np.ndarray:
-    """Pick runs of observed samples to hold out for model selection.
-
-    Runs of 1..``max_run`` consecutive steps (like real detection gaps) are drawn at
-    random starts until ``fraction`` of the observed steps are held out.
-
-    Parameters
-    ----------
-    observed : (N,) bool
-        Steps with at least one observation.
-    fraction : float
-        Target fraction of observed steps to hold out.
-    max_run : int
-        Longest held-out run (samples).
-    seed : int
-        Seed for ``numpy.random.default_rng``.
-
-    Returns
-    -------
-    (N,) bool
-        True = held out (a subset of ``observed``).
-    """
-    observed = np.asarray(observed, bool)
-    rng = np.random.default_rng(seed)
-    N = observed.size
-    target = int(round(fraction * observed.sum()))
-    held = np.zeros(N, bool)
-    for _ in range(100 * N):
-        if held.sum() >= target:
-            break
-        start = int(rng.integers(1, max(N - 1, 2)))
-        run = int(rng.integers(1, max_run + 1))
-        held[start:min(start + run, N - 1)] = True
-        held &= observed
-    return held
-
-
-def heldout_score(model: StateSpaceModel, t_s: np.ndarray, y_mm: np.ndarray, held: np.ndarray) -> float:
-    """Predictive log-density of the held-out samples given the rest (nats per sample).
-
-    ``log p(y_held | y_train) = log p(y_all) - log p(y_train)`` under ``model`` (whose
-    parameters should have been fitted on ``y_train`` only).
-
-    Parameters
-    ----------
-    model : StateSpaceModel
-    t_s : (N,)
-    y_mm : (N,) or (N, V)
-        All observations (mm); NaN = missing.
-    held : (N,) bool
-        Held-out steps.
-    """
-    y = _as_views(y_mm, len(t_s))
-    y_train = y.copy()
-    y_train[held] = np.nan
-    n_held = max(int(np.sum(~np.isnan(y[held]))), 1)
-    return (log_likelihood(model, t_s, y) - log_likelihood(model, t_s, y_train)) / n_held
+        hm = kf.m_smooth @ h  # (B, S)
+        hph = np.einsum("i,bsij,j->bs", h, kf.P_smooth, h)
+        e2 = np.where(obs, (np.nan_to_num(Y) - hm[:, :, None]) ** 2 + hph[:, :, None], 0.0)
+        r_new = e2.sum(axis=1) / np.maximum(cnt, 1)
+        r = np.where(cnt >= _MIN_EM_OBS, np.maximum(r_new, floor), r)
+    hm = kf.m_smooth @ h
+    sd = np.sqrt(np.maximum(np.einsum("i,bsij,j->bs", h, kf.P_smooth, h), 0.0))
+    mean = [hm[b, :stamps[b].size] for b in range(B)]
+    std = [sd[b, :stamps[b].size] for b in range(B)]
+    return mean, std, r, np.array(lls).T
 
 
 def find_modal_frequencies(t_s: np.ndarray, y_mm: np.ndarray, n_modes: int = 1, f_min_hz: float = 0.5,
@@ -1600,9 +1300,6 @@ class SmoothResult:
         Fitted model parameters (:meth:`StateSpaceModel.to_dict`).
     loglik : float
         Log-likelihood of the observed samples at the fit (nats).
-    heldout : dict of str -> float
-        Held-out predictive log-density per candidate model (nats/sample), when the
-        model was chosen automatically.
     gap_std_scale : float
         Factor for ``std_mm`` on filled (unobserved) steps, calibrated on held-out
         gap-like runs by :func:`shakecam.fill.select_and_fit` (1.0: not calibrated).
@@ -1612,8 +1309,6 @@ class SmoothResult:
         model was fitted around; included in ``mean_mm`` and ``filtered_mean_mm``.
     q_weight : (N,) or None
         The process noise's time profile (step ``k`` has ``w_k Q_k``), None if stationary.
-    r_weight : (N,) or None
-        The measurement noise's time profile (step ``k`` has ``rho_k r``), None if constant.
     model : StateSpaceModel
         The fitted model.
     state_mean : (N, n)
@@ -1631,11 +1326,9 @@ class SmoothResult:
     loglik: float
     model: StateSpaceModel
     state_mean: np.ndarray
-    heldout: dict = field(default_factory=dict)
     gap_std_scale: float = 1.0
     mean_model_mm: np.ndarray | None = None
     q_weight: np.ndarray | None = None
-    r_weight: np.ndarray | None = None
 
 
 def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float | Sequence[float],
@@ -1652,21 +1345,16 @@ def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float 
 
 
 def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None, damping, offset: bool,
-              fit_modal: bool, maxiter: int, start: list | None = None, r_floor_mm2: np.ndarray | None = None,
+              fit_modal: bool, maxiter: int, r_floor_mm2: np.ndarray | None = None,
               r_ceiling_mm2: np.ndarray | None = None, q_window: int | None = None, q_iterations: int = 10):
-    """Fit one model kind to a batch y (B, N, V); freqs (B, M) or None; ``start``: (B,) models
-    to warm-start from (no data-driven initial guess). With ``q_window`` (steps) the process
+    """Fit one model kind to a batch y (B, N, V); freqs (B, M) or None. With ``q_window`` (steps) the process
     noise also gets a time profile (:func:`_process_noise_weight`): ML with w = 1, EM for w,
-    ML again given w, EM again. Returns (B,) models, (B,) loglik, ((B, N) w, (B, N) rho),
-    each None when not estimated (rho, a measurement noise's time profile, never is: it lost,
-    docs/smoothing.md)."""
+    ML again given w, EM again. Returns (B,) models, (B,) loglik, (B, N) w (None when stationary)."""
     B, N, V = y.shape
     tmpl = _template(kind, V, freqs[0] if freqs is not None else None, damping, offset)
     p = _batch_params(tmpl, B)
     if kind == "oscillators":
         p["f_hz"] = np.array(freqs, float)
-    if start is not None:
-        p = {name: np.array([m.params[name] for m in start]) for name in p}
     free = list(_DEFAULT_FREE[kind])
     if kind == "oscillators":
         if offset:
@@ -1675,8 +1363,8 @@ def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None,
             free += ["f_hz", "zeta"]
     if kind == "paper_cv":  # the paper's fixed settings: nothing estimated
         ll = _run_batch(kind, False, p, t, y, store=False).loglik
-        return [tmpl] * B, ll, (None, None)
-    pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=start is None, maxiter=maxiter,
+        return [tmpl] * B, ll, None
+    pf, ll = _fit_batch(kind, tmpl.offset, p, t, y, free, init=True, maxiter=maxiter,
                         r_floor_mm2=r_floor_mm2, r_ceiling_mm2=r_ceiling_mm2)
     w = None
     if q_window:
@@ -1687,17 +1375,22 @@ def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None,
         w = _process_noise_weight(kind, tmpl.offset, pf, t, y, q_window, q_iterations, q_weight=wq)
         ll = _run_batch(kind, tmpl.offset, pf, t, y, store=False, q_weight=w).loglik
     models = [tmpl.with_params(**{k: v[b] for k, v in pf.items()}) for b in range(B)]
-    return models, ll, (w, None)
+    return models, ll, w
 
 
-def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
+def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str,
                   modal_frequencies_hz: Sequence[float] | None = None, damping_ratios: float | Sequence[float] = 0.02,
-                  n_modes: int = 1, offset: bool = False, fit_modal: bool | None = None,
-                  candidates: Sequence[str] = ("wna", "wnj", "oscillators"), heldout_fraction: float = 0.1,
-                  seed: int = 0, maxiter: int = 40, r_floor_mm2: Sequence[float] | np.ndarray | None = None,
+                  n_modes: int = 1, offset: bool = False, fit_modal: bool | None = None, maxiter: int = 40,
+                  r_floor_mm2: Sequence[float] | np.ndarray | None = None,
                   r_ceiling_mm2: Sequence[float] | np.ndarray | None = None,
                   q_window_steps: int | None = None, q_iterations: int = 10) -> list[SmoothResult]:
-    """Fit, select and smooth many series on one clock in a single batched pass.
+    """Fit and smooth many series of one model kind on one clock in a single batched pass.
+
+    The kind is given: the model selection (held-out predictive density on runs like the
+    record's gaps, and the calibration of the filled samples' std) is
+    :func:`shakecam.fill.select_and_fit`. (A selection here, by the joint density of runs of
+    1-8 samples held out anywhere, preferred a polynomial model whose fill across gaps near
+    resonance was 10 mm off over the oscillator's 0.1 mm: docs/smoothing.md, "Model selection".)
 
     Parameters
     ----------
@@ -1706,8 +1399,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
     y_mm : (B, N) or (B, N, V)
         Displacements of ``B`` series (tags x axes), ``V`` views each (mm); NaN = missing.
     model : str
-        ``"auto"`` (held-out selection among ``candidates``), ``"paper_cv"`` (fixed
-        paper settings), ``"wna"``, ``"wnj"`` or ``"oscillators"`` (noise fitted by ML).
+        ``"paper_cv"`` (fixed paper settings), ``"wna"``, ``"wnj"`` or ``"oscillators"``
+        (noise fitted by ML).
     modal_frequencies_hz : (M,), optional
         Modal frequencies for the oscillator bank (e.g. from system identification).
         If None, each series' Lomb-Scargle periodogram gives ``n_modes`` peaks.
@@ -1721,12 +1414,6 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
         Oscillators: also estimate frequencies and damping by ML (starting from the
         given / found values). Default: only when the frequencies are found from the
         data (it roughly quadruples the fitting time).
-    candidates : sequence of str
-        Kinds compared when ``model="auto"``.
-    heldout_fraction : float
-        Fraction of observed steps held out (in runs of 1-8 samples) for selection.
-    seed : int
-        Seed of the held-out mask.
     maxiter : int
         Newton iteration limit per fit.
     r_floor_mm2 : (B,) or (B, V), optional
@@ -1762,14 +1449,12 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
     observed = ~np.all(np.isnan(y), axis=2)  # (B, N)
     if np.any(observed.sum(axis=1) < 8):
         raise ValueError("y_mm: every series needs at least 8 observed samples")
-    kinds = list(candidates) if model == "auto" else [model]
-    for k in kinds:
-        if k not in MODEL_KINDS:
-            raise ValueError(f"model {k!r}: expected 'auto' or one of {MODEL_KINDS}")
+    if model not in MODEL_KINDS:
+        raise ValueError(f"model {model!r}: expected one of {MODEL_KINDS}")
     freqs = None
     if fit_modal is None:
         fit_modal = modal_frequencies_hz is None
-    if "oscillators" in kinds:
+    if model == "oscillators":
         if modal_frequencies_hz is not None:
             f = np.atleast_1d(np.asarray(modal_frequencies_hz, float))
             freqs = np.broadcast_to(f, (B, f.size)).copy()
@@ -1779,57 +1464,23 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto",
             freqs = np.array([f[:M] for f in found])
             log.info("oscillator frequencies from Lomb-Scargle: %s Hz", np.round(freqs, 3).tolist())
 
-    scores = {k: np.full(B, -np.inf) for k in kinds}
-    train_fit: dict[str, list] = {}
-    if len(kinds) > 1:
-        held = np.array([heldout_mask(observed[b], heldout_fraction, seed=seed + b) for b in range(B)])
-        y_train = y.copy()
-        y_train[held] = np.nan
-        n_held = np.maximum(np.sum(~np.isnan(y) & held[:, :, None], axis=(1, 2)), 1)
-        for k in kinds:
-            models, ll_train, (w_train, rw_train) = _fit_kind(
-                k, t, y_train, freqs, damping_ratios, offset, fit_modal, maxiter, r_floor_mm2=floor,
-                r_ceiling_mm2=ceiling, q_window=q_window_steps, q_iterations=q_iterations)
-            train_fit[k] = models
-            p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
-            ll_all = _run_batch(k, models[0].offset, p, t, y, store=False, q_weight=w_train,
-                                r_weight=rw_train).loglik
-            scores[k] = (ll_all - ll_train) / n_held
-            log.info("held-out log-density %s: %s nats/sample", k, np.round(scores[k], 3).tolist())
-        best = np.array([max(kinds, key=lambda k: scores[k][b]) for b in range(B)])
-    else:
-        best = np.array([kinds[0]] * B)
-
-    results: list[SmoothResult | None] = [None] * B
-    for k in kinds:
-        sel = np.flatnonzero(best == k)
-        if sel.size == 0:
-            continue
-        fk = freqs[sel] if freqs is not None else None
-        start = [train_fit[k][b] for b in sel] if k in train_fit else None
-        models, ll, (w, rw) = _fit_kind(k, t, y[sel], fk, damping_ratios, offset, fit_modal, maxiter,
-                                        start=start, r_floor_mm2=None if floor is None else floor[sel],
-                                        r_ceiling_mm2=None if ceiling is None else ceiling[sel],
-                                        q_window=q_window_steps, q_iterations=q_iterations)
-        p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
-        res = _run_batch(k, models[0].offset, p, t, y[sel], q_weight=w, r_weight=rw)
-        h = models[0].h_row()
-        mean = res.m_smooth @ h
-        std = np.sqrt(np.maximum(np.einsum("i,bnij,j->bn", h, res.P_smooth, h), 0.0))
-        fmean = res.m_filt @ h
-        fstd = np.sqrt(np.maximum(np.einsum("i,bnij,j->bn", h, res.P_filt, h), 0.0))
-        for j, b in enumerate(sel):
-            results[b] = SmoothResult(
-                t_s=t, mean_mm=mean[j], std_mm=std[j], filtered_mean_mm=fmean[j], filtered_std_mm=fstd[j],
-                observed=observed[b], model_name=models[j].name, params=models[j].to_dict(),
-                loglik=float(ll[j]), model=models[j], state_mean=res.m_smooth[j],
-                heldout={kk: float(scores[kk][b]) for kk in kinds if len(kinds) > 1},
-                q_weight=None if w is None else w[j], r_weight=None if rw is None else rw[j])
-    return results
+    models, ll, w = _fit_kind(model, t, y, freqs, damping_ratios, offset, fit_modal, maxiter, r_floor_mm2=floor,
+                              r_ceiling_mm2=ceiling, q_window=q_window_steps, q_iterations=q_iterations)
+    p = {name: np.array([m.params[name] for m in models]) for name in models[0].params}
+    res = _run_batch(model, models[0].offset, p, t, y, q_weight=w)
+    h = models[0].h_row()
+    mean = res.m_smooth @ h
+    std = np.sqrt(np.maximum(np.einsum("i,bnij,j->bn", h, res.P_smooth, h), 0.0))
+    fmean = res.m_filt @ h
+    fstd = np.sqrt(np.maximum(np.einsum("i,bnij,j->bn", h, res.P_filt, h), 0.0))
+    return [SmoothResult(t_s=t, mean_mm=mean[b], std_mm=std[b], filtered_mean_mm=fmean[b], filtered_std_mm=fstd[b],
+                         observed=observed[b], model_name=models[b].name, params=models[b].to_dict(),
+                         loglik=float(ll[b]), model=models[b], state_mean=res.m_smooth[b],
+                         q_weight=None if w is None else w[b]) for b in range(B)]
 
 
-def smooth_track(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto", **kwargs) -> SmoothResult:
-    """Fit, select and smooth one tag/axis (single or multi-view).
+def smooth_track(t_s: np.ndarray, y_mm: np.ndarray, model: str, **kwargs) -> SmoothResult:
+    """Fit and smooth one tag/axis (single or multi-view) with one model kind.
 
     Parameters
     ----------
@@ -1838,10 +1489,10 @@ def smooth_track(t_s: np.ndarray, y_mm: np.ndarray, model: str = "auto", **kwarg
     y_mm : (N,) or (N, V)
         Displacement observations (mm), one column per view; NaN = missing.
     model : str
-        ``"auto"``, ``"paper_cv"``, ``"wna"``, ``"wnj"`` or ``"oscillators"``.
+        ``"paper_cv"``, ``"wna"``, ``"wnj"`` or ``"oscillators"``.
     **kwargs
         As :func:`smooth_tracks` (``modal_frequencies_hz``, ``n_modes``, ``offset``,
-        ``fit_modal``, ``candidates``, ...).
+        ``fit_modal``, ...).
 
     Returns
     -------
@@ -1873,7 +1524,7 @@ def masked_experiment(t_s: np.ndarray, truth_mm: np.ndarray, mask: np.ndarray,
     mask : (N,) bool
         True = masked (treated as a missed detection).
     models : sequence of str or mapping name -> kwargs
-        Model kinds for :func:`smooth_track` (``"auto"`` allowed); a mapping gives
+        Model kinds for :func:`smooth_track`; a mapping gives
         keyword arguments per entry (key = label; ``model`` in the kwargs overrides the
         kind, which otherwise is the label).
     noise_std_mm : float
