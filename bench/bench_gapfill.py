@@ -23,7 +23,7 @@ mild/medium/severe blur windows, before the roof peaks at ~16.6 s) samples are m
 
 For each mask, every model is fitted on the unmasked noisy samples only (no truth) and
 its KF (causal) and RTS (smoothed) estimates are scored against the truth on the masked
-samples (:func:`shakecam.smooth.masked_experiment`). Models: linear interpolation
+samples (:func:`shakecam.fill.masked_experiment`). Models: linear interpolation
 (baseline), the paper's constant-velocity settings, WNA / WNJ with ML noise, the
 oscillator bank with Lomb-Scargle frequencies refined by ML and with f1 given (as
 system identification would), and the smooth step's own selection
@@ -52,7 +52,7 @@ sys.path.insert(0, str(REPO))
 
 from shakecam import smooth  # noqa: E402
 from shakecam.fill import (PAPER_MASK_FRACTIONS, PAPER_VIRTUAL_GAP_RMSE_MM, base_excitation_mean,  # noqa: E402
-                           peak_mask, rest_noise_mm2, select_and_fit)
+                           masked_experiment, peak_mask, rest_noise_mm2, select_and_fit)
 from shakecam.params import SmoothParams, merge_params, section_params  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
@@ -116,7 +116,7 @@ def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask:
     held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed; with
     ``base_obs``, the table's measured motion as the input: each kind also on the residual about
     the base-excitation mean, :func:`shakecam.fill.base_excitation_mean`), scored like
-    :func:`shakecam.smooth.masked_experiment` rows. ``sp``: the smooth parameters (default: the defaults)."""
+    :func:`shakecam.fill.masked_experiment` rows. ``sp``: the smooth parameters (default: the defaults)."""
     sp = SmoothParams() if sp is None else sp
     floor = rest_noise_mm2(y_obs[t_s < 1.0])  # the first second is at rest, like the smooth step's
     mean, f_res = None, None
@@ -166,7 +166,7 @@ def run(noise_mm: float, seed: int) -> pd.DataFrame:
                                               "fit_modal": False},
         }
         t0 = time.perf_counter()
-        tab = smooth.masked_experiment(t, d, mask, models=models, noise_std_mm=noise_mm, seed=seed)
+        tab = masked_experiment(t, d, mask, models=models, noise_std_mm=noise_mm, seed=seed)
         tab = pd.concat([tab, pd.DataFrame([pipeline_row(t, d, y_obs, mask, f_ls),
                                             pipeline_row(t, d, y_obs, mask, f_ls, base_obs)])], ignore_index=True)
         log.info("%s: %d masked samples, %.1f s", label, int(mask.sum()), time.perf_counter() - t0)

@@ -61,6 +61,7 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -75,7 +76,7 @@ from .params import SmoothParams
 log = logging.getLogger(__name__)
 
 __all__ = ["FUSED_VIEW", "AXES", "fuse_and_fill", "fill_metrics", "resolve_views",
-           "gap_matched_heldout", "select_and_fit"]
+           "gap_matched_heldout", "select_and_fit", "masked_experiment", "virtual_gap_check", "virtual_gap_metrics"]
 
 FUSED_VIEW = "fused"
 AXES = ("x", "y", "z")
@@ -85,8 +86,8 @@ _MIN_OBS = 8  # smooth_tracks needs at least this many observed samples per seri
 # to change: shakecam.params.SmoothParams). Figures: docs/smoothing.md.
 
 # ---- held-out model selection (select_and_fit)
-#: share of each series' observed samples held out: a score over tens of samples on a 4 s record,
-#: and a training fit that is still the record's
+#: share of each series' observed samples held out (9-12 samples of a 4 s record at 30 fps, 50-77
+#: on the demo): a score over several runs, and a training fit that is still the record's
 HELDOUT_FRACTION = 0.1
 #: held-out runs start near the real gaps, the preference decaying over this many periods of the
 #: lowest oscillator frequency (decaying over 0.5 s instead, the bench's medium mask picked WNJ
@@ -96,8 +97,8 @@ HELDOUT_NEAR_GAPS_PERIODS = 1.0
 HELDOUT_NEAR_GAPS_S = 0.5
 #: seed of the held-out draws (series ``b`` draws with ``SEED + b``): reruns give identical bytes
 SEED = 0
-#: Newton iterations of each ML fit (the fits converge well within it; one that does not keeps its
-#: best point, logged at debug level)
+#: Newton iterations of each ML fit (one that has not converged by then keeps its best point;
+#: logged at debug level)
 ML_MAXITER = 40
 
 # ---- the process noise's time profile (docs/smoothing.md, "A forcing that varies in time").
@@ -105,7 +106,7 @@ ML_MAXITER = 40
 # the measurement noise's growth at resonance for forcing (the demo's tag 1 y: 0.030 -> 0.106 mm),
 # and stationary the `+base` variants lost the selection (-9 to -28 nats/sample held out)
 #: the level is constant over +-this many periods of the lowest oscillator frequency (15 frames
-#: without one): 0.5 and 2 moved the demo's selection or calibration either way, never better
+#: without one): 0.5 and 2 moved the demo's selection or calibration either way (session 11)
 PROCESS_NOISE_WINDOW_PERIODS = 1.0
 #: EM iterations of the profile, before and after the ML refit given it
 PROCESS_NOISE_ITERATIONS = 10
@@ -115,13 +116,13 @@ PROCESS_NOISE_ITERATIONS = 10
 #: selection's ML noise; the log-likelihood is in summary.json, em_loglik)
 EM_ITERATIONS = 5
 #: floor of every noise variance, mm^2 (0.01 mm): ML otherwise drives r to its 1e-8 bound on a
-#: smooth record, and the bands then ignore the measurement noise
+#: chirp, and the bands then ignore the measurement noise
 MIN_R_MM2 = 1.0e-4
 
 # ---- calibration of the filled samples' std (gap_std_scale; docs/smoothing.md, "Calibrated std")
 #: the factor's range: held out among observed neighbours, runs are easier to fill than gaps in a
 #: dense mask, so they may widen the model's band, never narrow it (floor 0.05 until session 7:
-#: under-covered); 20 is far above every factor measured (at most 3.2 on the bench)
+#: under-covered); 20 is far above every factor measured (about 3 at most, on the bench)
 GAP_STD_SCALE_RANGE = (1.0, 20.0)
 #: calibration runs mirror the gaps' phase in the oscillation within this tolerance (local RMS
 #: units): runs at other phases than the gaps are easier or harder to fill and bias the factor
@@ -136,8 +137,8 @@ CALIBRATION_MAX_REPLICATES = 8
 CALIBRATION_FORCING_RATIO = 2.0
 
 # ---- the base-excitation mean (base_excitation_mean; docs/smoothing.md, "The shake table as the input")
-#: at most this many modes in the forced response (each one after the first must also pass a
-#: blocked cross-validation, so more are tried than a record usually keeps)
+#: at most this many modes in the forced response (a mode after the first is kept only where it
+#: also predicts unseen blocks of the record: dynamics.fit_base_excitation)
 BASE_INPUT_MODES = 3
 #: the mean is used only where the forced response explains at least this share of the motion
 #: relative to the base (below it the series is left to the plain models)
@@ -629,7 +630,6 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     held = np.zeros_like(obs)
     if len(cands) > 1:
         held = np.array([gap_matched_heldout(obs[b], frac, seed + b, near) for b in range(B)])
-        n_held = held.sum(axis=1)
         for v, k in cands:
             yv = variants[v][0]
             if v and r_fixed is None:
@@ -639,14 +639,7 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
             lo_r, hi_r = r_bounds(v)
             fits = smooth.smooth_tracks(t_s, np.where(held, np.nan, yv), model=k, r_floor_mm2=lo_r,
                                         r_ceiling_mm2=hi_r, **kw(v))
-            sc = np.zeros(B)
-            for b, f in enumerate(fits):
-                if n_held[b] == 0:
-                    sc[b] = 0.0 if (v, k) == cands[0] else -np.inf  # nothing held out: the first kind
-                    continue
-                var = f.std_mm[held[b]] ** 2 + _noise_mm2(f)[held[b]]
-                e = yv[b, held[b]] - f.mean_mm[held[b]]
-                sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
+            sc = _marginal_scores(fits, yv, held, first=(v, k) == cands[0])
             if v:
                 sc[~np.any(mean_mm != 0, axis=1)] = -np.inf  # no mean model for the series: nothing to try
             scores[(v, k)] = sc
@@ -666,15 +659,7 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
         best = [cands[0]] * B
     # Calibration of the filled samples' std: on runs that mirror the gaps (length, phase), with
     # the chosen kind fitted without them.
-    def draw(i: int) -> np.ndarray:
-        return np.array([gap_matched_heldout(obs[b], frac, seed + b + 7919 * i, near, y_mm=y_mm[b],
-                                             phase_tolerance=CALIBRATION_PHASE_TOLERANCE, half_window=half)
-                         for b in range(B)])
-    held_c = [draw(0)]
-    # a short record holds out few samples per set (the 4 s lab campaigns: 9-11 in 2-5 runs), and
-    # with fewer than 3 runs left by the guards the model's own band stayed (2x too narrow on
-    # an independent simulator's 4 s campaign): more sets until the 95.45 % conformal rank exists
-    held_c += [draw(i) for i in range(1, _calibration_sets(list(held_c[0])))]
+    held_c = _calibration_runs(y_mm, frac, seed, near, half)
     results: list = [None] * B
     for c in cands:
         v, k = c
@@ -699,6 +684,37 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     log.info("smooth: std scale on filled steps (held-out calibration) %s",
              np.round([r.gap_std_scale for r in results], 3).tolist())
     return results, [{k + v: float(scores[(v, k)][b]) for v, k in cands} if scores else {} for b in range(B)]
+
+
+def _marginal_scores(fits: list, y_mm: np.ndarray, held: np.ndarray, first: bool) -> np.ndarray:
+    """(B,) mean marginal predictive log-density of each series' held-out samples (nats/sample),
+    ``log N(y; m^s, s^2 + r)`` under its fit without them; a series with nothing held out scores 0
+    for the ``first`` candidate and -inf for the others (the first kind wins)."""
+    sc = np.zeros(len(fits))
+    for b, f in enumerate(fits):
+        if not held[b].any():
+            sc[b] = 0.0 if first else -np.inf
+            continue
+        var = f.std_mm[held[b]] ** 2 + _noise_mm2(f)[held[b]]
+        e = y_mm[b, held[b]] - f.mean_mm[held[b]]
+        sc[b] = float(np.mean(-0.5 * (np.log(2 * np.pi * var) + e * e / var)))
+    return sc
+
+
+def _calibration_runs(y_mm: np.ndarray, fraction: float, seed: int, near: float, half: int) -> list[np.ndarray]:
+    """The calibration's held-out sets, each (B, N): runs that mirror the gaps' lengths and phase
+    (:func:`gap_matched_heldout` with CALIBRATION_PHASE_TOLERANCE). A short record holds out few
+    samples per set (the 4 s lab campaigns: 9-11 in 2-5 runs), and with fewer than 3 runs left by
+    the guards the model's own band stayed (2x too narrow on an independent simulator's 4 s
+    campaign): more sets until the 95.45 % conformal rank exists (:func:`_calibration_sets`)."""
+    obs = np.isfinite(y_mm)
+
+    def draw(i: int) -> np.ndarray:
+        return np.array([gap_matched_heldout(obs[b], fraction, seed + b + 7919 * i, near, y_mm=y_mm[b],
+                                             phase_tolerance=CALIBRATION_PHASE_TOLERANCE, half_window=half)
+                         for b in range(y_mm.shape[0])])
+    sets = [draw(0)]
+    return sets + [draw(i) for i in range(1, _calibration_sets(list(sets[0])))]
 
 
 def _calibration_sets(held: list[np.ndarray]) -> int:
@@ -1058,6 +1074,154 @@ def level_accuracy(t_s: list[np.ndarray], d_mm: list[np.ndarray], measured: list
     return out if any_ok else None
 
 
+def _base_excitation_means(campaign: Campaign, data: dict, series: list[tuple], fit_cols: list[np.ndarray],
+                           t_nom: np.ndarray, freqs, kinds: list[str], sp: SmoothParams) -> tuple[dict, dict, object]:
+    """The base-excitation mean of every moving series on the nominal clock (the shake table's
+    measured motion as the input, :func:`base_excitation_mean`), per axis: (mean per series, 0 where
+    not used; its BaseExcitationFit per moving series; the residuals' oscillator frequencies, None
+    when not needed)."""
+    n_frames = t_nom.size
+    tags = sorted(data)
+    mean_grid = {s: np.zeros(n_frames) for s in series}
+    base_fits: dict[tuple, object] = {}
+    base_ids = [t for t in tags if campaign.tracked_tags[t].level == 0 and data[t].grid_t.size == n_frames]
+    moving = [i for i, (tid, _) in enumerate(series) if campaign.tracked_tags[tid].level != 0]
+    if sp.base_input and base_ids and moving:
+        f0 = _lowest_frequency(freqs)
+        if f0 is None:  # no oscillator frequencies yet: the periodogram of the most moving series
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                ib = moving[int(np.nanargmax([np.nanstd(fit_cols[i]) for i in moving]))]
+            f0 = float(np.atleast_1d(smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=1))[0])
+        for i in moving:
+            tid, a = series[i]
+            # the base at this tag's own instants (a rolling shutter exposes rows at different times)
+            base = _base_at(data, base_ids, a, data[tid].grid_t)
+            m, fits = base_excitation_mean(t_nom, fit_cols[i][None], base, f0)
+            base_fits[series[i]] = fits[0]
+            if fits[0] is not None and fits[0].used:
+                mean_grid[series[i]] = m[0]
+        n_used = sum(1 for f in base_fits.values() if f is not None and f.used)
+        log.info("smooth: base-excitation mean (base tags %s) fitted on %d of %d series", base_ids, n_used,
+                 len(moving))
+    any_mean = any(np.any(m != 0) for m in mean_grid.values())
+    mean_freqs = None
+    if any_mean and sp.modal_frequencies_hz is None and "oscillators" in kinds:
+        # the residuals' frequencies: the periodogram of the most moving series' residual
+        with_m = [i for i, s in enumerate(series) if np.any(mean_grid[s] != 0)]
+        with np.errstate(all="ignore"):
+            ib = with_m[int(np.nanargmax([np.nanstd(fit_cols[i] - mean_grid[series[i]]) for i in with_m]))]
+        mean_freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib] - mean_grid[series[ib]],
+                                                   n_modes=sp.n_modes)
+    return mean_grid, base_fits, mean_freqs
+
+
+def _exact_clock_pass(data: dict, series: list[tuple], results: list, mean_grid: dict, rest_r: dict,
+                      V: int) -> tuple[list, dict, dict, dict, dict]:
+    """Per-view noise (EM) and the final KF + RTS pass of every series on its tag's exact clock,
+    batched by model structure (:func:`shakecam.smooth.em_view_noise`), about the base-excitation
+    mean: (per-view models, estimate and std per series on the grid, r per view, EM log-likelihoods)."""
+    groups: dict[tuple, list[int]] = {}
+    models = []
+    for i, res in enumerate(results):
+        r1 = float(res.model.params["r_mm2"][0])
+        mv = res.model.with_params(r_mm2=np.full(V, r1))
+        models.append(mv)
+        groups.setdefault((mv.kind, mv.n_modes, mv.offset), []).append(i)
+    est_mean = {s: None for s in series}
+    est_std = {s: None for s in series}
+    r_used: dict[tuple, np.ndarray] = {}
+    em_ll: dict[tuple, list] = {}
+
+    def at_stamps(i, profile):
+        """A noise profile on the nominal clock, at series i's exact stamps."""
+        td = data[series[i][0]]
+        return None if profile is None else np.interp(td.stamps, td.grid_t, profile)
+
+    for key, members in sorted(groups.items(), key=lambda kv: kv[1][0]):
+        st = [data[series[i][0]].stamps for i in members]
+        # the residual about the base-excitation mean, on each tag's exact clock
+        ys = [data[series[i][0]].y[:, :, series[i][1]]
+              - _stamp_values(data[series[i][0]].grid_t, mean_grid[series[i]], data[series[i][0]].stamps)[:, None]
+              for i in members]
+        r0 = np.stack([models[i].params["r_mm2"] for i in members])
+        # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
+        # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
+        floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], MIN_R_MM2) for i in members])
+        qw = [at_stamps(i, results[i].q_weight) for i in members]
+        mean, std, r, ll = smooth.em_view_noise([models[i] for i in members], st, ys, r0, EM_ITERATIONS, floor,
+                                                q_weights=qw)
+        for j, i in enumerate(members):
+            s = series[i]
+            gp = data[s[0]].grid_pos
+            est_mean[s], est_std[s] = mean[j][gp] + mean_grid[s], std[j][gp]
+            r_used[s] = r[j]
+            em_ll[s] = ll[j].tolist()
+    return models, est_mean, est_std, r_used, em_ll
+
+
+def _level_accuracies(campaign: Campaign, data: dict, series: list[tuple], est_mean: dict,
+                      half: int) -> dict:
+    """:func:`level_accuracy` of every level and axis with 2+ tags: the accuracy std per series."""
+    accuracy: dict[tuple, np.ndarray] = {}
+    by_level: dict[tuple, list[tuple]] = {}
+    for s in series:
+        by_level.setdefault((campaign.tracked_tags[s[0]].level, s[1]), []).append(s)
+    for members in by_level.values():
+        acc = level_accuracy([data[s[0]].grid_t for s in members], [est_mean[s] for s in members],
+                             [data[s[0]].measured_axes[:, s[1]] for s in members], half)
+        for s, a_ in zip(members, acc or []):
+            accuracy[s] = a_
+    return accuracy
+
+
+def _fused_axis(td: _TagData, a: int, res: smooth.SmoothResult, mean: np.ndarray, std: np.ndarray,
+                accuracy: np.ndarray | None, model: smooth.StateSpaceModel, heldout: dict, em_ll: list,
+                base_fit, rest_r: np.ndarray, view_cols: list[str], single_axis: bool) -> tuple:
+    """One tag's axis on its grid: (estimate, std, summary.json record) from the exact-clock pass's
+    ``mean`` and ``std`` (mm), the fit ``res`` and the level's ``accuracy`` std (None without).
+
+    The std of filled frames is the model's times its held-out calibration; before the first or
+    after the last frame that measured an axis single views do not measure, the plane's
+    constraint (:func:`_plane_beyond_span`, in place); measured frames add the accuracy term.
+    """
+    meas = td.measured_axes[:, a]  # this axis measured at the frame (a fill where not)
+    # filled steps: the model's std times its held-out calibration (gap_std_scale)
+    std = np.where(meas, std, std * res.gap_std_scale)
+    n_plane = 0
+    if not single_axis and meas.any():
+        n_plane = _plane_beyond_span(td, a, mean, std)
+    precision = std
+    if accuracy is not None:
+        # measured frames: precision and accuracy, independent, in quadrature. Filled frames
+        # keep their calibrated band: its held-out scores are against measurements, so each
+        # already holds a measurement's own error
+        std = np.where(meas, np.sqrt(std ** 2 + accuracy ** 2), std)
+    doc = {
+        "model": res.model_name, "params": model.to_dict(),
+        "heldout_nats_per_sample": heldout,
+        "fit_loglik": res.loglik, "em_loglik": em_ll, "gap_std_scale": res.gap_std_scale,
+        # the process noise's time profile w (noise w q): its spread over the record
+        "process_noise_weight": _spread(res.q_weight),
+        "base_excitation": None if base_fit is None else {**base_fit.to_dict(),
+                                                          "selected": res.mean_model_mm is not None},
+        "r_mm2_per_view": {v: float(model.params["r_mm2"][j]) for j, v in enumerate(view_cols)},
+        "rest_r_mm2_per_view": {v: (None if np.isnan(rest_r[j]) else float(rest_r[j]))
+                                for j, v in enumerate(view_cols)},
+        "mean_std_filled_mm": float(np.mean(std[~meas])) if (~meas).any() else None,
+        "mean_std_smoothed_mm": float(np.mean(std[meas])) if meas.any() else None,
+        # frames where the tag was measured but not this axis (single views only, normal axis)
+        "n_filled_axis_only": int(np.sum(td.measured & ~meas)),
+        # ... of which before the first or after the last frame that measured it: the plane's
+        # constraint, not the model's extrapolation (_plane_beyond_span)
+        "n_plane_constraint": n_plane,
+        # the smoother's own (noise-only) std on measured frames, and the level's accuracy term
+        "mean_precision_smoothed_mm": float(np.mean(precision[meas])) if meas.any() else None,
+        "accuracy_std_mm": _spread(accuracy),
+    }
+    return mean, std, doc
+
+
 def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame, fps: float,
                   sp: SmoothParams) -> tuple[pd.DataFrame, dict]:
     """Fused, gap-filled displacement of every tracked tag at every reference frame.
@@ -1127,37 +1291,8 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         log.info("smooth: modal frequencies %s Hz (Lomb-Scargle of tag %d axis %s)", np.round(freqs, 3).tolist(),
                  series[ib][0], AXES[series[ib][1]])
     # ---- base-excitation mean (the shake table's measured motion as the input), per axis
-    mean_grid = {s: np.zeros(n_frames) for s in series}
-    base_fits: dict[tuple, object] = {}
-    base_ids = [t for t in tags if campaign.tracked_tags[t].level == 0 and data[t].grid_t.size == n_frames]
-    moving = [i for i, (tid, _) in enumerate(series) if campaign.tracked_tags[tid].level != 0]
-    if sp.base_input and base_ids and moving:
-        f0 = _lowest_frequency(freqs)
-        if f0 is None:  # no oscillator frequencies yet: the periodogram of the most moving series
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                ib = moving[int(np.nanargmax([np.nanstd(fit_cols[i]) for i in moving]))]
-            f0 = float(np.atleast_1d(smooth.find_modal_frequencies(t_nom, fit_cols[ib], n_modes=1))[0])
-        for i in moving:
-            tid, a = series[i]
-            # the base at this tag's own instants (a rolling shutter exposes rows at different times)
-            base = _base_at(data, base_ids, a, data[tid].grid_t)
-            m, fits = base_excitation_mean(t_nom, fit_cols[i][None], base, f0)
-            base_fits[series[i]] = fits[0]
-            if fits[0] is not None and fits[0].used:
-                mean_grid[series[i]] = m[0]
-        n_used = sum(1 for f in base_fits.values() if f is not None and f.used)
-        log.info("smooth: base-excitation mean (base tags %s) fitted on %d of %d series", base_ids, n_used,
-                 len(moving))
+    mean_grid, base_fits, mean_freqs = _base_excitation_means(campaign, data, series, fit_cols, t_nom, freqs, kinds, sp)
     any_mean = any(np.any(m != 0) for m in mean_grid.values())
-    mean_freqs = None
-    if any_mean and sp.modal_frequencies_hz is None and "oscillators" in kinds:
-        # the residuals' frequencies: the periodogram of the most moving series' residual
-        with_m = [i for i, s in enumerate(series) if np.any(mean_grid[s] != 0)]
-        with np.errstate(all="ignore"):
-            ib = with_m[int(np.nanargmax([np.nanstd(fit_cols[i] - mean_grid[series[i]]) for i in with_m]))]
-        mean_freqs = smooth.find_modal_frequencies(t_nom, fit_cols[ib] - mean_grid[series[ib]],
-                                                   n_modes=sp.n_modes)
     results: list[smooth.SmoothResult] = []
     heldout: list[dict] = []
     if series:
@@ -1175,56 +1310,13 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     t_fit = time.perf_counter() - t_start
 
     # ---- per-view noise (EM) and the final pass on each tag's exact clock, batched by structure
-    V = len(view_cols)
-    groups: dict[tuple, list[int]] = {}
-    models = []
-    for i, res in enumerate(results):
-        r1 = float(res.model.params["r_mm2"][0])
-        mv = res.model.with_params(r_mm2=np.full(V, r1))
-        models.append(mv)
-        groups.setdefault((mv.kind, mv.n_modes, mv.offset), []).append(i)
-    est_mean = {s: None for s in series}
-    est_std = {s: None for s in series}
-    r_used: dict[tuple, np.ndarray] = {}
-    em_ll: dict[tuple, list] = {}
-    def at_stamps(i, profile):
-        """A noise profile on the nominal clock, at series i's exact stamps."""
-        td = data[series[i][0]]
-        return None if profile is None else np.interp(td.stamps, td.grid_t, profile)
-
-    for key, members in sorted(groups.items(), key=lambda kv: kv[1][0]):
-        st = [data[series[i][0]].stamps for i in members]
-        # the residual about the base-excitation mean, on each tag's exact clock
-        ys = [data[series[i][0]].y[:, :, series[i][1]]
-              - _stamp_values(data[series[i][0]].grid_t, mean_grid[series[i]], data[series[i][0]].stamps)[:, None]
-              for i in members]
-        r0 = np.stack([models[i].params["r_mm2"] for i in members])
-        # floor: the configured minimum, raised to each view's noise at rest (ML on a deterministic
-        # forced response would otherwise drive r to ~0 and make the bands on measured frames too narrow)
-        floor = np.stack([np.fmax(rest_r[series[i][0]][:, series[i][1]], MIN_R_MM2) for i in members])
-        qw = [at_stamps(i, results[i].q_weight) for i in members]
-        mean, std, r, ll = smooth.em_view_noise([models[i] for i in members], st, ys, r0, EM_ITERATIONS, floor,
-                                                q_weights=qw)
-        for j, i in enumerate(members):
-            s = series[i]
-            gp = data[s[0]].grid_pos
-            est_mean[s], est_std[s] = mean[j][gp] + mean_grid[s], std[j][gp]
-            r_used[s] = r[j]
-            em_ll[s] = ll[j].tolist()
+    models, est_mean, est_std, r_used, em_ll = _exact_clock_pass(data, series, results, mean_grid, rest_r,
+                                                                 len(view_cols))
     t_all = time.perf_counter() - t_start
 
     # ---- accuracy of the measured motion: the spread of the tags of each level (a rigid floor)
-    accuracy: dict[tuple, np.ndarray] = {}
-    if sp.level_accuracy:
-        half = _motion_window(freqs, 1.0 / float(fps))
-        by_level: dict[tuple, list[tuple]] = {}
-        for s in series:
-            by_level.setdefault((campaign.tracked_tags[s[0]].level, s[1]), []).append(s)
-        for members in by_level.values():
-            acc = level_accuracy([data[s[0]].grid_t for s in members], [est_mean[s] for s in members],
-                                 [data[s[0]].measured_axes[:, s[1]] for s in members], half)
-            for s, a_ in zip(members, acc or []):
-                accuracy[s] = a_
+    accuracy = (_level_accuracies(campaign, data, series, est_mean, _motion_window(freqs, 1.0 / float(fps)))
+                if sp.level_accuracy else {})
 
     # ---- rows and summary
     rows = []
@@ -1241,44 +1333,10 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
             if s not in by_series:
                 axes_doc[AXES[a]] = {"model": None, "reason": "fewer than 8 observed frames"}
                 continue
-            res = by_series[s]
-            meas = td.measured_axes[:, a]  # this axis measured at the frame (a fill where not)
-            # filled steps: the model's std times its held-out calibration (gap_std_scale)
-            est_std[s] = np.where(meas, est_std[s], est_std[s] * res.gap_std_scale)
-            n_plane = 0
-            if not single_axes[a] and meas.any():
-                n_plane = _plane_beyond_span(td, a, est_mean[s], est_std[s])
-            precision = est_std[s]
-            if s in accuracy:
-                # measured frames: precision and accuracy, independent, in quadrature. Filled frames
-                # keep their calibrated band: its held-out scores are against measurements, so each
-                # already holds a measurement's own error
-                est_std[s] = np.where(meas, np.sqrt(est_std[s] ** 2 + accuracy[s] ** 2), est_std[s])
-            vals[:, a], sds[:, a] = est_mean[s], est_std[s]
-            prm = models[series.index(s)].with_params(r_mm2=r_used[s]).to_dict()
-            axes_doc[AXES[a]] = {
-                "model": res.model_name, "params": prm,
-                "heldout_nats_per_sample": heldout[series.index(s)],
-                "fit_loglik": res.loglik, "em_loglik": em_ll[s], "gap_std_scale": res.gap_std_scale,
-                # the process noise's time profile w (noise w q): its spread over the record
-                "process_noise_weight": _spread(res.q_weight),
-                "base_excitation": None if base_fits.get(s) is None else {**base_fits[s].to_dict(),
-                                                                           "selected": res.mean_model_mm is not None},
-                "r_mm2_per_view": {v: float(r_used[s][j]) for j, v in enumerate(view_cols)},
-                "rest_r_mm2_per_view": {v: (None if np.isnan(rest_r[tid][j, a]) else float(rest_r[tid][j, a]))
-                                        for j, v in enumerate(view_cols)},
-                "mean_std_filled_mm": float(np.mean(est_std[s][~meas])) if (~meas).any() else None,
-                "mean_std_smoothed_mm": float(np.mean(est_std[s][meas])) if meas.any() else None,
-                # frames where the tag was measured but not this axis (single views only, normal axis)
-                "n_filled_axis_only": int(np.sum(td.measured & ~meas)),
-                # ... of which before the first or after the last frame that measured it: the plane's
-                # constraint, not the model's extrapolation (_plane_beyond_span)
-                "n_plane_constraint": n_plane,
-                # the smoother's own (noise-only) std on measured frames, and the level's accuracy term
-                "mean_precision_smoothed_mm": (float(np.mean(precision[meas])) if meas.any()
-                                               else None),
-                "accuracy_std_mm": _spread(accuracy.get(s)),
-            }
+            vals[:, a], sds[:, a], axes_doc[AXES[a]] = _fused_axis(
+                td, a, by_series[s], est_mean[s], est_std[s], accuracy.get(s),
+                models[series.index(s)].with_params(r_mm2=r_used[s]), heldout[series.index(s)], em_ll[s],
+                base_fits.get(s), rest_r[tid][:, a], view_cols, bool(single_axes[a]))
         tag = campaign.tracked_tags[tid]
         summary_tags[str(tid)] = {
             "label": tag.label, "level": tag.level, "n_frames": int(N),
@@ -1416,6 +1474,79 @@ def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> t
     a = np.abs(d)
     thr = float(np.quantile(a[inside], 1.0 - fraction))
     return inside & (a > thr), thr
+
+
+def masked_experiment(t_s: np.ndarray, truth_mm: np.ndarray, mask: np.ndarray,
+                      models: Sequence[str] | Mapping[str, Mapping[str, Any]] = ("paper_cv", "oscillators"),
+                      noise_std_mm: float = 0.0, seed: int = 0) -> pd.DataFrame:
+    """The paper's virtual experiment (section 5.3) on a synthetic truth: mask samples, fill them
+    with given model kinds, score vs truth (the bench's per-model table; the pipeline's own
+    selection and calibration on a measured series is :func:`virtual_gap_check`).
+
+    Observations are ``truth + N(0, noise_std_mm^2)`` outside ``mask`` and NaN inside;
+    each model is fitted on the observations only (the paper's model uses its fixed
+    settings) and its KF (causal) and RTS estimates are compared with the truth on the
+    masked samples. A linear-interpolation row is the baseline.
+
+    Parameters
+    ----------
+    t_s : (N,)
+        Time stamps (s).
+    truth_mm : (N,)
+        True displacement (mm).
+    mask : (N,) bool
+        True = masked (treated as a missed detection).
+    models : sequence of str or mapping name -> kwargs
+        Model kinds for :func:`shakecam.smooth.smooth_track`; a mapping gives
+        keyword arguments per entry (key = label; ``model`` in the kwargs overrides the
+        kind, which otherwise is the label).
+    noise_std_mm : float
+        Measurement noise added to the unmasked samples (mm).
+    seed : int
+        Seed of the measurement noise.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per model: ``model`` (label), ``fitted`` (model name), ``n_masked``,
+        ``masked_fraction``, ``kf_rmse_mm``, ``rts_rmse_mm``, ``rts_max_abs_mm``,
+        ``coverage_2sigma`` (fraction of masked truth inside the RTS +-2 std band),
+        ``mean_std_mm`` (mean RTS std on masked samples), ``loglik``.
+    """
+    t = np.asarray(t_s, float)
+    truth = np.asarray(truth_mm, float)
+    mask = np.asarray(mask, bool)
+    if truth.shape != t.shape or mask.shape != t.shape:
+        raise ValueError("t_s, truth_mm and mask must have the same shape (N,)")
+    if not mask.any():
+        raise ValueError("mask: no masked samples")
+    rng = np.random.default_rng(seed)
+    y = truth + noise_std_mm * rng.standard_normal(t.size)
+    y[mask] = np.nan
+    spec = {m: {} for m in models} if not isinstance(models, Mapping) else dict(models)
+    rows = []
+    ok = ~mask
+    interp = np.interp(t, t[ok], y[ok])
+    err = interp[mask] - truth[mask]
+    rows.append(dict(model="linear_interp", fitted="linear_interp", n_masked=int(mask.sum()),
+                     masked_fraction=float(mask.mean()), kf_rmse_mm=np.nan,
+                     rts_rmse_mm=float(np.sqrt(np.mean(err ** 2))), rts_max_abs_mm=float(np.max(np.abs(err))),
+                     coverage_2sigma=np.nan, mean_std_mm=np.nan, loglik=np.nan))
+    for label, kw in spec.items():
+        kw = dict(kw)
+        kind = kw.pop("model", label)
+        r = smooth.smooth_track(t, y, model=kind, **kw)
+        e_kf = r.filtered_mean_mm[mask] - truth[mask]
+        e_rts = r.mean_mm[mask] - truth[mask]
+        cover = np.abs(e_rts) <= 2.0 * r.std_mm[mask]
+        rows.append(dict(model=label, fitted=r.model_name, n_masked=int(mask.sum()),
+                         masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
+                         rts_rmse_mm=float(np.sqrt(np.mean(e_rts ** 2))),
+                         rts_max_abs_mm=float(np.max(np.abs(e_rts))), coverage_2sigma=float(cover.mean()),
+                         mean_std_mm=float(np.mean(r.std_mm[mask])), loglik=r.loglik))
+        log.info("masked experiment %s (%s): KF %.3f mm, RTS %.3f mm RMSE, coverage %.3f", label,
+                 r.model_name, rows[-1]["kf_rmse_mm"], rows[-1]["rts_rmse_mm"], rows[-1]["coverage_2sigma"])
+    return pd.DataFrame(rows)
 
 
 def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: SmoothParams, truth_mm: np.ndarray | None = None,

@@ -45,7 +45,6 @@ from dataclasses import dataclass, replace
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-import pandas as pd
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
@@ -73,7 +72,6 @@ __all__ = [
     "find_modal_frequencies",
     "smooth_track",
     "smooth_tracks",
-    "masked_experiment",
 ]
 
 MODEL_KINDS = ("paper_cv", "wna", "wnj", "oscillators")
@@ -762,9 +760,8 @@ def _data_scale(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.nan_to_num(center), np.nan_to_num(scale, nan=3.0)
 
 
-def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, scale=None, q_weight=None,
-               r_weight=None):
-    """Filter (and smooth) a batch: p (B, .) params, y (B, N, V); q_weight, r_weight (B, N) or None."""
+def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, scale=None, q_weight=None):
+    """Filter (and smooth) a batch: p (B, .) params, y (B, N, V); q_weight (B, N) or None."""
     dts, idx = _prepare_time(t_s)
     if center is None:
         center, scale = _data_scale(y)
@@ -778,8 +775,7 @@ def _run_batch(kind, offset, p, t_s, y, store=True, smooth=True, center=None, sc
         qm = _q_mask(kind, M, offset)
         if kind == "oscillators":  # the modes' stationary prior under the forcing level at the first stamp
             P0 = _forcing_scaled(P0, np.asarray(q_weight, float).reshape(-1, y.shape[1])[:, 0], qm)
-    res = kalman_filter(y, A, Q, H, p["r_mm2"], m0, P0, idx=idx, store=store, q_weight=q_weight, q_mask=qm,
-                        r_weight=r_weight)
+    res = kalman_filter(y, A, Q, H, p["r_mm2"], m0, P0, idx=idx, store=store, q_weight=q_weight, q_mask=qm)
     if store and smooth:
         rts_smoother(res, A, idx=idx)
     return res
@@ -871,8 +867,7 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
                free: Sequence[str], init: bool = True, maxiter: int = 40, groups: np.ndarray | None = None,
                xtol: float = 1e-4, r_floor_mm2: np.ndarray | None = None,
                r_ceiling_mm2: np.ndarray | None = None,
-               q_weight: np.ndarray | None = None,
-               r_weight: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+               q_weight: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """Exact ML of the ``free`` parameters of a batch of series (batched modified Newton).
 
     Works on the natural logs of the parameters. Series ``b`` has its own parameters,
@@ -885,8 +880,7 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     log-space, projected on the bounds). A group stops when its accepted step is below
     ``xtol`` (log units, i.e. relative) or its damping saturates. ``r_floor_mm2`` (B,) or
     (B, V): lower bounds of the noise variances (a group takes its first series' bound).
-    ``q_weight``, ``r_weight`` (B, N): fixed time profiles of the process and measurement noise
-    (:func:`kalman_filter`).
+    ``q_weight`` (B, N): a fixed time profile of the process noise (:func:`kalman_filter`).
 
     Returns
     -------
@@ -898,7 +892,7 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
     B = y.shape[0]
     free = [f for f in free if f in p]
     if not free:
-        return p, _run_batch(kind, offset, p, t_s, y, store=False, q_weight=q_weight, r_weight=r_weight).loglik
+        return p, _run_batch(kind, offset, p, t_s, y, store=False, q_weight=q_weight).loglik
     if init:
         p = _initial_guess(kind, p, t_s, y, free)
     groups = np.arange(B) if groups is None else np.asarray(groups, int)
@@ -953,8 +947,7 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
         stack = (th_s[None] + offs[:, None, :]).reshape(-1, npar)
         ll = _run_batch(kind, offset, params_of(stack, series), t_s, np.concatenate([y[series]] * S),
                         store=False, center=np.tile(center[series], S), scale=np.tile(scale[series], S),
-                        q_weight=None if q_weight is None else np.tile(q_weight[series], (S, 1)),
-                        r_weight=None if r_weight is None else np.tile(r_weight[series], (S, 1))).loglik
+                        q_weight=None if q_weight is None else np.tile(q_weight[series], (S, 1))).loglik
         ll = np.where(np.isfinite(ll), ll, -1e300).reshape(S, -1)
         fs = np.stack([-np.bincount(gidx, ll[s], minlength=len(act)) for s in range(S)])  # (S, Ga)
         f0 = fs[0]
@@ -1002,12 +995,11 @@ def _fit_batch(kind: str, offset: bool, p: dict[str, np.ndarray], t_s: np.ndarra
         active[act[done]] = False
     log.debug("ML %s: %d iterations, %d/%d groups not converged", kind, it + 1, int(active.sum()), G)
     pf = params_of(theta[groups], np.arange(B))
-    return pf, _run_batch(kind, offset, pf, t_s, y, store=False, q_weight=q_weight, r_weight=r_weight).loglik
+    return pf, _run_batch(kind, offset, pf, t_s, y, store=False, q_weight=q_weight).loglik
 
 
 def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], t_s: np.ndarray, y: np.ndarray,
-                          half_window: int, n_iter: int, q_weight: np.ndarray | None = None,
-                          r_weight: np.ndarray | None = None) -> np.ndarray:
+                          half_window: int, n_iter: int, q_weight: np.ndarray | None = None) -> np.ndarray:
     """(B, N) time profile ``w`` of the process noise by EM, the other parameters fixed.
 
     The model's forcing is white with intensity ``w_k q``, ``w`` varying slowly: a
@@ -1033,7 +1025,7 @@ def _process_noise_weight(kind: str, offset: bool, p: Mapping[str, np.ndarray], 
     center, scale = _data_scale(y)
     step = idx[1:]
     for _ in range(max(int(n_iter), 0)):
-        res = _run_batch(kind, offset, p, t_s, y, center=center, scale=scale, q_weight=w, r_weight=r_weight)
+        res = _run_batch(kind, offset, p, t_s, y, center=center, scale=scale, q_weight=w)
         ms, Ps, G = res.m_smooth, res.P_smooth, res.G
         Ak = A[:, step]  # (B, N-1, n, n): transition k-1 -> k
         d = ms[:, 1:] - np.einsum("bkij,bkj->bki", Ak, ms[:, :-1])
@@ -1341,7 +1333,7 @@ def _template(kind: str, n_views: int, freqs: np.ndarray | None, damping: float 
         return constant_acceleration(1.0, n_views=n_views)
     if kind == "oscillators":
         return oscillator_bank(freqs, damping, n_views=n_views, offset_q_mm2_s=1e-3 if offset else None)
-    raise ValueError(f"model {kind!r}: expected 'auto' or one of {MODEL_KINDS}")
+    raise ValueError(f"model {kind!r}: expected one of {MODEL_KINDS}")
 
 
 def _fit_kind(kind: str, t: np.ndarray, y: np.ndarray, freqs: np.ndarray | None, damping, offset: bool,
@@ -1500,77 +1492,3 @@ def smooth_track(t_s: np.ndarray, y_mm: np.ndarray, model: str, **kwargs) -> Smo
     """
     y = _as_views(y_mm, len(t_s))
     return smooth_tracks(t_s, y[None], model=model, **kwargs)[0]
-
-
-# --------------------------------------------------------------------------- virtual experiment
-
-
-def masked_experiment(t_s: np.ndarray, truth_mm: np.ndarray, mask: np.ndarray,
-                      models: Sequence[str] | Mapping[str, Mapping[str, Any]] = ("paper_cv", "oscillators"),
-                      noise_std_mm: float = 0.0, seed: int = 0) -> pd.DataFrame:
-    """The paper's virtual experiment (section 5.3): mask samples, fill them, score vs truth.
-
-    Observations are ``truth + N(0, noise_std_mm^2)`` outside ``mask`` and NaN inside;
-    each model is fitted on the observations only (the paper's model uses its fixed
-    settings) and its KF (causal) and RTS estimates are compared with the truth on the
-    masked samples. A linear-interpolation row is the baseline.
-
-    Parameters
-    ----------
-    t_s : (N,)
-        Time stamps (s).
-    truth_mm : (N,)
-        True displacement (mm).
-    mask : (N,) bool
-        True = masked (treated as a missed detection).
-    models : sequence of str or mapping name -> kwargs
-        Model kinds for :func:`smooth_track`; a mapping gives
-        keyword arguments per entry (key = label; ``model`` in the kwargs overrides the
-        kind, which otherwise is the label).
-    noise_std_mm : float
-        Measurement noise added to the unmasked samples (mm).
-    seed : int
-        Seed of the measurement noise.
-
-    Returns
-    -------
-    pandas.DataFrame
-        One row per model: ``model`` (label), ``fitted`` (model name), ``n_masked``,
-        ``masked_fraction``, ``kf_rmse_mm``, ``rts_rmse_mm``, ``rts_max_abs_mm``,
-        ``coverage_2sigma`` (fraction of masked truth inside the RTS +-2 std band),
-        ``mean_std_mm`` (mean RTS std on masked samples), ``loglik``.
-    """
-    t = np.asarray(t_s, float)
-    truth = np.asarray(truth_mm, float)
-    mask = np.asarray(mask, bool)
-    if truth.shape != t.shape or mask.shape != t.shape:
-        raise ValueError("t_s, truth_mm and mask must have the same shape (N,)")
-    if not mask.any():
-        raise ValueError("mask: no masked samples")
-    rng = np.random.default_rng(seed)
-    y = truth + noise_std_mm * rng.standard_normal(t.size)
-    y[mask] = np.nan
-    spec = {m: {} for m in models} if not isinstance(models, Mapping) else dict(models)
-    rows = []
-    ok = ~mask
-    interp = np.interp(t, t[ok], y[ok])
-    err = interp[mask] - truth[mask]
-    rows.append(dict(model="linear_interp", fitted="linear_interp", n_masked=int(mask.sum()),
-                     masked_fraction=float(mask.mean()), kf_rmse_mm=np.nan,
-                     rts_rmse_mm=float(np.sqrt(np.mean(err ** 2))), rts_max_abs_mm=float(np.max(np.abs(err))),
-                     coverage_2sigma=np.nan, mean_std_mm=np.nan, loglik=np.nan))
-    for label, kw in spec.items():
-        kw = dict(kw)
-        kind = kw.pop("model", label)
-        r = smooth_track(t, y, model=kind, **kw)
-        e_kf = r.filtered_mean_mm[mask] - truth[mask]
-        e_rts = r.mean_mm[mask] - truth[mask]
-        cover = np.abs(e_rts) <= 2.0 * r.std_mm[mask]
-        rows.append(dict(model=label, fitted=r.model_name, n_masked=int(mask.sum()),
-                         masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
-                         rts_rmse_mm=float(np.sqrt(np.mean(e_rts ** 2))),
-                         rts_max_abs_mm=float(np.max(np.abs(e_rts))), coverage_2sigma=float(cover.mean()),
-                         mean_std_mm=float(np.mean(r.std_mm[mask])), loglik=r.loglik))
-        log.info("masked experiment %s (%s): KF %.3f mm, RTS %.3f mm RMSE, coverage %.3f", label,
-                 r.model_name, rows[-1]["kf_rmse_mm"], rows[-1]["rts_rmse_mm"], rows[-1]["coverage_2sigma"])
-    return pd.DataFrame(rows)

@@ -361,7 +361,9 @@ def test_masked_experiment_on_chirp_resonance():
     window = (t > 10.0) & (t < 13.0)  # the 3 s before the response peaks
     thr = np.quantile(np.abs(d[window]), 1 - 0.3889)  # the paper's severe masked fraction
     mask = window & (np.abs(d) > thr)
-    table = S.masked_experiment(t, d, mask, models={"paper_cv": {}, "oscillators": {}}, noise_std_mm=0.05)
+    from shakecam.fill import masked_experiment
+
+    table = masked_experiment(t, d, mask, models={"paper_cv": {}, "oscillators": {}}, noise_std_mm=0.05)
     rows = table.set_index("model")
     assert list(table.columns[:4]) == ["model", "fitted", "n_masked", "masked_fraction"]
     assert rows.loc["oscillators", "rts_rmse_mm"] < 0.1 * rows.loc["paper_cv", "rts_rmse_mm"]
