@@ -42,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 from shakecam import fill, smooth  # noqa: E402
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.evaluate import load_truth_motion  # noqa: E402
+from shakecam.errors import CampaignError  # noqa: E402
 from shakecam.params import load_params, merge_params, section_params  # noqa: E402
 from shakecam.layout import ResultsLayout, read_displacement  # noqa: E402
 
@@ -158,7 +159,10 @@ def main(argv=None) -> int:
     for kv in a.smooth:
         key, _, value = kv.partition("=")
         overrides[key] = yaml.safe_load(value)
-    sp = section_params(merge_params({"smooth": overrides}, "--smooth"), "smooth")  # CampaignError names the key
+    try:
+        sp = section_params(merge_params({"smooth": overrides}, "--smooth"), "smooth")
+    except CampaignError as exc:  # names the key
+        ap.error(str(exc))
     noise_against_speed(campaign, disp, truth)
     forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, a.kind, a.seed)
     virtual_gaps_per_roof_tag(campaign, disp, truth, window_s, sp)

@@ -53,6 +53,7 @@ sys.path.insert(0, str(REPO))
 from shakecam import smooth  # noqa: E402
 from shakecam.fill import (PAPER_MASK_FRACTIONS, PAPER_VIRTUAL_GAP_RMSE_MM, base_excitation_mean,  # noqa: E402
                            masked_experiment, peak_mask, rest_noise_mm2, select_and_fit)
+from shakecam.errors import CampaignError  # noqa: E402
 from shakecam.params import SmoothParams, merge_params, section_params  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
 
@@ -263,7 +264,10 @@ def main(argv=None) -> int:
         for kv in args.smooth:
             key, _, value = kv.partition("=")
             overrides[key] = yaml.safe_load(value)
-        sp = section_params(merge_params({"smooth": overrides}, "--smooth"), "smooth")  # CampaignError names the key
+        try:
+            sp = section_params(merge_params({"smooth": overrides}, "--smooth"), "smooth")
+        except CampaignError as exc:  # names the key
+            ap.error(str(exc))
         tab = coverage_over_seeds(args.noise_mm, args.coverage_seeds, args.mask_by, not args.no_table_input,
                                   args.impact, sp)
         print(tab.to_markdown(index=False, floatfmt=".3f") if _has_tabulate() else tab.to_string(index=False))
