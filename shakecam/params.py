@@ -85,13 +85,18 @@ class MetricsParams:
             raise CampaignError("params", "metrics.windows", f'expected "auto" or [[name, start_s, end_s], ...], got {w!r}')
 
 
+#: the smoother's model kinds (shakecam.smooth.MODEL_KINDS, a test checks they agree; not imported:
+#: loading the parameters stays free of scipy)
+SMOOTH_MODEL_KINDS = ("paper_cv", "wna", "wnj", "oscillators")
+
+
 @dataclass(frozen=True)
 class SmoothParams:
     """params.yaml ``smooth``: multi-view fusion and gap filling (docs/smoothing.md, "In the pipeline").
 
     Only what a lab user has a reason to change; the smoother's internal settings (held-out runs,
-    calibration, iteration counts, seeds, noise floor) are named constants of shakecam/fill.py
-    and shakecam/smooth.py, each with why its value.
+    calibration, iteration counts, seeds, noise floor) are named constants of shakecam/fill.py,
+    each with why its value (docs/smoothing.md, "Parameters").
     """
 
     #: views fused as measurements with their own noise: multi-view names ("all", "cam1+cam2")
@@ -125,7 +130,7 @@ class SmoothParams:
 
     def __post_init__(self):
         _check_types(self)
-        kinds = ("paper_cv", "wna", "wnj", "oscillators")  # shakecam.smooth.MODEL_KINDS
+        kinds = SMOOTH_MODEL_KINDS
         if not self.views or not all(isinstance(v, str) for v in self.views):
             raise CampaignError("params", "smooth.views", f"expected a list of view names, got {self.views!r}")
         if self.single_views not in ("gaps", "always"):

@@ -868,3 +868,10 @@ def test_smooth_params_are_checked_when_loaded(overrides, field):
     assert str(e.value).startswith(f"params.yaml: {field}: "), str(e.value)
     assert section_params(merge_params({"smooth": {"model": "wna", "modal_frequencies_hz": [4.0]}}),
                           "smooth") == SmoothParams(model="wna", modal_frequencies_hz=[4.0])
+
+
+def test_smooth_params_know_the_smoothers_model_kinds():
+    from shakecam import smooth
+    from shakecam.params import SMOOTH_MODEL_KINDS
+
+    assert SMOOTH_MODEL_KINDS == smooth.MODEL_KINDS
