@@ -58,13 +58,13 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
-      - shakecam/smooth.py
       - shakecam/steps/__init__.py
       - shakecam/steps/sync.py
       - shakecam/subpixel.py
@@ -128,13 +128,13 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
-      - shakecam/smooth.py
       - shakecam/steps/__init__.py
       - shakecam/steps/common.py
       - shakecam/steps/measure.py
@@ -158,6 +158,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/campaign.py
       - shakecam/clocks.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/fill.py
       - shakecam/geometry.py
@@ -215,6 +216,7 @@ stages:
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
+      - shakecam/dynamics.py
       - shakecam/errors.py
       - shakecam/evaluate.py
       - shakecam/fill.py
@@ -315,13 +317,13 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
-        - shakecam/smooth.py
         - shakecam/steps/__init__.py
         - shakecam/steps/sync.py
         - shakecam/subpixel.py
@@ -387,13 +389,13 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
-        - shakecam/smooth.py
         - shakecam/steps/__init__.py
         - shakecam/steps/common.py
         - shakecam/steps/measure.py
@@ -419,6 +421,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/campaign.py
         - shakecam/clocks.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/fill.py
         - shakecam/geometry.py
@@ -480,6 +483,7 @@ stages:
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
+        - shakecam/dynamics.py
         - shakecam/errors.py
         - shakecam/evaluate.py
         - shakecam/fill.py
