@@ -43,10 +43,6 @@ sysid:
   methods: [fdd, sobi, ssi]
   f_range_hz: null
   fdd_segment_s: null
-  free_threshold: 0.05
-  envelope_window_s: 0.2
-  free_guard_s: 0.05
-  min_free_s: 2.0
 restore:
   enabled: true
   methods: [deconv]

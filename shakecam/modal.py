@@ -33,20 +33,20 @@ relative coordinates (the truth's shapes are relative too). Rows:
 
 Segment
 -------
-``params["sysid"]["segment"]``:
+``SysidParams.segment`` (params.yaml ``sysid.segment``):
 
 - ``"free"`` (default): the free vibration after the excitation. The base
   level's X velocity (central differences of the base record) is turned into an
-  envelope by a centred moving RMS over ``envelope_window_s`` (0.2 s); the
+  envelope by a centred moving RMS over ``ENVELOPE_WINDOW_S`` (0.2 s); the
   excitation ends at the last time this envelope exceeds
-  ``max(free_threshold * peak, 3 * floor)``, where ``free_threshold`` is 0.05 and
+  ``max(FREE_THRESHOLD * peak, 3 * floor)``, where ``FREE_THRESHOLD`` is 0.05 and
   the floor is the envelope's 10th percentile (measurement noise while the table
-  is at rest). The segment runs from that time plus ``free_guard_s`` (0.05 s) to
+  is at rest). The segment runs from that time plus ``FREE_GUARD_S`` (0.05 s) to
   the end of the record. Only the *last* exceedance matters, so the envelope need only
   smooth the measurement noise (dips at the velocity zero crossings of a slow motion do not
   matter); a short window keeps the start of the decay, where the fast-decaying high modes
   live (mode 3 of the demo frame loses 1/e in ~0.3 s). Without a base level, or when less than
-  ``min_free_s`` (2 s) of free vibration is left, the whole record is used and
+  ``MIN_FREE_S`` (2 s) of free vibration is left, the whole record is used and
   ``input.json`` says why.
 - ``"all"``: the whole record.
 - ``[t0, t1]``: an explicit window on the reference clock (s).
@@ -70,7 +70,6 @@ from .layout import ResultsLayout
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "DEFAULT_SYSID_PARAMS",
     "LevelRecord",
     "detect_free_vibration",
     "level_record",
@@ -80,18 +79,18 @@ __all__ = [
     "record_noise",
 ]
 
-#: the defaults of the params.yaml "sysid" section (mirrored in shakecam.params.DEFAULT_PARAMS)
-DEFAULT_SYSID_PARAMS: dict = {
-    "segment": "free",
-    "n_modes": 3,
-    "methods": ["fdd", "sobi", "ssi"],
-    "f_range_hz": None,
-    "fdd_segment_s": None,
-    "free_threshold": 0.05,
-    "envelope_window_s": 0.2,
-    "free_guard_s": 0.05,
-    "min_free_s": 2.0,
-}
+# The free vibration's detection (module docstring, "Segment"): where the base's |velocity|
+# envelope last exceeds max(FREE_THRESHOLD * peak, 3 * its 10th percentile). 5 % of the peak: the
+# table's residual motion after a chirp or a tap sits below it, a structure's free decay does not
+# feed back to the base; a 0.2 s window smooths the measurement noise yet keeps the start of the
+# decay, where the fast-decaying high modes live (mode 3 of the demo frame loses 1/e in ~0.3 s)
+FREE_THRESHOLD = 0.05
+ENVELOPE_WINDOW_S = 0.2
+#: after the excitation's end, before the segment starts: half the envelope window's reach
+FREE_GUARD_S = 0.05
+#: less free vibration than this and the whole record is identified: 2 s hold >= 10 cycles of
+#: the lowest mode of a lab frame (>= 5 Hz), the least for FDD's and SSI's correlations
+MIN_FREE_S = 2.0
 
 #: views to fall back to, best first, when there are no fused rows
 _VIEW_PREFERENCE = ("all",)
@@ -258,8 +257,8 @@ def level_record(disp: pd.DataFrame, tag_levels: Campaign | Mapping[int, int]) -
     return LevelRecord(grid, y, levels, np.column_stack(fcols), base_mm, base_filled, relative, view, source, tags)
 
 
-def detect_free_vibration(t_s: np.ndarray, base_mm: np.ndarray, threshold: float = 0.05,
-                          window_s: float = 0.2, guard_s: float = 0.05) -> dict[str, Any]:
+def detect_free_vibration(t_s: np.ndarray, base_mm: np.ndarray, threshold: float = FREE_THRESHOLD,
+                          window_s: float = ENVELOPE_WINDOW_S, guard_s: float = FREE_GUARD_S) -> dict[str, Any]:
     """Where the base's motion dies out: the start of the free vibration.
 
     Parameters
@@ -293,9 +292,9 @@ def detect_free_vibration(t_s: np.ndarray, base_mm: np.ndarray, threshold: float
             "peak_velocity_mm_s": peak, "floor_velocity_mm_s": floor, "threshold_mm_s": float(thr)}
 
 
-def choose_segment(rec: LevelRecord, sp: Mapping[str, Any]) -> tuple[tuple[float, float], dict[str, Any]]:
-    """The identification window [t0, t1] and how it was chosen (for input.json)."""
-    seg = sp.get("segment", "free")
+def choose_segment(rec: LevelRecord, seg) -> tuple[tuple[float, float], dict[str, Any]]:
+    """The identification window [t0, t1] for ``seg`` ("free", "all" or [t0, t1], as
+    shakecam.params.SysidParams.segment) and how it was chosen (for input.json)."""
     t_first, t_last = float(rec.t_s[0]), float(rec.t_s[-1])
     info: dict[str, Any] = {"requested": seg}
     if isinstance(seg, (list, tuple)):
@@ -316,31 +315,18 @@ def choose_segment(rec: LevelRecord, sp: Mapping[str, Any]) -> tuple[tuple[float
         log.warning("sysid: no base level (0) tracked: cannot detect the free vibration, using the whole record")
         info.update(mode="all", reason="no base level (0) among the tracked tags")
         return (t_first, t_last), info
-    det = detect_free_vibration(rec.t_s, rec.base_mm, float(sp.get("free_threshold", 0.05)),
-                                float(sp.get("envelope_window_s", 0.2)), float(sp.get("free_guard_s", 0.05)))
+    det = detect_free_vibration(rec.t_s, rec.base_mm, FREE_THRESHOLD, ENVELOPE_WINDOW_S, FREE_GUARD_S)
     info.update(det)
     t0 = det["free_start_s"]
-    if t_last - t0 < float(sp.get("min_free_s", 2.0)):
+    if t_last - t0 < MIN_FREE_S:
         log.warning("sysid: only %.2f s of free vibration after %.2f s: using the whole record", t_last - t0, t0)
         info.update(mode="all", reason=f"only {t_last - t0:.2f} s of free vibration (min_free_s "
-                                       f"{sp.get('min_free_s', 2.0)})")
+                                       f"{MIN_FREE_S})")
         return (t_first, t_last), info
     info["mode"] = "free"
     log.info("sysid: excitation ends at %.2f s (base |v| envelope < %.1f mm/s of peak %.1f): free vibration "
              "%.2f..%.2f s", det["excitation_end_s"], det["threshold_mm_s"], det["peak_velocity_mm_s"], t0, t_last)
     return (t0, t_last), info
-
-
-# ------------------------------------------------------------------------------------------ step
-def sysid_params(params: Mapping[str, Any] | None) -> dict[str, Any]:
-    sp = dict(DEFAULT_SYSID_PARAMS)
-    sp.update((params or {}).get("sysid") or {})
-    unknown = [m for m in sp["methods"] if m not in sysid.METHODS]
-    if unknown:
-        raise CampaignError("params", "sysid.methods", f"unknown method(s) {unknown}; choose from {list(sysid.METHODS)}")
-    if not isinstance(sp["n_modes"], int) or sp["n_modes"] < 1:
-        raise CampaignError("params", "sysid.n_modes", f"expected an integer >= 1, got {sp['n_modes']!r}")
-    return sp
 
 
 # ----------------------------------------------------------------------------------- comparisons

@@ -148,8 +148,47 @@ class SmoothParams:
             raise CampaignError("params", "smooth.damping_ratio", f"must be in (0, 1), got {self.damping_ratio!r}")
 
 
+#: the identification methods (shakecam.sysid.METHODS, a test checks they agree; not imported:
+#: loading the parameters stays free of scipy)
+SYSID_METHODS = ("fdd", "sobi", "ssi")
+
+
+@dataclass(frozen=True)
+class SysidParams:
+    """params.yaml ``sysid``: modal identification (docs/sysid.md). The free vibration's detection
+    settings are named constants of shakecam/modal.py."""
+
+    #: identification segment: "free" (the free vibration after the excitation, detected from the
+    #: base level's velocity envelope), "all" or [t0_s, t1_s] on the reference clock
+    segment: str | list = "free"
+    #: modes to identify, capped at the number of levels above the base
+    n_modes: int = 3
+    methods: list = field(default_factory=lambda: list(SYSID_METHODS))
+    #: [lo, hi] Hz searched by every method; null: 2 cycles per segment .. 0.95 x Nyquist
+    f_range_hz: list | None = None
+    #: FDD's Welch segment, s; null: from the record length
+    fdd_segment_s: float | None = None
+
+    def __post_init__(self):
+        _check_types(self)
+        seg = self.segment
+        if not (seg in ("free", "all") or (isinstance(seg, list) and len(seg) == 2 and all(_is_number(v) for v in seg)
+                                           and seg[1] > seg[0])):
+            raise CampaignError("params", "sysid.segment", f"expected 'free', 'all' or [t0, t1] with t1 > t0, got {seg!r}")
+        _at_least(self, "sysid", 1, "n_modes")
+        if not self.methods or not all(m in SYSID_METHODS for m in self.methods):
+            raise CampaignError("params", "sysid.methods",
+                                f"unknown method(s) in {self.methods!r}; choose from {list(SYSID_METHODS)}")
+        f = self.f_range_hz
+        if f is not None and not (len(f) == 2 and all(_is_number(v) for v in f) and 0 <= f[0] < f[1]):
+            raise CampaignError("params", "sysid.f_range_hz", f"expected null or [lo, hi] Hz with lo < hi, got {f!r}")
+        if self.fdd_segment_s is not None:
+            _positive(self, "sysid", "fdd_segment_s")
+
+
 #: the typed sections, by params.yaml section name
-SECTIONS = {"sync": SyncParams, "measure": MeasureParams, "smooth": SmoothParams, "metrics": MetricsParams}
+SECTIONS = {"sync": SyncParams, "measure": MeasureParams, "smooth": SmoothParams, "metrics": MetricsParams,
+            "sysid": SysidParams}
 
 
 def section_params(params: dict, name: str):
@@ -239,21 +278,6 @@ DEFAULT_PARAMS: dict = {
         "min_blur_px": 2.0,
         "max_blur_px": 80.0,
         "output_encoding": "linear",
-    },
-    "sysid": {
-        # identification segment: "free" (the free vibration after the excitation, detected from
-        # the base level's velocity envelope: shakecam/modal.py), "all" or [t0_s, t1_s]
-        "segment": "free",
-        "n_modes": 3,  # capped at the number of levels above the base
-        "methods": ["fdd", "sobi", "ssi"],
-        "f_range_hz": None,  # [lo, hi] searched by every method; None: 2 cycles per record .. 0.45 fs
-        "fdd_segment_s": None,  # FDD Welch segment; None: from the record length (docs/sysid.md)
-        # free-vibration detection: the excitation ends where the base |velocity| envelope (centred
-        # moving RMS over envelope_window_s) last exceeds max(free_threshold * peak, 3 * noise floor)
-        "free_threshold": 0.05,
-        "envelope_window_s": 0.2,
-        "free_guard_s": 0.05,
-        "min_free_s": 2.0,  # shorter free vibration: the whole record is used (logged, input.json)
     },
 }
 

@@ -16,6 +16,12 @@ from shakecam.params import DEFAULT_PARAMS, SECTIONS, load_params, merge_params,
     ({"measure": {"max_interp_gap_frames": 1.5}}, "measure.max_interp_gap_frames"),
     ({"metrics": {"windows": [["mild", 3.0, 2.0]]}}, "metrics.windows"),
     ({"metrics": {"windowz": "auto"}}, "metrics.windowz"),
+    ({"sysid": {"segment": "quiet"}}, "sysid.segment"),
+    ({"sysid": {"segment": [5.0, 2.0]}}, "sysid.segment"),
+    ({"sysid": {"methods": ["fft"]}}, "sysid.methods"),
+    ({"sysid": {"n_modes": 0}}, "sysid.n_modes"),
+    ({"sysid": {"f_range_hz": [30.0, 1.0]}}, "sysid.f_range_hz"),
+    ({"sysid": {"free_threshold": 0.1}}, "sysid.free_threshold"),  # a constant now, not a parameter
 ])
 def test_a_bad_parameter_names_the_file_and_key(overrides, field):
     with pytest.raises(CampaignError) as e:
@@ -39,3 +45,10 @@ def test_the_projects_params_yaml_loads():
     p = load_params(Path(__file__).resolve().parents[1] / "params.yaml")
     for name in SECTIONS:
         section_params(p, name)
+
+
+def test_the_methods_the_parameters_know_are_the_library_s():
+    from shakecam import sysid
+    from shakecam.params import SYSID_METHODS
+
+    assert SYSID_METHODS == sysid.METHODS

@@ -13,7 +13,8 @@ from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json
 from ..layout import ResultsLayout, read_displacement
-from ..modal import choose_segment, level_record, record_noise, sysid_params
+from ..modal import choose_segment, level_record, record_noise
+from ..params import section_params
 
 log = logging.getLogger(__name__)
 
@@ -28,16 +29,16 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
     """
     campaign = load_campaign(campaign_dir)
     paths = ResultsLayout(results_dir)
-    sp = sysid_params(params)
+    sp = section_params(params, "sysid")
     disp, disp_path = read_displacement(paths)
     try:
         rec = level_record(disp, campaign)
     except ValueError as exc:
         raise CampaignError(disp_path, None, f"cannot build the level record for identification: {exc}") from None
-    (t0, t1), seg_info = choose_segment(rec, sp)
+    (t0, t1), seg_info = choose_segment(rec, sp.segment)
     filled, filled_per_level = rec.filled_fraction((t0, t1))
     sel = (rec.t_s >= t0) & (rec.t_s <= t1)
-    n_modes = int(sp["n_modes"])
+    n_modes = sp.n_modes
     if n_modes > len(rec.levels):
         log.info("sysid: %d modes asked, %d levels measured: identifying %d (a shear frame has one mode per level)",
                  n_modes, len(rec.levels), len(rec.levels))
@@ -55,15 +56,15 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
               "fs_hz": rec.fs_hz, "noise_floor": noise}
     modal: dict[str, Any] = {}
     stab: dict[str, Any] = {}
-    f_range = sp.get("f_range_hz")
+    f_range = sp.f_range_hz
     if f_range is None:
         # a mode needs >= 2 cycles in the segment to be identified; below that lie drift and
         # the residual of the table's motion, which FDD would otherwise pick as a peak
         f_range = (2.0 / max(t1 - t0, 1e-9), 0.95 * rec.fs_hz / 2.0)
-    for m in sp["methods"]:
+    for m in sp.methods:
         try:
             res = sysid.identify(rec.t_s, rec.y_mm, rec.levels, methods=(m,), n_modes=n_modes,
-                                 segment_s=sp.get("fdd_segment_s"), f_range_hz=tuple(f_range),
+                                 segment_s=sp.fdd_segment_s, f_range_hz=tuple(f_range),
                                  time_window_s=(t0, t1), noise_std_mm=noise["std_mm"])[m]
         except (ValueError, np.linalg.LinAlgError) as exc:
             log.warning("sysid %s failed: %s", m, exc)
@@ -91,7 +92,7 @@ def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
                 "levels": rec.levels, "relative_to_base": rec.relative,
                 "tags_per_level": {str(k): v for k, v in rec.tags.items()}, "fs_hz": rec.fs_hz,
                 "record_s": [float(rec.t_s[0]), float(rec.t_s[-1])], "segment": seg_info,
-                "segment_s": [float(t0), float(t1)], "n_modes": n_modes, "methods": list(sp["methods"]),
+                "segment_s": [float(t0), float(t1)], "n_modes": n_modes, "methods": list(sp.methods),
                 "filled_fraction": filled, "filled_fraction_per_level": {str(k): v for k, v in filled_per_level.items()}},
                paths.sysid_input)
     return write_json(modal, paths.modal)
