@@ -52,3 +52,19 @@ def test_the_methods_the_parameters_know_are_the_library_s():
     from shakecam.params import SYSID_METHODS
 
     assert SYSID_METHODS == sysid.METHODS
+
+
+def test_the_detect_and_restore_defaults_agree_with_their_configs():
+    """DEFAULT_PARAMS' detect and restore sections repeat DetectorConfig's and RestoreConfig's
+    defaults (params.py stays free of the detector's imports): they must not drift apart."""
+    from dataclasses import asdict
+
+    from shakecam.detect import DetectorConfig
+    from shakecam.restore import RestoreConfig
+
+    for section, config in (("detect", DetectorConfig()), ("restore", RestoreConfig())):
+        fields = asdict(config)
+        for key, value in DEFAULT_PARAMS[section].items():
+            if key in fields:
+                got = list(fields[key]) if isinstance(fields[key], tuple) else fields[key]
+                assert got == value, (section, key, value, got)
