@@ -27,6 +27,8 @@ __all__ = [
     "load_campaign",
     "KNOWN_TAG_FAMILIES",
     "CampaignError",
+    "PLACEHOLDER",
+    "placeholder_fields",
 ]
 
 #: Families pupil-apriltags (libapriltag 3.1) can decode.
@@ -40,6 +42,10 @@ KNOWN_TAG_FAMILIES = (
     "tagStandard41h12",
     "tagStandard52h13",
 )
+
+#: The value `shakecam init` writes into every field the user must supply (tag size, focal length,
+#: levels, ...), with a comment saying how; loading reports every field still holding it at once.
+PLACEHOLDER = "TODO"
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 #: Lens models a camera may declare (intrinsics.distortion_model) -> number of coefficients
@@ -281,6 +287,35 @@ def check_intrinsics_fit_video(campaign: "Campaign", camera: str, width: int, he
         )
 
 
+def placeholder_fields(doc, prefix: str = "") -> list[str]:
+    """Paths of every field of a parsed campaign.yaml whose value is :data:`PLACEHOLDER`, in file order.
+
+    Mapping keys join with ``.``, list items as ``[i]`` (``cameras.cam1.intrinsics.fx``,
+    ``tracked_tags.0.level``, ``reference_tags[2]``).
+    """
+    if isinstance(doc, str):
+        return [prefix or "(top level)"] if doc.strip() == PLACEHOLDER else []
+    out: list[str] = []
+    if isinstance(doc, dict):
+        for k, v in doc.items():
+            out += placeholder_fields(v, f"{prefix}.{k}" if prefix else str(k))
+    elif isinstance(doc, (list, tuple)):
+        for i, v in enumerate(doc):
+            out += placeholder_fields(v, f"{prefix}[{i}]")
+    return out
+
+
+def _check_placeholders(doc, file) -> None:
+    """CampaignError naming every field still marked :data:`PLACEHOLDER` (all at once, on one line)."""
+    fields = placeholder_fields(doc)
+    if fields:
+        raise CampaignError(
+            file, ", ".join(fields),
+            f"{len(fields)} field{'s' if len(fields) > 1 else ''} still marked {PLACEHOLDER}: fill "
+            f"{'them' if len(fields) > 1 else 'it'} in (the comment beside each in campaign.yaml says how; "
+            "docs/filming.md)")
+
+
 def load_campaign(path: str | Path) -> Campaign:
     """Read and validate ``campaign.yaml`` in a campaign folder (or the yaml file itself).
 
@@ -303,6 +338,7 @@ def load_campaign(path: str | Path) -> Campaign:
         where = f"line {mark.line + 1}" if mark else "?"
         raise CampaignError(file, None, f"not valid YAML ({where})") from None
     doc = _mapping(doc, file, "(top level)")
+    _check_placeholders(doc, file)  # a scaffolded file (`shakecam init`): everything left to fill, at once
 
     name = _require(doc, "name", file)
     if not isinstance(name, str) or not _NAME_RE.match(name):
