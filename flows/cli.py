@@ -106,6 +106,24 @@ def cmd_calibrate(args) -> int:
     return 0
 
 
+def cmd_init(args) -> int:
+    """Scaffold campaign.yaml from a lab's videos (shakecam.scaffold); no Prefect, no torch."""
+    from shakecam.scaffold import init_campaign
+
+    file, p = init_campaign(args.videos, args.out, name=args.name, tag_family=args.tag_family, overwrite=args.force)
+    for s in p.cameras:
+        print(f"{s.name}: {s.video} ({s.info.width}x{s.info.height} px, {s.info.fps:.3f} fps, "
+              f"audio {'yes' if s.info.has_audio else 'no'}), tags seen: {' '.join(map(str, s.ids_seen)) or 'none'}")
+    print(f"tag family: {p.tag_family or 'unknown'}; reference tags (table): {p.reference_ids}; "
+          f"tracked tags: {p.tracked_ids}" + (f"; not classified: {p.unclassified_ids}" if p.unclassified_ids else ""))
+    print(f"rest window: {list(p.rest_window_s) if p.rest_window_s else 'not found'} s; sync: {p.sync_method}")
+    for w in p.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print(f"written to {file}: fill in every TODO (the comment beside each says how), then `shakecam validate "
+          f"{args.out}`")
+    return 0
+
+
 def cmd_validate(args) -> int:
     from shakecam.steps.validate import validate_inputs
 
@@ -235,6 +253,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--camera", default=None, help="with --campaign: the camera whose intrinsics to replace")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_calibrate)
+
+    s = sub.add_parser("init", help="scaffold a campaign.yaml from a lab's videos (docs/filming.md)")
+    s.add_argument("videos", nargs="+", type=Path, help="one video per camera: cam1, cam2, ... in this order")
+    s.add_argument("--out", required=True, type=Path, help="campaign folder (campaign.yaml is written there)")
+    s.add_argument("--name", default=None, help="campaign name (default: the folder's name)")
+    s.add_argument("--tag-family", default=None, help="skip guessing the family from the first frames")
+    s.add_argument("--force", action="store_true", help="replace an existing campaign.yaml")
+    s.set_defaults(func=cmd_init)
 
     s = sub.add_parser("validate", help="check a campaign folder against the contract")
     s.add_argument("campaign", type=Path)
