@@ -312,9 +312,15 @@ def _audio_offsets(scans: list[CameraScan], warnings: list[str]) -> dict[str, fl
     shortest = min(s.info.n_frames / s.info.fps for s in scans)
     window_s = float(min(sp.audio_window_s, max(1.0, shortest / 6.0)))  # as the sync step does
     for s in scans[1:]:
-        audio = read_audio(s.video)
-        est = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s, audio.samples,
-                                  audio.rate_hz, audio.start_s, max_offset_s=sp.max_offset_s, window_s=window_s)
+        try:
+            audio = read_audio(s.video)
+            est = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s, audio.samples,
+                                      audio.rate_hz, audio.start_s, max_offset_s=sp.max_offset_s, window_s=window_s)
+        except (CampaignError, ValueError) as exc:  # an undecodable or too short soundtrack: no offset
+            warnings.append(f"camera {s.name}: no audio offset ({exc}); its rest span is taken as if it started "
+                            f"with {ref.name}")
+            offsets[s.name] = 0.0
+            continue
         if est.confidence < MIN_SYNC_CONFIDENCE:
             warnings.append(f"camera {s.name}: the audio does not place it on {ref.name}'s clock (confidence "
                             f"{est.confidence:.2f}); its rest span is taken as if it started with {ref.name}")

@@ -196,3 +196,14 @@ def test_cli_init_then_validate_without_prefect_or_torch(tmp_path):
     assert "RC 0 2 HEAVY []" in proc.stdout, proc.stdout + proc.stderr
     assert "reference tags (table): [10, 11, 12, 13, 14, 15, 16, 17, 18, 19, 20, 21]" in proc.stdout
     assert "17 fields still marked TODO" in proc.stderr
+
+
+def test_one_camera_needs_coordinates_and_a_motion_plane(tmp_path):
+    """One camera cannot survey its reference tags: their coordinates and the motion plane are TODO."""
+    file, p = init_campaign(VIDEOS[:1], tmp_path / "one")
+    assert p.sync_method == "none" and p.reference_ids == list(range(10, 22)) and p.tracked_ids == list(range(6))
+    doc = yaml.safe_load(file.read_text())
+    assert doc["reference_tags"] == {str(i): PLACEHOLDER for i in range(10, 22)}
+    fields = placeholder_fields(doc)
+    assert "reference_tags.10" in fields and "motion_plane" in fields
+    assert p.rest_window_s[1] <= 0.955  # truth: the excitation starts at 0.955 s on cam1's clock
