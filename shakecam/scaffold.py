@@ -65,8 +65,9 @@ INIT_QUAD_DECIMATE = 1.0
 #: first swing early while staying far above that.
 STATIC_MAX_PX = 0.3
 #: The rest window starts this long after the last camera started (its first frames may still
-#: settle exposure) and ends one scan interval before the last still sample (the excitation
-#: starts somewhere between that sample and the first moving one).
+#: settle exposure) and ends one scan interval before the last still sample: the excitation starts
+#: somewhere before the first moving sample and its ramp may stay under STATIC_MAX_PX for a while
+#: (the demo: still to 0.3 px up to 85 ms after the excitation started; its window ends 2 ms after).
 REST_START_MARGIN_S = 0.1
 #: Fewest still samples for a rest window to be proposed at all.
 MIN_REST_SAMPLES = 2
@@ -171,11 +172,13 @@ def _container_facts(path: Path) -> tuple[int, float | None]:
     return rotation, exposure
 
 
-def _scan_frames(path: Path, times_s: np.ndarray) -> list[tuple[int, float, np.ndarray]]:
-    """(frame index, tau s, gray) of every SCAN_EVERY_FRAMES-th frame of the first SCAN_SECONDS."""
-    n = int(np.searchsorted(times_s, SCAN_SECONDS, side="left"))
-    n = max(n, 1)
-    return [(k, float(times_s[k]), g) for k, g in iter_gray_frames(path, 0, n) if k % SCAN_EVERY_FRAMES == 0]
+def _scan_frames(path: Path, times_s: np.ndarray, tau0_s: float) -> list[tuple[int, float, np.ndarray]]:
+    """(frame index, tau s, gray) of every SCAN_EVERY_FRAMES-th frame of the SCAN_SECONDS from tau0_s."""
+    k0 = int(np.searchsorted(times_s, tau0_s - 1e-9, side="left"))
+    k1 = int(np.searchsorted(times_s, tau0_s + SCAN_SECONDS, side="left"))
+    if k1 <= k0:
+        return []
+    return [(k, float(times_s[k]), g) for k, g in iter_gray_frames(path, k0, k1) if (k - k0) % SCAN_EVERY_FRAMES == 0]
 
 
 def choose_tag_family(frames: list[np.ndarray], families=KNOWN_FAMILIES) -> tuple[str | None, dict]:
@@ -335,7 +338,7 @@ def propose_campaign(videos: list[str | Path], tag_family: str | None = None) ->
     if not videos:
         raise CampaignError("(command line)", "VIDEO", "at least one video is required")
     warnings: list[str] = []
-    scans, frames = [], {}
+    scans, frames, times_of = [], {}, {}
     for j, v in enumerate(videos, start=1):
         path = Path(v)
         info = probe_video(path)
@@ -354,7 +357,17 @@ def propose_campaign(videos: list[str | Path], tag_family: str | None = None) ->
             warnings.append(f"camera {scan.name}: the file asks players to rotate it by {rotation} deg; shakecam "
                             "works on the stored frames (calibrate from a clip filmed the same way)")
         scans.append(scan)
-        frames[scan.name] = _scan_frames(path, times)
+        times_of[scan.name] = times
+    sync_method = "audio" if len(scans) > 1 and all(s.info.has_audio for s in scans) else "none"
+    offsets = {s.name: 0.0 for s in scans}
+    if sync_method == "audio":
+        offsets = _audio_offsets(scans, warnings)
+    # the scanned seconds start when the last camera has started (on the reference clock)
+    all_start = max(offsets.values())
+    for s in scans:
+        frames[s.name] = _scan_frames(s.video, times_of[s.name], all_start - offsets[s.name])
+        if not frames[s.name]:
+            warnings.append(f"camera {s.name}: the video ends before the other cameras have started")
     if tag_family is None:
         trial = [g for s in scans for _, _, g in frames[s.name][:FAMILY_TRIAL_FRAMES]]
         tag_family, family_scores = choose_tag_family(trial)
@@ -365,14 +378,14 @@ def propose_campaign(videos: list[str | Path], tag_family: str | None = None) ->
         family_scores = {}
     if tag_family is None:
         warnings.append(f"no tag of any family was decoded in the first {FAMILY_TRIAL_FRAMES} scanned frames")
-        return InitProposal(scans, None, family_scores, [], [], [], "none", {}, None, warnings)
+        return InitProposal(scans, None, family_scores, [], [], [], sync_method, offsets, None, warnings)
     for s in scans:
         _scan_camera(s, frames[s.name], tag_family)
         if s.plane_separation_deg is not None and not s.table_score:
             warnings.append(f"camera {s.name}: its tags lie on one plane (clusters {s.plane_separation_deg:.0f} deg "
                             "apart): it does not tell reference from tracked tags")
         if not s.moved:
-            warnings.append(f"camera {s.name}: no tag moved in the first {SCAN_SECONDS:g} s; the rest window may "
+            warnings.append(f"camera {s.name}: no tag moved in the {SCAN_SECONDS:g} s scanned; the rest window may "
                             "extend further")
     del frames
 
@@ -384,14 +397,10 @@ def propose_campaign(videos: list[str | Path], tag_family: str | None = None) ->
     tracked = [i for i in seen if i in voted and total[i] < 0]
     unclassified = [i for i in seen if i not in reference and i not in tracked]
 
-    sync_method = "audio" if len(scans) > 1 and all(s.info.has_audio for s in scans) else "none"
-    offsets = {s.name: 0.0 for s in scans}
-    if sync_method == "audio":
-        offsets = _audio_offsets(scans, warnings)
     rest = None
-    if all(s.rest_samples >= MIN_REST_SAMPLES for s in scans):
+    if all(s.rest_samples >= MIN_REST_SAMPLES for s in scans):  # all cameras still at the scan's start
         step = {s.name: SCAN_EVERY_FRAMES / s.info.fps for s in scans}
-        lo = max(offsets[s.name] for s in scans) + REST_START_MARGIN_S
+        lo = all_start + REST_START_MARGIN_S
         hi = min(offsets[s.name] + s.rest_end_tau_s - (step[s.name] if s.moved else 0.0) for s in scans)
         if hi > lo:
             rest = (round(lo, 3), round(hi, 3))
@@ -438,7 +447,7 @@ def campaign_yaml_text(p: InitProposal, campaign_dir: str | Path, name: str) -> 
         L += [f"  {s.name}:",
               f"    # {i.width}x{i.height} px, {i.fps:.3f} fps, {i.n_frames} frames, {timing}, "
               f"audio: {'yes' if i.has_audio else 'no'}, display rotation: {s.rotation_deg} deg",
-              f"    # tags seen in the first {SCAN_SECONDS:g} s: {' '.join(map(str, s.ids_seen)) or 'none'}",
+              f"    # tags seen in the {SCAN_SECONDS:g} s scanned: {' '.join(map(str, s.ids_seen)) or 'none'}",
               f"    video: {_q(rel)}  # relative to this folder (not copied)",
               f"    intrinsics:  # run `shakecam calibrate BOARD_CLIP --board charuco|checkerboard ... "
               f"--campaign {_q(str(campaign_dir))} --camera {s.name}` (docs/calibration.md): it writes this block",
@@ -469,7 +478,8 @@ def campaign_yaml_text(p: InitProposal, campaign_dir: str | Path, name: str) -> 
                  "film with audio and a clap)")
     if p.rest_window_s is not None:
         L.append(f"rest_window_s: [{p.rest_window_s[0]:g}, {p.rest_window_s[1]:g}]  # on {ref}'s clock: every "
-                 f"tag still in every camera (first {SCAN_SECONDS:g} s, every {SCAN_EVERY_FRAMES}th frame)")
+                 f"tag still in every camera (the first {SCAN_SECONDS:g} s all cameras record, every {SCAN_EVERY_FRAMES}th "
+                 "frame)")
     else:
         L.append(f"rest_window_s: {T}  # [start, end] s on {ref}'s clock while the structure is at rest "
                  "(none found at the start of the videos)")
