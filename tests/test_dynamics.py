@@ -21,6 +21,7 @@ def _table_chirp_at(t, t_end):
     return 5.0 * env * np.sin(2 * np.pi * (3.0 * t + 0.25 * t ** 2))
 
 
+@pytest.mark.slow
 def test_base_unit_responses_follow_the_band_limited_table():
     """Against the exact response to a smooth table motion sampled at 30 fps: the samples'
     own second difference makes a 10.5 Hz mode 2.3x too small and 9 % off in shape; the
@@ -61,6 +62,7 @@ def test_forced_response_matches_an_ode_solution_on_irregular_steps():
         assert np.abs(x[g] - sol.y[0]).max() < 1e-5 * np.abs(sol.y[0]).max()
 
 
+@pytest.mark.slow
 def test_fit_base_excitation_recovers_a_table_driven_mode():
     from oscillator_truth import relative_response
 
@@ -82,6 +84,7 @@ def test_fit_base_excitation_recovers_a_table_driven_mode():
     assert not fits[1].used and np.all(np.isnan(mean[1]))  # a motion the table does not explain
 
 
+@pytest.mark.slow
 def test_fit_base_excitation_keeps_only_modes_that_predict_unseen_blocks():
     """A second mode is kept only if it also predicts blocks of the record it was not fitted
     on: a real one is, and a burst near 15 Hz the table did not cause (a tap at the end) is

@@ -482,6 +482,7 @@ def test_smooth_tracks_noise_floor():
     assert float(floored.model.params["r_mm2"][0]) > float(free.model.params["r_mm2"][0])
 
 
+@pytest.mark.slow
 def test_virtual_gap_check_splits_the_error_against_truth():
     """A measurement 1 % too large: at the masked peaks its own error is ~1 % of |d| (known), the fill
     follows the measurements (small error against them), and the error against truth holds both."""
@@ -504,6 +505,7 @@ def test_virtual_gap_check_splits_the_error_against_truth():
         assert v["reference"] == "truth" and 0.0 <= v["coverage_2sigma"] <= 1.0
 
 
+@pytest.mark.slow
 def test_virtual_gap_check_takes_rest_from_the_rest_window():
     """A view that starts as the table starts (its first second is motion): rest and the noise
     floor come from the campaign's rest window, not the series' first second. With the first
@@ -569,6 +571,7 @@ def test_gap_std_scale_conformal_needs_21_samples_to_narrow():
                                                                               rel=0.03)
 
 
+@pytest.mark.slow
 def test_base_excitation_mean_selected_and_fills_a_table_driven_roof():
     from shakecam import smooth
     from shakecam.fill import base_excitation_mean, select_and_fit
@@ -802,6 +805,7 @@ def test_short_record_calibrates_on_enough_held_out_samples(monkeypatch):
             assert len(helds) == sets and per_set[0] >= 21, per_set
 
 
+@pytest.mark.slow
 def test_the_plane_normal_beyond_the_last_multi_view_row_is_the_plane(tmp_path):
     """At a record's end the other camera stops first: the last frames have single views only, and
     the last multi-view rows are the worst (read by short stencils). A smoother extrapolated y (the

@@ -287,6 +287,7 @@ def test_ml_recovers_wna_q_and_two_view_r():
     np.testing.assert_allclose(fit.params["r_mm2"], [0.01, 0.09], rtol=0.1)
 
 
+@pytest.mark.slow
 def test_em_for_r_is_monotone_and_reaches_the_ml_fixed_point():
     t = np.arange(1500) / FPS
     true = S.oscillator_bank([5.5], 0.02, 2e4, r_mm2=[0.02, 0.08])
@@ -326,6 +327,7 @@ def test_process_noise_weight_is_a_factor_on_q_and_spares_the_offset():
     assert a.loglik[0] == pytest.approx(b.loglik[0], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_process_noise_profile_recovers_a_change_of_forcing_level():
     # quiet, then driven 25x harder (a test's ramp-up): EM recovers both levels, and the band on
     # gaps covers 90-98 % where one stationary q is too wide in the quiet part and too narrow in
