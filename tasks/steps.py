@@ -15,9 +15,10 @@ from shakecam.layout import ResultsLayout, write_timing
 from shakecam.steps import STEPS
 
 
-def _run(step: str, *args, **kwargs):
-    """The registry's step function, called; an error that is not bad input names the step.
-    A merge step's wall time goes to stages/timing/<step>.json (detection times its own cameras)."""
+def _run(step: str, results_dir: str, *args, **kwargs):
+    """The registry's step function called with ``args``; an error that is not bad input names the
+    step. The step's wall time goes to <results_dir>/stages/timing/<step>.json (detection times
+    each camera itself, with its frame rate)."""
     t0 = time.perf_counter()
     try:
         out = STEPS[step].load()(*args, **kwargs)
@@ -26,7 +27,6 @@ def _run(step: str, *args, **kwargs):
     except Exception as exc:
         raise StepError(step, exc) from exc
     if step != "detect":
-        results_dir = args[0] if step == "report" else args[1]
         write_timing(ResultsLayout(results_dir), step, time.perf_counter() - t0)
     return out
 
@@ -49,45 +49,45 @@ def validate(campaign_dir: str) -> list[str]:
 # Decoding a video is the usual transient failure (a network share hiccup): retry once.
 @task(name="detect-camera", task_run_name="detect-{camera}", retries=1, retry_delay_seconds=5)
 def detect_camera(campaign_dir: str, results_dir: str, camera: str, params: dict, progress: bool = True) -> str:
-    path = _run("detect", campaign_dir, results_dir, camera, params, progress=progress)
+    path = _run("detect", results_dir, campaign_dir, results_dir, camera, params, progress=progress)
     get_run_logger().info("camera %s: detections written to %s", camera, path)
     return str(path)
 
 
 @task(name="synchronise")
 def synchronise(campaign_dir: str, results_dir: str, params: dict) -> str:
-    sync_path, _ = _run("sync", campaign_dir, results_dir, params)
+    sync_path, _ = _run("sync", results_dir, campaign_dir, results_dir, params)
     return str(sync_path)
 
 
 @task(name="restore-detections")
 def restore(campaign_dir: str, results_dir: str, params: dict) -> list[str]:
-    return [str(p) for p in _run("restore", campaign_dir, results_dir, params)]
+    return [str(p) for p in _run("restore", results_dir, campaign_dir, results_dir, params)]
 
 
 @task(name="measure-displacement")
 def measure(campaign_dir: str, results_dir: str, params: dict) -> str:
-    return str(_run("measure", campaign_dir, results_dir, params))
+    return str(_run("measure", results_dir, campaign_dir, results_dir, params))
 
 
 @task(name="smooth-displacement")
 def smooth(campaign_dir: str, results_dir: str, params: dict) -> str:
-    return str(_run("smooth", campaign_dir, results_dir, params))
+    return str(_run("smooth", results_dir, campaign_dir, results_dir, params))
 
 
 @task(name="identify-modes")
 def identify(campaign_dir: str, results_dir: str, params: dict) -> str:
-    return str(_run("sysid", campaign_dir, results_dir, params))
+    return str(_run("sysid", results_dir, campaign_dir, results_dir, params))
 
 
 @task(name="build-report")
 def report(results_dir: str, campaign_dir: str | None = None) -> str:
-    return str(_run("report", results_dir, campaign_dir))
+    return str(_run("report", results_dir, results_dir, campaign_dir))
 
 
 @task(name="compute-metrics")
 def metrics(campaign_dir: str, results_dir: str, params: dict, with_truth: bool) -> tuple[str, str]:
-    path, text = _run("metrics", campaign_dir, results_dir, params, with_truth=with_truth)
+    path, text = _run("metrics", results_dir, campaign_dir, results_dir, params, with_truth=with_truth)
     return str(path), text
 
 
