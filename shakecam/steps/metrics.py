@@ -68,8 +68,8 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
             return check()
         except Exception as exc:  # noqa: BLE001 - any failure of a side check, bad input or not
             log.warning("metrics: the %s check failed: %s", name, exc)
-            text = str(exc).strip().splitlines()
-            message = text[0] if text else type(exc).__name__
+            lines = str(exc).strip().splitlines()
+            message = lines[0] if lines else type(exc).__name__
             if not isinstance(exc, CampaignError):
                 message = f"{type(exc).__name__}: {message}"
             warnings.append(f"{name}: {message}")
