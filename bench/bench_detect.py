@@ -114,39 +114,38 @@ def _decode_alone(path: Path, stop: int) -> float:
     return time.perf_counter() - t0
 
 
-def _pyav_gray_alone(path: Path, stop: int) -> float:
-    """Seconds to decode frames 0..stop-1 with PyAV and ``to_ndarray(format="gray")`` (libswscale), as a user would."""
+def _pyav_gray_frames(path: Path, stop: int):
+    """Frames 0..stop-1 decoded by PyAV to gray with ``to_ndarray`` (libswscale), as a user writes it."""
     import av
 
-    t0 = time.perf_counter()
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
         for k, frame in enumerate(container.decode(stream)):
             if k >= stop:
                 break
-            frame.to_ndarray(format="gray")
+            yield frame.to_ndarray(format="gray")
+
+
+def _pyav_gray_alone(path: Path, stop: int) -> float:
+    """Seconds to decode frames 0..stop-1 with PyAV to gray (:func:`_pyav_gray_frames`)."""
+    t0 = time.perf_counter()
+    for _ in _pyav_gray_frames(path, stop):
+        pass
     return time.perf_counter() - t0
 
 
 def _plain_loop(path: Path, family: str, stop: int) -> tuple[float, int]:
     """Seconds for what a user writes in 10 lines: PyAV decode to gray, pupil-apriltags on every full
     frame (quad_decimate 2, its other defaults), one process; and the detections found."""
-    import av
-
     from shakecam.detect import get_detector
 
     # the binding's own defaults (its decode_sharpening 0.25 is written as int 0, see docs/detection.md)
     det = get_detector(family, quad_decimate=2.0, quad_sigma=0.0, refine_edges=True, decode_sharpening=0.0)
     n = 0
     t0 = time.perf_counter()
-    with av.open(str(path)) as container:
-        stream = container.streams.video[0]
-        stream.thread_type = "AUTO"
-        for k, frame in enumerate(container.decode(stream)):
-            if k >= stop:
-                break
-            n += len(det.detect(frame.to_ndarray(format="gray")))
+    for gray in _pyav_gray_frames(path, stop):
+        n += len(det.detect(gray))
     return time.perf_counter() - t0, n
 
 

@@ -21,6 +21,23 @@ os.environ["PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS"] = "180"
 os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def look_at(centre_mm, target_mm, K, dist, up=(0.0, 0.0, 1.0)):
+    """A camera (shakecam.geometry.CameraModel) at centre_mm looking at target_mm, image y
+    pointing down (world -Z)."""
+    import numpy as np
+
+    from shakecam.geometry import CameraModel
+
+    centre = np.asarray(centre_mm, float)
+    z = np.asarray(target_mm, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.vstack([x, y, z])
+    return CameraModel(K=K, dist=dist, R=R, t=-R @ centre)
 DATA = Path(__file__).resolve().parent / "data"
 
 

@@ -7,6 +7,8 @@ import time
 import numpy as np
 import pytest
 
+import conftest
+
 from shakecam.errors import CampaignError
 from shakecam.geometry import (
     CameraModel,
@@ -22,16 +24,8 @@ DIST = np.array([-0.25, 0.08, 0.001, -0.0005, -0.01])
 NO_DIST = np.zeros(5)
 
 
-def look_at(centre_mm, target_mm, dist=DIST, up=(0.0, 0.0, 1.0)) -> CameraModel:
-    """A camera at centre_mm looking at target_mm, image y pointing down (world -Z)."""
-    centre = np.asarray(centre_mm, float)
-    z = np.asarray(target_mm, float) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.vstack([x, y, z])
-    return CameraModel(K=K, dist=dist, R=R, t=-R @ centre)
+def look_at(centre_mm, target_mm, dist=DIST) -> CameraModel:
+    return conftest.look_at(centre_mm, target_mm, K, dist)
 
 
 def rig(dist=DIST) -> list[CameraModel]:

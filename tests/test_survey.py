@@ -23,21 +23,15 @@ from shakecam.errors import CampaignError
 from shakecam.geometry import CameraModel, project_points
 from shakecam.survey import survey_tags
 
-from conftest import DATA
+from conftest import DATA, look_at
 
 TAG_MM = 40.0
 K = np.array([[1100.0, 0.0, 640.0], [0.0, 1100.0, 360.0], [0.0, 0.0, 1.0]])
 DIST = np.array([-0.08, 0.05, 0.0005, -0.0003, 0.0])
 
 
-def _look_at(centre, target, up=(0.0, 0.0, 1.0)) -> CameraModel:
-    z = np.asarray(target, float) - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.vstack([x, y, z])
-    return CameraModel(K=K, dist=DIST, R=R, t=-R @ centre)
+def _look_at(centre, target) -> CameraModel:
+    return look_at(centre, target, K, DIST)
 
 
 def _tag_corners(centre, eu, ev, size=TAG_MM) -> np.ndarray:
