@@ -9,7 +9,7 @@ from pathlib import Path
 from ..conditions import campaign_conditions, modal_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
-from ..layout import ResultsLayout, read_displacement, read_raw_detections
+from ..layout import ResultsLayout, read_displacement, read_video_info
 from ..params import section_params
 from .common import load_campaign_as_measured
 
@@ -29,7 +29,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
 
     paths = ResultsLayout(results_dir)
     campaign = load_campaign_as_measured(campaign_dir, paths)
-    _, infos = read_raw_detections(campaign, paths)
+    infos = {c: read_video_info(paths, c) for c in campaign.cameras}  # the raw detections are not needed
     sync = read_json(paths.sync)
     poses = read_json(paths.poses)
     disp, _ = read_displacement(paths)
