@@ -36,6 +36,7 @@ import pandas as pd
 from pupil_apriltags import Detector
 from tqdm.auto import tqdm
 
+from shakecam.blas import one_blas_thread
 from shakecam.errors import VideoError
 from shakecam.subpixel import ARUCO_DICTIONARIES, TemplateFitSettings, projective_centre, refine_corners
 from shakecam.video import iter_gray_frames, probe_video
@@ -740,17 +741,20 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     if not expected_ids:
         raise VideoError(path, "expected_ids", "no tag ids to look for")
     info = probe_video(path)
-    if config.strategy == "track" and config.quad_decimate_full > 1.0:
-        config = choose_full_frame_decimate(path, set(expected_ids), config, start_frame)
-    tracker = _TagTracker(set(expected_ids), config, info.width, info.height)
     rows: list[tuple[int, TagObservation]] = []
     stop = info.n_frames if stop_frame is None else min(stop_frame, info.n_frames)
-    with tqdm(total=max(stop - start_frame, 0), desc=desc or path.name, unit="frame",
-              disable=not progress, leave=False) as bar:
-        for k, gray in decoded_ahead(iter_gray_frames(path, start_frame, stop_frame)):
-            for obs in tracker.process(k, gray):
-                rows.append((k, obs))
-            bar.update(1)
+    # one BLAS thread: the template fit's products otherwise change their last bits with the
+    # thread count (1 in ~3 fits), and DVC would rerun every stage after detect
+    with one_blas_thread():
+        if config.strategy == "track" and config.quad_decimate_full > 1.0:
+            config = choose_full_frame_decimate(path, set(expected_ids), config, start_frame)
+        tracker = _TagTracker(set(expected_ids), config, info.width, info.height)
+        with tqdm(total=max(stop - start_frame, 0), desc=desc or path.name, unit="frame",
+                  disable=not progress, leave=False) as bar:
+            for k, gray in decoded_ahead(iter_gray_frames(path, start_frame, stop_frame)):
+                for obs in tracker.process(k, gray):
+                    rows.append((k, obs))
+                bar.update(1)
     df = observations_to_frame(rows)
     df.attrs["detect_stats"] = dict(tracker.stats)
     df.attrs["detect_config"] = asdict(config)

@@ -40,7 +40,8 @@ import numpy as np
 import pandas as pd
 from scipy import signal, stats
 from scipy.optimize import linear_sum_assignment
-from threadpoolctl import threadpool_limits
+
+from .blas import one_blas_thread
 
 logger = logging.getLogger(__name__)
 
@@ -1411,10 +1412,9 @@ def identify(
     logger.info("identify: %d samples (%.2f s) at %.3f Hz, levels %s, methods %s",
                 y.shape[0], y.shape[0] * dt_s, fs_hz, list(levels), list(methods))
     out: dict[str, ModalResult] = {}
-    # One BLAS thread: OpenBLAS splits the Hankel products and SVDs differently per thread
-    # count, and the last bits of the modes moved between a 2-core local run and a Dask
-    # worker (which starts with OMP_NUM_THREADS=1): the same record must give the same modal.json.
-    with threadpool_limits(limits=1, user_api="blas"):
+    # One BLAS thread (shakecam.blas): the last bits of the modes moved between a 2-core local
+    # run and a Dask worker; the same record must give the same modal.json.
+    with one_blas_thread():
         for m in methods:
             if m == "fdd":
                 out[m] = fdd(y, fs_hz, n_modes, levels, f_range_hz, segment_s=segment_s)

@@ -146,3 +146,45 @@ def test_fit_from_a_warm_start_converges_to_the_same_corners():
         np.testing.assert_allclose(warm, tight, atol=settings.converged_px)
     # a start 20 px off (where a neighbour would be): rejected, whatever it converges to
     assert refine_corners(gray, obs.corners, "tag25h9", 3, start=ref + [20.0, 0.0]) is None
+
+
+def test_fits_give_the_same_bits_whatever_the_callers_blas_threads():
+    # OpenBLAS sums the fit's (10 x 10^4) products in an order set by its thread count: one
+    # detection in 36401 of the demo moved by 4e-10 px between two runs, and DVC reran every
+    # stage after detect. detect_video pins one thread (shakecam.blas); here the fit itself,
+    # which differs between 1 and 2 threads in about a third of these cases without the pin.
+    import cv2
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from shakecam import subpixel
+    from shakecam.blas import one_blas_thread
+
+    rng = np.random.default_rng(0)
+    code = subpixel._code_image("tag36h11", 5, 8, 16)  # 96 px, the border's corners at 15.5 / 79.5
+    border = np.float32([[[15.5, 15.5], [79.5, 15.5], [79.5, 79.5], [15.5, 79.5]]])
+    differ_unpinned = fitted = 0
+    for _ in range(12):
+        off, side = rng.uniform(80, 120, 2), rng.uniform(25, 60)
+        dst = np.float32([off, off + [side, rng.uniform(-2, 2)], off + [side + rng.uniform(-2, 2), side], off + [0, side]])
+        H = cv2.getPerspectiveTransform(np.float32([[0, 0], [96, 0], [96, 96], [0, 96]]), dst)
+        img = cv2.GaussianBlur(cv2.warpPerspective(code, H, (240, 240), borderValue=255), (0, 0), 1.0)
+        img = np.clip(img + rng.normal(0, 2, img.shape), 0, 255).astype(np.uint8)
+        start = cv2.perspectiveTransform(border, H)[0].astype(float) + rng.normal(0, 0.5, (4, 2))
+        pinned, unpinned = [], []
+        for n_threads in (1, 2):
+            with threadpool_limits(limits=n_threads, user_api="blas"):
+                subpixel._alignment.cache_clear()
+                out = refine_corners(img, start, "tag36h11", 5)
+                unpinned.append(None if out is None else out.tobytes())
+                subpixel._alignment.cache_clear()
+                with one_blas_thread():
+                    out = refine_corners(img, start, "tag36h11", 5)
+                pinned.append(None if out is None else out.tobytes())
+        assert pinned[0] == pinned[1]
+        fitted += pinned[0] is not None
+        differ_unpinned += unpinned[0] != unpinned[1]
+    assert fitted >= 9
+    blas = [i for i in threadpool_info() if i["user_api"] == "blas"]
+    if blas and blas[0]["num_threads"] > 1:  # the control: without the pin the bits do move here
+        assert differ_unpinned > 0
+
