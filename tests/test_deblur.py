@@ -239,10 +239,27 @@ def test_shipped_model_on_independent_renders():
     assert deb > raw
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not SHIPPED.exists(), reason="no shipped model")
-def test_shipped_model_card():
+def test_shipped_model_card_holds_on_its_own_test_split():
+    """The card's claims recomputed, not re-read: the weights are the card's (sha256), and its
+    test-split detection rates hold on the first 240 samples of test shard 0, regenerated
+    (shards are deterministic in (seed, split, shard): the same bytes as the DVC-tracked set)."""
+    from shakecam.deblur.dataset import SPLITS, generate_shard
+    from shakecam.deblur.train import _state_sha256, evaluate
+
     card = json.loads(SHIPPED.with_suffix(".json").read_text())
-    assert card["test_metrics"]["wrong_id_rate_deblurred"] <= 0.005
-    assert SHIPPED.stat().st_size < 4 * 2 ** 20
-    assert card["dataset"]["content_hash"] and card["git_commit"]
-    assert card["test_metrics"]["detect_deblurred"] > card["test_metrics"]["detect_raw"]
+    g, _ = load_generator(SHIPPED)
+    assert _state_sha256(g) == card["weights_sha256"]
+    assert SHIPPED.stat().st_size < 4 * 2 ** 20 and card["dataset"]["content_hash"] and card["git_commit"]
+    p = DatasetParams()
+    shard = generate_shard(p, card["dataset"]["seed"], SPLITS.index("test"), 0,
+                           min(p.shard_size, card["dataset"]["counts"]["test"]))
+    got = evaluate(g, shard, idx=np.arange(240))
+    claimed = card["test_metrics"]
+    n = got["n_detection_tags"]
+    for key in ("detect_raw", "detect_deblurred"):
+        sigma = np.sqrt(claimed[key] * (1 - claimed[key]) / n)  # binomial, this sample's size
+        assert abs(got[key] - claimed[key]) < 3 * sigma, (key, got[key], claimed[key])
+    assert got["detect_deblurred"] > got["detect_raw"]
+    assert got["wrong_id_deblurred"] <= max(1, 3 * claimed["wrong_id_rate_deblurred"] * n)

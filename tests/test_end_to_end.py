@@ -57,14 +57,32 @@ def test_smoke_run_writes_the_contract(smoke_results, smoke_campaign):
 def test_smoke_sync_and_displacement_against_truth(smoke_results):
     out, _ = smoke_results
     m = read_json(out / "metrics.json")
+    _assert_small_campaign_figures(m)
+
+
+def _assert_small_campaign_figures(m: dict) -> None:
+    """The smoke and rolling campaigns' figures (2 x 640x360, 30 fps, 4.3 s), bounds ~2x of what
+    they measured (2026-12-21): cam2 offset -0.149 / -0.114 ms and drift -0.58 ppm of its 30;
+    base x 0.040 / 0.039 mm; reprojection 0.022-0.035 px; fused rows x 0.038 / 0.037 mm, z 0.027
+    / 0.025 mm, +-2 std coverage 0.93."""
     for cam, e in m["truth"]["sync_error"].items():
-        assert abs(e["offset_error_ms"]) < 0.5, (cam, e)
-        assert abs(e["drift_error_ppm"]) < 30, (cam, e)
+        assert abs(e["offset_error_ms"]) < 0.3, (cam, e)
+        assert abs(e["drift_error_ppm"]) < 1.5, (cam, e)
     base = m["truth"]["base_multiview"]
-    assert base["rmse_x_mm"] < 0.5, base
+    assert base["rmse_x_mm"] < 0.08 and base["rmse_3d_mm"] < 0.35, base
     assert base["coverage_min"] > 0.95, base
     for cam, p in m["poses"].items():
-        assert p["reprojection_rms_px"] < 1.0, (cam, p)
+        assert p["reprojection_rms_px"] < 0.07, (cam, p)
+    fused = m["gap_filling"]["all"]["smoothed"]
+    assert fused["rmse_x_mm"] < 0.075 and fused["rmse_z_mm"] < 0.055, fused
+    assert 0.85 < fused["coverage_2sigma"] < 0.99, fused
+    # 4.3 s of record, 0.94 Hz resolution: whatever a method calls identified must be right, and
+    # a mode it cannot resolve carries its reason instead of a frequency
+    for method, cmp in m["truth"]["modal"].items():
+        for ok, err in zip(cmp["identified"], cmp["frequency_error_pct"]):
+            assert not ok or abs(err) < 1.0, (method, cmp)
+        assert all(x["reason"] for x in cmp["not_identified"]), (method, cmp)
+        assert len(cmp["not_identified"]) + sum(cmp["identified"]) == len(cmp["identified"]), (method, cmp)
 
 
 def test_smoke_rerun_of_a_step_is_byte_identical(smoke_results, smoke_campaign, tmp_path):
@@ -88,18 +106,20 @@ def test_independent_campaign(tmp_path):
     r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     m = read_json(out / "metrics.json")
+    # bounds ~2x of what it measured (2026-12-21): cam2 offset +0.003 ms, drift -1.14 ppm of 30;
+    # reprojection 0.034 / 0.035 px; base x 0.036 mm; LVDT 0.031 mm; fused rows 0.078 mm 3-D,
+    # x 0.030, z 0.014 mm (0.69 mm 3-D when the record's last frames, seen by one camera only,
+    # had y extrapolated from the last pair rows: 13 mm off)
     err = m["truth"]["sync_error"]["cam2"]
-    assert abs(err["offset_error_ms"]) < 1.0, err
+    assert abs(err["offset_error_ms"]) < 0.01 and abs(err["drift_error_ppm"]) < 2.5, err
     for cam, p in m["poses"].items():
-        assert p["reprojection_rms_px"] < 1.0, (cam, p)
+        assert p["reprojection_rms_px"] < 0.07, (cam, p)
     base = m["truth"]["base_multiview"]
-    assert base["rmse_x_mm"] < 0.6, base
-    assert m["lvdt"]["rmse_mm"] < 0.8, m["lvdt"]
+    assert base["rmse_x_mm"] < 0.075, base
+    assert m["lvdt"]["rmse_mm"] < 0.065, m["lvdt"]
     assert abs(m["lvdt"]["offset_s"] - (-0.2)) < 0.005, m["lvdt"]
-    # the fused rows of every tag and frame, against truth: 0.116 mm in 3D (0.69 mm when the record's
-    # last frames, seen by one camera only, had y extrapolated from the last pair rows: 13 mm off)
     fused = m["gap_filling"]["all"]["smoothed"]
-    assert fused["rmse_3d_mm"] < 0.25 and fused["rmse_x_mm"] < 0.15, fused
+    assert fused["rmse_3d_mm"] < 0.16 and fused["rmse_x_mm"] < 0.06 and fused["rmse_z_mm"] < 0.03, fused
 
 
 def test_bad_input_is_one_line_naming_file_and_field(tmp_path):
@@ -136,10 +156,7 @@ def test_rolling_shutter_and_distortion_campaign(tmp_path):
     r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     m = read_json(out / "metrics.json")
-    err = m["truth"]["sync_error"]["cam2"]
-    assert abs(err["offset_error_ms"]) < 0.3, err
-    base = m["truth"]["base_multiview"]
-    assert base["rmse_x_mm"] < 0.5 and base["coverage_min"] > 0.95, base
+    _assert_small_campaign_figures(m)
 
 
 def test_true_image_positions_land_on_the_raw_detections(smoke_results, smoke_campaign):

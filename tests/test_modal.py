@@ -60,7 +60,11 @@ def test_sysid_step_free_vibration_matches_truth(tmp_path, fused):
         for m in ("fdd", "sobi", "ssi"):
             assert modal[m]["identified"][2] is False and "below the noise floor" in modal[m]["reason"][2]
             assert cmp[m]["frequency_error_pct"][2] is None and cmp[m]["not_identified"][0]["mode"] == 3
-    assert cmp["sobi"]["frequency_error_pct"][0] is not None  # SOBI reported
+    # SOBI (blind source separation) on the same records: modes 1-2 identified, measured at
+    # -0.04 / +0.05 % (MAC 0.9999 / 0.999) measured, -0.010 / -0.008 % fused
+    assert cmp["sobi"]["identified"][:2] == [True, True], cmp["sobi"]
+    assert np.all(np.abs(cmp["sobi"]["frequency_error_pct"][:2]) < 0.1), cmp["sobi"]
+    assert np.all(np.asarray(cmp["sobi"]["mac"][:2]) >= 0.995), cmp["sobi"]
     stab = (results / "stages" / "sysid" / "stabilisation.json")
     assert stab.is_file()
 
