@@ -31,7 +31,7 @@ lock:
 
 # Simulate the demo campaign, run the pipeline, evaluate against truth; print where results are.
 demo: setup
-	$(BIN)/dvc repro evaluate
+	$(BIN)/python -m flows.one_server $(BIN)/dvc repro evaluate
 	@echo
 	@echo "demo results: $(abspath data/results/demo) (metrics.json, displacement.parquet, detections/)"
 

@@ -28,6 +28,28 @@ def _quiet_prefect_defaults(verbose: bool = False) -> None:
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 
+def _reach_prefect_api(results_dir, command: str) -> None:
+    """Reach the Prefect API before the flow, timed into stages/timing/orchestration-<command>.json.
+
+    Without ``PREFECT_API_URL`` this starts the temporary server the flow would start anyway
+    (12-35 s on 2 cores, measured; ``python -m flows.one_server`` shares one server between
+    commands, as `make demo` does), so the run's timing shows it apart from the steps'.
+    """
+    import time
+
+    from prefect.client.orchestration import get_client
+
+    from shakecam.layout import ResultsLayout, write_timing
+
+    t0 = time.perf_counter()
+    with get_client(sync_client=True) as client:
+        failure = client.api_healthcheck()
+    if failure is not None:
+        raise failure
+    write_timing(ResultsLayout(results_dir), f"orchestration-{command}", time.perf_counter() - t0,
+                 api="configured server" if os.environ.get("PREFECT_API_URL") else "temporary server")
+
+
 def _params(path: str | None):
     from shakecam.params import load_params_file
 
@@ -140,6 +162,7 @@ def cmd_run(args) -> int:
     validate_inputs(args.campaign)  # bad input: one line, before Prefect and torch are imported
     from flows.campaign import process_campaign
 
+    _reach_prefect_api(args.out, "run")
     flow = process_campaign.with_options(task_runner=_runner(args))
     metrics_path, table = flow(str(args.campaign), str(args.out), params, args.evaluate, not args.no_progress)
     _report(args.out, metrics_path, table)
@@ -153,6 +176,7 @@ def cmd_detect(args) -> int:
     validate_inputs(args.campaign)
     from flows.campaign import detect_flow
 
+    _reach_prefect_api(args.out, "detect")
     paths = detect_flow.with_options(task_runner=_runner(args))(str(args.campaign), str(args.out), params,
                                                                 not args.no_progress)
     print("\n".join(paths))
@@ -166,6 +190,7 @@ def cmd_step(args) -> int:
     validate_inputs(args.campaign)
     from flows.campaign import step_flow
 
+    _reach_prefect_api(args.out, args.command)
     out = step_flow(args.command, str(args.campaign), str(args.out), params)
     print("\n".join(out) if isinstance(out, list) else out)
     return 0
@@ -185,6 +210,7 @@ def cmd_evaluate(args) -> int:
     validate_inputs(args.campaign)
     from flows.campaign import evaluate_flow
 
+    _reach_prefect_api(args.results, "evaluate")
     metrics_path, table = evaluate_flow(str(args.campaign), str(args.results), params, True)
     _report(args.results, metrics_path, table)
     return 0

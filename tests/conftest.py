@@ -41,10 +41,28 @@ def look_at(centre_mm, target_mm, K, dist, up=(0.0, 0.0, 1.0)):
 DATA = Path(__file__).resolve().parent / "data"
 
 
+_SHARED_SERVER = None
+
+
+def cli_env(**extra: str) -> dict:
+    """The environment of a `shakecam` subprocess: this repository on the path, and one temporary
+    Prefect server for the whole session (started on first use, in this private PREFECT_HOME).
+    Without it every command would start its own (12-35 s each on 2 cores: stages/timing/
+    orchestration-*.json); the in-process flows of the tests reuse the same one (Prefect keeps one
+    temporary server per process)."""
+    global _SHARED_SERVER
+    if _SHARED_SERVER is None:
+        from prefect.server.api.server import SubprocessASGIServer
+
+        _SHARED_SERVER = SubprocessASGIServer()
+        _SHARED_SERVER.start()  # stopped at exit (atexit, by Prefect)
+    return {**os.environ, "PYTHONPATH": str(REPO), "PREFECT_API_URL": _SHARED_SERVER.api_url, **extra}
+
+
 def run_cli(*args: str, cwd: Path | None = None, timeout: float = 1200) -> subprocess.CompletedProcess:
     """Run `shakecam ARGS` in a subprocess (as a user would), capturing its output."""
     return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=cwd or REPO, capture_output=True,
-                          text=True, timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO)})
+                          text=True, timeout=timeout, env=cli_env())
 
 
 @pytest.fixture(scope="session")

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, cli_env
 from flows import lab
 from shakecam.errors import CampaignError
 from shakecam.io import read_json
@@ -39,7 +39,7 @@ CONTRACT_FILES = ["displacement.parquet", "detections/cam1.parquet", "detections
 def run_lab_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
     """`shakecam run-all|compare ...` in a subprocess."""
     return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})})
+                          timeout=timeout, env=cli_env(**(env or {})))
 
 
 @pytest.fixture(scope="module")
@@ -134,8 +134,7 @@ def test_resume_after_a_kill_redoes_only_unfinished_work(campaigns, local_run, l
             "--params", lab_params]
     done = [out / "s0" / "stages" / "detect" / f"{cam}.done.json" for cam in ("cam1", "cam2")]
     proc = subprocess.Popen([sys.executable, "-m", "flows.cli", *args], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)},
-                            start_new_session=True)
+                            stderr=subprocess.DEVNULL, env=cli_env(), start_new_session=True)
     try:
         _wait_then_kill(proc, lambda: all(p.is_file() for p in done))
     finally:
