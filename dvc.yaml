@@ -32,6 +32,7 @@ stages:
       - ${campaign}/campaign.yaml
       - ${campaign}/videos
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/detect.py
@@ -87,6 +88,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/calibrate.py
       - shakecam/campaign.py
       - shakecam/clocks.py
@@ -186,6 +188,7 @@ stages:
       - ${campaign}/campaign.yaml
       - ${results}/displacement.parquet
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/campaign.py
       - shakecam/errors.py
       - shakecam/geometry.py
@@ -213,6 +216,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
@@ -289,6 +293,7 @@ stages:
         - data/campaigns/${item}/campaign.yaml
         - data/campaigns/${item}/videos
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/detect.py
@@ -348,6 +353,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/calibrate.py
         - shakecam/campaign.py
         - shakecam/clocks.py
@@ -451,6 +457,7 @@ stages:
         - data/campaigns/${item}/campaign.yaml
         - data/results/${item}/displacement.parquet
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/campaign.py
         - shakecam/errors.py
         - shakecam/geometry.py
@@ -480,6 +487,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
@@ -552,6 +560,7 @@ stages:
     deps:
       - data/datasets/${deblur.dataset}
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/calibrate.py
       - shakecam/deblur/__init__.py
       - shakecam/deblur/dataset.py
