@@ -570,6 +570,7 @@ stages:
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
+      - shakecam/params.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py

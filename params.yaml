@@ -3,14 +3,9 @@
 simulate:
   scenario: demo
   seed: 0
-detect:
-  quad_decimate_full: 2.0
-  quad_decimate_crop: 2.0
-  crop_retry_decimate: 1.0
-  min_decision_margin: 25.0
-  max_hamming: 1
-  full_frame_every: 30
-  subpixel: template
+detect:  # AprilTag detection (docs/detection.md); internal settings: shakecam.detect.DetectorConfig
+  min_decision_margin: 25.0  # weaker detections dropped (false positives 3-6, sharp tags 100-250)
+  subpixel: template  # template: corners fitted to the tag's ideal image (no ~0.1 px bias); none: faster
 sync:
   max_offset_s: 60.0
   audio_window_s: 4.0
@@ -43,31 +38,13 @@ sysid:
   methods: [fdd, sobi, ssi]
   f_range_hz: null
   fdd_segment_s: null
-restore:
-  enabled: true
-  methods: [deconv]
+restore:  # tags lost to motion blur (docs/restoration.md); internal settings: shakecam/restore.py constants
+  enabled: true  # false: no restoration, the raw detections only
+  methods: [deconv]  # tried in order, the first validated wins: deconv | ldd | gdd
   # the paper's ablation (raw / +GDD / +GLDD / +deconv) from this one run: every miss also tried
   # by gdd, ldd and deconv independently (stages/restore/ablation.parquet; +~100 s on the demo)
   ablation: true
-  gdd_tile_px: 192
-  gdd_overlap_px: 32
-  gdd_margin_px: 16.0
-  deblur_model: models/deblur/ghost-v2.pt
-  tags: tracked
-  wiener_k: [0.01, 0.03]
-  length_factors: [1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12]
-  quad_decimates: [2.0, 1.0]
-  all_lengths: false
-  max_gap_frames: 15
-  cross_camera: true
-  n_sigma: 3.0
-  position_floor_px: 2.0
-  max_position_error_px: 15.0
-  max_position_side_frac: 0.5
-  size_tolerance: 0.25
-  min_blur_px: 2.0
-  max_blur_px: 80.0
-  output_encoding: linear
+  deblur_model: models/deblur/ghost-v2.pt  # the learned model of ldd and gdd (shakecam train-deblur)
 # the deblurring model's dataset and training (dvc stages dataset / train-deblur;
 # not part of the demo's path: the shipped model is in models/deblur/)
 deblur:

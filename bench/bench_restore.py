@@ -1,8 +1,9 @@
 """Restoration bench: share of blurred tags restored by Wiener deconvolution vs blur length.
 
 Tags of 49 px (tag25h9, 7 px cells) blurred in linear light (tests/synth_blur.py), raw
-detection (decimate 2 and 1) vs ``restore_missing`` with the true velocity, with the
-velocity off by +4 % and -6 %, and with every length tried (``all_lengths``).
+detection (decimate 2 and 1) vs ``restore_missing`` with the true velocity and with the
+velocity off by +4 % and -6 %. (The table in docs/restoration.md also has two options measured
+to lose and since deleted: every length tried, and the output re-encoded by the gamma curve.)
 
     .venv/bin/python bench/bench_restore.py --lengths 10,15,20,25,30,35 --n 30
 """
@@ -20,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
-from shakecam.restore import Prediction, RestoreConfig, restore_missing  # noqa: E402
+from shakecam.restore import Prediction, restore_missing  # noqa: E402
 from synth_blur import render_blurred  # noqa: E402
 
 EXPOSURE_S = 1 / 165
@@ -32,8 +33,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=30)
     args = ap.parse_args()
     det = DetectorConfig()
-    variants = {"exact v": ({}, 1.0), "v +4%": ({}, 1.04), "v -6%": ({}, 0.94),
-                "all lengths": ({"all_lengths": True}, 1.0), "gamma output": ({"output_encoding": "gamma"}, 1.0)}
+    variants = {"exact v": 1.0, "v +4%": 1.04, "v -6%": 0.94}  # the predicted velocity's factor
     print("| L px | raw | " + " | ".join(variants) + " | centre err mean/std px (exact v) | ms/crop |")
     for L in [int(x) for x in args.lengths.split(",")]:
         rng = np.random.default_rng(100 + L)
@@ -46,9 +46,9 @@ def main() -> None:
             gray, truth = render_blurred([(3, 7, c, b, 0.0)], 200, 160, rng)
             raw += any(o.tag_id == 3 for q in (2.0, 1.0) for o in detect_frame(gray, det, quad_decimate=q))
             pred = Prediction(c[0], c[1], b[0] / EXPOSURE_S, b[1] / EXPOSURE_S, 1.0, 10.0, 49.0)
-            for name, (kw, f) in variants.items():
+            for name, f in variants.items():
                 out = restore_missing(gray, 3, replace(pred, vu=pred.vu * f, vv=pred.vv * f), EXPOSURE_S,
-                                      RestoreConfig(**kw), det)
+                                      ("deconv",), det)
                 ok[name] += out.observation is not None
                 if name == "exact v":
                     ms.append(1e3 * out.seconds / max(out.n_crops, 1))

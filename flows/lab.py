@@ -120,11 +120,11 @@ def detect_key(campaign_dir: str | Path, camera: str, video: str | Path, params:
 
 
 def git_commit() -> str | None:
-    """The code version metrics.json records (shakecam.steps.metrics.provenance), once per process."""
+    """The code version metrics.json records (shakecam.steps.metrics.code_commit), once per process."""
     if "commit" not in _CODE_HASHES:
-        from shakecam.steps.metrics import provenance
+        from shakecam.steps.metrics import code_commit
 
-        _CODE_HASHES["commit"] = provenance({})["git_commit"] or ""
+        _CODE_HASHES["commit"] = code_commit() or ""
     return _CODE_HASHES["commit"] or None
 
 

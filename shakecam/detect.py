@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 
 from shakecam.blas import one_blas_thread
 from shakecam.errors import VideoError
+from shakecam.params import DetectParams
 from shakecam.subpixel import ARUCO_DICTIONARIES, TemplateFitSettings, projective_centre, refine_corners
 from shakecam.video import iter_gray_frames, probe_video
 
@@ -124,18 +125,27 @@ def get_detector(family: str = "tag25h9", quad_decimate: float = 2.0, quad_sigma
 class DetectorConfig:
     """Parameters of detection and of the tracking strategy of :func:`detect_video`.
 
+    The pipeline's detector is :meth:`from_params`: the campaign's family and params.yaml
+    ``detect`` (:class:`shakecam.params.DetectParams`, the one home of the defaults of
+    ``min_decision_margin`` and ``subpixel``); every other field is an internal setting at its default,
+    varied only by tests and benches (``strategy="full"`` is the baseline of
+    bench/bench_detect.py). Figures: docs/detection.md.
+
     Attributes
     ----------
     family : str
         AprilTag family.
     quad_decimate_full : float
         ``quad_decimate`` for full-frame scans (2.0: 4x faster than 1.0, same
-        detections on sharp tags, more tolerant of motion blur).
+        detections on sharp tags, more tolerant of motion blur; lowered per video to
+        1.5 or 1.0 where 2.0 loses small tags: :func:`choose_full_frame_decimate`).
     quad_decimate_crop : float
-        ``quad_decimate`` for crops around predicted positions.
+        ``quad_decimate`` for crops around predicted positions (2.0: as the full scans,
+        a crop with an even origin samples the full frame's grid).
     crop_retry_decimate : float or None
-        When a tag predicted inside a crop is not found there, the crop is
-        scanned again with this ``quad_decimate`` (None: no retry).
+        When a tag predicted inside a crop is not found there, its own crop is
+        scanned again with this ``quad_decimate`` (None: no retry; 1.0: the small tags
+        decimation 2 loses, in the missing tag's own crop only: ~8 ms per 100k px at 1.0).
     quad_sigma : float
         Segmentation blur, px.
     refine_edges : bool
@@ -146,9 +156,10 @@ class DetectorConfig:
         libapriltag threads (no speed-up measured on 2 cores).
     min_decision_margin : float
         Reject detections with a smaller decision margin (sharp real tags ~100-200,
-        background false positives 3-6).
+        background false positives 3-6); params.yaml ``detect.min_decision_margin``.
     max_hamming : int
-        Reject detections with more corrected bits.
+        Reject detections with more corrected bits (1: the background's false positives
+        decode with 2).
     min_side_px : float
         Reject quads with a side shorter than this, px.
     max_side_ratio : float
@@ -160,7 +171,8 @@ class DetectorConfig:
         "track": full frames where needed, crops elsewhere; "full": a full-frame
         scan of every frame (the baseline).
     full_frame_every : int
-        Periodic full-frame scan interval, frames (finds tags that appear).
+        Periodic full-frame scan interval, frames: finds tags that appear (30: half a
+        second at 60 fps for a tag entering the view, at one full scan's cost per 30 frames).
     coast_frames : int
         A tag missed for up to this many frames is searched around its
         extrapolated position; after that its prediction counts as unreliable.
@@ -192,7 +204,8 @@ class DetectorConfig:
         "template": refine the corners of the detection kept per tag and frame (of every
         accepted detection in :func:`detect_frame`) by a homography fit of the tag's ideal
         image (:func:`shakecam.subpixel.refine_corners`; families without
-        an OpenCV dictionary stay as detected); "none": the detector's corners.
+        an OpenCV dictionary stay as detected); "none": the detector's corners;
+        params.yaml ``detect.subpixel``.
     template_min_correlation : float
         Template fits with a lower correlation keep the detector's corners.
     template_max_shift_px : float
@@ -207,7 +220,7 @@ class DetectorConfig:
     refine_edges: bool = True
     decode_sharpening: float = 0.25
     nthreads: int = 1
-    min_decision_margin: float = 25.0
+    min_decision_margin: float = DetectParams.min_decision_margin
     max_hamming: int = 1
     min_side_px: float = 8.0
     max_side_ratio: float = 3.0
@@ -224,7 +237,7 @@ class DetectorConfig:
     crop_scale: float = 1.7
     crop_pad_px: float = 6.0
     max_crop_area_frac: float = 0.5
-    subpixel: str = "template"
+    subpixel: str = DetectParams.subpixel
     template_min_correlation: float = 0.8
     template_max_shift_px: float = 1.5
 
@@ -241,6 +254,11 @@ class DetectorConfig:
             raise ValueError(f"subpixel must be 'template' or 'none', got {self.subpixel!r}")
         if self.subpixel == "template" and self.family not in ARUCO_DICTIONARIES:
             log.warning("no template for tag family %s: its corners stay as detected", self.family)
+
+    @classmethod
+    def from_params(cls, family: str, params: DetectParams) -> "DetectorConfig":
+        """The pipeline's detector: the campaign's tag family and params.yaml ``detect``."""
+        return cls(family=family, **asdict(params))
 
     @property
     def template_fit(self) -> TemplateFitSettings | None:

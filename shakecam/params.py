@@ -1,8 +1,8 @@
 """Pipeline parameters: defaults, and merging with a params.yaml.
 
-params.yaml has one section per pipeline step (detect, sync, measure, metrics);
-a section may hold only the keys that differ from the defaults below. Unknown
-keys are an error (a typo must not silently fall back to a default).
+params.yaml has one section per pipeline step (detect, sync, restore, measure, smooth, sysid,
+metrics), each a frozen dataclass below; a section may hold only the keys that differ from the
+defaults. Unknown keys are an error (a typo must not silently fall back to a default).
 """
 
 from __future__ import annotations
@@ -20,6 +20,63 @@ from .errors import CampaignError
 # and allowed values, built and checked once when the parameters are loaded (a wrong type or value
 # is a CampaignError naming the section and key). Steps read attributes; nothing falls back to a
 # default of its own.
+
+@dataclass(frozen=True)
+class DetectParams:
+    """params.yaml ``detect``: AprilTag detection and tracking (docs/detection.md).
+
+    The detector's and the tracker's internal settings (decimations, rescans, crops, the
+    false-positive filters but the margin) are the defaults of shakecam.detect.DetectorConfig,
+    each with why its value; DetectorConfig takes these two defaults from here.
+    """
+
+    #: detections with a lower decision margin are dropped: background false positives score 3-6,
+    #: sharp tags 100-250, tags blurred by 14 px ~70 (raise it for a busy background)
+    min_decision_margin: float = 25.0
+    #: "template": corners by a homography fit of the tag's ideal image, which removes the detector's
+    #: ~0.1 px pixel-locking bias (about 40 % of the detection time); "none": the detector's corners
+    subpixel: str = "template"
+
+    def __post_init__(self):
+        _check_types(self)
+        _at_least(self, "detect", 0, "min_decision_margin")
+        if self.subpixel not in ("template", "none"):
+            raise CampaignError("params", "detect.subpixel", f"expected 'template' or 'none', got {self.subpixel!r}")
+
+
+#: the restoration methods (shakecam.restore.METHODS, a test checks they agree; not imported:
+#: loading the parameters stays free of scipy and the detector)
+RESTORE_METHODS = ("gdd", "ldd", "deconv")
+
+
+@dataclass(frozen=True)
+class RestoreParams:
+    """params.yaml ``restore``: tags lost to motion blur looked for again in the video
+    (docs/restoration.md). The prediction's, the search's and the validation's settings (Wiener k,
+    blur lengths, crops, position and size bounds, GDD tiles) are named constants of
+    shakecam/restore.py, each with why its value."""
+
+    #: false: nothing is restored (empty tables: the measurement has the raw detections only)
+    enabled: bool = True
+    #: tried in order per missing tag, the first validated one wins: "deconv" (Wiener deconvolution
+    #: with the predicted blur), "ldd" (the learned model on the tag's crop), "gdd" (the learned
+    #: model in tiles over the region of the frame's missing tags: the paper's GDD)
+    methods: list = field(default_factory=lambda: ["deconv"])
+    #: also try every method on every miss, independently: the paper's ablation
+    #: (stages/restore/ablation.parquet; the restored detections stay the methods' choice)
+    ablation: bool = False
+    #: the learned model of "ldd" and "gdd" (`shakecam train-deblur`, docs/deblur.md)
+    deblur_model: str = "models/deblur/ghost-v2.pt"
+
+    def __post_init__(self):
+        _check_types(self)
+        m = self.methods
+        if not all(isinstance(x, str) and x in RESTORE_METHODS for x in m) or len(set(m)) != len(m):
+            raise CampaignError("params", "restore.methods",
+                                f"expected distinct methods of {list(RESTORE_METHODS)}, got {m!r}")
+        if not self.deblur_model:
+            raise CampaignError("params", "restore.deblur_model", "expected the model file's path")
+
 
 @dataclass(frozen=True)
 class SyncParams:
@@ -187,8 +244,8 @@ class SysidParams:
 
 
 #: the typed sections, by params.yaml section name
-SECTIONS = {"sync": SyncParams, "measure": MeasureParams, "smooth": SmoothParams, "metrics": MetricsParams,
-            "sysid": SysidParams}
+SECTIONS = {"detect": DetectParams, "sync": SyncParams, "restore": RestoreParams, "measure": MeasureParams,
+            "smooth": SmoothParams, "metrics": MetricsParams, "sysid": SysidParams}
 
 
 def section_params(params: dict, name: str):
@@ -230,59 +287,7 @@ def _at_least(obj, section_name: str, low, *names: str) -> None:
 _SECTION_NAMES = {cls: name for name, cls in SECTIONS.items()}
 
 
-DEFAULT_PARAMS: dict = {
-    "detect": {
-        # full-frame scans use quad_decimate 2 (4x faster, and more blur tolerant: docs/detection.md)
-        # (lowered to 1.0 per video when 2.0 loses small tags: detect.choose_full_frame_decimate)
-        "quad_decimate_full": 2.0,
-        # crops: decimate 2 first, retried at 1 where a predicted tag was not found
-        "quad_decimate_crop": 2.0,
-        "crop_retry_decimate": 1.0,
-        "min_decision_margin": 25.0,
-        "max_hamming": 1,
-        "full_frame_every": 30,
-        # corners refined by a homography fit of the tag's ideal image: removes the detector's
-        # pixel-locking bias (~0.1 px; shakecam/subpixel.py, docs/detection.md); "none" to skip
-        "subpixel": "template",
-    },
-    "restore": {
-        # restoration of tags lost to motion blur (shakecam/restore.py, docs/restoration.md)
-        "enabled": True,
-        # tried in order per missing tag, the first validated one wins: "deconv" (Wiener with the
-        # predicted blur), "ldd" (learned, on the tag's crop), "gdd" (learned, tiles over the region
-        # of the frame's missing tags; the paper's GDD)
-        "methods": ["deconv"],
-        # also try every method (gdd, ldd, deconv) on every miss, independently: the paper's ablation
-        # (stages/restore/ablation.parquet; the restored detections stay the methods' choice)
-        "ablation": False,
-        # gdd: tile side and overlap (blended), px; margin around the missing tags' crops, px
-        "gdd_tile_px": 192,
-        "gdd_overlap_px": 32,
-        "gdd_margin_px": 16.0,
-        # the learned model used by "ldd" (trained by `shakecam train-deblur`)
-        "deblur_model": "models/deblur/ghost-v2.pt",
-        "tags": "tracked",
-        # Wiener noise-to-signal ratios (linear light) and blur-length factors, tried nearest-first
-        "wiener_k": [0.01, 0.03],
-        "length_factors": [1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12],
-        "quad_decimates": [2.0, 1.0],
-        "all_lengths": False,
-        "max_gap_frames": 15,
-        "cross_camera": True,
-        # validation: position within n_sigma * sigma + floor, capped (px and tag sides); size
-        "n_sigma": 3.0,
-        "position_floor_px": 2.0,
-        "max_position_error_px": 15.0,
-        "max_position_side_frac": 0.5,
-        "size_tolerance": 0.25,
-        "min_blur_px": 2.0,
-        "max_blur_px": 80.0,
-        "output_encoding": "linear",
-    },
-}
-
-
-DEFAULT_PARAMS.update({name: asdict(cls()) for name, cls in SECTIONS.items()})
+DEFAULT_PARAMS: dict = {name: asdict(cls()) for name, cls in SECTIONS.items()}
 
 
 def merge_params(overrides: dict | None, source: str = "params") -> dict:

@@ -17,19 +17,22 @@ is looked for again in a crop around where it must be:
    Deconvolution with a centred PSF puts the tag at the streak midpoint: the
    mid-exposure position for a constant velocity.
 3. **Learned deblurring** ("ldd"): any ``deblur_fn(crop_uint8) -> crop_uint8`` (the GAN
-   of shakecam/deblur) is tried on the same crop when listed in ``RestoreConfig.methods``;
-   "gdd" (global deblurring, the paper's GDD) runs it in overlapping tiles over the region
-   of the frame that holds the frame's missing tags and detects there again
-   (:func:`restore_frame_gdd`, :func:`deblur_tiled`).
+   of shakecam/deblur) is tried on the same crop when listed in the methods (params.yaml
+   ``restore.methods``); "gdd" (global deblurring, the paper's GDD) runs it in overlapping
+   tiles over the region of the frame that holds the frame's missing tags and detects there
+   again (:func:`restore_frame_gdd`, :func:`deblur_tiled`).
 4. **Validation** (:func:`validate_detection`): only the expected id, within a
    position bound derived from the prediction's uncertainty (capped by the tag size),
    with a quad size consistent with the tag's neighbours in time. Every rejection is
    counted by reason.
 
-With ``RestoreConfig.ablation`` every missing sample is also tried with every method
-independently (the paper's ablation, Table 2): :func:`restore_step` writes the
-per-method outcomes to ``stages/restore/ablation.parquet`` while the restored detections
-stay the pipeline's choice (``methods`` in order, the first validated one wins).
+With ``ablation`` (params.yaml ``restore.ablation``) every missing sample is also tried
+with every method independently (the paper's ablation, Table 2): the restore step writes
+the per-method outcomes to ``stages/restore/ablation.parquet`` while the restored
+detections stay the pipeline's choice (``methods`` in order, the first validated one wins).
+
+The settings that are not parameters (prediction, crops, deconvolution, validation, GDD
+tiles) are the named constants below, each with why its value.
 
 Pixels are in OpenCV's convention (centre of the top-left pixel = (0, 0)), times on
 the camera's own clock (``tau_s``, mid-exposure of the tag's rows) unless a name says
@@ -57,14 +60,12 @@ from .transfer import bt709_inverse_oetf
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "RestoreConfig",
     "Prediction",
     "TrackModel",
     "OtherView",
     "RestoreOutcome",
     "RestoreStats",
     "linearize",
-    "delinearize",
     "line_psf",
     "wiener_deconvolve",
     "deconvolve_crop",
@@ -100,215 +101,88 @@ SKIP_REASONS = ("no_exposure", "blur_too_small", "blur_too_large", "outside", "n
 DeblurFn = Callable[[np.ndarray], np.ndarray]
 
 
-# ------------------------------------------------------------------------------------------ config
-@dataclass
-class RestoreConfig:
-    """Parameters of the restoration (params.yaml section ``restore``).
+# ------------------------------------------------------------------------------------ settings
+# The restoration's internal settings (params.yaml ``restore`` holds only what a lab user has a
+# reason to change: shakecam.params.RestoreParams). Figures: docs/restoration.md.
 
-    Attributes
-    ----------
-    enabled : bool
-        Whether :func:`restore_step` restores anything (False: it writes empty tables).
-    methods : tuple of str
-        Methods tried in this order per missing tag; the first validated one wins.
-        "deconv" (Wiener deconvolution with the predicted blur), "ldd" (``deblur_fn`` on
-        the tag's crop), "gdd" (``deblur_fn`` in tiles over the region of the frame's
-        missing tags, then detection there: :func:`restore_frame_gdd`).
-    ablation : bool
-        Also try every method of :data:`METHODS` independently on every missing sample
-        (learned ones only when a model is available) and record each outcome
-        (``attrs["ablation"]`` of :func:`restore_video`, stages/restore/ablation.parquet).
-        The restored detections are the same as without it.
-    gdd_tile_px, gdd_overlap_px : int
-        Tiles of the global deblurring (side and overlap, px); overlaps are blended with
-        linear ramps.
-    gdd_margin_px : float
-        Margin added around the union of the missing tags' crops to form the GDD region.
-    tags : str
-        "tracked" (the campaign's tracked tags) or "all" (reference tags too).
-    wiener_k : tuple of float
-        Noise-to-signal ratios of the Wiener filter (linear intensities in [0, 1]) tried
-        in this order (a scalar is one value).
-    length_factors : tuple of float
-        Blur lengths tried, as factors of the predicted length, in this order.
-    all_lengths : bool
-        Try every length and keep the best decision margin (True), or stop at the first
-        validated detection (False, cheaper).
-    quad_decimates : tuple of float
-        ``quad_decimate`` values tried on each restored crop (in order, until found).
-    min_blur_px, max_blur_px : float
-        Predicted streaks shorter than ``min_blur_px`` are not a blur problem (the miss
-        has another cause) and are skipped; longer than ``max_blur_px`` are skipped.
-    max_gap_frames : int
-        Only gaps of at most this many frames in a tag's own track are restored (beyond,
-        the track prediction is not trusted unless another camera predicts the tag).
-    n_neighbours : int
-        Own detections used on each side of the gap by the sinusoid fit (the cubic uses
-        at most 3 per side).
-    max_span_s : float
-        Neighbours farther than this from the missing instant are not used.
-    min_freq_hz, max_freq_hz : float
-        Frequency range of the local sinusoid fit (``max_freq_hz`` is also capped at
-        fps / 5: at least 5 samples per cycle).
-    n_freqs : int
-        Grid of the frequency search.
-    cross_camera : bool
-        Also predict from the other cameras through the poses.
-    cross_max_gap_s : float
-        Another camera's prediction is used only where that camera has detections of
-        the tag within this time on each side of the instant (it saw it nearly then).
-    sync_sigma_s : float
-        Clock uncertainty between cameras, s (turned into px by the tag's speed).
-    n_sigma : float
-        Position bound of the validation: ``n_sigma * sigma + position_floor_px``...
-    position_floor_px : float
-        ... plus this floor (detector noise under residual blur)...
-    max_position_error_px : float
-        ... capped at this, and at ``max_position_side_frac`` tag sides.
-    max_position_side_frac : float
-        A detection farther than this fraction of the tag's side from the prediction is
-        never accepted (another tag is at least a side away).
-    size_tolerance : float
-        Accepted relative difference of the quad's mean side from the neighbours'.
-    crop_scale : float
-        Crop half-size in tag half-sides (room for rotation and the quiet zone)...
-    crop_pad_px : float
-        ... plus half the blur streak, 2 sigma of the prediction and this padding.
-    min_crop_half_px : float
-        Smallest crop half-size, px.
-    min_decision_margin : float or None
-        Decision margin floor for restored detections (None: the detector config's).
-    transfer : str
-        The camera's transfer curve: "bt709", "srgb" or "linear".
-    video_range : str
-        "full" (decoded luma 0-255, what ``iter_gray_frames`` gives for limited-range
-        H.264) or "limited" (16-235).
-    output_encoding : str
-        How the deconvolved linear crop is turned into 8 bits for the detector: "linear"
-        (scaled by its white level; measured better: the gamma curve re-expands the
-        amplified noise in the dark cells) or "gamma" (the camera's curve again).
-    """
+# ---- which misses are looked for (find_missing)
+#: gaps of at most this many frames in a tag's own track are restored: 0.25 s at 60 fps, inside the
+#: track model's MAX_SPAN_S (a longer gap is the tag out of view, or a track not to trust across it)
+MAX_GAP_FRAMES = 15
 
-    enabled: bool = True
-    methods: tuple[str, ...] = ("deconv",)
-    ablation: bool = False
-    gdd_tile_px: int = 192
-    gdd_overlap_px: int = 32
-    gdd_margin_px: float = 16.0
-    tags: str = "tracked"
-    wiener_k: tuple[float, ...] = (0.01, 0.03)
-    length_factors: tuple[float, ...] = (1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12)
-    all_lengths: bool = False
-    quad_decimates: tuple[float, ...] = (2.0, 1.0)
-    min_blur_px: float = 2.0
-    max_blur_px: float = 80.0
-    max_gap_frames: int = 15
-    n_neighbours: int = 8
-    max_span_s: float = 0.3
-    min_freq_hz: float = 0.5
-    max_freq_hz: float = 15.0
-    n_freqs: int = 60
-    cross_camera: bool = True
-    cross_max_gap_s: float = 0.02
-    sync_sigma_s: float = 2e-4
-    n_sigma: float = 3.0
-    position_floor_px: float = 2.0
-    max_position_error_px: float = 15.0
-    max_position_side_frac: float = 0.5
-    size_tolerance: float = 0.25
-    crop_scale: float = 1.6
-    crop_pad_px: float = 6.0
-    min_crop_half_px: float = 24.0
-    min_decision_margin: float | None = None
-    transfer: str = "bt709"
-    video_range: str = "full"
-    output_encoding: str = "linear"
+# ---- the track model (TrackModel.predict)
+#: own detections used on each side of the gap by the sinusoid + trend fit (the cubic uses 3)
+N_NEIGHBOURS = 8
+#: neighbours farther than this from the missing instant are not used, s
+MAX_SPAN_S = 0.3
+#: the sinusoid's frequency grid, Hz: a shake-table structure's first modes lie in it; the top is
+#: also capped at fps / 5 (at least 5 samples per cycle)
+MIN_FREQ_HZ, MAX_FREQ_HZ, N_FREQS = 0.5, 15.0, 60
 
-    def __post_init__(self):
-        self.methods = tuple(self.methods)
-        self.length_factors = tuple(float(f) for f in np.atleast_1d(self.length_factors))
-        self.wiener_k = tuple(float(k) for k in np.atleast_1d(self.wiener_k))
-        self.quad_decimates = tuple(float(q) for q in self.quad_decimates)
-        for m in self.methods:
-            if m not in METHODS:
-                raise ValueError(f"restore.methods: unknown method {m!r} (known: {', '.join(METHODS)})")
-        if len(set(self.methods)) != len(self.methods):
-            raise ValueError(f"restore.methods: a method is listed twice: {list(self.methods)}")
-        self.gdd_tile_px, self.gdd_overlap_px = int(self.gdd_tile_px), int(self.gdd_overlap_px)
-        if self.gdd_tile_px < 32 or not 0 <= 2 * self.gdd_overlap_px < self.gdd_tile_px:
-            raise ValueError("restore.gdd_tile_px must be >= 32 and gdd_overlap_px in [0, tile / 2)")
-        if self.tags not in ("tracked", "all"):
-            raise ValueError(f"restore.tags must be 'tracked' or 'all', got {self.tags!r}")
-        if self.transfer not in ("bt709", "srgb", "linear"):
-            raise ValueError(f"restore.transfer must be bt709, srgb or linear, got {self.transfer!r}")
-        if self.video_range not in ("full", "limited"):
-            raise ValueError(f"restore.video_range must be full or limited, got {self.video_range!r}")
-        if not self.length_factors or min(self.length_factors) <= 0:
-            raise ValueError("restore.length_factors: need positive factors")
-        if self.output_encoding not in ("linear", "gamma"):
-            raise ValueError(f"restore.output_encoding must be linear or gamma, got {self.output_encoding!r}")
-        if not self.wiener_k or min(self.wiener_k) <= 0:
-            raise ValueError("restore.wiener_k must be > 0")
+# ---- the other cameras' prediction (predict_from_views)
+#: another camera counts only where it has detections of the tag within this time on each side of
+#: the instant (it saw the tag nearly then): a frame and a bit at 60 fps
+CROSS_MAX_GAP_S = 0.02
+#: clock uncertainty between cameras after sync, s (turned into px by the tag's speed): about 3x the
+#: demo's offset errors (0.07 ms)
+SYNC_SIGMA_S = 2e-4
 
-    @classmethod
-    def from_params(cls, section: dict) -> "RestoreConfig":
-        """From a params.yaml ``restore`` section (lists become tuples)."""
-        known = set(cls.__dataclass_fields__)
-        return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in section.items() if k in known})
+# ---- the crop around a prediction (crop_rect)
+#: half-size in tag half-sides (room for rotation and the quiet zone) ...
+CROP_SCALE = 1.6
+#: ... plus half the streak, 2 sigma of the prediction and this padding, px ...
+CROP_PAD_PX = 6.0
+#: ... and at least this, px
+MIN_CROP_HALF_PX = 24.0
+
+# ---- deconvolution ("deconv", restore_missing)
+#: predicted streaks shorter than this are not a blur problem (the miss has another cause), px
+MIN_BLUR_PX = 2.0
+#: longer streaks are not tried (a bound on the cost: 49 px tags are restored ~10 % at 35 px), px
+MAX_BLUR_PX = 80.0
+#: blur lengths tried, as factors of the predicted one, nearest-first (the first validated detection
+#: is kept): +-4 % steps restore 10-20 points more at 25 px than +-10 % steps, and velocity errors
+#: of a few % then cost little; trying every length and keeping the best margin restored no more
+#: at 14 crops per attempt instead of 1-4 (that option is gone)
+LENGTH_FACTORS = (1.0, 0.96, 1.04, 0.92, 1.08, 0.88, 1.12)
+#: Wiener noise-to-signal ratios (linear light in [0, 1]) tried per length: 0.005-0.03 were best,
+#: 0.1 and above lose the tag (edges too soft); the two restore more than either alone
+WIENER_K = (0.01, 0.03)
+
+# ---- detection in a restored crop or region (_detect_in, restore_frame_gdd)
+#: ``quad_decimate`` tried in order until found: 2 first (cheap, blur tolerant), then 1 (small tags)
+QUAD_DECIMATES = (2.0, 1.0)
+
+# ---- validation (validate_detection)
+#: a restored centre lies within N_SIGMA sigma of the prediction + POSITION_FLOOR_PX (the detector's
+#: noise under residual blur), at most MAX_POSITION_ERROR_PX and MAX_POSITION_SIDE_FRAC of the tag's
+#: side (another tag is at least a side away): none of the demo's restorations is of a wrong id
+#: or misplaced against truth
+N_SIGMA = 3.0
+POSITION_FLOOR_PX = 2.0
+MAX_POSITION_ERROR_PX = 15.0
+MAX_POSITION_SIDE_FRAC = 0.5
+#: accepted relative difference of the quad's mean side from the tag's nearest detections'
+SIZE_TOLERANCE = 0.25
+
+# ---- global deblurring ("gdd", restore_frame_gdd)
+#: tiles of the learned model over the region, side and overlap (blended by linear ramps), px: a
+#: few tiles per region (the demo's, 88 000 px on average, take 4.7)
+GDD_TILE_PX = 192
+GDD_OVERLAP_PX = 32
+#: margin around the union of the missing tags' crops that forms the region, px
+GDD_MARGIN_PX = 16.0
 
 
 # ------------------------------------------------------------------------------ transfer curves
-def _lut_to_linear(transfer: str, video_range: str) -> np.ndarray:
-    """(256,) float32: 8-bit code -> linear light in [0, 1]."""
-    code = np.arange(256, dtype=np.float64)
-    V = (code - 16.0) / 219.0 if video_range == "limited" else code / 255.0
-    V = np.clip(V, 0.0, 1.0)
-    if transfer == "bt709":
-        lin = bt709_inverse_oetf(V)
-    elif transfer == "srgb":
-        lin = np.where(V <= 0.04045, V / 12.92, np.power((V + 0.055) / 1.055, 2.4))
-    else:
-        lin = V
-    return lin.astype(np.float32)
+#: 8-bit code -> linear light in [0, 1], (256,) float32: the inverse BT.709 curve on full-range codes
+#: (what ``iter_gray_frames`` returns: libswscale maps limited-range luma 16-235 to 0-255)
+_TO_LINEAR = bt709_inverse_oetf(np.arange(256, dtype=np.float64) / 255.0).astype(np.float32)
 
 
-_LUTS: dict[tuple[str, str], np.ndarray] = {}
-
-
-def linearize(gray: np.ndarray, transfer: str = "bt709", video_range: str = "full") -> np.ndarray:
-    """8-bit gamma-encoded luma -> linear light.
-
-    Parameters
-    ----------
-    gray : np.ndarray
-        (H, W) uint8.
-    transfer : str
-        "bt709" (camera OETF), "srgb" or "linear".
-    video_range : str
-        "full" (0-255) or "limited" (16-235).
-
-    Returns
-    -------
-    np.ndarray
-        (H, W) float32 linear light in [0, 1].
-    """
-    key = (transfer, video_range)
-    if key not in _LUTS:
-        _LUTS[key] = _lut_to_linear(transfer, video_range)
-    return _LUTS[key][gray]
-
-
-def delinearize(lin: np.ndarray, transfer: str = "bt709", video_range: str = "full") -> np.ndarray:
-    """Inverse of :func:`linearize`: (H, W) linear light (clipped to [0, 1]) -> (H, W) uint8."""
-    L = np.clip(lin, 0.0, 1.0).astype(np.float32)
-    if transfer == "bt709":
-        V = np.where(L < 0.018, 4.5 * L, 1.099 * np.power(L, np.float32(0.45)) - 0.099)
-    elif transfer == "srgb":
-        V = np.where(L <= 0.0031308, 12.92 * L, 1.055 * np.power(L, np.float32(1 / 2.4)) - 0.055)
-    else:
-        V = L
-    code = 16.0 + 219.0 * V if video_range == "limited" else 255.0 * V
-    return np.clip(np.rint(code), 0, 255).astype(np.uint8)
+def linearize(gray: np.ndarray) -> np.ndarray:
+    """8-bit gamma-encoded luma (H, W) uint8 -> (H, W) float32 linear light in [0, 1]."""
+    return _TO_LINEAR[gray]
 
 
 # ------------------------------------------------------------------------------- deconvolution
@@ -398,20 +272,16 @@ def _white_level(lin: np.ndarray) -> float:
     return float(max(np.percentile(lin, 98.0), 0.05))
 
 
-def encode_restored(rest_lin: np.ndarray, white: float, config: RestoreConfig) -> np.ndarray:
-    """A deconvolved linear crop (H, W) -> (H, W) uint8 for the detector.
-
-    "linear": ``255 * lin / white`` (clipped); "gamma": the camera's transfer curve
-    (:func:`delinearize`).
-    """
-    if config.output_encoding == "gamma":
-        return delinearize(rest_lin, config.transfer, config.video_range)
+def encode_restored(rest_lin: np.ndarray, white: float) -> np.ndarray:
+    """A deconvolved linear crop (H, W) -> (H, W) uint8 for the detector: ``255 * lin / white``
+    (clipped), linearly. Going back through the camera's gamma curve instead re-expands the
+    amplified noise in the dark cells: 37 / 17 % restored at 20 / 25 px of blur against 100 / 83 %
+    (docs/restoration.md, column "gamma output"; that option is gone)."""
     return np.clip(np.rint(rest_lin * np.float32(255.0 / white)), 0, 255).astype(np.uint8)
 
 
-def deconvolve_crop(crop: np.ndarray, blur_px: np.ndarray, k: float, transfer: str = "bt709",
-                    video_range: str = "full", output_encoding: str = "linear") -> np.ndarray:
-    """Linearise, Wiener-deconvolve by the line PSF of ``blur_px``, re-encode.
+def deconvolve_crop(crop: np.ndarray, blur_px: np.ndarray, k: float) -> np.ndarray:
+    """Linearise, Wiener-deconvolve by the line PSF of ``blur_px``, re-encode (:func:`encode_restored`).
 
     Parameters
     ----------
@@ -421,8 +291,6 @@ def deconvolve_crop(crop: np.ndarray, blur_px: np.ndarray, k: float, transfer: s
         (2,) blur vector (du, dv) over the exposure, px.
     k : float
         Wiener regularisation.
-    output_encoding : str
-        "linear" (scaled by the crop's white level) or "gamma" (see :class:`RestoreConfig`).
 
     Returns
     -------
@@ -431,11 +299,8 @@ def deconvolve_crop(crop: np.ndarray, blur_px: np.ndarray, k: float, transfer: s
     """
     b = np.asarray(blur_px, dtype=float)
     psf = line_psf(float(np.hypot(*b)), float(np.arctan2(b[1], b[0])))
-    lin = linearize(crop, transfer, video_range)
-    rest = wiener_deconvolve(lin, psf, k)
-    if output_encoding == "gamma":
-        return delinearize(rest, transfer, video_range)
-    return np.clip(np.rint(rest * np.float32(255.0 / _white_level(lin))), 0, 255).astype(np.uint8)
+    lin = linearize(crop)
+    return encode_restored(wiener_deconvolve(lin, psf, k), _white_level(lin))
 
 
 # ---------------------------------------------------------------------------------- prediction
@@ -500,29 +365,26 @@ class TrackModel:
         (N,) mean quad sides, px.
     fps : float
         The camera's frame rate (caps the sinusoid frequency).
-    config : RestoreConfig
     """
 
-    def __init__(self, tau_s: np.ndarray, uv_px: np.ndarray, side_px: np.ndarray, fps: float,
-                 config: RestoreConfig):
+    def __init__(self, tau_s: np.ndarray, uv_px: np.ndarray, side_px: np.ndarray, fps: float):
         order = np.argsort(tau_s, kind="stable")
         self.tau = np.asarray(tau_s, float)[order]
         self.uv = np.asarray(uv_px, float)[order]
         self.side = np.asarray(side_px, float)[order]
         self.fps = float(fps)
-        self.cfg = config
-        fmax = min(config.max_freq_hz, self.fps / 5.0)
-        self.omegas = 2 * np.pi * np.linspace(config.min_freq_hz, max(fmax, config.min_freq_hz), config.n_freqs)
+        fmax = min(MAX_FREQ_HZ, self.fps / 5.0)
+        self.omegas = 2 * np.pi * np.linspace(MIN_FREQ_HZ, max(fmax, MIN_FREQ_HZ), N_FREQS)
         self.noise_px = 0.1  # floor of the centre noise of a sharp detection
 
     @classmethod
-    def from_detections(cls, det: pd.DataFrame, fps: float, config: RestoreConfig) -> "TrackModel":
+    def from_detections(cls, det: pd.DataFrame, fps: float) -> "TrackModel":
         """From one tag's rows of a detections table (tau_s, u, v, corners)."""
         # lists of [u, v] lists, or (after a Parquet round trip) object arrays of arrays
         corners = np.array([np.stack([np.asarray(p, float) for p in c]) for c in det["corners"]],
                            dtype=float).reshape(-1, 4, 2)
         side = np.mean(np.linalg.norm(corners - np.roll(corners, -1, axis=1), axis=2), axis=1)
-        return cls(det["tau_s"].to_numpy(float), det[["u", "v"]].to_numpy(float), side, fps, config)
+        return cls(det["tau_s"].to_numpy(float), det[["u", "v"]].to_numpy(float), side, fps)
 
     def __len__(self) -> int:
         return len(self.tau)
@@ -561,18 +423,17 @@ class TrackModel:
 
         Two local models are fitted on the neighbours (times centred on ``tau_q``): a
         cubic on at most 3 detections per side, and ``a + b t + c sin(wt) + d cos(wt)``
-        (w from a grid search, shared by u and v) on up to ``n_neighbours`` per side.
+        (w from a grid search, shared by u and v) on up to :data:`N_NEIGHBOURS` per side.
         The one with the smaller leave-one-out error is used; its predictive standard
         deviation (residual rms x leverage at ``tau_q``, floored) is the uncertainty.
 
-        Returns None without at least one detection on each side within ``max_span_s``.
+        Returns None without at least one detection on each side within :data:`MAX_SPAN_S`.
         """
-        cfg = self.cfg
         i = int(np.searchsorted(self.tau, tau_q))
-        lo = max(0, i - cfg.n_neighbours)
-        hi = min(len(self.tau), i + cfg.n_neighbours)
+        lo = max(0, i - N_NEIGHBOURS)
+        hi = min(len(self.tau), i + N_NEIGHBOURS)
         sel = np.arange(lo, hi)
-        sel = sel[np.abs(self.tau[sel] - tau_q) <= cfg.max_span_s]
+        sel = sel[np.abs(self.tau[sel] - tau_q) <= MAX_SPAN_S]
         nb = int(np.sum(sel < i))
         na = int(np.sum(sel >= i))
         if nb < 1 or na < 1:
@@ -636,11 +497,10 @@ class OtherView:
 
 
 def predict_from_views(tag_id: int, t_ref_s: float, camera: CameraModel, views: Sequence[OtherView],
-                       config: RestoreConfig, plane_point=None, plane_normal=None,
-                       dt_s: float = 1e-3) -> Prediction | None:
+                       plane_point=None, plane_normal=None, dt_s: float = 1e-3) -> Prediction | None:
     """Predict a tag in ``camera`` at reference time ``t_ref_s`` from other cameras' tracks.
 
-    Each other camera whose own track has detections within ``config.cross_max_gap_s``
+    Each other camera whose own track has detections within :data:`CROSS_MAX_GAP_S`
     on both sides of the instant gives the tag's image position at ``t_ref_s - dt_s``,
     ``t_ref_s``, ``t_ref_s + dt_s`` (its :meth:`TrackModel.predict`); with two or more
     such views the world points are triangulated (DLT), with one the ray meets the
@@ -655,7 +515,6 @@ def predict_from_views(tag_id: int, t_ref_s: float, camera: CameraModel, views: 
     camera : CameraModel
         The camera to predict in.
     views : sequence of OtherView
-    config : RestoreConfig
     plane_point, plane_normal : array_like (3,), optional
         Motion plane (world mm), for the single-view case.
     dt_s : float
@@ -675,7 +534,7 @@ def predict_from_views(tag_id: int, t_ref_s: float, camera: CameraModel, views: 
             continue
         tau_o = clocks.to_camera_s(times, view.offset_s, view.drift_ppm)
         before, after = tr.bracket(float(tau_o[1]))
-        if before > config.cross_max_gap_s or after > config.cross_max_gap_s:
+        if before > CROSS_MAX_GAP_S or after > CROSS_MAX_GAP_S:
             continue
         preds = [tr.predict(float(x)) for x in tau_o]
         if any(p is None for p in preds):
@@ -683,7 +542,7 @@ def predict_from_views(tag_id: int, t_ref_s: float, camera: CameraModel, views: 
         used.append(view)
         uvs.append(np.array([[p.u, p.v] for p in preds]))  # (3, 2)
         speed = float(np.hypot(preds[1].vu, preds[1].vv))
-        sig_px.append(float(np.hypot(preds[1].sigma_px, speed * config.sync_sigma_s)))
+        sig_px.append(float(np.hypot(preds[1].sigma_px, speed * SYNC_SIGMA_S)))
     if not used:
         return None
     if len(used) >= 2:
@@ -710,7 +569,7 @@ def predict_from_views(tag_id: int, t_ref_s: float, camera: CameraModel, views: 
     sigma = float(np.hypot(scale * sig_o, extra_px))
     vel = (uv[2] - uv[0]) / (2 * dt_s)
     speed = float(np.hypot(*vel))
-    sigma = float(np.hypot(sigma, speed * config.sync_sigma_s))
+    sigma = float(np.hypot(sigma, speed * SYNC_SIGMA_S))
     sigma_v = float(scale * sig_o / dt_s * 0.05 + 0.05 * speed)
     return Prediction(float(uv[1, 0]), float(uv[1, 1]), float(vel[0]), float(vel[1]), sigma, sigma_v,
                       float("nan"), "views")
@@ -737,7 +596,8 @@ def _combine(a: Prediction | None, b: Prediction | None) -> Prediction | None:
                       float(1 / np.sqrt(wva + wvb)), side, "track+views")
 
 
-def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int, max_gap_frames: int) -> pd.DataFrame:
+def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int,
+                 max_gap_frames: int = MAX_GAP_FRAMES) -> pd.DataFrame:
     """(frame, tag_id, gap_frames) of every frame inside a tag's track where it was not detected.
 
     Only frames between the tag's first and last detection, in gaps of at most
@@ -752,6 +612,7 @@ def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int, max_g
     n_frames : int
         Frames in the video.
     max_gap_frames : int
+        Longest gap listed, frames (the pipeline's: :data:`MAX_GAP_FRAMES`).
     """
     rows = []
     for tid in tag_ids:
@@ -768,7 +629,7 @@ def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int, max_g
 
 
 def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height_px: int, exposure_s: float,
-                    readout_s: float, config: RestoreConfig, camera: CameraModel | None = None,
+                    readout_s: float, camera: CameraModel | None = None,
                     offset_s: float = 0.0, drift_ppm: float = 0.0, views: Sequence[OtherView] = (),
                     plane_point=None, plane_normal=None, clock=None) -> pd.DataFrame:
     """Predictions of every missing (frame, tag) of one camera.
@@ -781,7 +642,6 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
         (frame, tag_id) to predict (:func:`find_missing`).
     fps, height_px, exposure_s, readout_s : float
         The camera (time stamps: docs/campaign-format.md, Clocks).
-    config : RestoreConfig
     camera : CameraModel, optional
         This camera's pose; with ``views``, cross-camera prediction.
     offset_s, drift_ppm : float
@@ -802,7 +662,7 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
     out = []
     n_none = 0
     clock = fps if clock is None else clock
-    tracks = {int(tid): TrackModel.from_detections(d, fps, config) for tid, d in raw.groupby("tag_id")}
+    tracks = {int(tid): TrackModel.from_detections(d, fps) for tid, d in raw.groupby("tag_id")}
     for tid, group in missing.groupby("tag_id"):
         tr = tracks.get(int(tid))
         if tr is None or len(tr) < 2:
@@ -817,9 +677,9 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
                 tau0 = float(clocks.exposure_mid_tau_s(k, p.v, clock, exposure_s, readout_s, height_px))
                 p = tr.predict(tau0)
             pv = None
-            if config.cross_camera and camera is not None and views:
+            if camera is not None and views:
                 t_ref = float(clocks.to_reference_s(tau0, offset_s, drift_ppm))
-                pv = predict_from_views(int(tid), t_ref, camera, views, config, plane_point, plane_normal)
+                pv = predict_from_views(int(tid), t_ref, camera, views, plane_point, plane_normal)
                 if pv is not None:
                     pv = replace(pv, side_px=tr.side_near(tau0))
             p = _combine(p, pv)
@@ -837,27 +697,27 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
 
 
 # ---------------------------------------------------------------------------------- validation
-def position_bound_px(pred: Prediction, config: RestoreConfig) -> float:
+def position_bound_px(pred: Prediction) -> float:
     """Largest accepted distance between a restored centre and its prediction, px."""
-    b = config.n_sigma * pred.sigma_px + config.position_floor_px
-    cap = config.max_position_error_px
+    b = N_SIGMA * pred.sigma_px + POSITION_FLOOR_PX
+    cap = MAX_POSITION_ERROR_PX
     if np.isfinite(pred.side_px):
-        cap = min(cap, config.max_position_side_frac * pred.side_px)
+        cap = min(cap, MAX_POSITION_SIDE_FRAC * pred.side_px)
     return float(min(b, cap))
 
 
-def validate_detection(obs: TagObservation, expected_id: int, pred: Prediction, config: RestoreConfig) -> str | None:
+def validate_detection(obs: TagObservation, expected_id: int, pred: Prediction) -> str | None:
     """Why a restored detection is not a true one, or None when it is accepted.
 
     Reasons: "wrong_id" (not the expected id), "position" (farther from the prediction
     than :func:`position_bound_px`), "size" (mean side off the neighbours' by more than
-    ``size_tolerance``).
+    :data:`SIZE_TOLERANCE`).
     """
     if obs.tag_id != expected_id:
         return "wrong_id"
-    if np.hypot(obs.u - pred.u, obs.v - pred.v) > position_bound_px(pred, config):
+    if np.hypot(obs.u - pred.u, obs.v - pred.v) > position_bound_px(pred):
         return "position"
-    if np.isfinite(pred.side_px) and abs(obs.mean_side_px / pred.side_px - 1.0) > config.size_tolerance:
+    if np.isfinite(pred.side_px) and abs(obs.mean_side_px / pred.side_px - 1.0) > SIZE_TOLERANCE:
         return "size"
     return None
 
@@ -896,15 +756,14 @@ class RestoreOutcome:
     blur_px: float = float("nan")
 
 
-def crop_rect(pred: Prediction, blur_px: np.ndarray, shape: tuple[int, int], config: RestoreConfig
-              ) -> tuple[int, int, int, int] | None:
+def crop_rect(pred: Prediction, blur_px: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int] | None:
     """(x0, y0, x1, y1) of the crop around a prediction, clipped to the image; None if it
-    lies outside. Half-sizes: ``crop_scale`` tag half-sides + half the streak + 2 sigma +
-    ``crop_pad_px`` per axis (at least ``min_crop_half_px``)."""
-    side = pred.side_px if np.isfinite(pred.side_px) else 2 * config.min_crop_half_px / config.crop_scale
-    base = config.crop_scale * side / 2 + 2 * pred.sigma_px + config.crop_pad_px
-    hx = max(base + abs(blur_px[0]) / 2, config.min_crop_half_px)
-    hy = max(base + abs(blur_px[1]) / 2, config.min_crop_half_px)
+    lies outside. Half-sizes: :data:`CROP_SCALE` tag half-sides + half the streak + 2 sigma +
+    :data:`CROP_PAD_PX` per axis (at least :data:`MIN_CROP_HALF_PX`)."""
+    side = pred.side_px if np.isfinite(pred.side_px) else 2 * MIN_CROP_HALF_PX / CROP_SCALE
+    base = CROP_SCALE * side / 2 + 2 * pred.sigma_px + CROP_PAD_PX
+    hx = max(base + abs(blur_px[0]) / 2, MIN_CROP_HALF_PX)
+    hy = max(base + abs(blur_px[1]) / 2, MIN_CROP_HALF_PX)
     H, W = shape
     x0, x1 = int(np.floor(pred.u - hx)), int(np.ceil(pred.u + hx)) + 1
     y0, y1 = int(np.floor(pred.v - hy)), int(np.ceil(pred.v + hy)) + 1
@@ -915,10 +774,10 @@ def crop_rect(pred: Prediction, blur_px: np.ndarray, shape: tuple[int, int], con
 
 
 def _detect_in(img: np.ndarray, origin: tuple[int, int], expected_id: int, pred: Prediction,
-               det_config: DetectorConfig, config: RestoreConfig, rejections: Counter) -> TagObservation | None:
+               det_config: DetectorConfig, rejections: Counter) -> TagObservation | None:
     """Detect in a restored crop; map to full-frame coordinates; validate; best margin wins."""
     best = None
-    for q in config.quad_decimates:
+    for q in QUAD_DECIMATES:
         for obs in detect_frame(img, det_config, region=None, quad_decimate=q):
             obs.corners = obs.corners + np.array(origin, float)
             obs.u += origin[0]
@@ -928,7 +787,7 @@ def _detect_in(img: np.ndarray, origin: tuple[int, int], expected_id: int, pred:
                 # expected id at the wrong place is caught by the position check
                 rejections["other_id_in_crop"] += 1
                 continue
-            why = validate_detection(obs, expected_id, pred, config)
+            why = validate_detection(obs, expected_id, pred)
             if why is not None:
                 rejections[why] += 1
                 continue
@@ -940,9 +799,9 @@ def _detect_in(img: np.ndarray, origin: tuple[int, int], expected_id: int, pred:
 
 
 def restore_missing(gray: np.ndarray, expected_id: int, pred: Prediction, exposure_s: float,
-                    config: RestoreConfig, det_config: DetectorConfig,
+                    methods: Sequence[str], det_config: DetectorConfig,
                     deblur_fn: DeblurFn | None = None) -> RestoreOutcome:
-    """Try to restore one missing tag in one frame with the configured methods.
+    """Try to restore one missing tag in one frame with the crop methods, in order.
 
     Parameters
     ----------
@@ -954,9 +813,11 @@ def restore_missing(gray: np.ndarray, expected_id: int, pred: Prediction, exposu
         Its predicted position/velocity (px, px/s) and uncertainty.
     exposure_s : float
         Shutter time, s (0: the blur cannot be predicted; "deconv" is skipped).
-    config : RestoreConfig
+    methods : sequence of str
+        "deconv" and / or "ldd", tried in this order; the first validated detection wins
+        ("gdd" works on the frame: :func:`restore_frame_gdd`).
     det_config : DetectorConfig
-        Detector parameters (family, margins); ``config.min_decision_margin`` overrides.
+        Detector parameters (family, margins).
     deblur_fn : callable, optional
         ``(h, w) uint8 -> (h, w) uint8`` learned deblurring, used for method "ldd".
 
@@ -966,45 +827,41 @@ def restore_missing(gray: np.ndarray, expected_id: int, pred: Prediction, exposu
     """
     t0 = time.perf_counter()
     out = RestoreOutcome()
-    if config.min_decision_margin is not None:
-        det_config = replace(det_config, min_decision_margin=float(config.min_decision_margin))
     vel = np.array([pred.vu, pred.vv])
     blur = vel * exposure_s
     L = float(np.hypot(*blur))
     out.blur_px = L if exposure_s > 0 else float("nan")
-    rect = crop_rect(pred, blur if exposure_s > 0 else np.zeros(2), gray.shape, config)
+    rect = crop_rect(pred, blur if exposure_s > 0 else np.zeros(2), gray.shape)
     if rect is None:
         out.reason = "outside"
         return out
     x0, y0, x1, y1 = rect
     crop = gray[y0:y1, x0:x1]
-    for method in config.methods:
+    for method in methods:
         if method == "deconv":
             if exposure_s <= 0:
                 out.reason = "no_exposure"
                 continue
-            if L < config.min_blur_px:
+            if L < MIN_BLUR_PX:
                 out.reason = "blur_too_small"
                 continue
-            if L > config.max_blur_px:
+            if L > MAX_BLUR_PX:
                 out.reason = "blur_too_large"
                 continue
-            lin = linearize(crop, config.transfer, config.video_range)
+            lin = linearize(crop)
             white = _white_level(lin)
             angle = float(np.arctan2(blur[1], blur[0]))
             best = None
-            for f in config.length_factors:
+            for f in LENGTH_FACTORS:
                 psf = line_psf(L * f, angle)
-                for kw in config.wiener_k:
+                for kw in WIENER_K:
                     rest = wiener_deconvolve(lin, psf, kw)
-                    img = encode_restored(rest, white, config)
+                    img = encode_restored(rest, white)
                     out.n_crops += 1
-                    obs = _detect_in(img, (x0, y0), expected_id, pred, det_config, config, out.rejections)
-                    if obs is not None and (best is None or obs.decision_margin > best.decision_margin):
-                        best = obs
-                    if best is not None and not config.all_lengths:
+                    best = _detect_in(img, (x0, y0), expected_id, pred, det_config, out.rejections)
+                    if best is not None:
                         break
-                if best is not None and not config.all_lengths:
+                if best is not None:
                     break  # lengths are tried nearest-first: the first validated one is kept
             if best is not None:
                 out.observation, out.source, out.reason = best, "deconv", None
@@ -1016,7 +873,7 @@ def restore_missing(gray: np.ndarray, expected_id: int, pred: Prediction, exposu
             if img.shape != crop.shape or img.dtype != np.uint8:
                 raise ValueError(f"deblur_fn must return a {crop.shape} uint8 crop, got {img.shape} {img.dtype}")
             out.n_crops += 1
-            obs = _detect_in(img, (x0, y0), expected_id, pred, det_config, config, out.rejections)
+            obs = _detect_in(img, (x0, y0), expected_id, pred, det_config, out.rejections)
             if obs is not None:
                 out.observation, out.source, out.reason = obs, "ldd", None
                 break
@@ -1074,7 +931,7 @@ def _ramp(n: int, overlap: int, first: bool, last: bool) -> np.ndarray:
     return w
 
 
-def deblur_tiled(img: np.ndarray, deblur_fn: DeblurFn, tile_px: int = 192, overlap_px: int = 32
+def deblur_tiled(img: np.ndarray, deblur_fn: DeblurFn, tile_px: int = GDD_TILE_PX, overlap_px: int = GDD_OVERLAP_PX
                  ) -> tuple[np.ndarray, int]:
     """Run ``deblur_fn`` over an image in overlapping tiles and blend them.
 
@@ -1099,6 +956,9 @@ def deblur_tiled(img: np.ndarray, deblur_fn: DeblurFn, tile_px: int = 192, overl
     """
     if img.ndim != 2 or img.dtype != np.uint8:
         raise ValueError(f"deblur_tiled needs a (H, W) uint8 image, got {img.shape} {img.dtype}")
+    if tile_px < 32 or not 0 <= 2 * overlap_px < tile_px:
+        raise ValueError(f"deblur_tiled needs tile_px >= 32 and overlap_px in [0, tile_px / 2), "
+                         f"got {tile_px}, {overlap_px}")
     H, W = img.shape
     step = max(1, tile_px - overlap_px)
     ys, xs = _tile_starts(H, tile_px, step), _tile_starts(W, tile_px, step)
@@ -1136,14 +996,14 @@ def gdd_region(rects: Sequence[tuple[int, int, int, int]], shape: tuple[int, int
 
 
 def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]], exposure_s: float,
-                      config: RestoreConfig, det_config: DetectorConfig, deblur_fn: DeblurFn | None
-                      ) -> tuple[dict[int, RestoreOutcome], dict]:
+                      det_config: DetectorConfig, deblur_fn: DeblurFn | None, tile_px: int = GDD_TILE_PX,
+                      overlap_px: int = GDD_OVERLAP_PX) -> tuple[dict[int, RestoreOutcome], dict]:
     """Global deblurring ("gdd", the paper's GDD) of one frame for its missing tags.
 
     The region of the frame holding the missing tags (:func:`gdd_region`: the bounding
-    box of their crops plus ``gdd_margin_px``; the paper deblurs the whole frame, but
+    box of their crops plus :data:`GDD_MARGIN_PX`; the paper deblurs the whole frame, but
     outside this box there is no missing tag to find) is deblurred by ``deblur_fn`` in
-    overlapping tiles (:func:`deblur_tiled`) and detected (``quad_decimates`` in order,
+    overlapping tiles (:func:`deblur_tiled`) and detected (:data:`QUAD_DECIMATES` in order,
     until every target is found). A detection is a candidate only for a target of its
     own id and is accepted through :func:`validate_detection` against that target's
     prediction (position bound, size); the best decision margin wins. Detections of
@@ -1157,10 +1017,11 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
         The frame's missing tags.
     exposure_s : float
         Shutter time, s (sizes the crops by the predicted streak; 0: no streak).
-    config : RestoreConfig
     det_config : DetectorConfig
     deblur_fn : callable or None
         ``(h, w) uint8 -> (h, w) uint8``; None: every target fails with "no_model".
+    tile_px, overlap_px : int
+        The tiles (:func:`deblur_tiled`; the pipeline's: :data:`GDD_TILE_PX`, :data:`GDD_OVERLAP_PX`).
 
     Returns
     -------
@@ -1172,8 +1033,6 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
         ``region_px`` (its area), ``other_id_in_crop``.
     """
     t0 = time.perf_counter()
-    if config.min_decision_margin is not None:
-        det_config = replace(det_config, min_decision_margin=float(config.min_decision_margin))
     outs: dict[int, RestoreOutcome] = {}
     preds: dict[int, Prediction] = {}
     rects = []
@@ -1181,7 +1040,7 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
         o = outs[int(tid)] = RestoreOutcome()
         blur = np.array([pred.vu, pred.vv]) * exposure_s if exposure_s > 0 else np.zeros(2)
         o.blur_px = float(np.hypot(*blur)) if exposure_s > 0 else float("nan")
-        rect = crop_rect(pred, blur, gray.shape, config)
+        rect = crop_rect(pred, blur, gray.shape)
         if rect is None:
             o.reason = "outside"
             continue
@@ -1191,14 +1050,13 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
         preds[int(tid)] = pred
         rects.append(rect)
     info = {"ms": 0.0, "n_tiles": 0, "region": None, "region_px": 0, "other_id_in_crop": 0}
-    region = gdd_region(rects, gray.shape, config.gdd_margin_px)
+    region = gdd_region(rects, gray.shape, GDD_MARGIN_PX)
     if region is not None:
         x0, y0, x1, y1 = region
-        img, n_tiles = deblur_tiled(np.ascontiguousarray(gray[y0:y1, x0:x1]), deblur_fn, config.gdd_tile_px,
-                                    config.gdd_overlap_px)
+        img, n_tiles = deblur_tiled(np.ascontiguousarray(gray[y0:y1, x0:x1]), deblur_fn, tile_px, overlap_px)
         info.update(n_tiles=n_tiles, region=[x0, y0, x1, y1], region_px=int((x1 - x0) * (y1 - y0)))
         best: dict[int, TagObservation] = {}
-        for q in config.quad_decimates:
+        for q in QUAD_DECIMATES:
             todo = set(preds) - set(best)
             if not todo:
                 break
@@ -1211,7 +1069,7 @@ def restore_frame_gdd(gray: np.ndarray, targets: Sequence[tuple[int, Prediction]
                 obs.corners = obs.corners + np.array([x0, y0], float)
                 obs.u += x0
                 obs.v += y0
-                why = validate_detection(obs, tid, preds[tid], config)
+                why = validate_detection(obs, tid, preds[tid])
                 if why is not None:
                     outs[tid].rejections[why] += 1
                     continue
@@ -1339,7 +1197,7 @@ def _pred_of(row) -> Prediction:
 
 
 def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[int], exposure_s: float,
-                  readout_s: float, config: RestoreConfig, det_config: DetectorConfig,
+                  readout_s: float, methods: Sequence[str], det_config: DetectorConfig, ablation: bool = False,
                   predictions: pd.DataFrame | None = None, fps: float | None = None,
                   height_px: int | None = None, n_frames: int | None = None,
                   deblur_fn: DeblurFn | None = None, clock=None) -> pd.DataFrame:
@@ -1354,8 +1212,13 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         Tags to restore.
     exposure_s, readout_s : float
         Shutter and rolling-shutter readout times, s.
-    config : RestoreConfig
+    methods : sequence of str
+        Of :data:`METHODS`, tried in this order per missing tag; the first validated one wins.
     det_config : DetectorConfig
+    ablation : bool
+        Also try every method of :data:`METHODS` independently on every missing sample
+        (the learned ones only with ``deblur_fn``) and record each outcome (the paper's
+        ablation); the restored detections are the same as without it.
     predictions : pd.DataFrame, optional
         From :func:`predict_missing` (frame, tag_id, u, v, vu_px_s, vv_px_s, sigma_px,
         sigma_v_px_s, side_px, pred_source); default: own-track predictions of
@@ -1374,20 +1237,23 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         tau_s mid-exposure of the detected row); ``attrs["restore_stats"]`` holds a
         :class:`RestoreStats` and ``attrs["outcomes"]`` a per-attempt table
         (frame, tag_id, source, reason, blur_px, sigma_px, ms) of the pipeline's choice;
-        with ``config.ablation``, ``attrs["ablation"]`` one row per (sample, method)
+        with ``ablation``, ``attrs["ablation"]`` one row per (sample, method)
         (:data:`ABLATION_COLUMNS` without "camera").
     """
     from .video import probe_video
 
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown or len(set(methods)) != len(methods):
+        raise ValueError(f"restoration methods {list(methods)}: expected distinct methods of {list(METHODS)}")
     if fps is None or height_px is None or n_frames is None:
         info = probe_video(video_path)
         fps, height_px, n_frames = info.fps, info.height, info.n_frames
     clock = fps if clock is None else clock
     stats = RestoreStats()
     if predictions is None:
-        missing = find_missing(raw, tag_ids, n_frames, config.max_gap_frames)
+        missing = find_missing(raw, tag_ids, n_frames)
         stats.missing = len(missing)
-        predictions = predict_missing(raw, missing, fps, height_px, exposure_s, readout_s, config, clock=clock)
+        predictions = predict_missing(raw, missing, fps, height_px, exposure_s, readout_s, clock=clock)
         stats.unpredicted = int(predictions.attrs.get("n_unpredicted", 0))
     else:
         stats.missing = len(predictions) + int(predictions.attrs.get("n_unpredicted", 0))
@@ -1395,11 +1261,10 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
     predictions = predictions[predictions["tag_id"].isin(list(tag_ids))]
     by_frame = {int(k): g for k, g in predictions.groupby("frame")}
     # methods run: the pipeline's, then (ablation) every other known one that can run
-    run = list(config.methods)
-    if config.ablation:
+    run = list(methods)
+    if ablation:
         run += [m for m in METHODS if m not in run and (deblur_fn is not None or m not in LEARNED_METHODS)]
-    stats.ablation = bool(config.ablation)
-    one_cfg = {m: replace(config, methods=(m,)) for m in run if m != "gdd"}
+    stats.ablation = bool(ablation)
     rows: list[tuple[int, TagObservation]] = []
     sources: list[str] = []
     outcomes = []
@@ -1412,19 +1277,19 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         tried: dict[int, dict[str, RestoreOutcome]] = {t: {} for t in preds}
         for m in run:
             pending = [t for t in preds
-                       if config.ablation or not any(o.observation is not None for o in tried[t].values())]
+                       if ablation or not any(o.observation is not None for o in tried[t].values())]
             if not pending:
                 continue
             if m == "gdd":
-                outs, info = restore_frame_gdd(gray, [(t, preds[t]) for t in pending], exposure_s, config,
-                                               det_config, deblur_fn)
+                outs, info = restore_frame_gdd(gray, [(t, preds[t]) for t in pending], exposure_s, det_config,
+                                               deblur_fn)
                 if info["n_tiles"]:
                     stats.gdd_frames += 1
                     stats.gdd_tiles += info["n_tiles"]
                     stats.gdd_region_px += info["region_px"]
                     stats.gdd_other_ids += info["other_id_in_crop"]
             else:
-                outs = {t: restore_missing(gray, t, preds[t], exposure_s, one_cfg[m], det_config, deblur_fn)
+                outs = {t: restore_missing(gray, t, preds[t], exposure_s, (m,), det_config, deblur_fn)
                         for t in pending}
             for t, o in outs.items():
                 tried[t][m] = o
@@ -1436,7 +1301,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
                 stats.method_restored[m] += o.observation is not None
                 stats.method_rejections.setdefault(m, Counter()).update(o.rejections)
         for tid, pred in preds.items():
-            res = _chain([tried[tid][m] for m in config.methods if m in tried[tid]])
+            res = _chain([tried[tid][m] for m in methods if m in tried[tid]])
             stats.attempts += 1
             stats.n_crops += res.n_crops
             stats.chosen_seconds += res.seconds
@@ -1452,7 +1317,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
                 stats.failed[res.reason] += 1
             outcomes.append((k, tid, res.source, res.reason, res.blur_px, pred.sigma_px,
                              1e3 * res.seconds, res.n_crops))
-            if config.ablation:
+            if ablation:
                 for m, o in tried[tid].items():
                     ob = o.observation
                     abl_rows.append((k, tid, m, ob is not None, ob is not None and m == res.source, o.reason,
@@ -1474,7 +1339,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
     df.attrs["restore_stats"] = stats
     df.attrs["outcomes"] = pd.DataFrame(outcomes, columns=["frame", "tag_id", "source", "reason", "blur_px",
                                                            "sigma_px", "ms", "n_crops"])
-    if config.ablation:
+    if ablation:
         abl = pd.DataFrame(abl_rows, columns=ABLATION_COLUMNS[1:])
         ok = abl["success"].to_numpy(bool)
         if ok.any():  # mid-exposure of the restored row, as for the restored detections

@@ -19,13 +19,13 @@ from shakecam.metrics import ablation_methods, ablation_table, ablation_timing, 
 from shakecam.restore import (
     ABLATION_COLUMNS,
     Prediction,
-    RestoreConfig,
     _chain,
     RestoreOutcome,
     deblur_tiled,
     deconvolve_crop,
     gdd_region,
     restore_frame_gdd,
+    restore_video,
 )
 from synth_blur import render_blurred
 
@@ -76,10 +76,9 @@ def test_gdd_maps_corners_back_to_frame_coordinates():
     centres = [(120.3, 100.7), (178.6, 180.2), (300.1, 96.4), (400.8, 250.5), (250.2, 260.9)]
     tags = [(3 + i, CELL, np.array(c), np.array([0.0, 0.0]), 0.0) for i, c in enumerate(centres)]
     gray, truths = render_blurred(tags, 520, 360, rng)
-    cfg = RestoreConfig(gdd_tile_px=128, gdd_overlap_px=32)
     targets = [(t.tag_id, Prediction(float(t.mid[0]) + 1.0, float(t.mid[1]) - 1.0, 0.0, 0.0, 1.0, 10.0, t.side_px))
                for t in truths]
-    outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, cfg, DET, lambda t: t.copy())
+    outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, DET, lambda t: t.copy(), tile_px=128, overlap_px=32)
     assert info["n_tiles"] > 4 and info["other_id_in_crop"] == 0
     direct = {o.tag_id: o for o in detect_frame(gray, DET, quad_decimate=1.0)}
     for t in truths:
@@ -99,9 +98,8 @@ def test_gdd_with_a_known_deconvolution_restores_blurred_tags_across_seams():
     tags = [(3 + i, CELL, np.array(c), b, 0.0) for i, c in enumerate(centres)]
     gray, truths = render_blurred(tags, 520, 240, rng)
     assert not any(o.tag_id in (3, 4, 5) for q in (2.0, 1.0) for o in detect_frame(gray, DET, quad_decimate=q))
-    cfg = RestoreConfig(gdd_tile_px=160, gdd_overlap_px=48)
-    outs, info = restore_frame_gdd(gray, [(t.tag_id, _pred(t)) for t in truths], EXPOSURE_S, cfg, DET,
-                                   lambda t: deconvolve_crop(t, b, 0.01))
+    outs, info = restore_frame_gdd(gray, [(t.tag_id, _pred(t)) for t in truths], EXPOSURE_S, DET,
+                                   lambda t: deconvolve_crop(t, b, 0.01), tile_px=160, overlap_px=48)
     n = 0
     for t in truths:
         o = outs[t.tag_id]
@@ -122,12 +120,12 @@ def test_gdd_validation_rejects_wrong_ids_and_far_detections():
     t5, t4 = truths
     targets = [(3, Prediction(float(t5.mid[0]), float(t5.mid[1]), 0.0, 0.0, 1.0, 10.0, t5.side_px)),
                (4, Prediction(float(t4.mid[0]) + 9.0, float(t4.mid[1]), 0.0, 0.0, 0.5, 10.0, t4.side_px))]
-    outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, RestoreConfig(), DET, lambda t: t.copy())
+    outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, DET, lambda t: t.copy())
     assert outs[3].observation is None and outs[3].reason == "not_found"
     assert info["other_id_in_crop"] >= 1 and outs[3].rejections["other_id_in_crop"] == info["other_id_in_crop"]
     assert outs[4].observation is None and outs[4].reason == "rejected" and outs[4].rejections["position"] >= 1
     # no model: nothing tried
-    outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, RestoreConfig(), DET, None)
+    outs, info = restore_frame_gdd(gray, targets, EXPOSURE_S, DET, None)
     assert {o.reason for o in outs.values()} == {"no_model"} and info["n_tiles"] == 0
 
 
@@ -148,12 +146,15 @@ def test_chain_first_validated_method_wins_and_adds_up():
     assert _chain([b]).reason == "rejected" and _chain([RestoreOutcome(reason="not_found")]).reason == "not_found"
 
 
-def test_config_knows_gdd_and_checks_tiles():
-    assert RestoreConfig(methods=("gdd", "ldd", "deconv")).methods == ("gdd", "ldd", "deconv")
-    with pytest.raises(ValueError, match="unknown method"):
-        RestoreConfig(methods=("gan",))
-    with pytest.raises(ValueError, match="gdd_tile_px"):
-        RestoreConfig(gdd_tile_px=64, gdd_overlap_px=32)
+def test_methods_and_tiles_are_checked():
+    from shakecam.params import merge_params
+
+    every = ["gdd", "ldd", "deconv"]
+    assert merge_params({"restore": {"methods": every}})["restore"]["methods"] == every
+    with pytest.raises(ValueError, match="methods"):
+        restore_video("none.mp4", None, [3], EXPOSURE_S, 0.0, ("gan",), DET)
+    with pytest.raises(ValueError, match="tile_px"):
+        deblur_tiled(np.zeros((100, 100), np.uint8), lambda t: t, 64, 32)
 
 
 # ---------------------------------------------------------------------------------- ablation

@@ -102,7 +102,7 @@ def test_run_all_completes_good_campaigns_and_reports_the_corrupt_one(local_run)
         for f in CONTRACT_FILES + ["metrics.json", "report.html"]:
             assert (out / name / f).is_file(), f
         m = read_json(out / name / "metrics.json")
-        assert m["provenance"]["params"]["detect"]["full_frame_every"] == 30
+        assert m["provenance"]["params"]["detect"]["subpixel"] == "template"
         assert m["truth"]["base_multiview"]["rmse_x_mm"] < 0.5
     bad = summary["campaigns"]["corrupt"]
     assert bad["status"] == "failed" and bad["metrics"] is None
@@ -194,7 +194,7 @@ def test_manifest_keys_and_outputs(tmp_path, smoke_campaign):
     video = smoke_campaign / "videos" / "cam1.mp4"
     k = lab.detect_key(smoke_campaign, "cam1", video, params)
     assert k == lab.detect_key(smoke_campaign, "cam1", video, merge_params(None))
-    assert k != lab.detect_key(smoke_campaign, "cam1", video, merge_params({"detect": {"max_hamming": 0}}))
+    assert k != lab.detect_key(smoke_campaign, "cam1", video, merge_params({"detect": {"min_decision_margin": 30.0}}))
     # a later step's parameters do not change detection's key, but do change that step's
     assert k == lab.detect_key(smoke_campaign, "cam1", video, merge_params({"sysid": {"n_modes": 2}}))
     fp = lab.campaign_fingerprint(smoke_campaign)

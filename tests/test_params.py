@@ -22,6 +22,15 @@ from shakecam.params import DEFAULT_PARAMS, SECTIONS, load_params, merge_params,
     ({"sysid": {"n_modes": 0}}, "sysid.n_modes"),
     ({"sysid": {"f_range_hz": [30.0, 1.0]}}, "sysid.f_range_hz"),
     ({"sysid": {"free_threshold": 0.1}}, "sysid.free_threshold"),  # a constant now, not a parameter
+    ({"detect": {"subpixel": "ecc"}}, "detect.subpixel"),
+    ({"detect": {"min_decision_margin": -1.0}}, "detect.min_decision_margin"),
+    ({"detect": {"full_frame_every": 30}}, "detect.full_frame_every"),  # DetectorConfig's own now
+    ({"restore": {"methods": ["gan"]}}, "restore.methods"),
+    ({"restore": {"methods": ["deconv", "deconv"]}}, "restore.methods"),
+    ({"restore": {"ablation": "yes"}}, "restore.ablation"),
+    ({"restore": {"deblur_model": ""}}, "restore.deblur_model"),
+    ({"restore": {"wiener_k": [0.01]}}, "restore.wiener_k"),  # a constant of shakecam/restore.py now
+    ({"restore": {"all_lengths": True}}, "restore.all_lengths"),  # deleted: measured no better
 ])
 def test_a_bad_parameter_names_the_file_and_key(overrides, field):
     with pytest.raises(CampaignError) as e:
@@ -54,17 +63,15 @@ def test_the_methods_the_parameters_know_are_the_library_s():
     assert SYSID_METHODS == sysid.METHODS
 
 
-def test_the_detect_and_restore_defaults_agree_with_their_configs():
-    """DEFAULT_PARAMS' detect and restore sections repeat DetectorConfig's and RestoreConfig's
-    defaults (params.py stays free of the detector's imports): they must not drift apart."""
-    from dataclasses import asdict
-
+def test_the_detect_and_restore_sections_are_the_library_s():
+    """The pipeline's detector is DetectorConfig's defaults but for params.yaml detect, whose
+    defaults DetectorConfig takes from DetectParams (one home); the restoration methods the
+    parameters know are shakecam.restore's."""
+    from shakecam import restore
     from shakecam.detect import DetectorConfig
-    from shakecam.restore import RestoreConfig
+    from shakecam.params import RESTORE_METHODS, DetectParams
 
-    for section, config in (("detect", DetectorConfig()), ("restore", RestoreConfig())):
-        fields = asdict(config)
-        for key, value in DEFAULT_PARAMS[section].items():
-            if key in fields:
-                got = list(fields[key]) if isinstance(fields[key], tuple) else fields[key]
-                assert got == value, (section, key, value, got)
+    assert DetectorConfig.from_params("tag25h9", DetectParams()) == DetectorConfig(family="tag25h9")
+    c = DetectorConfig.from_params("tag36h11", DetectParams(min_decision_margin=40.0, subpixel="none"))
+    assert (c.family, c.min_decision_margin, c.subpixel) == ("tag36h11", 40.0, "none")
+    assert RESTORE_METHODS == restore.METHODS

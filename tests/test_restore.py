@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from shakecam.clocks import exposure_mid_tau_s
+from shakecam.transfer import bt709_oetf
 from shakecam.detect import DetectorConfig, detect_frame, detect_video
 from shakecam.geometry import CameraModel, project_points
 from shakecam.io import read_parquet, write_json, write_parquet
@@ -27,13 +28,11 @@ from shakecam.restore import (
     RESTORED_COLUMNS,
     OtherView,
     Prediction,
-    RestoreConfig,
     TrackModel,
     deconvolve_crop,
     find_missing,
     line_psf,
     linearize,
-    delinearize,
     predict_from_views,
     restore_missing,
     restore_video,
@@ -45,6 +44,7 @@ from synth_blur import render_blurred
 EXPOSURE_S = 1 / 165
 CLIP_EXPOSURE_S = 1 / 60
 DET = DetectorConfig()
+DECONV = ("deconv",)  # the pipeline's methods
 TAG = 3
 CELL = 7  # 49 px tags
 
@@ -87,7 +87,7 @@ def test_line_psf_length_direction_and_centre():
 
 def test_linearize_roundtrip_and_wiener_identity():
     g = np.arange(256, dtype=np.uint8).reshape(16, 16)
-    assert np.array_equal(delinearize(linearize(g)), g)
+    assert np.array_equal(np.rint(255.0 * bt709_oetf(linearize(g).astype(np.float64))).astype(np.uint8), g)
     lin = linearize(g)
     assert lin[0, 0] == 0.0 and lin[-1, -1] == pytest.approx(1.0) and np.all(np.diff(lin.ravel()) >= 0)
     # a delta PSF with tiny k is the identity (and the image is not shifted)
@@ -100,7 +100,6 @@ def test_linearize_roundtrip_and_wiener_identity():
 def test_deconvolution_restores_tags_past_the_blur_cliff(capsys):
     """With the true velocity, Wiener deconvolution restores >= 90 % at 15-25 px blur
     (raw detection: 0 %), always with the right id, near the mid-exposure position."""
-    cfg = RestoreConfig()
     rows = []
     for L in (15, 20, 25, 30):
         rng = np.random.default_rng(100 + L)
@@ -108,7 +107,7 @@ def test_deconvolution_restores_tags_past_the_blur_cliff(capsys):
         for _ in range(n):
             gray, truth = _random_case(rng, L)
             raw += _raw_found(gray)
-            out = restore_missing(gray, TAG, _pred_for(truth), EXPOSURE_S, cfg, DET)
+            out = restore_missing(gray, TAG, _pred_for(truth), EXPOSURE_S, DECONV, DET)
             if out.observation is not None:
                 assert out.observation.tag_id == TAG and out.source == "deconv"
                 ok += 1
@@ -127,12 +126,11 @@ def test_deconvolution_restores_tags_past_the_blur_cliff(capsys):
 
 def test_deconvolution_recovers_the_streak_midpoint_under_acceleration(capsys):
     """Accelerating motion: the restored centre is the streak midpoint, not mid-exposure."""
-    cfg = RestoreConfig()
     rng = np.random.default_rng(7)
     d_mid, d_streak = [], []
     for _ in range(8):
         gray, truth = _random_case(rng, 18, accel=0.6)  # streak midpoint 0.15 L = 2.7 px ahead
-        out = restore_missing(gray, TAG, _pred_for(truth, sigma_px=2.0), EXPOSURE_S, cfg, DET)
+        out = restore_missing(gray, TAG, _pred_for(truth, sigma_px=2.0), EXPOSURE_S, DECONV, DET)
         if out.observation is not None:
             p = np.array([out.observation.u, out.observation.v])
             d_mid.append(np.linalg.norm(p - truth.mid))
@@ -149,7 +147,6 @@ def test_deconvolution_recovers_the_streak_midpoint_under_acceleration(capsys):
 def test_no_wrong_id_restoration_with_another_tag_nearby():
     """A prediction of tag 3 on top of (blurred) tag 5: never a restoration labelled 3
     elsewhere than where tag 3 really is."""
-    cfg = RestoreConfig()
     rng = np.random.default_rng(3)
     n_restored = n_other = 0
     for i in range(8):
@@ -161,7 +158,7 @@ def test_no_wrong_id_restoration_with_another_tag_nearby():
         gray, truths = render_blurred(tags, 260, 180, rng)
         # the wrong tag's blur and place, the expected id 3
         pred = Prediction(float(c5[0]), float(c5[1]), b[0] / EXPOSURE_S, b[1] / EXPOSURE_S, 3.0, 10.0, 49.0)
-        out = restore_missing(gray, TAG, pred, EXPOSURE_S, cfg, DET)
+        out = restore_missing(gray, TAG, pred, EXPOSURE_S, DECONV, DET)
         n_other += out.rejections["other_id_in_crop"]
         if out.observation is not None:
             n_restored += 1
@@ -171,18 +168,17 @@ def test_no_wrong_id_restoration_with_another_tag_nearby():
 
 
 def test_validation_rejects_far_detections_and_counts_them():
-    cfg = RestoreConfig()
     rng = np.random.default_rng(11)
     gray, truth = _random_case(rng, 16)
     pred = _pred_for(truth, sigma_px=0.5)
     off = Prediction(pred.u + 9.0, pred.v, pred.vu, pred.vv, 0.5, 10.0, pred.side_px)  # bound 3.5 px
-    out = restore_missing(gray, TAG, off, EXPOSURE_S, cfg, DET)
+    out = restore_missing(gray, TAG, off, EXPOSURE_S, DECONV, DET)
     assert out.observation is None and out.rejections["position"] >= 1 and out.reason == "rejected"
     small = Prediction(pred.u, pred.v, pred.vu, pred.vv, 0.5, 10.0, 0.6 * pred.side_px)
-    out = restore_missing(gray, TAG, small, EXPOSURE_S, cfg, DET)
+    out = restore_missing(gray, TAG, small, EXPOSURE_S, DECONV, DET)
     assert out.observation is None and out.rejections["size"] >= 1
     # exposure unknown: nothing to deconvolve with
-    assert restore_missing(gray, TAG, pred, 0.0, cfg, DET).reason == "no_exposure"
+    assert restore_missing(gray, TAG, pred, 0.0, DECONV, DET).reason == "no_exposure"
 
 
 def test_learned_deblurring_hook():
@@ -196,14 +192,12 @@ def test_learned_deblurring_hook():
         calls.append(crop.shape)
         return deconvolve_crop(crop, truth.blur_px, 0.02)
 
-    cfg = RestoreConfig(methods=("ldd",))
-    out = restore_missing(gray, TAG, pred, EXPOSURE_S, cfg, DET, deblur_fn=deblur)
+    out = restore_missing(gray, TAG, pred, EXPOSURE_S, ("ldd",), DET, deblur_fn=deblur)
     assert calls and out.source == "ldd" and out.observation.tag_id == TAG
-    cfg2 = RestoreConfig(methods=("ldd", "deconv"))
-    out = restore_missing(gray, TAG, pred, EXPOSURE_S, cfg2, DET, deblur_fn=lambda c: c.copy())
+    out = restore_missing(gray, TAG, pred, EXPOSURE_S, ("ldd", "deconv"), DET, deblur_fn=lambda c: c.copy())
     assert out.source == "deconv"  # identity "model" finds nothing, deconvolution does
     with pytest.raises(ValueError, match="uint8"):
-        restore_missing(gray, TAG, pred, EXPOSURE_S, cfg, DET, deblur_fn=lambda c: c.astype(float))
+        restore_missing(gray, TAG, pred, EXPOSURE_S, ("ldd",), DET, deblur_fn=lambda c: c.astype(float))
 
 
 def test_timing_per_128_crop(capsys):
@@ -241,7 +235,7 @@ def test_prediction_across_a_gap_of_a_sinusoidal_track():
     k0 = int(np.argmin(np.abs(((f * t) % 1.0)[50:70] - 0.0))) + 50
     gap = np.arange(k0 - 2, k0 + 2)
     keep = ~np.isin(np.arange(t.size), gap)
-    tr = TrackModel(t[keep], np.column_stack([u, v])[keep], np.full(keep.sum(), 49.0), fps, RestoreConfig())
+    tr = TrackModel(t[keep], np.column_stack([u, v])[keep], np.full(keep.sum(), 49.0), fps)
     for k in gap:
         p = tr.predict(t[k])
         true_u = 500 + A * np.sin(2 * np.pi * f * t[k])
@@ -274,20 +268,19 @@ def test_cross_camera_prediction_through_the_poses():
         ts = np.atleast_1d(ts)
         return np.column_stack([A * np.sin(2 * np.pi * f * ts), np.zeros_like(ts), 200 + 0 * ts])
 
-    cfg = RestoreConfig()
     views = []
     for i, cam in enumerate(cams[1:], start=1):
         uv = project_points(X(t), cam)
-        views.append(OtherView(f"c{i}", cam, 0.0, 0.0, {TAG: TrackModel(t, uv, np.full(len(t), 40.0), fps, cfg)}))
+        views.append(OtherView(f"c{i}", cam, 0.0, 0.0, {TAG: TrackModel(t, uv, np.full(len(t), 40.0), fps)}))
     tq = t[45] + 0.3 / fps  # not on any frame
-    p = predict_from_views(TAG, tq, cams[0], views, cfg)
+    p = predict_from_views(TAG, tq, cams[0], views)
     truth = project_points(X(tq), cams[0])[0]
     vel = (project_points(X(tq + 1e-4), cams[0])[0] - project_points(X(tq - 1e-4), cams[0])[0]) / 2e-4
     assert p is not None and p.source == "views"
     assert np.hypot(p.u - truth[0], p.v - truth[1]) < 0.5
     assert np.linalg.norm([p.vu - vel[0], p.vv - vel[1]]) < 0.03 * np.linalg.norm(vel)
     # one other view + the motion plane (y = 0)
-    p1 = predict_from_views(TAG, tq, cams[0], views[:1], cfg, plane_point=[0, 0, 0], plane_normal=[0, 1, 0])
+    p1 = predict_from_views(TAG, tq, cams[0], views[:1], plane_point=[0, 0, 0], plane_normal=[0, 1, 0])
     assert np.hypot(p1.u - truth[0], p1.v - truth[1]) < 0.5
 
 
@@ -337,10 +330,9 @@ def blurred_clip(tmp_path_factory):
 
 def test_restore_video_restores_raw_misses(blurred_clip):
     path, raw, truth, _ = blurred_clip
-    cfg = RestoreConfig()
-    missing = find_missing(raw, [TAG], 36, cfg.max_gap_frames)
+    missing = find_missing(raw, [TAG], 36)
     assert len(missing) >= 4  # the fast part of the cycle is lost by raw detection
-    df = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, cfg, DET)
+    df = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, DECONV, DET)
     assert list(df.columns) == RESTORED_COLUMNS
     st = df.attrs["restore_stats"]
     assert st.attempts == len(missing) and st.n_crops >= st.attempts
@@ -363,10 +355,9 @@ def test_ablation_tries_every_method_and_keeps_the_pipelines_choice(blurred_clip
         calls.append(c.shape)
         return c.copy()
 
-    plain = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, RestoreConfig(), DET, deblur_fn=ident)
+    plain = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, DECONV, DET, deblur_fn=ident)
     assert not calls  # methods [deconv]: the model is not used
-    cfg = RestoreConfig(ablation=True, gdd_tile_px=128, gdd_overlap_px=32)
-    df = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, cfg, DET, deblur_fn=ident)
+    df = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, DECONV, DET, ablation=True, deblur_fn=ident)
     abl = df.attrs["ablation"]
     pd.testing.assert_frame_equal(df.reset_index(drop=True), plain.reset_index(drop=True))
     assert list(abl.columns) == ABLATION_COLUMNS[1:]
@@ -385,7 +376,7 @@ def test_ablation_tries_every_method_and_keeps_the_pipelines_choice(blurred_clip
     g = abl[(abl.method == "gdd") & abl.success].merge(truth, on="frame")
     assert len(g) >= 1 and np.hypot(g.u_x - g.u_y, g.v_x - g.v_y).max() < 1.5 and g.blur_px_x.max() < 10
     # methods [gdd, deconv]: gdd first, deconv for the rest; together the same samples
-    df2 = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, RestoreConfig(methods=("gdd", "deconv")), DET,
+    df2 = restore_video(path, raw, [TAG], CLIP_EXPOSURE_S, 0.0, ("gdd", "deconv"), DET,
                         deblur_fn=ident)
     assert set(df2["source"]) == {"gdd", "deconv"}
     assert set(df2.loc[df2.source == "gdd", "frame"]) == set(g["frame"])
@@ -411,7 +402,7 @@ def test_restore_step_writes_tables_and_summary(blurred_clip):
     write_parquet(raw, res / "stages" / "detect" / "cam1.parquet")
     write_json({"camera": "cam1", "fps": 60.0, "n_frames": 36, "width": 320, "height": 240}, res / "stages" / "detect" / "cam1.json")
     write_json({"cam1": {"offset_s": 0.0, "drift_ppm": 0.0, "confidence": 1.0}}, res / "sync.json")
-    params = merge_params({"restore": {"methods": ["deconv"], "wiener_k": [0.01, 0.03]}})
+    params = merge_params({"restore": {"methods": ["deconv"]}})
     assert "restore" in DEFAULT_PARAMS
     paths = restore_step(camp, res, params)
     assert [p.name for p in paths] == ["cam1.parquet", "summary.json"]

@@ -13,6 +13,7 @@ from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json, write_parquet
 from ..layout import ResultsLayout, write_timing
+from ..params import section_params
 
 
 def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: bool = True) -> Path:
@@ -42,7 +43,7 @@ def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: 
         write_parquet(pd.DataFrame({"frame": np.arange(info.n_frames), "start_s": times}), layout.frame_times(camera))
     else:
         layout.frame_times(camera).unlink(missing_ok=True)
-    config = DetectorConfig(family=campaign.tag_family, **params["detect"])
+    config = DetectorConfig.from_params(campaign.tag_family, section_params(params, "detect"))
     t0 = time.perf_counter()
     df = detect_video(cam.video, campaign.expected_ids, config, progress=progress, desc=f"detect {camera}")
     wall_s = time.perf_counter() - t0

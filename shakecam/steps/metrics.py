@@ -125,28 +125,29 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     return paths.metrics, text
 
 
-def provenance(params: dict) -> dict:
-    """Code version (git commit when available), shakecam version and the parameters used."""
+def code_commit() -> str | None:
+    """The git commit of the code, when it runs from a git checkout."""
     import subprocess
 
-    from .. import __version__
-
-    commit = None
     try:
         here = Path(__file__).resolve().parent
-        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                                timeout=5).stdout.strip() or None
+        return subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
-        pass
-    out = {"shakecam_version": __version__, "git_commit": commit, "params": params}
-    # the deblurring model and the dataset it was trained on (versions of the learned parts)
-    from ..params import DEFAULT_PARAMS
+        return None
 
-    model = Path(params.get("restore", {}).get("deblur_model") or DEFAULT_PARAMS["restore"]["deblur_model"])
+
+def provenance(params: dict) -> dict:
+    """Code version (git commit when available), shakecam version and the parameters used."""
+    from .. import __version__
+
+    out = {"shakecam_version": __version__, "git_commit": code_commit(), "params": params}
+    # the deblurring model and the dataset it was trained on (versions of the learned parts)
+    rp = section_params(params, "restore")
+    model = Path(rp.deblur_model)
     card = model.with_suffix(".json")
     if model.is_file():
-        out["deblur_model"] = {"path": str(model), "sha256": sha256_file(model),
-                               "used": "ldd" in params.get("restore", {}).get("methods", [])}
+        out["deblur_model"] = {"path": str(model), "sha256": sha256_file(model), "used": "ldd" in rp.methods}
         if card.is_file():
             c = read_json(card)
             out["deblur_model"]["dataset"] = c.get("dataset")

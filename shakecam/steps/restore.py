@@ -15,9 +15,9 @@ from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
 from ..layout import ResultsLayout, read_poses, read_raw_detections
-from ..params import DEFAULT_PARAMS
-from ..restore import (ABLATION_COLUMNS, LEARNED_METHODS, METHODS, DeblurFn, OtherView, RestoreConfig, RestoreStats,
-                       TrackModel, find_missing, predict_missing, restore_video)
+from ..params import section_params
+from ..restore import (ABLATION_COLUMNS, LEARNED_METHODS, METHODS, DeblurFn, OtherView, RestoreStats, TrackModel,
+                       find_missing, predict_missing, restore_video)
 from .common import load_campaign_as_measured
 
 log = logging.getLogger(__name__)
@@ -29,7 +29,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     (+ ablation.parquet with ``restore.ablation``).
 
     Reads the raw detections, sync.json and poses.json; predicts every raw miss inside
-    a tracked tag's track from its own track and from the other cameras; restores it
+    a tracked tag's track from its own track and from the other cameras with a pose; restores it
     in the video; writes the validated restorations (columns :data:`RESTORED_COLUMNS`)
     and ``stages/restore/summary.json`` (per camera: missing, attempts, restored by
     source, failures and rejections by reason, ms per crop; per method its own tries,
@@ -57,9 +57,9 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     """
     paths = ResultsLayout(results_dir)
     campaign = load_campaign_as_measured(campaign_dir, paths)
-    cfg = RestoreConfig.from_params(params.get("restore", {}))
+    cfg = section_params(params, "restore")
     learned = [m for m in cfg.methods if m in LEARNED_METHODS]
-    model = Path(params.get("restore", {}).get("deblur_model") or DEFAULT_PARAMS["restore"]["deblur_model"])
+    model = Path(cfg.deblur_model)
     if (learned or cfg.ablation) and deblur_fn is None and cfg.enabled:
         # the project's own learned deblurring model (shakecam/deblur, docs/deblur.md)
         if model.is_file():
@@ -70,18 +70,18 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
             raise CampaignError(model, "restore.deblur_model", "deblurring model not found")
         else:
             log.warning("restore.ablation: %s not found: the learned methods (gdd, ldd) are left out", model)
-    det_config = DetectorConfig(family=campaign.tag_family, **params.get("detect", {}))
+    det_config = DetectorConfig.from_params(campaign.tag_family, section_params(params, "detect"))
     sync = read_json(paths.sync)
     poses = read_poses(paths) if paths.poses.is_file() else {}
     names = list(cameras) if cameras is not None else list(campaign.cameras)
     raws, infos = read_raw_detections(campaign, paths)
-    tag_ids = sorted(campaign.tracked_tags) if cfg.tags == "tracked" else sorted(campaign.expected_ids)
+    tag_ids = sorted(campaign.tracked_tags)
     level_of = {tid: t.level for tid, t in campaign.tracked_tags.items()}
-    tracks = {name: {int(t): TrackModel.from_detections(d, infos[name]["fps"], cfg)
+    tracks = {name: {int(t): TrackModel.from_detections(d, infos[name]["fps"])
                      for t, d in raws[name][raws[name]["tag_id"].isin(tag_ids)].groupby("tag_id")}
               for name in campaign.cameras}
     written: list[Path] = []
-    summary: dict = {"config": asdict(cfg), "cameras": {}}
+    summary: dict = {"config": asdict(cfg), "cameras": {}}  # params.yaml restore, as run
     if cfg.ablation:
         summary["ablation"] = {"methods": [m for m in METHODS if deblur_fn is not None or m not in LEARNED_METHODS],
                                "deblur_model": str(model) if deblur_fn is not None else None}
@@ -92,12 +92,12 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
         raw = raws[name]
         s = sync.get(name, {"offset_s": 0.0, "drift_ppm": 0.0})
         views = []
-        if cfg.cross_camera and name in poses:
+        if name in poses:
             for other in campaign.cameras:
                 if other != name and other in poses and other in sync:
                     views.append(OtherView(other, poses[other], float(sync[other]["offset_s"]),
                                            float(sync[other]["drift_ppm"]), tracks[other]))
-        missing = find_missing(raw, tag_ids, int(info["n_frames"]), cfg.max_gap_frames)
+        missing = find_missing(raw, tag_ids, int(info["n_frames"]))
         if not cfg.enabled or len(missing) == 0:
             df = pd.DataFrame({c: pd.Series(dtype=t) for c, t in [
                 ("frame", "int64"), ("tag_id", "int64"), ("u", "float64"), ("v", "float64"),
@@ -106,15 +106,16 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
             stats = RestoreStats(missing=len(missing))
         else:
             preds = predict_missing(raw, missing, info["fps"], int(info["height"]), cam.exposure_s,
-                                    cam.rolling_shutter_readout_s, cfg, camera=poses.get(name),
+                                    cam.rolling_shutter_readout_s, camera=poses.get(name),
                                     offset_s=float(s["offset_s"]), drift_ppm=float(s["drift_ppm"]), views=views,
                                     plane_point=campaign.motion_plane_point,
                                     plane_normal=campaign.motion_plane_normal, clock=clocks.frame_clock(info))
             if cam.exposure_s <= 0 and "ldd" not in cfg.methods:
                 log.warning("camera %s: exposure_s is 0, the blur cannot be predicted: no deconvolution", name)
-            df = restore_video(cam.video, raw, tag_ids, cam.exposure_s, cam.rolling_shutter_readout_s, cfg,
-                               det_config, predictions=preds, fps=info["fps"], height_px=int(info["height"]),
-                               n_frames=int(info["n_frames"]), deblur_fn=deblur_fn, clock=clocks.frame_clock(info))
+            df = restore_video(cam.video, raw, tag_ids, cam.exposure_s, cam.rolling_shutter_readout_s, cfg.methods,
+                               det_config, ablation=cfg.ablation, predictions=preds, fps=info["fps"],
+                               height_px=int(info["height"]), n_frames=int(info["n_frames"]), deblur_fn=deblur_fn,
+                               clock=clocks.frame_clock(info))
             stats = df.attrs["restore_stats"]
             stats.missing = len(missing)
             if "ablation" in df.attrs:
