@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +22,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
 from shakecam.detect import DetectorConfig, detect_frame  # noqa: E402
-from shakecam.restore import Prediction, restore_missing  # noqa: E402
+from shakecam.restore import (Prediction, deconvolve_crop, line_psf, linearize, restore_missing,  # noqa: E402
+                              wiener_deconvolve)
 from synth_blur import render_blurred  # noqa: E402
 
 EXPOSURE_S = 1 / 165
@@ -59,6 +61,26 @@ def main() -> None:
             if len(e) else "-"
         print(f"| {L} | {raw / args.n:.0%} | " + " | ".join(f"{ok[k] / args.n:.0%}" for k in variants)
               + f" | {err} | {np.median(ms):.1f} |")
+    crop_timing(det)
+
+
+def crop_timing(det: DetectorConfig, n: int = 30) -> None:
+    """One 128 x 128 crop of a 20 px streak: the Wiener filter alone, and linearise + Wiener +
+    encode + detect (quad_decimate 2), ms each (was tests/test_restore.py, which asserted nothing)."""
+    rng = np.random.default_rng(2)
+    gray, _ = render_blurred([(3, 6, (64.0, 64.0), (20.0, 2.0), 0.0)], 128, 128, rng)
+    lin, psf = linearize(gray), line_psf(20.1, 0.1)
+    for _ in range(3):
+        wiener_deconvolve(lin, psf, 0.01)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        wiener_deconvolve(lin, psf, 0.01)
+    t_w = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    for _ in range(n):
+        detect_frame(deconvolve_crop(gray, np.array([20.0, 2.0]), 0.01), det, quad_decimate=2.0)
+    t_all = (time.perf_counter() - t0) / n
+    print(f"\n128x128 crop: Wiener {1e3 * t_w:.2f} ms, linearise + Wiener + encode + detect (dec 2) {1e3 * t_all:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ physical one; raw detection fails on all of them at 15+ px (49 px tags, 7 px cel
 from __future__ import annotations
 
 import json
-import time
 from fractions import Fraction
 
 import av
@@ -198,28 +197,6 @@ def test_learned_deblurring_hook():
     assert out.source == "deconv"  # identity "model" finds nothing, deconvolution does
     with pytest.raises(ValueError, match="uint8"):
         restore_missing(gray, TAG, pred, EXPOSURE_S, ("ldd",), DET, deblur_fn=lambda c: c.astype(float))
-
-
-def test_timing_per_128_crop(capsys):
-    rng = np.random.default_rng(2)
-    gray, truth = render_blurred([(TAG, 6, (64.0, 64.0), (20.0, 2.0), 0.0)], 128, 128, rng)
-    lin = linearize(gray)
-    psf = line_psf(20.1, 0.1)
-    for _ in range(3):
-        wiener_deconvolve(lin, psf, 0.01)
-    n = 30
-    t0 = time.perf_counter()
-    for _ in range(n):
-        wiener_deconvolve(lin, psf, 0.01)
-    t_w = (time.perf_counter() - t0) / n
-    t0 = time.perf_counter()
-    for _ in range(n):
-        img = deconvolve_crop(gray, np.array([20.0, 2.0]), 0.01)
-        detect_frame(img, DET, quad_decimate=2.0)
-    t_all = (time.perf_counter() - t0) / n
-    with capsys.disabled():
-        print(f"\n128x128 crop: Wiener {1e3 * t_w:.2f} ms, linearise + Wiener + encode + detect (dec 2) "
-              f"{1e3 * t_all:.2f} ms")
 
 
 # ---------------------------------------------------------------------------------- prediction
