@@ -159,6 +159,40 @@ def test_rolling_shutter_and_distortion_campaign(tmp_path):
     _assert_small_campaign_figures(m)
 
 
+def test_blur_campaign_restores_its_misses_without_wrong_ids(tmp_path):
+    """The smoke campaign at a 1/30 s exposure: the roof smears near resonance and 61 / 68 of the
+    severe window's tracked-tag detections are missed (cam1 / cam2). Measured 2026-12-21: the
+    pipeline's deconvolution restores 85 / 72 % of them (88 % of the multi-view misses), GDD 33 /
+    26 %, GLDD 34 / 31 %, with no wrong id and no misplaced tag against truth (median error
+    0.07-0.10 px); the sync and the base as on the smoke. Bounds ~2x of those figures."""
+    from shakecam.simulate import simulate_campaign
+
+    campaign = simulate_campaign("blur", tmp_path / "blur", seed=0, progress=False)
+    out = tmp_path / "res"
+    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
+    m = read_json(out / "metrics.json")
+    raw = m["detection"]["table"]["raw"]["severe"]
+    assert all(raw[c]["mis"] >= 30 for c in ("cam1", "cam2")), raw  # the scenario does blur
+    ablation = m["restoration"]["ablation"]
+    share, left = ablation["restored_share"], ablation["misses_left"]
+    for view, low in (("cam1", 0.6), ("cam2", 0.5), ("multi", 0.7)):
+        assert share["+deconv"]["severe"][view] >= low, (view, share["+deconv"])
+        assert left["+deconv"]["severe"][view] <= 2 * {"cam1": 9, "cam2": 19, "multi": 6}[view], left["+deconv"]
+        for method in ("GDD", "GLDD"):
+            assert share[method]["severe"][view] >= 0.12, (method, view, share[method])
+        assert left["GLDD"]["severe"][view] <= left["GDD"]["severe"][view], left  # local after global: no loss
+    for method, t in m["truth"]["restoration"].items():
+        assert t["n"] > 0 and t["wrong_id"] == 0 and t["misplaced"] == 0, (method, t)
+        assert t["err_px_median"] < 0.2, (method, t)
+    err = m["truth"]["sync_error"]["cam2"]
+    assert abs(err["offset_error_ms"]) < 0.3 and abs(err["drift_error_ppm"]) < 1.5, err
+    assert m["truth"]["base_multiview"]["rmse_x_mm"] < 0.08, m["truth"]["base_multiview"]
+    # the fused rows fill what is still missed (0.22 mm x RMSE, +-2 std coverage 0.96)
+    fused = m["gap_filling"]["all"]["smoothed"]
+    assert fused["rmse_x_mm"] < 0.45 and fused["coverage_2sigma"] > 0.85, fused
+
+
 def test_true_image_positions_land_on_the_raw_detections(smoke_results, smoke_campaign):
     """truth/'s scene, motion, sync and cameras put each tracked tag where the detector found it:
     median 0.1-0.2 px (the detector's own bias, docs/measurement.md), against tens of px for a

@@ -10,6 +10,9 @@
   cameras at 30 fps, ~4.3 s, a short chirp through resonance.
 - ``rolling``: like ``smoke``, with a rolling shutter and lens distortion on
   the second camera.
+- ``vfr``: like ``smoke``, the second camera a phone's clock (variable frame rate, dropped frames).
+- ``blur``: like ``smoke``, a 1/30 s exposure: the roof's tags are missed near resonance, so a
+  short run exercises restoration (tests/test_end_to_end.py).
 
 A scenario is a :class:`Scenario` built by ``SCENARIOS[name](seed)``; the seed
 sets the random parts (textures, intrinsics errors, sensor and audio noise, the
@@ -214,10 +217,10 @@ def demo(seed: int = 0) -> Scenario:
     )
 
 
-def _small(seed: int, name: str, rolling: bool, cam2_timing: dict | None = None) -> Scenario:
+def _small(seed: int, name: str, rolling: bool, cam2_timing: dict | None = None, exposure_s: float = 1.0 / 120.0) -> Scenario:
     f1_hz, start_s, dur_s, tail_s = 4.0, 1.0, 2.4, 0.9
     W, H, f_px = 640, 360, 600.0
-    common = dict(width_px=W, height_px=H, fps=Fraction(30), f_px=f_px, exposure_s=1.0 / 120.0, target_mm=(0.0, -80.0, 240.0))
+    common = dict(width_px=W, height_px=H, fps=Fraction(30), f_px=f_px, exposure_s=exposure_s, target_mm=(0.0, -80.0, 240.0))
     cam2_extra = {}
     if rolling:
         cam2_extra = dict(rolling_shutter_readout_s=0.024, dist=(-0.08, 0.05, 0.0005, -0.0004, 0.0))
@@ -277,8 +280,17 @@ def vfr(seed: int = 0) -> Scenario:
     return sc
 
 
+def blur(seed: int = 0) -> Scenario:
+    """Like :func:`smoke`, with a 1/30 s exposure (the whole frame period): the roof's tags smear
+    near resonance and some are missed, so a short run restores (tests)."""
+    sc = _small(seed, "blur", rolling=False, exposure_s=1.0 / 30.0)
+    sc.description += " (1/30 s exposure: blur misses near resonance)"
+    return sc
+
+
 #: name -> factory(seed) -> Scenario
-SCENARIOS: dict[str, Callable[[int], Scenario]] = {"demo": demo, "smoke": smoke, "rolling": rolling, "vfr": vfr}
+SCENARIOS: dict[str, Callable[[int], Scenario]] = {"demo": demo, "smoke": smoke, "rolling": rolling, "vfr": vfr,
+                                                   "blur": blur}
 
 
 def get_scenario(name: str, seed: int = 0) -> Scenario:
