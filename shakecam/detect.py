@@ -22,6 +22,7 @@ at interpreter exit).
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import queue
 import statistics
@@ -34,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 from pupil_apriltags import Detector
+from pupil_apriltags.bindings import _ApriltagDetection, _ImageU8, _ZArray
 from tqdm.auto import tqdm
 
 from shakecam.blas import one_blas_thread
@@ -58,16 +60,59 @@ _NEXT_CORNER = np.array([1, 2, 3, 0])
 DETECTION_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source"]
 
 
+#: Row alignment of libapriltag's ``image_u8_create`` (its DEFAULT_ALIGNMENT_U8), the stride of the
+#: image pupil-apriltags' own ``detect`` copies every input into: the persistent buffer below uses
+#: the same stride, so libapriltag sees the same image layout and finds the same detections.
+_IMAGE_U8_ALIGNMENT = 96
+
+
 class _PersistentDetector(Detector):
-    """A pupil-apriltags Detector that is never freed.
+    """A pupil-apriltags Detector that is never freed, with a leaner detection call.
 
     The upstream ``__del__`` destroys the tag family before the detector, which
     corrupts the heap (pupil-apriltags issues #34, #39, #52). Detectors here live in
     a module-level cache for the life of the process; the OS reclaims the memory.
+
+    :meth:`detect_raw` is pupil's ``detect`` without its per-call costs (a ``calloc``'d
+    ``image_u8`` per call, three ctypes array types built per detection, the homography
+    and centre copied): the image goes into one buffer kept per detector (detectors are
+    per thread: :func:`get_detector`), and only what :func:`detect_frame` reads is returned.
     """
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._buffer = np.zeros(0, np.uint8)
+        self._detect_c = self.libc.apriltag_detector_detect
+        self._detect_c.restype = ctypes.POINTER(_ZArray)
+        self._destroy_c = self.libc.apriltag_detections_destroy
+        self._destroy_c.restype = None
 
     def __del__(self):  # noqa: D401 - deliberately does not free the C objects
         pass
+
+    def detect_raw(self, img: np.ndarray) -> list[tuple[int, int, float, np.ndarray]]:
+        """(tag id, hamming, decision margin, (4, 2) corners in pupil's order and pixel convention) per detection.
+
+        The same detections as ``detect(img)`` (same image layout, same C call), in the
+        same order. ``img`` is (H, W) uint8, any row stride (a crop is a view of the frame).
+        """
+        h, w = img.shape
+        stride = -(-w // _IMAGE_U8_ALIGNMENT) * _IMAGE_U8_ALIGNMENT
+        if self._buffer.size < h * stride:
+            self._buffer = np.zeros(h * stride, np.uint8)
+        view = self._buffer[: h * stride].reshape(h, stride)
+        view[:, :w] = img
+        image = _ImageU8(w, h, stride, view.ctypes.data_as(ctypes.POINTER(ctypes.c_uint8)))
+        found = self._detect_c(self.tag_detector_ptr, ctypes.byref(image))
+        try:
+            n = found.contents.size
+            if not n:
+                return []
+            dets = (ctypes.POINTER(_ApriltagDetection) * n).from_address(found.contents.data)
+            return [(d.id, d.hamming, d.decision_margin, np.array(d.p, np.float64))
+                    for d in (p.contents for p in dets)]
+        finally:
+            self._destroy_c(found)
 
 
 _DETECTORS: dict[tuple, Detector] = {}
@@ -391,15 +436,15 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
                        config.decode_sharpening, config.nthreads)
     fit = config.template_fit if refine else None
     out = []
-    for d in det.detect(img):
-        if d.hamming > config.max_hamming or d.decision_margin < config.min_decision_margin:
+    for tag_id, hamming, margin, pupil_corners in det.detect_raw(img):
+        if hamming > config.max_hamming or margin < config.min_decision_margin:
             continue
-        corners = d.corners[_PUPIL_TO_ARUCO] + (x0 - 0.5, y0 - 0.5)
+        corners = pupil_corners[_PUPIL_TO_ARUCO] + (x0 - 0.5, y0 - 0.5)
         if not quad_is_plausible(corners, config.min_side_px, config.max_side_ratio):
             continue
         centre = corners.mean(axis=0)
-        obs = TagObservation(int(d.tag_id), float(centre[0]), float(centre[1]), corners,
-                             float(d.decision_margin), int(d.hamming), False)
+        obs = TagObservation(int(tag_id), float(centre[0]), float(centre[1]), corners,
+                             float(margin), int(hamming), False)
         out.append(obs if fit is None else refine_observation(gray, obs, config.family, fit))
     return out
 
