@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import math
 import queue
 import statistics
 import threading
@@ -41,7 +42,8 @@ from tqdm.auto import tqdm
 from shakecam.blas import one_blas_thread
 from shakecam.errors import VideoError
 from shakecam.params import DetectParams
-from shakecam.subpixel import ARUCO_DICTIONARIES, TemplateFitSettings, projective_centre, refine_corners
+from shakecam.subpixel import (ARUCO_DICTIONARIES, TemplateFitSettings, mean_side_px, projective_centre,
+                               refine_corners)
 from shakecam.video import iter_gray_frames, probe_video
 
 log = logging.getLogger(__name__)
@@ -54,8 +56,6 @@ KNOWN_FAMILIES = (
 
 #: pupil corner k -> aruco corner index: aruco[j] = pupil[_PUPIL_TO_ARUCO[j]]
 _PUPIL_TO_ARUCO = np.array([1, 0, 3, 2])
-#: corner k -> corner k + 1 around the quad
-_NEXT_CORNER = np.array([1, 2, 3, 0])
 
 DETECTION_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source"]
 
@@ -343,8 +343,7 @@ class TagObservation:
     @property
     def mean_side_px(self) -> float:
         """Mean side length of the quad, px."""
-        d = self.corners[_NEXT_CORNER] - self.corners
-        return float(np.sqrt((d * d).sum(axis=1)).mean())
+        return mean_side_px(self.corners)
 
 
 def quad_is_plausible(corners: np.ndarray, min_side_px: float, max_side_ratio: float) -> bool:
@@ -359,13 +358,15 @@ def quad_is_plausible(corners: np.ndarray, min_side_px: float, max_side_ratio: f
     max_side_ratio : float
         Largest acceptable longest/shortest side ratio.
     """
-    edges = corners[_NEXT_CORNER] - corners  # (4, 2)
-    sides = np.sqrt((edges * edges).sum(axis=1))
-    if sides.min() < min_side_px or sides.max() > max_side_ratio * sides.min():
+    # plain floats: on 4 points, numpy's per-call overhead is most of the cost (same arithmetic)
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = corners.tolist()
+    ex, ey = (x1 - x0, x2 - x1, x3 - x2, x0 - x3), (y1 - y0, y2 - y1, y3 - y2, y0 - y3)
+    sides = [math.sqrt(ex[i] * ex[i] + ey[i] * ey[i]) for i in range(4)]
+    shortest = min(sides)
+    if shortest < min_side_px or max(sides) > max_side_ratio * shortest:
         return False
-    nxt = edges[_NEXT_CORNER]
-    cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
-    return bool(np.all(cross > 0) or np.all(cross < 0))
+    cross = [ex[i] * ey[(i + 1) % 4] - ey[i] * ex[(i + 1) % 4] for i in range(4)]
+    return all(c > 0 for c in cross) or all(c < 0 for c in cross)
 
 
 def refine_observation(gray: np.ndarray, obs: TagObservation, family: str, fit: TemplateFitSettings,
@@ -442,8 +443,8 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
         corners = pupil_corners[_PUPIL_TO_ARUCO] + (x0 - 0.5, y0 - 0.5)
         if not quad_is_plausible(corners, config.min_side_px, config.max_side_ratio):
             continue
-        centre = corners.mean(axis=0)
-        obs = TagObservation(int(tag_id), float(centre[0]), float(centre[1]), corners,
+        (u0, v0), (u1, v1), (u2, v2), (u3, v3) = corners.tolist()  # their mean, as np.mean sums: in order
+        obs = TagObservation(int(tag_id), (u0 + u1 + u2 + u3) / 4, (v0 + v1 + v2 + v3) / 4, corners,
                              float(margin), int(hamming), False)
         out.append(obs if fit is None else refine_observation(gray, obs, config.family, fit))
     return out
@@ -451,16 +452,20 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
 
 @dataclass
 class _Track:
-    """Recent accepted detections of one tag."""
+    """Recent accepted detections of one tag.
+
+    Positions, extents and speeds are plain (u, v) floats: the tracker updates them for
+    every tag and frame, and on 2 values numpy's per-call overhead is most of the cost.
+    """
 
     history_len: int
     frames: deque = field(init=False)
-    centres: deque = field(init=False)
-    half_extent_px: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) last bbox half size
+    centres: deque = field(init=False)  # (u, v) px
+    half_extent_px: tuple[float, float] = (0.0, 0.0)  # last bbox half size
     sides_px: deque = field(default_factory=lambda: deque(maxlen=5))
-    lo_px: np.ndarray = field(default_factory=lambda: np.full(2, np.inf))  # (2,) min centre seen
-    hi_px: np.ndarray = field(default_factory=lambda: np.full(2, -np.inf))  # (2,) max centre seen
-    max_speed_px: np.ndarray = field(default_factory=lambda: np.zeros(2))  # (2,) px/frame, u and v
+    lo_px: tuple[float, float] = (math.inf, math.inf)  # min centre seen
+    hi_px: tuple[float, float] = (-math.inf, -math.inf)  # max centre seen
+    max_speed_px: tuple[float, float] = (0.0, 0.0)  # px/frame, u and v
     last_frame: int = -1
     full_scans_while_lost: int = 0  # full scans that missed the tag since it was lost
     detector_corners: np.ndarray | None = None  # (4, 2) the detector's corners at last_frame
@@ -473,15 +478,19 @@ class _Track:
     def add(self, k: int, obs: TagObservation, detector_corners: np.ndarray) -> None:
         self.detector_corners = detector_corners
         self.fit_corners = obs.corners if obs.refined else None
-        c = np.array([obs.u, obs.v])
+        u, v = obs.u, obs.v
         if self.frames:
-            self.max_speed_px = np.maximum(self.max_speed_px, np.abs(c - self.centres[-1]) / (k - self.frames[-1]))
+            (pu, pv), dk = self.centres[-1], k - self.frames[-1]
+            self.max_speed_px = (max(self.max_speed_px[0], abs(u - pu) / dk),
+                                 max(self.max_speed_px[1], abs(v - pv) / dk))
         self.frames.append(k)
-        self.centres.append(c)
-        self.half_extent_px = (obs.corners.max(axis=0) - obs.corners.min(axis=0)) / 2
+        self.centres.append((u, v))
+        (x0, y0), (x1, y1), (x2, y2), (x3, y3) = obs.corners.tolist()
+        self.half_extent_px = ((max(x0, x1, x2, x3) - min(x0, x1, x2, x3)) / 2,
+                               (max(y0, y1, y2, y3) - min(y0, y1, y2, y3)) / 2)
         self.sides_px.append(obs.mean_side_px)
-        self.lo_px = np.minimum(self.lo_px, c)
-        self.hi_px = np.maximum(self.hi_px, c)
+        self.lo_px = (min(self.lo_px[0], u), min(self.lo_px[1], v))
+        self.hi_px = (max(self.hi_px[0], u), max(self.hi_px[1], v))
         self.last_frame = k
         self.full_scans_while_lost = 0
 
@@ -489,7 +498,7 @@ class _Track:
     def side_px(self) -> float:
         return float(statistics.median(self.sides_px))  # of <= 5 floats: 10x np.median's speed
 
-    def predict(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def predict(self, k: int) -> tuple[tuple[float, float], tuple[float, float]]:
         """Extrapolated centre at frame k and its motion margin.
 
         Lagrange extrapolation through the last 1-3 detections (constant position,
@@ -497,27 +506,27 @@ class _Track:
 
         Returns
         -------
-        centre_px : np.ndarray
-            (2,) predicted [u, v], px.
-        margin_px : np.ndarray
-            (2,) half-size to add to the crop for the prediction's uncertainty, px.
+        centre_px : tuple of float
+            Predicted (u, v), px.
+        margin_px : tuple of float
+            Half-size (u, v) to add to the crop for the prediction's uncertainty, px.
         """
-        t = np.asarray(self.frames, dtype=np.float64)
-        y = np.asarray(self.centres)  # (n, 2)
+        t = self.frames
         n = len(t)
-        weights = np.ones(n)
+        weights = [1.0] * n
         for i in range(n):
             for j in range(n):
                 if j != i:
                     weights[i] *= (k - t[j]) / (t[i] - t[j])
-        pred = weights @ y
-        gap = k - t[-1]
-        step = np.abs(pred - y[-1])
-        margin = 0.5 * step + 1.0 * gap
+        # the weighted sum as numpy computes it (one BLAS product: the same bits as before)
+        pu, pv = (np.array(weights) @ np.array(self.centres)).tolist()
+        (lu, lv), gap = self.centres[-1], k - t[-1]
+        mu, mv = 0.5 * abs(pu - lu) + 1.0 * gap, 0.5 * abs(pv - lv) + 1.0 * gap
         if n >= 2:  # velocity uncertainty grows with the gap
-            vel = np.abs(y[-1] - y[-2]) / (t[-1] - t[-2])
-            margin += 0.25 * vel * gap
-        return pred, margin
+            (qu, qv), dt = self.centres[-2], t[-1] - t[-2]
+            mu += 0.25 * (abs(lu - qu) / dt) * gap
+            mv += 0.25 * (abs(lv - qv) / dt) * gap
+        return (pu, pv), (mu, mv)
 
 
 def _merge_rects(rects: list[list[float]]) -> list[list[float]]:
@@ -570,21 +579,21 @@ class _TagTracker:
                 return True  # lost: its prediction is unreliable
         return False
 
-    def _crop_for(self, tr: _Track, k: int) -> tuple[list[float], np.ndarray | None]:
-        """Crop rectangle [x0, y0, x1, y1] for a tracked tag and its predicted centre."""
+    def _crop_for(self, tr: _Track, k: int) -> list[float]:
+        """Crop rectangle [x0, y0, x1, y1] for a tracked tag."""
         cfg = self.config
-        ext = tr.half_extent_px * cfg.crop_scale + cfg.crop_pad_px
-        ext = np.maximum(ext, cfg.crop_half_px)
+        ext = [max(h * cfg.crop_scale + cfg.crop_pad_px, cfg.crop_half_px) for h in tr.half_extent_px]
         gap = k - tr.last_frame
         if gap <= cfg.coast_frames:
             pred, margin = tr.predict(k)
-            lo, hi = pred - ext - margin, pred + ext + margin
+            lo = [pred[i] - ext[i] - margin[i] for i in (0, 1)]
+            hi = [pred[i] + ext[i] + margin[i] for i in (0, 1)]
         else:  # prediction unreliable: the range the tag has been seen in, grown by
             # how far its fastest observed motion takes it in the gap (capped)
-            pred = None
-            grow = np.minimum(tr.max_speed_px * gap, cfg.lost_grow_max * tr.half_extent_px)
-            lo, hi = tr.lo_px - ext - grow, tr.hi_px + ext + grow
-        return [lo[0], lo[1], hi[0] + 1, hi[1] + 1], pred
+            grow = [min(tr.max_speed_px[i] * gap, cfg.lost_grow_max * tr.half_extent_px[i]) for i in (0, 1)]
+            lo = [tr.lo_px[i] - ext[i] - grow[i] for i in (0, 1)]
+            hi = [tr.hi_px[i] + ext[i] + grow[i] for i in (0, 1)]
+        return [lo[0], lo[1], hi[0] + 1, hi[1] + 1]
 
     # ---- acceptance -----------------------------------------------------------------
     def _accept(self, obs: TagObservation) -> bool:
@@ -610,7 +619,14 @@ class _TagTracker:
         self.stats["frames"] += 1
         best: dict[int, TagObservation] = {}
         if self._needs_full(k):
-            self._keep_best(best, [o for o in detect_frame(gray, cfg, refine=False) if self._accept(o)])
+            if self.last_full is None and cfg.strategy == "track" and cfg.quad_decimate_full > 1.0:
+                # the video's first frame: its full scans' decimation is chosen here, and the
+                # chosen decimation's scan is this frame's full scan
+                self.config, scan = choose_full_frame_decimate(gray, self.expected_ids, cfg)
+                cfg = self.config
+            else:
+                scan = detect_frame(gray, cfg, refine=False)
+            self._keep_best(best, [o for o in scan if self._accept(o)])
             self.last_full = k
             self.stats["full_scans"] += 1
             for tid, tr in self.tracks.items():
@@ -623,7 +639,7 @@ class _TagTracker:
             wanted = {tid: self._crop_for(tr, k) for tid, tr in self.tracks.items()
                       if tid not in best}
             if wanted:
-                rects = self._scan_rects([r for r, _ in wanted.values()])
+                rects = self._scan_rects(list(wanted.values()))
                 area = sum((r[2] - r[0]) * (r[3] - r[1]) for r in rects)
                 if area > cfg.max_crop_area_frac * self.width * self.height and self.last_full != k:
                     self._keep_best(best, [o for o in detect_frame(gray, cfg, refine=False) if self._accept(o)])
@@ -640,7 +656,7 @@ class _TagTracker:
                         # the retry scans only the missing tags' own crops, not the merged
                         # rectangles they were in (a cluster of small tags merges into one
                         # large crop, 4x dearer at decimate 1)
-                        missing = [wanted[tid][0] for tid in wanted if tid not in best]
+                        missing = [wanted[tid] for tid in wanted if tid not in best]
                         for rect in self._scan_rects(missing):
                             self.stats["crop_retries"] += 1
                             found = [o for o in detect_frame(gray, cfg, region=tuple(rect),
@@ -658,7 +674,7 @@ class _TagTracker:
                 # 2.8 instead of 3.8 iterations on the demo), else from the detector's corners
                 start = None
                 if tr is not None and tr.fit_corners is not None and tr.last_frame == k - 1:
-                    start = tr.fit_corners + (detected - tr.detector_corners).mean(axis=0)
+                    start = tr.fit_corners + (detected - tr.detector_corners).sum(axis=0) / 4  # = .mean(axis=0)
                 obs = refine_observation(gray, obs, cfg.family, fit, start)
                 if not obs.refined and start is not None:
                     obs = refine_observation(gray, obs, cfg.family, fit)
@@ -675,7 +691,7 @@ class _TagTracker:
         rects = [[max(r[0], 0), max(r[1], 0), min(r[2], self.width), min(r[3], self.height)]
                  for r in _merge_rects(rects)]
         # even origins: a quad_decimate 2 scan of a crop samples the same grid as one of the full frame
-        return [[2 * int(r[0] // 2), 2 * int(r[1] // 2), int(np.ceil(r[2])), int(np.ceil(r[3]))]
+        return [[2 * int(r[0] // 2), 2 * int(r[1] // 2), math.ceil(r[2]), math.ceil(r[3])]
                 for r in rects if r[2] > r[0] and r[3] > r[1]]
 
 
@@ -809,8 +825,6 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     # one BLAS thread: the template fit's products otherwise change their last bits with the
     # thread count (1 in ~3 fits), and DVC would rerun every stage after detect
     with one_blas_thread():
-        if config.strategy == "track" and config.quad_decimate_full > 1.0:
-            config = choose_full_frame_decimate(path, set(expected_ids), config, start_frame)
         tracker = _TagTracker(set(expected_ids), config, info.width, info.height)
         with tqdm(total=max(stop - start_frame, 0), desc=desc or path.name, unit="frame",
                   disable=not progress, leave=False) as bar:
@@ -818,6 +832,10 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
                 for obs in tracker.process(k, gray):
                     rows.append((k, obs))
                 bar.update(1)
+    if tracker.config.quad_decimate_full != config.quad_decimate_full:
+        log.info("%s: quad_decimate %.1f misses tags on frame %d; full scans at %.1f",
+                 path.name, config.quad_decimate_full, start_frame, tracker.config.quad_decimate_full)
+    config = tracker.config
     df = observations_to_frame(rows)
     df.attrs["detect_stats"] = dict(tracker.stats)
     df.attrs["detect_config"] = asdict(config)
@@ -833,30 +851,42 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
 _FINER_FULL_DECIMATES = (1.5, 1.0)
 
 
-def choose_full_frame_decimate(path: Path, expected_ids: set[int], config: DetectorConfig,
-                               frame: int = 0) -> DetectorConfig:
-    """Full-frame decimation for this video: the coarsest that loses no tag.
+def choose_full_frame_decimate(gray: np.ndarray, expected_ids: set[int],
+                               config: DetectorConfig) -> tuple[DetectorConfig, list[TagObservation]]:
+    """Full-frame decimation for this video: the coarsest that loses no tag, and that scan's detections.
 
     Decimation 2 is 4x faster than 1 and finds the same tags when they are large enough
     in the image; small tags (about < 25 px: the demo's smallest, 640x360 video) are lost
-    by it. On the first frame the configured decimation, then 1.5, are compared with
-    decimation 1; full scans of this video run at the coarsest that finds every expected
-    tag decimation 1 finds.
+    by it. On the video's first frame ``gray`` the configured decimation, then 1.5, are
+    compared with decimation 1; full scans of this video run at the coarsest that finds
+    every expected tag decimation 1 finds. Decimation 1 is scanned only when needed (227 ms
+    a 1080p frame): a decimation that finds every expected tag cannot miss one that
+    decimation 1 finds.
+
+    Returns
+    -------
+    config : DetectorConfig
+        ``config`` with the chosen ``quad_decimate_full``.
+    detections : list of TagObservation
+        The expected tags that full scan found on ``gray`` (not refined): the tracker's
+        first full scan, not scanned twice.
     """
     from dataclasses import replace
 
-    for _, gray in iter_gray_frames(path, frame, frame + 1):
-        def found(dec: float) -> set[int]:
-            return {o.tag_id for o in detect_frame(gray, config, quad_decimate=dec, refine=False)
-                    if o.tag_id in expected_ids}
+    scans: dict[float, list[TagObservation]] = {}
 
-        fine = found(1.0)
-        for dec in (config.quad_decimate_full,) + tuple(d for d in _FINER_FULL_DECIMATES
-                                                        if d < config.quad_decimate_full):
-            missed = fine - found(dec) if dec > 1.0 else set()
-            if not missed:
-                if dec != config.quad_decimate_full:
-                    log.info("%s: quad_decimate %.1f misses tags on frame %d; full scans at %.1f",
-                             path.name, config.quad_decimate_full, frame, dec)
-                return replace(config, quad_decimate_full=dec)
-    return config
+    def scan(dec: float) -> list[TagObservation]:
+        if dec not in scans:
+            scans[dec] = [o for o in detect_frame(gray, config, quad_decimate=dec, refine=False)
+                          if o.tag_id in expected_ids]
+        return scans[dec]
+
+    def ids(dec: float) -> set[int]:
+        return {o.tag_id for o in scan(dec)}
+
+    for dec in (config.quad_decimate_full,) + tuple(d for d in _FINER_FULL_DECIMATES
+                                                    if d < config.quad_decimate_full):
+        if dec > 1.0 and not expected_ids <= ids(dec) and ids(1.0) - ids(dec):
+            continue  # loses tags decimation 1 finds
+        return replace(config, quad_decimate_full=dec), scan(dec)
+    return config, scan(config.quad_decimate_full)  # not reached: the last candidate is 1.0

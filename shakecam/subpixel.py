@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "code_cells", "projective_centre", "refine_corners",
+__all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "code_cells", "mean_side_px", "projective_centre", "refine_corners",
            "refine_corners_ecc", "tag_template", "ECC_REFERENCE"]
 
 #: pupil-apriltags family name -> OpenCV aruco dictionary with the same codes.
@@ -278,9 +278,22 @@ def _template_key(family: str, tag_id: int, side_px: float, settings: TemplateFi
     return family, int(tag_id), int(c), margin, _BLUR_STEP_CENTI * int(round(100 * sigma / _BLUR_STEP_CENTI))
 
 
-def _mean_side(corners: np.ndarray) -> float:
-    d = corners - corners[[1, 2, 3, 0]]
-    return float(np.sqrt((d * d).sum(axis=1)).mean())
+def mean_side_px(corners: np.ndarray) -> float:
+    """Mean side length of a quad, px.
+
+    Plain floats (numpy's per-call overhead is most of the cost on 4 points), summed in
+    order as ``np.sqrt(...).mean()`` sums: the same bits.
+
+    Parameters
+    ----------
+    corners : np.ndarray
+        (4, 2) px, in order around the quad.
+    """
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = np.asarray(corners, np.float64).tolist()
+    return (math.sqrt((x1 - x0) * (x1 - x0) + (y1 - y0) * (y1 - y0))
+            + math.sqrt((x2 - x1) * (x2 - x1) + (y2 - y1) * (y2 - y1))
+            + math.sqrt((x3 - x2) * (x3 - x2) + (y3 - y2) * (y3 - y2))
+            + math.sqrt((x0 - x3) * (x0 - x3) + (y0 - y3) * (y0 - y3))) / 4
 
 
 def _fit_patch(gray: np.ndarray, corners: np.ndarray, side_px: float, family: str, pad_cells: float):
@@ -342,7 +355,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         return None
     s = settings or TemplateFitSettings()
     corners = np.asarray(corners, np.float64)
-    side = _mean_side(corners)
+    side = mean_side_px(corners)
     al = _alignment(*_template_key(family, tag_id, side, s))
     found = _fit_patch(gray, corners, side, family, s.margin_cells + 1.0)
     if found is None:
@@ -421,7 +434,7 @@ def refine_corners_ecc(gray: np.ndarray, corners: np.ndarray, family: str, tag_i
         return None
     s = settings or ECC_REFERENCE
     corners = np.asarray(corners, np.float64)
-    side = _mean_side(corners)
+    side = mean_side_px(corners)
     tmpl, tc = tag_template(family, tag_id, side, s)
     found = _fit_patch(gray, corners, side, family, s.margin_cells + 1.0)
     if found is None:
