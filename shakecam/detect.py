@@ -218,6 +218,9 @@ class DetectorConfig:
     full_frame_every : int
         Periodic full-frame scan interval, frames: finds tags that appear (30: half a
         second at 60 fps for a tag entering the view, at one full scan's cost per 30 frames).
+        Skipped while every expected tag was found in the previous frame: it would have no
+        tag to find (the id filter drops every other), and it was 20 % of the demo's
+        detection time.
     coast_frames : int
         A tag missed for up to this many frames is searched around its
         extrapolated position; after that its prediction counts as unreliable.
@@ -568,7 +571,7 @@ class _TagTracker:
         if cfg.strategy == "full" or self.last_full is None:
             return True
         since = k - self.last_full
-        if since >= cfg.full_frame_every:
+        if since >= cfg.full_frame_every and not self._all_held(k):
             return True
         if self.fruitless_full < cfg.search_scans and not self.expected_ids <= self.tracks.keys():
             return True  # expected tags never seen yet: keep looking, a few frames in a row
@@ -578,6 +581,12 @@ class _TagTracker:
             if k - tr.last_frame > cfg.coast_frames and tr.full_scans_while_lost < cfg.lost_full_scans:
                 return True  # lost: its prediction is unreliable
         return False
+
+    def _all_held(self, k: int) -> bool:
+        """Whether every expected tag was found in frame k - 1 (then a full scan of frame k has nothing to find)."""
+        tracks = self.tracks
+        return len(tracks) >= len(self.expected_ids) and all(
+            tid in tracks and tracks[tid].last_frame == k - 1 for tid in self.expected_ids)
 
     def _crop_for(self, tr: _Track, k: int) -> list[float]:
         """Crop rectangle [x0, y0, x1, y1] for a tracked tag."""
@@ -857,11 +866,12 @@ def choose_full_frame_decimate(gray: np.ndarray, expected_ids: set[int],
 
     Decimation 2 is 4x faster than 1 and finds the same tags when they are large enough
     in the image; small tags (about < 25 px: the demo's smallest, 640x360 video) are lost
-    by it. On the video's first frame ``gray`` the configured decimation, then 1.5, are
-    compared with decimation 1; full scans of this video run at the coarsest that finds
-    every expected tag decimation 1 finds. Decimation 1 is scanned only when needed (227 ms
-    a 1080p frame): a decimation that finds every expected tag cannot miss one that
-    decimation 1 finds.
+    by it. On the video's first frame ``gray``, the configured decimation, 1.5 and 1 are
+    candidates, coarsest first; full scans of this video run at the first that misses no
+    expected tag a finer candidate finds. Finer scans are made only as far as needed: a
+    candidate that finds every expected tag needs none, and one that a finer scan shows
+    missing a tag needs no further one (the demo: 2 misses 4 small tags, 1.5 finds them
+    and every other; decimation 1, 227 ms a 1080p frame, is not scanned).
 
     Returns
     -------
@@ -873,20 +883,18 @@ def choose_full_frame_decimate(gray: np.ndarray, expected_ids: set[int],
     """
     from dataclasses import replace
 
+    candidates = (config.quad_decimate_full,) + tuple(d for d in _FINER_FULL_DECIMATES
+                                                      if d < config.quad_decimate_full)
     scans: dict[float, list[TagObservation]] = {}
 
-    def scan(dec: float) -> list[TagObservation]:
+    def found(dec: float) -> set[int]:
         if dec not in scans:
             scans[dec] = [o for o in detect_frame(gray, config, quad_decimate=dec, refine=False)
                           if o.tag_id in expected_ids]
-        return scans[dec]
+        return {o.tag_id for o in scans[dec]}
 
-    def ids(dec: float) -> set[int]:
-        return {o.tag_id for o in scan(dec)}
-
-    for dec in (config.quad_decimate_full,) + tuple(d for d in _FINER_FULL_DECIMATES
-                                                    if d < config.quad_decimate_full):
-        if dec > 1.0 and not expected_ids <= ids(dec) and ids(1.0) - ids(dec):
-            continue  # loses tags decimation 1 finds
-        return replace(config, quad_decimate_full=dec), scan(dec)
-    return config, scan(config.quad_decimate_full)  # not reached: the last candidate is 1.0
+    for i, dec in enumerate(candidates):
+        missed = expected_ids - found(dec)
+        if not missed or not any(missed & found(finer) for finer in candidates[i + 1:]):  # stops at the first
+            return replace(config, quad_decimate_full=dec), scans[dec]
+    return config, scans[config.quad_decimate_full]  # not reached: the finest candidate has no finer one
