@@ -115,13 +115,43 @@ class _PersistentDetector(Detector):
             self._destroy_c(found)
 
 
+class _DetectorSettings(ctypes.Structure):
+    """The head of libapriltag 3's ``apriltag_detector_t`` up to its quad-threshold parameters
+    (``qtp``), which the binding's own struct stops short of. Layout checked against the
+    defaults libapriltag writes (tests/test_detect.py)."""
+
+    _fields_ = [
+        ("nthreads", ctypes.c_int),
+        ("quad_decimate", ctypes.c_float),
+        ("quad_sigma", ctypes.c_float),
+        ("refine_edges", ctypes.c_int),
+        ("decode_sharpening", ctypes.c_double),
+        ("debug", ctypes.c_int),
+        ("min_cluster_pixels", ctypes.c_int),
+        ("max_nmaxima", ctypes.c_int),
+        ("critical_rad", ctypes.c_float),
+        ("cos_critical_rad", ctypes.c_float),
+        ("max_line_fit_mse", ctypes.c_float),
+        ("min_white_black_diff", ctypes.c_int),
+        ("deglitch", ctypes.c_int),
+    ]
+
+
+def detector_settings(det: Detector) -> _DetectorSettings:
+    """The detector's C settings, writable (``decode_sharpening``, ``min_white_black_diff``, ...)."""
+    return ctypes.cast(det.tag_detector_ptr, ctypes.POINTER(_DetectorSettings)).contents
+
+
+#: libapriltag's own ``min_white_black_diff`` (apriltag_detector_create)
+LIBAPRILTAG_MIN_WHITE_BLACK_DIFF = 5
+
 _DETECTORS: dict[tuple, Detector] = {}
 _DETECTORS_LOCK = threading.Lock()
 
 
 def get_detector(family: str = "tag25h9", quad_decimate: float = 2.0, quad_sigma: float = 0.0,
                  refine_edges: bool = True, decode_sharpening: float = 0.25,
-                 nthreads: int = 1) -> Detector:
+                 nthreads: int = 1, min_white_black_diff: int = LIBAPRILTAG_MIN_WHITE_BLACK_DIFF) -> Detector:
     """This thread's Detector for these parameters (created on first use, never freed).
 
     Parameters
@@ -141,6 +171,9 @@ def get_detector(family: str = "tag25h9", quad_decimate: float = 2.0, quad_sigma
         the value given here is written into the struct directly, unrounded.
     nthreads : int
         libapriltag worker threads.
+    min_white_black_diff : int
+        Image regions (3 x 3 tiles of 4 quad-image px) whose brightest and darkest pixels
+        differ by less are not segmented (libapriltag's default 5); written into the C struct.
 
     Returns
     -------
@@ -151,15 +184,16 @@ def get_detector(family: str = "tag25h9", quad_decimate: float = 2.0, quad_sigma
     # A Detector is not thread-safe (two camera tasks sharing one in a thread pool crashed
     # the process): one per thread, still never freed.
     key = (threading.get_ident(), family, float(quad_decimate), float(quad_sigma), bool(refine_edges),
-           float(decode_sharpening), int(nthreads))
+           float(decode_sharpening), int(nthreads), int(min_white_black_diff))
     with _DETECTORS_LOCK:
         det = _DETECTORS.get(key)
     if det is None:
         det = _PersistentDetector(families=family, nthreads=int(nthreads),
                                   quad_decimate=float(quad_decimate), quad_sigma=float(quad_sigma),
                                   refine_edges=int(bool(refine_edges)), decode_sharpening=0.0)
-        # bypass the binding's int() truncation
-        det.tag_detector_ptr.contents.decode_sharpening = float(decode_sharpening)
+        settings = detector_settings(det)
+        settings.decode_sharpening = float(decode_sharpening)  # bypass the binding's int() truncation
+        settings.min_white_black_diff = int(min_white_black_diff)
         with _DETECTORS_LOCK:
             _DETECTORS[key] = det
         log.debug("created pupil-apriltags Detector %s", key)
@@ -395,6 +429,24 @@ def refine_observation(gray: np.ndarray, obs: TagObservation, family: str, fit: 
                           obs.hamming, True)
 
 
+#: The contrast floor of segmentation per unit of ``min_decision_margin``. A tag's decision
+#: margin is at most ~0.93 x its black-to-white contrast (exact renders, noise 2: contrast
+#: 25 / 38 / 51 / 76 / 127 levels -> margins 25 / 35 / 47 / 70 / 116-120; motion blur lowers
+#: the margin faster than the contrast: 49 px tags at 14 px of blur, margin 76 at 255 levels),
+#: and a region's brightest-minus-darkest is at least the contrast, so a tag the margin test
+#: keeps is never in a region this floor skips. Skipping the flat background's segmentation
+#: cuts libapriltag's time (the demo's cam1, best of 5, one core: 1080p full scan at
+#: decimation 1.5 56 -> 35 ms, a decimation-1 retry crop 0.26 -> 0.16 ms, the 100k px crop of
+#: its 19-tag cluster 1.6 -> 1.4 ms) and changes no detection of the demo (frames 0-299 and
+#: the blurred 900-1049, byte for byte; recall of bench_detect.py --blur-study unchanged).
+_CONTRAST_PER_MARGIN = 0.8
+
+
+def segmentation_contrast(min_decision_margin: float) -> int:
+    """libapriltag's ``min_white_black_diff`` for detections that must reach this decision margin."""
+    return max(LIBAPRILTAG_MIN_WHITE_BLACK_DIFF, int(_CONTRAST_PER_MARGIN * min_decision_margin))
+
+
 def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, int, int, int] | None = None,
                  quad_decimate: float | None = None, refine: bool = True) -> list[TagObservation]:
     """Detect tags in a grayscale image or in a rectangular region of it.
@@ -437,7 +489,7 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
     if quad_decimate is None:
         quad_decimate = config.quad_decimate_crop if region is not None else config.quad_decimate_full
     det = get_detector(config.family, quad_decimate, config.quad_sigma, config.refine_edges,
-                       config.decode_sharpening, config.nthreads)
+                       config.decode_sharpening, config.nthreads, segmentation_contrast(config.min_decision_margin))
     fit = config.template_fit if refine else None
     out = []
     for tag_id, hamming, margin, pupil_corners in det.detect_raw(img):

@@ -175,6 +175,60 @@ def test_detector_cache_and_decode_sharpening():
         get_detector("tag99h1")
 
 
+def test_detector_settings_layout_and_segmentation_contrast():
+    """The struct view of libapriltag's settings reads its defaults; the contrast floor follows the margin."""
+    from shakecam.detect import detector_settings, segmentation_contrast
+
+    det = get_detector("tag25h9", 2.0, min_white_black_diff=17)
+    s = detector_settings(det)
+    assert (s.nthreads, s.quad_decimate, s.refine_edges, s.debug) == (1, 2.0, 1, 0)
+    assert s.decode_sharpening == pytest.approx(0.25)
+    # libapriltag's own defaults: the fields after the binding's struct are where we think they are
+    assert (s.min_cluster_pixels, s.max_nmaxima, s.max_line_fit_mse, s.deglitch) == (5, 10, 10.0, 0)
+    assert s.cos_critical_rad == pytest.approx(np.cos(np.radians(10)), rel=1e-6)
+    assert s.min_white_black_diff == 17
+    assert detector_settings(get_detector("tag25h9", 2.0)).min_white_black_diff == 5  # libapriltag's
+    assert segmentation_contrast(25.0) == 20 and segmentation_contrast(3.0) == 5
+
+
+def test_detect_raw_is_pupils_detect():
+    """detect_raw (one persistent buffer) finds what pupil's own detect finds, on strided crops too."""
+    rng = np.random.default_rng(2)
+    gray = np.clip(np.rint(background(300, 200, rng) + rng.normal(0, 2, (200, 300))), 0, 255).astype(np.uint8)
+    for tid, (u, v) in zip((3, 12, 30), ((60, 60), (160, 80), (240, 140))):
+        fine = _tag_fine(tid, 6, 2)
+        frame = gray.astype(np.float64)
+        _render_tag(frame, fine, SynthTag(tid, u + 0.3, v + 0.7, cell_px=6), np.array([u + 0.3]), np.array([v + 0.7]), 2)
+        gray = np.clip(np.rint(frame), 0, 255).astype(np.uint8)
+    n = 0
+    for dec in (1.0, 1.5, 2.0):
+        det = get_detector("tag25h9", dec)
+        for img in (gray, gray[10:190, 5:290], gray[30:120, 100:220], gray[::1, 120:], np.zeros((20, 30), np.uint8)):
+            ours, theirs = det.detect_raw(img), det.detect(img)
+            assert [(d.tag_id, d.hamming, d.decision_margin) for d in theirs] == [o[:3] for o in ours]
+            for d, o in zip(theirs, ours):
+                np.testing.assert_array_equal(o[3], d.corners)
+            n += len(ours)
+    assert n >= 12
+
+
+def test_full_frame_decimation_scans_only_what_it_needs(monkeypatch):
+    """choose_full_frame_decimate: decimation 2 finding every expected tag takes one scan; its detections come back."""
+    import shakecam.detect as detect
+
+    gray = _single_tag_image(5, 120.25, 95.5)
+    calls = []
+    real = detect.detect_frame
+    monkeypatch.setattr(detect, "detect_frame", lambda g, c, region=None, quad_decimate=None, refine=True:
+                        calls.append(quad_decimate) or real(g, c, region, quad_decimate, refine))
+    cfg, found = detect.choose_full_frame_decimate(gray, {5}, DetectorConfig())
+    assert cfg.quad_decimate_full == 2.0 and [o.tag_id for o in found] == [5] and calls == [2.0]
+    calls.clear()
+    # an expected tag no scan finds: every finer decimation is tried, and 2 kept (it loses nothing they find)
+    cfg, found = detect.choose_full_frame_decimate(gray, {5, 9}, DetectorConfig())
+    assert cfg.quad_decimate_full == 2.0 and calls == [2.0, 1.5, 1.0]
+
+
 def test_many_detectors_exit_cleanly():
     """pupil's Detector.__del__ corrupts the heap; ours are never freed: exit code 0, no malloc abort."""
     code = textwrap.dedent("""
