@@ -158,14 +158,15 @@ def projective_centre(corners: np.ndarray) -> np.ndarray:
     np.ndarray
         (2,) px.
     """
-    c = np.asarray(corners, np.float64)
-    d1, d2, r = c[2] - c[0], c[3] - c[1], c[1] - c[0]
-    # c0 + s d1 = c1 + t d2, by Cramer's rule (np.linalg.solve costs 10x on a 2 x 2)
-    det = d2[0] * d1[1] - d1[0] * d2[1]
+    (x0, y0), (x1, y1), (x2, y2), (x3, y3) = np.asarray(corners, np.float64).tolist()
+    # c0 + s d1 = c1 + t d2, by Cramer's rule (np.linalg.solve costs 10x on a 2 x 2; plain
+    # floats another 3x: the same arithmetic)
+    d1u, d1v, d2u, d2v, ru, rv = x2 - x0, y2 - y0, x3 - x1, y3 - y1, x1 - x0, y1 - y0
+    det = d2u * d1v - d1u * d2v
     if det == 0.0:
         raise np.linalg.LinAlgError("degenerate quad: its diagonals are parallel")
-    s = (d2[0] * r[1] - r[0] * d2[1]) / det
-    return c[0] + s * d1
+    s = (d2u * rv - ru * d2v) / det
+    return np.array([x0 + s * d1u, y0 + s * d1v])
 
 
 #: consecutive steps with a larger ratio are not extrapolated (no geometric convergence yet)
@@ -251,10 +252,13 @@ def _alignment(family: str, tag_id: int, px_per_cell: int, margin_px: int, sigma
 
 
 def _inverse_step(dp) -> np.ndarray:
-    """inv([[1 + p0, p1, p2], [p3, 1 + p4, p5], [p6, p7, 1]]) (closed form: ~10x np.linalg.inv on 3x3)."""
-    a, b, c = 1.0 + dp[0], dp[1], dp[2]
-    d, e, f = dp[3], 1.0 + dp[4], dp[5]
-    g, h, i = dp[6], dp[7], 1.0
+    """inv([[1 + p0, p1, p2], [p3, 1 + p4, p5], [p6, p7, 1]]) (closed form: ~10x np.linalg.inv on 3x3).
+
+    On plain floats (``dp.tolist()``: numpy's scalars cost 5x for the same arithmetic)."""
+    p0, p1, p2, p3, p4, p5, p6, p7 = dp.tolist() if isinstance(dp, np.ndarray) else dp
+    a, b, c = 1.0 + p0, p1, p2
+    d, e, f = p3, 1.0 + p4, p5
+    g, h, i = p6, p7, 1.0
     A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
     det = a * A + b * B + c * C
     return np.array([[A, c * h - b * i, b * f - c * e],
@@ -304,11 +308,11 @@ def _fit_patch(gray: np.ndarray, corners: np.ndarray, side_px: float, family: st
     """
     pad = side_px / code_cells(family) * pad_cells + 3.0
     h, w = gray.shape
-    lo, hi = corners.min(axis=0), corners.max(axis=0)
-    x0 = max(math.floor(lo[0] - pad), 0)
-    y0 = max(math.floor(lo[1] - pad), 0)
-    x1 = min(math.ceil(hi[0] + pad) + 1, w)
-    y1 = min(math.ceil(hi[1] + pad) + 1, h)
+    (ax, ay), (bx, by), (cx, cy), (dx, dy) = corners.tolist()
+    x0 = max(math.floor(min(ax, bx, cx, dx) - pad), 0)
+    y0 = max(math.floor(min(ay, by, cy, dy) - pad), 0)
+    x1 = min(math.ceil(max(ax, bx, cx, dx) + pad) + 1, w)
+    y1 = min(math.ceil(max(ay, by, cy, dy) + pad) + 1, h)
     if x1 - x0 < 8 or y1 - y0 < 8:
         return None
     return x0, y0, gray[y0:y1, x0:x1].astype(np.float32)
@@ -363,7 +367,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     x0, y0, patch = found
     begin = corners if start is None else np.asarray(start, np.float64)
     # Hn: normalised template coordinates -> patch px
-    Hn = cv2.getPerspectiveTransform(al.corners, (begin - [x0, y0]).astype(np.float32)) @ al.from_norm
+    Hn = cv2.getPerspectiveTransform(al.corners, (begin - (x0, y0)).astype(np.float32)) @ al.from_norm
     q = Hn @ al.corners_norm
     cur = q[:2] / q[2]
     warped = np.empty((al.size, al.size), np.float32)
@@ -395,9 +399,9 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         Hn = Hn @ _inverse_step(dp)  # inverse compositional: W <- W o W(dp)^-1
         q = Hn @ al.corners_norm
         nxt = q[:2] / q[2]
-        moved = float(np.abs(nxt - cur).max())
+        moved = max(map(abs, (nxt - cur).ravel().tolist()))  # = np.abs(nxt - cur).max(), at a third of the cost
         cur = nxt
-        if not np.isfinite(moved) or moved > 4 * s.max_corner_shift_px:
+        if not math.isfinite(moved) or moved > 4 * s.max_corner_shift_px:
             return None  # diverging
         # converged: this step was small, or it summed a geometric tail whose next term
         # (|ratio| x this step, the error of that sum at most) is
@@ -410,9 +414,9 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         rho = dot / np.sqrt(al.centred_norm2 * spread2) if spread2 > 0.0 else -1.0
     if not converged or rho < s.min_correlation:
         return None
-    refined = cur.T + [x0, y0]
-    if np.max(np.linalg.norm(refined - begin, axis=1)) > s.max_corner_shift_px:
-        return None
+    refined = cur.T + (x0, y0)
+    if any(math.sqrt(du * du + dv * dv) > s.max_corner_shift_px for du, dv in (refined - begin).tolist()):
+        return None  # a corner moved further (np.linalg.norm's arithmetic, without its overhead)
     return refined
 
 
