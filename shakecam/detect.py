@@ -23,6 +23,7 @@ at interpreter exit).
 from __future__ import annotations
 
 import ctypes
+import functools
 import logging
 import math
 import queue
@@ -66,6 +67,12 @@ DETECTION_COLUMNS = ["frame", "tag_id", "u", "v", "corners", "decision_margin", 
 _IMAGE_U8_ALIGNMENT = 96
 
 
+@functools.lru_cache(maxsize=None)
+def _detection_pointers(n: int):
+    """The ctypes type of libapriltag's array of n detection pointers (a zarray's data)."""
+    return ctypes.POINTER(_ApriltagDetection) * n
+
+
 class _PersistentDetector(Detector):
     """A pupil-apriltags Detector that is never freed, with a leaner detection call.
 
@@ -82,6 +89,7 @@ class _PersistentDetector(Detector):
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self._buffer = np.zeros(0, np.uint8)
+        self._image = _ImageU8(0, 0, 0, None)  # describes the buffer; its size fields set per call
         self._detect_c = self.libc.apriltag_detector_detect
         self._detect_c.restype = ctypes.POINTER(_ZArray)
         self._destroy_c = self.libc.apriltag_detections_destroy
@@ -100,15 +108,16 @@ class _PersistentDetector(Detector):
         stride = -(-w // _IMAGE_U8_ALIGNMENT) * _IMAGE_U8_ALIGNMENT
         if self._buffer.size < h * stride:
             self._buffer = np.zeros(h * stride, np.uint8)
-        view = self._buffer[: h * stride].reshape(h, stride)
-        view[:, :w] = img
-        image = _ImageU8(w, h, stride, view.ctypes.data_as(ctypes.POINTER(ctypes.c_uint8)))
+            self._image.buf = self._buffer.ctypes.data_as(ctypes.POINTER(ctypes.c_uint8))
+        self._buffer[: h * stride].reshape(h, stride)[:, :w] = img
+        image = self._image
+        image.width, image.height, image.stride = w, h, stride
         found = self._detect_c(self.tag_detector_ptr, ctypes.byref(image))
         try:
             n = found.contents.size
             if not n:
                 return []
-            dets = (ctypes.POINTER(_ApriltagDetection) * n).from_address(found.contents.data)
+            dets = _detection_pointers(n).from_address(found.contents.data)
             return [(d.id, d.hamming, d.decision_margin, np.array(d.p, np.float64))
                     for d in (p.contents for p in dets)]
         finally:
@@ -585,22 +594,48 @@ class _Track:
 
 
 def _merge_rects(rects: list[list[float]]) -> list[list[float]]:
-    """Union overlapping rectangles [x0, y0, x1, y1] until none overlap."""
+    """Union overlapping rectangles [x0, y0, x1, y1] until none overlap.
+
+    Repeatedly merges the first overlapping pair (i < j, in order) into i. After a merge
+    into rectangle g, every pair not involving g whose first index is below g is known
+    not to overlap, so the next first pair is (x, g) with x < g, else (g, y), else a pair
+    after g: the same merges as rescanning from the start every time (the demo's cluster
+    of 19 crops: 18 rescans of up to 300 pairs), in O(n) per merge.
+    """
     rects = [list(r) for r in rects]
-    merged = True
-    while merged:
-        merged = False
-        for i in range(len(rects)):
-            for j in range(i + 1, len(rects)):
-                a, b = rects[i], rects[j]
-                if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
-                    rects[i] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
-                    del rects[j]
-                    merged = True
+    g = -1  # the rectangle grown by the last merge
+    while True:
+        n, pair = len(rects), None
+        if g >= 0:
+            r0, r1, r2, r3 = rects[g]
+            for x in range(g):
+                b = rects[x]
+                if b[0] < r2 and r0 < b[2] and b[1] < r3 and r1 < b[3]:
+                    pair = x, g
                     break
-            if merged:
-                break
-    return rects
+            else:
+                for y in range(g + 1, n):
+                    b = rects[y]
+                    if r0 < b[2] and b[0] < r2 and r1 < b[3] and b[1] < r3:
+                        pair = g, y
+                        break
+        if pair is None:
+            for x in range(g + 1, n):
+                a0, a1, a2, a3 = rects[x]
+                for y in range(x + 1, n):
+                    b = rects[y]
+                    if a0 < b[2] and b[0] < a2 and a1 < b[3] and b[1] < a3:
+                        pair = x, y
+                        break
+                if pair is not None:
+                    break
+        if pair is None:
+            return rects
+        x, y = pair
+        a, b = rects[x], rects[y]
+        rects[x] = [min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3])]
+        del rects[y]
+        g = x
 
 
 class _TagTracker:

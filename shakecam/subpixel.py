@@ -374,16 +374,19 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     flat = warped.reshape(-1)
     n_px = flat.size
     flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    # locals: attribute look-ups are a measurable share of an iteration's Python
+    project, hessian_inv, corners_norm, to_norm, shape = al.project, al.hessian_inv, al.corners_norm, al.to_norm, \
+        (al.size, al.size)
+    centred_norm2, converged_px, diverged_px = al.centred_norm2, s.converged_px, 4 * s.max_corner_shift_px
     rho, converged, prev_dp = -1.0, False, None
     for _ in range(s.max_iterations):
         # the image on the template's grid: the same bilinear resampling as ECC's
-        cv2.warpPerspective(patch, Hn @ al.to_norm, (al.size, al.size), dst=warped, flags=flags,
-                            borderMode=cv2.BORDER_REPLICATE)
-        proj = al.project @ flat
+        cv2.warpPerspective(patch, Hn @ to_norm, shape, dst=warped, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        proj = project @ flat
         dot = float(proj[8])
         if dot <= 0.0:
             return None  # no tag-like contrast under the template
-        dp = al.hessian_inv @ proj[:8].astype(np.float64) * (al.centred_norm2 / dot)  # / contrast gain
+        dp = hessian_inv @ proj[:8].astype(np.float64) * (centred_norm2 / dot)  # / contrast gain
         ratio = None
         if prev_dp is not None:
             # The template's gradients differ from the image's (its blur is the larger),
@@ -397,21 +400,21 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
                 ratio = None
         prev_dp = dp
         Hn = Hn @ _inverse_step(dp)  # inverse compositional: W <- W o W(dp)^-1
-        q = Hn @ al.corners_norm
+        q = Hn @ corners_norm
         nxt = q[:2] / q[2]
         moved = max(map(abs, (nxt - cur).ravel().tolist()))  # = np.abs(nxt - cur).max(), at a third of the cost
         cur = nxt
-        if not math.isfinite(moved) or moved > 4 * s.max_corner_shift_px:
+        if not math.isfinite(moved) or moved > diverged_px:
             return None  # diverging
         # converged: this step was small, or it summed a geometric tail whose next term
         # (|ratio| x this step, the error of that sum at most) is
-        if moved < s.converged_px or (ratio is not None and abs(ratio) * moved < s.converged_px):
+        if moved < converged_px or (ratio is not None and abs(ratio) * moved < converged_px):
             converged = True
             break
     if converged:  # correlation of the last warped image (within converged_px of the result)
         total = float(proj[9])
         spread2 = float(flat @ flat) - total * total / n_px
-        rho = dot / np.sqrt(al.centred_norm2 * spread2) if spread2 > 0.0 else -1.0
+        rho = dot / np.sqrt(centred_norm2 * spread2) if spread2 > 0.0 else -1.0
     if not converged or rho < s.min_correlation:
         return None
     refined = cur.T + (x0, y0)
