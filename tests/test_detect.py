@@ -109,6 +109,20 @@ def test_tracking_matches_full_frame_baseline(sharp_results):
     assert np.abs(m["v_full"] - m["v_track"]).max() < 0.3
 
 
+def test_periodic_full_scans_only_while_a_tag_is_not_held(sharp_clip, sharp_results):
+    """Every expected tag found in every frame: the first frame's full scan is the only one; an
+    expected tag never seen keeps the periodic scans (every full_frame_every frames) going."""
+    path, _ = sharp_clip
+    track = sharp_results["track"]  # full_frame_every=15 over 36 frames, every tag in every frame
+    assert len(track) == 36 * len(EXPECTED) and track.attrs["detect_stats"]["full_scans"] == 1
+    absent = detect_video(path, EXPECTED | {40}, DetectorConfig(full_frame_every=15), progress=False)
+    cfg = DetectorConfig()
+    # the first frame's, the search scans of the next frames (frames 1-4), then the periodic ones
+    # (frames 19 and 34)
+    assert absent.attrs["detect_stats"]["full_scans"] == 1 + cfg.search_scans + 2
+    pd.testing.assert_frame_equal(absent[["frame", "tag_id"]], track[["frame", "tag_id"]])
+
+
 def test_tracking_at_least_as_good_under_blur(tmp_path):
     """1/60 s exposure, 44 px at 3 Hz: streaks up to ~16 px, past the blur cliff (~2 cells)."""
     path = tmp_path / "blur.mp4"
@@ -227,6 +241,29 @@ def test_full_frame_decimation_scans_only_what_it_needs(monkeypatch):
     # an expected tag no scan finds: every finer decimation is tried, and 2 kept (it loses nothing they find)
     cfg, found = detect.choose_full_frame_decimate(gray, {5, 9}, DetectorConfig())
     assert cfg.quad_decimate_full == 2.0 and calls == [2.0, 1.5, 1.0]
+
+
+def test_detection_does_not_depend_on_opencv_threads(sharp_clip):
+    """detect_video runs OpenCV at one thread (the warps' last bits depend on the count) and restores it."""
+    from shakecam.detect import one_opencv_thread
+
+    path, _ = sharp_clip
+    before = cv2.getNumThreads()
+    try:
+        out = []
+        for n in (3, 1):
+            cv2.setNumThreads(n)
+            out.append(detect_video(path, EXPECTED, DetectorConfig(), progress=False, stop_frame=12))
+            assert cv2.getNumThreads() == n
+        pd.testing.assert_frame_equal(out[0], out[1], check_exact=True)
+        cv2.setNumThreads(2)
+        with one_opencv_thread():
+            with one_opencv_thread():
+                assert cv2.getNumThreads() == 1
+            assert cv2.getNumThreads() == 1  # the outer block still holds it
+        assert cv2.getNumThreads() == 2
+    finally:
+        cv2.setNumThreads(before)
 
 
 def test_many_detectors_exit_cleanly():
