@@ -12,6 +12,9 @@ user writes in 10 lines (PyAV decode to gray, pupil-apriltags on every full fram
 quad_decimate 2), and ``detect_video`` with the default config; printed as frames/s and
 as ratios default / plain and default / decode (issue 25's goals: >= 2.5x and >= 0.5x).
 ``--compare`` adds ``subpixel="none"`` and the full-frame strategy, once each.
+``--baseline TREE`` adds, to every round, ``detect_video``'s default from the shakecam package
+of another checkout (e.g. ``git worktree add --detach /tmp/before <commit>``), timed inside a
+subprocess, so that before and after share each round's load.
 
 Without VIDEO: data/campaigns/demo/videos/cam1.mp4 if present, else a generated
 1920x1080 clip of 24 tags (tests/synth_tags.py) whose truth is also scored.
@@ -22,7 +25,10 @@ scans (quad_decimate 2) and crops (quad_decimate 1, 2, 1 with a 2 retry).
 from __future__ import annotations
 
 import argparse
+import json
 import logging
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -149,8 +155,24 @@ def _plain_loop(path: Path, family: str, stop: int) -> tuple[float, int]:
     return time.perf_counter() - t0, n
 
 
+def _time_detect_video(path: Path, ids: set[int], stop: int, family: str) -> dict:
+    """Wall and CPU seconds of one detect_video default run (the ``--baseline`` subprocess's work)."""
+    c0, t0 = time.process_time(), time.perf_counter()
+    df = detect_video(path, ids, DetectorConfig(family=family), progress=False, stop_frame=stop)
+    return {"wall": time.perf_counter() - t0, "cpu": time.process_time() - c0, "n": len(df)}
+
+
+def _baseline_round(tree: Path, path: Path, ids: str, stop: int) -> dict:
+    """:func:`_time_detect_video` with the shakecam package of checkout ``tree``, in a subprocess."""
+    env = dict(os.environ, PYTHONPATH=str(tree))
+    out = subprocess.run([sys.executable, __file__, str(path), "--frames", str(stop), "--ids", ids,
+                          "--time-detect-video"], env=env, check=True, capture_output=True, text=True).stdout
+    return json.loads(out.splitlines()[-1])
+
+
 def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataFrame | None,
-                repeats: int = 2, family: str = "tag25h9", compare: bool = False) -> None:
+                repeats: int = 2, family: str = "tag25h9", compare: bool = False,
+                baseline: Path | None = None, ids_text: str = "") -> None:
     """Decode alone, the plain pupil-apriltags loop and detect_video's default, interleaved, ``repeats`` rounds.
 
     Every round measures the three one after the other, so that their ratios share the
@@ -161,7 +183,7 @@ def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataF
     print(f"\n{path.name}: {info.width}x{info.height} @ {info.fps:.3f} fps, frames 0-{stop - 1}, "
           f"{len(ids)} expected ids, {repeats} rounds")
     cfg = DetectorConfig(family=family)
-    rounds, cpu = [], []
+    rounds, cpu, base_rounds = [], [], []
     df = None
     for r in range(repeats):
         c0 = time.process_time()
@@ -180,7 +202,13 @@ def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataF
         print(f"  round {r + 1}: decode alone {stop / t_dec:6.1f} f/s (PyAV to_ndarray {stop / t_av:6.1f}), "
               f"plain pupil-apriltags {stop / t_plain:6.1f} f/s, detect_video default {stop / t_det:6.1f} f/s;  "
               f"detect / plain {t_plain / t_det:4.2f}x, detect / decode {t_dec / t_det:4.2f}x "
-              f"(/ PyAV to_ndarray {t_av / t_det:4.2f}x)")
+              f"(/ PyAV to_ndarray {t_av / t_det:4.2f}x)", flush=True)
+        if baseline is not None:
+            b = _baseline_round(baseline, path, ids_text, stop)
+            base_rounds.append((t_dec, t_plain, b["wall"], t_det, c1 - c0, c3 - c2, b["cpu"], c4 - c3))
+            print(f"           baseline {baseline}: {stop / b['wall']:6.1f} f/s ({b['n']} detections); "
+                  f"baseline / plain {t_plain / b['wall']:4.2f}x, / decode {t_dec / b['wall']:4.2f}x; "
+                  f"default / baseline {b['wall'] / t_det:4.2f}x (CPU {b['cpu'] / (c4 - c3):4.2f}x)", flush=True)
     t_dec, t_av, t_plain, t_det = (float(np.median(x)) for x in zip(*rounds))
     st = df.attrs["detect_stats"]
     print(f"  median of {repeats}: decode alone      {stop / t_dec:7.1f} frames/s ({t_dec / stop * 1e3:.1f} ms/frame; "
@@ -201,6 +229,17 @@ def bench_video(path: Path, ids: set[int], n_frames: int | None, truth: pd.DataF
           f"{c_dec / stop * 1e3:.1f} ms, PyAV decode {c_av / stop * 1e3:.1f} ms, plain {c_plain / stop * 1e3:.1f} ms, "
           f"default {c_det / stop * 1e3:.1f} ms; plain / default {c_plain / c_det:.2f}x, "
           f"decode alone / default {c_dec / c_det:.2f}x")
+    if base_rounds:
+        b = np.array(base_rounds)  # decode, plain, baseline, default wall; decode, plain, baseline, default CPU
+        med = np.median
+        print(f"  BASELINE {baseline}, per-round ratios, median: baseline / plain {med(b[:, 1] / b[:, 2]):.2f}x, "
+              f"/ decode alone {med(b[:, 0] / b[:, 2]):.2f}x; default / plain {med(b[:, 1] / b[:, 3]):.2f}x, "
+              f"/ decode alone {med(b[:, 0] / b[:, 3]):.2f}x; default / baseline {med(b[:, 2] / b[:, 3]):.2f}x")
+        print(f"  BASELINE CPU per frame, median: decode alone {med(b[:, 4]) / stop * 1e3:.1f} ms, plain "
+              f"{med(b[:, 5]) / stop * 1e3:.1f} ms, baseline {med(b[:, 6]) / stop * 1e3:.1f} ms, default "
+              f"{med(b[:, 7]) / stop * 1e3:.1f} ms; per-round CPU ratios, median: decode alone / baseline "
+              f"{med(b[:, 4] / b[:, 6]):.2f}x, decode alone / default {med(b[:, 4] / b[:, 7]):.2f}x, "
+              f"plain / baseline {med(b[:, 5] / b[:, 6]):.2f}x, plain / default {med(b[:, 5] / b[:, 7]):.2f}x")
     if truth is not None:
         print(f"  default detection vs truth: {_score(df, truth[truth.frame < stop])}")
     if compare:  # the other strategies, once, for reference
@@ -273,6 +312,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--synthetic", action="store_true",
                     help="a generated clip of 24 tags with exact truth (tests/synth_tags.py) instead of the demo's cam1")
     ap.add_argument("--blur-study", action="store_true")
+    ap.add_argument("--baseline", type=Path, default=None, metavar="TREE",
+                    help="also time detect_video's default from the shakecam package of this checkout, every round")
+    ap.add_argument("--time-detect-video", action="store_true", help=argparse.SUPPRESS)  # --baseline's subprocess
     ap.add_argument("--keep", type=Path, default=None,
                     help="write a rendered or generated clip here and keep it (reused on the next run)")
     args = ap.parse_args(argv)
@@ -280,11 +322,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.blur_study:
         blur_study()
         return 0
+    if args.time_detect_video:
+        print(json.dumps(_time_detect_video(args.videos[0], _parse_ids(args.ids), args.frames, "tag25h9")))
+        return 0
     demo_cam1 = REPO / "data/campaigns/demo/videos/cam1.mp4"
     videos = list(args.videos) or ([demo_cam1] if demo_cam1.is_file() and not args.synthetic else [])
     if videos:
         for path in videos:
-            bench_video(path, _parse_ids(args.ids), args.frames, None, args.repeats, compare=args.compare)
+            bench_video(path, _parse_ids(args.ids), args.frames, None, args.repeats, compare=args.compare,
+                        baseline=args.baseline, ids_text=args.ids)
         return 0
     with tempfile.TemporaryDirectory() as tmp:
         out_dir = args.keep or Path(tmp)
