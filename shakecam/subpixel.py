@@ -402,9 +402,11 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         Hn = Hn @ _inverse_step(dp)  # inverse compositional: W <- W o W(dp)^-1
         q = Hn @ corners_norm
         nxt = q[:2] / q[2]
-        moved = max(map(abs, (nxt - cur).ravel().tolist()))  # = np.abs(nxt - cur).max(), at a third of the cost
+        step = (nxt - cur).ravel().tolist()
+        moved = max(map(abs, step))  # = np.abs(nxt - cur).max() where finite, at a third of the cost
         cur = nxt
-        if not math.isfinite(moved) or moved > diverged_px:
+        # a NaN or inf anywhere makes the sum so (Python's max would skip a NaN after the first)
+        if not math.isfinite(sum(step)) or moved > diverged_px:
             return None  # diverging
         # converged: this step was small, or it summed a geometric tail whose next term
         # (|ratio| x this step, the error of that sum at most) is
