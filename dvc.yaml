@@ -220,6 +220,7 @@ stages:
       - shakecam/errors.py
       - shakecam/evaluate.py
       - shakecam/fill.py
+      - shakecam/fill_check.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
@@ -487,6 +488,7 @@ stages:
         - shakecam/errors.py
         - shakecam/evaluate.py
         - shakecam/fill.py
+        - shakecam/fill_check.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py

@@ -23,7 +23,7 @@ Usage::
    (docs/smoothing.md, "Why the demo's severe band is conservative").
 3. **The virtual gaps on every tag of the uppermost level** (``metrics.json`` scores the
    first one): the smooth step's selection and calibration on each tag's measured x
-   (``fill.virtual_gap_check``), scored against truth.
+   (``fill_check.virtual_gap_check``), scored against truth.
 """
 
 from __future__ import annotations
@@ -39,7 +39,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from shakecam import fill, smooth  # noqa: E402
+from shakecam import fill, fill_check, smooth  # noqa: E402
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.evaluate import load_truth_motion  # noqa: E402
 from shakecam.errors import CampaignError  # noqa: E402
@@ -82,18 +82,18 @@ def forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, kind: str, seed: 
     tid = min(t for t, tag in campaign.tracked_tags.items() if tag.level == top)
     t, y_meas, true = tag_series(disp, truth, tid)
     y = np.where(np.isfinite(y_meas), true + np.random.default_rng(seed).normal(0.0, noise_mm, t.size), np.nan)
-    base = fill._base_on(campaign, disp, "all", 0, t)
+    base = fill_check.base_motion(campaign, disp, "all", 0, t)
     rest = float(np.nanmedian(y[t < t[0] + 1.0]))
     dt = float(np.median(np.diff(t)))
     last = (t >= window_s[1] - 1.0) & (t < window_s[1])
-    f0 = fill._lowest_frequency(smooth.find_modal_frequencies(t, y, n_modes=1))
+    f0 = fill.lowest_frequency(smooth.find_modal_frequencies(t, y, n_modes=1))
     unit = "mm^2/s^5" if kind == "wnj" else "mm^2/s^3"
     print(f"\ntag {tid} x: truth + {noise_mm} mm white noise (seed {seed}), residual model {kind} with the "
           f"forcing profile, r fixed; q w averaged over {window_s[1] - 1.0:.2f}-{window_s[1]:.2f} s")
     print(f"mean model   mask     n   q w ({unit})  RMSE (mm)  mean std (mm)  +-2 std coverage")
     for fixed in (False, True):
-        for name, frac in (("none", 0.0), *fill.PAPER_MASK_FRACTIONS.items()):
-            mask = fill.peak_mask(t, y - rest, window_s, frac)[0] if frac else np.zeros(t.size, bool)
+        for name, frac in (("none", 0.0), *fill_check.PAPER_MASK_FRACTIONS.items()):
+            mask = fill_check.peak_mask(t, y - rest, window_s, frac)[0] if frac else np.zeros(t.size, bool)
             ym = np.where(mask, np.nan, y)
             mean, _ = fill.base_excitation_mean(t, (y if fixed else ym)[None], base if sp.base_input else None, f0)
             yv = ym - mean[0]
@@ -112,7 +112,7 @@ def forcing_at_dense_gaps(campaign, disp, truth, window_s, sp, kind: str, seed: 
 
 
 def virtual_gaps_per_roof_tag(campaign, disp, truth, window_s, sp) -> None:
-    vg = fill.virtual_gap_metrics(campaign, disp, window_s, sp, truth)
+    vg = fill_check.virtual_gap_metrics(campaign, disp, window_s, sp, truth)
     if not vg:
         print("\nno multi-view series of the uppermost level: no virtual gaps")
         return
@@ -120,12 +120,12 @@ def virtual_gaps_per_roof_tag(campaign, disp, truth, window_s, sp) -> None:
     print(f"\nvirtual gaps on the tags of level {level['level']} (the axis that moves most, view 'all', against truth)")
     print("tag  mask     n  model                  RMSE (mm)  max (mm)  mean std (mm)  coverage  c")
     for tid, rec in vg["tags"].items():
-        for name in fill.PAPER_MASK_FRACTIONS:
+        for name in fill_check.PAPER_MASK_FRACTIONS:
             r = rec.get(name, {})
             if r.get("n"):
                 print(f"{tid:>3s}  {name:7s} {r['n']:3d}  {r['model']:22s} {r['rmse_mm']:9.3f} {r['max_abs_mm']:9.3f} "
                       f"{r['mean_std_mm']:14.3f} {r['coverage_2sigma']:9.3f}  {r['gap_std_scale']:.2f}")
-    for name in fill.PAPER_MASK_FRACTIONS:
+    for name in fill_check.PAPER_MASK_FRACTIONS:
         r = level.get(name, {})
         if r.get("n"):
             print(f"all  {name:7s} {r['n']:3d}  {'(pooled, ' + str(r['n_tags']) + ' tags)':22s} {r['rmse_mm']:9.3f} "

@@ -23,13 +23,15 @@ mild/medium/severe blur windows, before the roof peaks at ~16.6 s) samples are m
 
 For each mask, every model is fitted on the unmasked noisy samples only (no truth) and
 its KF (causal) and RTS (smoothed) estimates are scored against the truth on the masked
-samples (:func:`shakecam.fill.masked_experiment`). Models: linear interpolation
-(baseline), the paper's constant-velocity settings, WNA / WNJ with ML noise, the
-oscillator bank with Lomb-Scargle frequencies refined by ML and with f1 given (as
-system identification would), and the smooth step's own selection
-(:func:`shakecam.fill.select_and_fit`: marginal held-out density on runs as long as the
-record's gaps, near them; Lomb-Scargle frequency fixed), without and with the table's
-motion (observed with the same noise) as the input (the base-excitation mean,
+samples (:func:`shakecam.fill_check.virtual_gap_scores`). Models: linear interpolation
+(baseline), each kind fitted alone with its own band (:func:`shakecam.smooth.smooth_track`:
+the paper's constant-velocity settings, WNA / WNJ with ML noise, the oscillator bank with
+Lomb-Scargle frequencies refined by ML and with f1 given, as system identification would),
+and the smooth step's own fill of the virtual gaps (:func:`shakecam.fill_check.fill_virtual_gaps`,
+what metrics.json's virtual gaps run: the selection of :func:`shakecam.fill.select_and_fit`,
+marginal held-out density on runs as long as the record's gaps, near them, Lomb-Scargle
+frequency fixed, and the calibrated band), without and with the table's motion (observed with
+the same noise) as the input (the base-excitation mean,
 :func:`shakecam.fill.base_excitation_mean`; ``--coverage-seeds`` uses it unless
 ``--no-table-input``).
 Prints one table (paper: KF 4.72 / 13.81 mm, RTS 0.727 / 1.640 mm).
@@ -51,8 +53,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from shakecam import smooth  # noqa: E402
-from shakecam.fill import (PAPER_MASK_FRACTIONS, PAPER_VIRTUAL_GAP_RMSE_MM, base_excitation_mean,  # noqa: E402
-                           masked_experiment, peak_mask, rest_noise_mm2, select_and_fit)
+from shakecam.fill import rest_noise_mm2  # noqa: E402
+from shakecam.fill_check import (PAPER_MASK_FRACTIONS, PAPER_VIRTUAL_GAP_RMSE_MM, fill_virtual_gaps,  # noqa: E402
+                                 peak_mask, virtual_gap_scores)
 from shakecam.errors import CampaignError  # noqa: E402
 from shakecam.params import SmoothParams, merge_params, section_params  # noqa: E402
 from shakecam.simulate import structure  # noqa: E402
@@ -111,35 +114,45 @@ def masks_for(t_s: np.ndarray, d_mm: np.ndarray, window_s) -> dict[str, tuple[np
     return out
 
 
-def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, f_hz,
+def _row(label: str, fit, truth_mm: np.ndarray, mask: np.ndarray, std_mm: np.ndarray) -> dict:
+    """One table row: a fit's KF and RTS estimates against truth on the masked samples, its band ``std_mm``."""
+    sc = virtual_gap_scores(fit.mean_mm[mask] - truth_mm[mask], std_mm)
+    return dict(model=label, fitted=fit.model_name, n_masked=int(mask.sum()), masked_fraction=float(mask.mean()),
+                kf_rmse_mm=float(np.sqrt(np.mean((fit.filtered_mean_mm[mask] - truth_mm[mask]) ** 2))),
+                rts_rmse_mm=sc["rmse_mm"], rts_max_abs_mm=sc["max_abs_mm"], coverage_2sigma=sc["coverage_2sigma"],
+                mean_std_mm=sc["mean_std_mm"], loglik=fit.loglik)
+
+
+def model_rows(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray, models: dict) -> list[dict]:
+    """Linear interpolation (the baseline), then each of ``models`` (label -> smooth_track keyword
+    arguments, ``model`` the kind) fitted alone on the unmasked samples, scored with its own band."""
+    e = np.interp(t_s, t_s[~mask], y_obs[~mask])[mask] - truth_mm[mask]
+    rows = [dict(model="linear_interp", fitted="linear_interp", n_masked=int(mask.sum()),
+                 masked_fraction=float(mask.mean()), kf_rmse_mm=np.nan, rts_rmse_mm=float(np.sqrt(np.mean(e ** 2))),
+                 rts_max_abs_mm=float(np.max(np.abs(e))), coverage_2sigma=np.nan, mean_std_mm=np.nan, loglik=np.nan)]
+    for label, kw in models.items():
+        r = smooth.smooth_track(t_s, y_obs, **kw)
+        rows.append(_row(label, r, truth_mm, mask, r.std_mm[mask]))
+    return rows
+
+
+def pipeline_row(t_s: np.ndarray, truth_mm: np.ndarray, y_obs: np.ndarray, mask: np.ndarray,
                  base_obs: np.ndarray | None = None, sp: SmoothParams | None = None) -> dict:
-    """The smooth step's own choice (:func:`shakecam.fill.select_and_fit`, default parameters:
-    held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency fixed; with
-    ``base_obs``, the table's measured motion as the input: each kind also on the residual about
-    the base-excitation mean, :func:`shakecam.fill.base_excitation_mean`), scored like
-    :func:`shakecam.fill.masked_experiment` rows. ``sp``: the smooth parameters (default: the defaults)."""
+    """The smooth step's own fill of the masked samples (:func:`shakecam.fill_check.fill_virtual_gaps`,
+    default parameters: held-out marginal predictive density on gap-like runs, Lomb-Scargle frequency
+    fixed, the calibrated band; with ``base_obs``, the table's measured motion as the input), scored
+    like :func:`model_rows`' rows. ``sp``: the smooth parameters (default: the defaults)."""
     sp = SmoothParams() if sp is None else sp
     floor = rest_noise_mm2(y_obs[t_s < 1.0])  # the first second is at rest, like the smooth step's
-    mean, f_res = None, None
-    if base_obs is not None and sp.base_input:
-        m, (bfit,) = base_excitation_mean(t_s, y_obs[None], base_obs, float(np.min(f_hz)))
-        if bfit is not None and bfit.used:
-            mean, f_res = m, smooth.find_modal_frequencies(t_s, y_obs - m[0], n_modes=sp.n_modes)
-    (r,), (scores,) = select_and_fit(t_s, y_obs[None], sp.candidates, f_hz, sp, r_floor_mm2=[floor],
-                                     mean_mm=mean, mean_freqs=f_res)
-    e_kf = r.filtered_mean_mm[mask] - truth_mm[mask]
-    e = r.mean_mm[mask] - truth_mm[mask]
-    log.info("pipeline selection: %s (held-out %s)", r.model_name, {k: round(v, 3) for k, v in scores.items()})
+    r, _ = fill_virtual_gaps(t_s, y_obs, mask, sp, floor, base_mm=base_obs)
+    log.info("pipeline selection: %s", r.model_name)
+    row = _row("pipeline selection (fill.py)" + (" + table input" if base_obs is not None else ""), r, truth_mm,
+               mask, r.gap_std_scale * r.std_mm[mask])
     # an oracle band for reference: the model's std rescaled so that its RMS is the true RMSE
     s = r.std_mm[mask]
-    oracle = s * np.sqrt(np.mean(e ** 2)) / max(float(np.sqrt(np.mean(s ** 2))), 1e-300)
-    return dict(model="pipeline selection (fill.py)" + (" + table input" if base_obs is not None else ""),
-                fitted=r.model_name, n_masked=int(mask.sum()),
-                masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
-                rts_rmse_mm=float(np.sqrt(np.mean(e ** 2))), rts_max_abs_mm=float(np.max(np.abs(e))),
-                coverage_2sigma=float(np.mean(np.abs(e) <= 2 * r.gap_std_scale * r.std_mm[mask])),
-                mean_std_mm=float(np.mean(r.gap_std_scale * r.std_mm[mask])), loglik=r.loglik,
-                gap_std_scale=r.gap_std_scale, coverage_oracle=float(np.mean(np.abs(e) <= 2 * oracle)))
+    oracle = s * row["rts_rmse_mm"] / max(float(np.sqrt(np.mean(s ** 2))), 1e-300)
+    e = r.mean_mm[mask] - truth_mm[mask]
+    return dict(row, gap_std_scale=r.gap_std_scale, coverage_oracle=float(np.mean(np.abs(e) <= 2 * oracle)))
 
 
 def _table_measurement(base_mm: np.ndarray, noise_mm: float, seed: int) -> np.ndarray:
@@ -155,7 +168,7 @@ def run(noise_mm: float, seed: int) -> pd.DataFrame:
     rows = []
     for label, (mask, rule) in masks_for(t, d, window).items():
         rng = np.random.default_rng(seed)
-        y_obs = d + noise_mm * rng.standard_normal(t.size)  # the same draw masked_experiment makes
+        y_obs = d + noise_mm * rng.standard_normal(t.size)
         y_obs[mask] = np.nan
         f_ls = smooth.find_modal_frequencies(t, y_obs, n_modes=1)
         models = {
@@ -167,9 +180,8 @@ def run(noise_mm: float, seed: int) -> pd.DataFrame:
                                               "fit_modal": False},
         }
         t0 = time.perf_counter()
-        tab = masked_experiment(t, d, mask, models=models, noise_std_mm=noise_mm, seed=seed)
-        tab = pd.concat([tab, pd.DataFrame([pipeline_row(t, d, y_obs, mask, f_ls),
-                                            pipeline_row(t, d, y_obs, mask, f_ls, base_obs)])], ignore_index=True)
+        tab = pd.DataFrame(model_rows(t, d, y_obs, mask, models)
+                           + [pipeline_row(t, d, y_obs, mask), pipeline_row(t, d, y_obs, mask, base_obs)])
         log.info("%s: %d masked samples, %.1f s", label, int(mask.sum()), time.perf_counter() - t0)
         inside = (t >= window[0]) & (t < window[1])
         tab.insert(0, "mask", label)
@@ -197,8 +209,7 @@ def coverage_over_seeds(noise_mm: float, n_seeds: int, mask_by: str = "displacem
         for sev, frac in PAPER_MASK_FRACTIONS.items():
             mask, _ = peak_mask(t, rank, window, frac)
             y_obs = np.where(mask, np.nan, y)
-            row = pipeline_row(t, d, y_obs, mask, smooth.find_modal_frequencies(t, y_obs, n_modes=1),
-                               _table_measurement(base, noise_mm, seed) if with_base else None, sp)
+            row = pipeline_row(t, d, y_obs, mask, _table_measurement(base, noise_mm, seed) if with_base else None, sp)
             rows.append(dict(seed=seed, mask=sev, n=row["n_masked"], model=row["fitted"],
                              rts_rmse_mm=row["rts_rmse_mm"], coverage_2sigma=row["coverage_2sigma"],
                              mean_std_mm=row["mean_std_mm"], gap_std_scale=row["gap_std_scale"],

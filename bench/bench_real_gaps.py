@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 from bench_demo import run  # noqa: E402  (the shakecam command line, exits on failure)
 from shakecam.campaign import load_campaign  # noqa: E402
 from shakecam.evaluate import load_truth_motion  # noqa: E402
-from shakecam.fill import fill_metrics  # noqa: E402
+from shakecam.fill_check import fill_metrics  # noqa: E402
 from shakecam.params import load_params  # noqa: E402
 
 

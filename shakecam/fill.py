@@ -52,7 +52,8 @@ frame of the reference camera (docs/smoothing.md, "In the pipeline"):
 rows (time_s, tag_id, view, x_mm, y_mm, z_mm, source "smoothed" | "filled", n_views
 (cameras contributing at the instant, 0 where filled), x_std_mm, y_std_mm, z_std_mm);
 ``results/stages/smooth/summary.json`` holds the models, parameters and filled
-fractions. :func:`fill_metrics` scores the fused rows against truth for the metrics step.
+fractions. Their checks (the fused rows against truth, the paper's virtual gaps) are
+:mod:`shakecam.fill_check`, which this module does not import.
 """
 
 from __future__ import annotations
@@ -61,7 +62,6 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pandas as pd
@@ -75,12 +75,12 @@ from .params import SmoothParams
 
 log = logging.getLogger(__name__)
 
-__all__ = ["FUSED_VIEW", "AXES", "fuse_and_fill", "fill_metrics", "resolve_views",
-           "gap_matched_heldout", "select_and_fit", "masked_experiment", "virtual_gap_check", "virtual_gap_metrics"]
+__all__ = ["FUSED_VIEW", "AXES", "fuse_and_fill", "resolve_views", "record_on_grid", "gap_matched_heldout",
+           "select_and_fit", "gap_std_scale", "base_excitation_mean", "rest_noise_mm2", "level_accuracy",
+           "lowest_frequency", "splined_mean"]
 
 FUSED_VIEW = "fused"
 AXES = ("x", "y", "z")
-_MIN_OBS = 8  # smooth_tracks needs at least this many observed samples per series
 
 # The smoother's internal settings (params.yaml ``smooth`` holds only what a lab user has a reason
 # to change: shakecam.params.SmoothParams). Figures: docs/smoothing.md.
@@ -338,6 +338,35 @@ def _associate(measured: pd.DataFrame, tag_id: int, grid_t: np.ndarray, multi: l
                     n_views=n_views, n_obs=n_obs, measured_axes=measured_axes, plane=plane)
 
 
+def record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp: SmoothParams) -> tuple | None:
+    """One tag's measured record on its reference grid, as the smooth step associates its views.
+
+    (t (N,), xyz (N, 3), view): at the fused rows' instants, the first multi-view row, else a single
+    view's row at the grid instant itself (the reference camera; none interpolated between frames),
+    and the view that leads. It is what the smooth step fills from, on the grid alone: the record of
+    the virtual gaps (:func:`shakecam.fill_check.virtual_gap_metrics`). None without fused rows or
+    measured smooth views.
+    """
+    fused = displacement[(displacement["tag_id"] == tid) & (displacement["view"] == FUSED_VIEW)]
+    if len(fused) < 2:
+        return None
+    measured = displacement[(displacement["source"] == "measured") & (displacement["view"] != FUSED_VIEW)]
+    try:
+        multi, single = resolve_views(sp.views, campaign, measured["view"].unique())
+    except CampaignError:
+        return None
+    if not multi and not single:
+        return None
+    t = np.sort(fused["time_s"].to_numpy(float))
+    td = _associate(measured, tid, t, multi, single, _single_view_axes(campaign, multi), "gaps")
+    at_grid = td.y[td.grid_pos]  # (N, V, 3): each view at the grid instants themselves
+    xyz = np.full((t.size, 3), np.nan)
+    for v in range(at_grid.shape[1]):
+        m = np.isnan(xyz) & np.isfinite(at_grid[:, v])
+        xyz[m] = at_grid[:, v][m]
+    return t, xyz, (multi[0] if multi else single[0])
+
+
 def _plane_beyond_span(td: _TagData, axis: int, mean: np.ndarray, std: np.ndarray) -> int:
     """Frames before the first or after the last that measured ``axis`` (one along the plane's
     normal, which only multi-view rows measure) but that single views saw: there the estimate is
@@ -591,7 +620,7 @@ def select_and_fit(t_s: np.ndarray, y_mm: np.ndarray, kinds: list[str], freqs, s
     obs = np.isfinite(y_mm)
     dt = float(np.median(np.diff(t_s)))
     half = _motion_window(freqs, dt)
-    f_lo = _lowest_frequency(freqs)
+    f_lo = lowest_frequency(freqs)
     if f_lo is not None:
         near = HELDOUT_NEAR_GAPS_PERIODS / (f_lo * dt)  # periods of the lowest oscillator frequency
     else:
@@ -744,14 +773,15 @@ def _noise_mm2(fit: smooth.SmoothResult) -> np.ndarray:
 
 def _motion_window(freqs, dt_s: float) -> int:
     """Half-width (steps) for the local motion level: one period of the lowest oscillator frequency, else 15."""
-    f = _lowest_frequency(freqs)
+    f = lowest_frequency(freqs)
     if f is None or not dt_s > 0:
         return 15
     return int(np.clip(round(1.0 / (f * dt_s)), 5, 300))
 
 
-def _lowest_frequency(freqs) -> float | None:
-    """The lowest positive finite frequency (Hz) of ``freqs``, None without one."""
+def lowest_frequency(freqs) -> float | None:
+    """The lowest positive finite frequency (Hz) of ``freqs``, None without one: the record's
+    dominant mode, which sets the base-excitation search and the held-out runs' reach."""
     f = np.asarray(freqs if freqs is not None else [], float).ravel()
     f = f[np.isfinite(f) & (f > 0)]
     return float(f.min()) if f.size else None
@@ -929,9 +959,10 @@ def _fill_short_gaps(t: np.ndarray, y: np.ndarray, min_fraction: float = 0.9) ->
     return out
 
 
-def _splined_mean(tracks: list[tuple[np.ndarray, np.ndarray]], t: np.ndarray) -> np.ndarray | None:
+def splined_mean(tracks: list[tuple[np.ndarray, np.ndarray]], t: np.ndarray) -> np.ndarray | None:
     """Mean over tracks ``(t_k, y_k)`` of their cubic splines at ``t`` (NaN outside a track and
-    more than 1.5 sample periods from its nearest sample), None without a track of 8 samples."""
+    more than 1.5 sample periods from its nearest sample), None without a track of 8 samples: the
+    base tags' motion at another tag's instants (the base-excitation input)."""
     from scipy.interpolate import CubicSpline
 
     out = []
@@ -951,8 +982,8 @@ def _splined_mean(tracks: list[tuple[np.ndarray, np.ndarray]], t: np.ndarray) ->
 
 
 def _base_at(data: dict, base_ids: list[int], axis: int, t: np.ndarray) -> np.ndarray | None:
-    """The base tags' mean fit column on ``axis`` at the instants ``t`` (:func:`_splined_mean`)."""
-    return _splined_mean([(data[b].grid_t, data[b].fit[:, axis]) for b in base_ids], t)
+    """The base tags' mean fit column on ``axis`` at the instants ``t`` (:func:`splined_mean`)."""
+    return splined_mean([(data[b].grid_t, data[b].fit[:, axis]) for b in base_ids], t)
 
 
 def base_excitation_mean(t_s: np.ndarray, y_mm: np.ndarray, base_mm: np.ndarray | None,
@@ -1087,7 +1118,7 @@ def _base_excitation_means(campaign: Campaign, data: dict, series: list[tuple], 
     base_ids = [t for t in tags if campaign.tracked_tags[t].level == 0 and data[t].grid_t.size == n_frames]
     moving = [i for i, (tid, _) in enumerate(series) if campaign.tracked_tags[tid].level != 0]
     if sp.base_input and base_ids and moving:
-        f0 = _lowest_frequency(freqs)
+        f0 = lowest_frequency(freqs)
         if f0 is None:  # no oscillator frequencies yet: the periodogram of the most moving series
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -1274,7 +1305,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
     for tid in tags:
         for a in range(3):
             col = data[tid].fit[:, a]
-            if data[tid].grid_t.size == n_frames and np.sum(np.isfinite(col)) >= _MIN_OBS:
+            if data[tid].grid_t.size == n_frames and np.sum(np.isfinite(col)) >= smooth.MIN_OBSERVED:
                 series.append((tid, a))
                 fit_cols.append(col)
             else:
@@ -1331,7 +1362,7 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         for a in range(3):
             s = (tid, a)
             if s not in by_series:
-                axes_doc[AXES[a]] = {"model": None, "reason": "fewer than 8 observed frames"}
+                axes_doc[AXES[a]] = {"model": None, "reason": f"fewer than {smooth.MIN_OBSERVED} observed frames"}
                 continue
             vals[:, a], sds[:, a], axes_doc[AXES[a]] = _fused_axis(
                 td, a, by_series[s], est_mean[s], est_std[s], accuracy.get(s),
@@ -1363,438 +1394,3 @@ def fuse_and_fill(campaign: Campaign, measured: pd.DataFrame, grid: pd.DataFrame
         "tags": summary_tags,
     }
     return fused, summary
-
-
-# ---------------------------------------------------------------------------------- metrics
-def fill_metrics(displacement: pd.DataFrame, truth: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-                 view: str = FUSED_VIEW) -> dict:
-    """Scores of the fused rows for metrics.json, per tag (and pooled over tags).
-
-    Parameters
-    ----------
-    displacement : DataFrame
-        displacement.parquet (rows of ``view`` with source "smoothed" / "filled" and
-        the std columns).
-    truth : dict tag_id -> (time_s (M,), xyz_mm (M, 3)), optional
-        :func:`shakecam.evaluate.load_truth_motion`; interpolated linearly to the rows' times.
-    view : str
-        The fused view name.
-
-    Returns
-    -------
-    dict
-        ``{"tags": {tag: {"n_frames", "n_filled", "filled_fraction", ...}}, "all": {...}}``.
-        With truth, per tag and for "filled" and "smoothed" samples: ``n``,
-        ``rmse_x_mm``, ``rmse_y_mm``, ``rmse_z_mm``, ``rmse_3d_mm``, ``max_abs_x_mm``,
-        ``coverage_2sigma_x`` (fraction with ``|error_x| <= 2 x_std_mm``) and
-        ``coverage_2sigma`` (all three axes pooled), ``mean_std_x_mm``. Samples
-        outside the truth's time span or with NaN estimates are left out.
-    """
-    d = displacement[displacement["view"] == view]
-    cols = ["x_mm", "y_mm", "z_mm"]
-    std_cols = ["x_std_mm", "y_std_mm", "z_std_mm"]
-    out: dict = {"tags": {}}
-    pooled: dict[str, list] = {"filled": [], "smoothed": []}
-    for tid, g in d.groupby("tag_id", sort=True):
-        filled = (g["source"] == "filled").to_numpy()
-        rec: dict = {"n_frames": int(len(g)), "n_filled": int(filled.sum()),
-                     "filled_fraction": float(filled.mean()) if len(g) else None}
-        if truth is not None and int(tid) in truth:
-            tt, xyz = truth[int(tid)]
-            t = g["time_s"].to_numpy(float)
-            inside = (t >= tt[0]) & (t <= tt[-1])
-            true = np.column_stack([np.interp(t, tt, xyz[:, k]) for k in range(3)])
-            e = g[cols].to_numpy(float) - true
-            sd = g[std_cols].to_numpy(float)
-            ok = inside & np.all(np.isfinite(e), axis=1)
-            for src, m in (("filled", filled), ("smoothed", ~filled)):
-                sel = ok & m
-                rec[src] = _error_stats(e[sel], sd[sel])
-                pooled[src].append((e[sel], sd[sel]))
-        out["tags"][str(int(tid))] = rec
-    n = sum(r["n_frames"] for r in out["tags"].values())
-    nf = sum(r["n_filled"] for r in out["tags"].values())
-    out["all"] = {"n_frames": int(n), "n_filled": int(nf), "filled_fraction": float(nf / n) if n else None}
-    if truth is not None:
-        for src, parts in pooled.items():
-            if parts:
-                out["all"][src] = _error_stats(np.concatenate([p[0] for p in parts]),
-                                               np.concatenate([p[1] for p in parts]))
-    return out
-
-
-def _error_stats(e: np.ndarray, sd: np.ndarray) -> dict:
-    """RMSE per axis and 3-D, max |x|, +-2 std coverage of errors e (M, 3) with stds sd (M, 3), mm."""
-    if e.shape[0] == 0:
-        return {"n": 0}
-    with np.errstate(invalid="ignore"):
-        cover = np.abs(e) <= 2.0 * sd
-    return {"n": int(e.shape[0]),
-            "rmse_x_mm": float(np.sqrt(np.mean(e[:, 0] ** 2))),
-            "rmse_y_mm": float(np.sqrt(np.mean(e[:, 1] ** 2))),
-            "rmse_z_mm": float(np.sqrt(np.mean(e[:, 2] ** 2))),
-            "rmse_3d_mm": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))),
-            "max_abs_x_mm": float(np.max(np.abs(e[:, 0]))),
-            "coverage_2sigma_x": float(np.mean(cover[:, 0])),
-            "coverage_2sigma": float(np.mean(cover)),
-            "mean_std_x_mm": float(np.mean(sd[:, 0]))}
-
-
-# ------------------------------------------------------------------------- virtual gaps
-#: the paper's virtual experiment (section 5.3) masks |d| > 10 / 15 mm in the last 3 s of the
-#: excitation: 12.22 % / 38.89 % of its window. Thresholds by those fractions make the test
-#: comparable across structures of any amplitude (docs/smoothing.md).
-PAPER_MASK_FRACTIONS = {"medium": 0.1222, "severe": 0.3889}
-# the paper's KF and RTS RMSE on its virtual gaps (section 5.3): the reference of the report and the bench
-PAPER_VIRTUAL_GAP_RMSE_MM = {"medium": {"kf": 4.72, "rts": 0.727}, "severe": {"kf": 13.81, "rts": 1.640}}
-
-
-def peak_mask(t_s: np.ndarray, d_mm: np.ndarray, window_s, fraction: float) -> tuple[np.ndarray, float]:
-    """The samples of ``window_s`` with the largest ``|d|``, ``fraction`` of the window's samples.
-
-    Parameters
-    ----------
-    t_s, d_mm : (N,)
-        Times (s) and displacement from rest (mm); NaN samples are never masked.
-    window_s : (t0, t1)
-        The window (s), half-open.
-    fraction : float
-        Share of the window's finite samples to mask.
-
-    Returns
-    -------
-    mask : (N,) bool
-    threshold_mm : float
-        The ``|d|`` above which samples are masked.
-    """
-    d = np.asarray(d_mm, float)
-    inside = (t_s >= window_s[0]) & (t_s < window_s[1]) & np.isfinite(d)
-    if not inside.any():
-        return np.zeros(d.size, bool), float("nan")
-    a = np.abs(d)
-    thr = float(np.quantile(a[inside], 1.0 - fraction))
-    return inside & (a > thr), thr
-
-
-def masked_experiment(t_s: np.ndarray, truth_mm: np.ndarray, mask: np.ndarray,
-                      models: Sequence[str] | Mapping[str, Mapping[str, Any]] = ("paper_cv", "oscillators"),
-                      noise_std_mm: float = 0.0, seed: int = 0) -> pd.DataFrame:
-    """The paper's virtual experiment (section 5.3) on a synthetic truth: mask samples, fill them
-    with given model kinds, score vs truth (the bench's per-model table; the pipeline's own
-    selection and calibration on a measured series is :func:`virtual_gap_check`).
-
-    Observations are ``truth + N(0, noise_std_mm^2)`` outside ``mask`` and NaN inside;
-    each model is fitted on the observations only (the paper's model uses its fixed
-    settings) and its KF (causal) and RTS estimates are compared with the truth on the
-    masked samples. A linear-interpolation row is the baseline.
-
-    Parameters
-    ----------
-    t_s : (N,)
-        Time stamps (s).
-    truth_mm : (N,)
-        True displacement (mm).
-    mask : (N,) bool
-        True = masked (treated as a missed detection).
-    models : sequence of str or mapping name -> kwargs
-        Model kinds for :func:`shakecam.smooth.smooth_track`; a mapping gives
-        keyword arguments per entry (key = label; ``model`` in the kwargs overrides the
-        kind, which otherwise is the label).
-    noise_std_mm : float
-        Measurement noise added to the unmasked samples (mm).
-    seed : int
-        Seed of the measurement noise.
-
-    Returns
-    -------
-    pandas.DataFrame
-        One row per model: ``model`` (label), ``fitted`` (model name), ``n_masked``,
-        ``masked_fraction``, ``kf_rmse_mm``, ``rts_rmse_mm``, ``rts_max_abs_mm``,
-        ``coverage_2sigma`` (fraction of masked truth inside the RTS +-2 std band),
-        ``mean_std_mm`` (mean RTS std on masked samples), ``loglik``.
-    """
-    t = np.asarray(t_s, float)
-    truth = np.asarray(truth_mm, float)
-    mask = np.asarray(mask, bool)
-    if truth.shape != t.shape or mask.shape != t.shape:
-        raise ValueError("t_s, truth_mm and mask must have the same shape (N,)")
-    if not mask.any():
-        raise ValueError("mask: no masked samples")
-    rng = np.random.default_rng(seed)
-    y = truth + noise_std_mm * rng.standard_normal(t.size)
-    y[mask] = np.nan
-    spec = {m: {} for m in models} if not isinstance(models, Mapping) else dict(models)
-    rows = []
-    ok = ~mask
-    interp = np.interp(t, t[ok], y[ok])
-    err = interp[mask] - truth[mask]
-    rows.append(dict(model="linear_interp", fitted="linear_interp", n_masked=int(mask.sum()),
-                     masked_fraction=float(mask.mean()), kf_rmse_mm=np.nan,
-                     rts_rmse_mm=float(np.sqrt(np.mean(err ** 2))), rts_max_abs_mm=float(np.max(np.abs(err))),
-                     coverage_2sigma=np.nan, mean_std_mm=np.nan, loglik=np.nan))
-    for label, kw in spec.items():
-        kw = dict(kw)
-        kind = kw.pop("model", label)
-        r = smooth.smooth_track(t, y, model=kind, **kw)
-        e_kf = r.filtered_mean_mm[mask] - truth[mask]
-        e_rts = r.mean_mm[mask] - truth[mask]
-        cover = np.abs(e_rts) <= 2.0 * r.std_mm[mask]
-        rows.append(dict(model=label, fitted=r.model_name, n_masked=int(mask.sum()),
-                         masked_fraction=float(mask.mean()), kf_rmse_mm=float(np.sqrt(np.mean(e_kf ** 2))),
-                         rts_rmse_mm=float(np.sqrt(np.mean(e_rts ** 2))),
-                         rts_max_abs_mm=float(np.max(np.abs(e_rts))), coverage_2sigma=float(cover.mean()),
-                         mean_std_mm=float(np.mean(r.std_mm[mask])), loglik=r.loglik))
-        log.info("masked experiment %s (%s): KF %.3f mm, RTS %.3f mm RMSE, coverage %.3f", label,
-                 r.model_name, rows[-1]["kf_rmse_mm"], rows[-1]["rts_rmse_mm"], rows[-1]["coverage_2sigma"])
-    return pd.DataFrame(rows)
-
-
-def virtual_gap_check(t_s: np.ndarray, y_mm: np.ndarray, window_s, sp: SmoothParams, truth_mm: np.ndarray | None = None,
-                      freqs=None, fractions: dict | None = None, base_mm: np.ndarray | None = None,
-                      rest_window_s=None) -> dict:
-    """The paper's virtual gap experiment on a measured series: mask its peaks, fill, score.
-
-    The smooth step's own selection and calibration (:func:`select_and_fit`) run on the
-    series with the masked samples removed; the filled mean and calibrated std are scored
-    against ``truth_mm`` where given, else against the masked measurements themselves
-    (then the error includes their noise). Rest (the level the peaks are measured from, 0
-    without samples, and the noise floor) is the series in ``rest_window_s``.
-
-    Parameters
-    ----------
-    t_s, y_mm : (N,)
-        A measured series (s, mm), NaN = not measured.
-    window_s : (t0, t1)
-        Where to mask (the last 3 s of the excitation).
-    sp : SmoothParams
-        The ``smooth`` parameters.
-    truth_mm : (N,), optional
-        True displacement at ``t_s`` (mm).
-    freqs : optional
-        Oscillator frequencies (Hz); default: Lomb-Scargle of the masked series.
-    fractions : dict name -> fraction, optional
-        Default :data:`PAPER_MASK_FRACTIONS`.
-    base_mm : (N,), optional
-        The base's measured displacement on the same axis at ``t_s``: the smooth step's
-        base-excitation mean (:func:`base_excitation_mean`) is fitted on the masked series
-        (with ``sp.base_input``).
-    rest_window_s : (t0, t1), optional
-        The campaign's rest window (reference clock); default: the series' first second.
-
-    Returns
-    -------
-    dict
-        Per mask: ``threshold_mm``, ``n``, ``model``, ``rmse_mm``, ``max_abs_mm``,
-        ``coverage_2sigma``, ``mean_std_mm``, ``gap_std_scale``, ``reference``
-        ("truth" / "measured"); with ``truth_mm`` also ``rmse_vs_measured_mm`` (the fill
-        against the masked measurements) and ``measurement_rmse_mm`` (their error
-        against truth).
-    """
-    t = np.asarray(t_s, float)
-    y = np.asarray(y_mm, float)
-    y_rest = _rest_samples(t, y, rest_window_s)
-    rest = float(np.nanmedian(y_rest)) if np.isfinite(y_rest).any() else 0.0
-    ref = y if truth_mm is None else np.asarray(truth_mm, float)
-    kinds = list(sp.candidates) if sp.model == "auto" else [sp.model]
-    base = base_mm if sp.base_input else None
-    out = {}
-    for name, frac in (fractions or PAPER_MASK_FRACTIONS).items():
-        mask, thr = peak_mask(t, y - rest, window_s, frac)
-        mask &= np.isfinite(ref)
-        if mask.sum() == 0:
-            out[name] = {"n": 0}
-            continue
-        ym = np.where(mask, np.nan, y)
-        f = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym, n_modes=sp.n_modes)
-        mean, (bfit,) = base_excitation_mean(t, ym[None], base, _lowest_frequency(f))
-        f_res = None
-        if bfit is not None and bfit.used:  # the residual's own frequencies
-            f_res = freqs if freqs is not None else smooth.find_modal_frequencies(t, ym - mean[0],
-                                                                                  n_modes=sp.n_modes)
-        (r,), _ = select_and_fit(t, ym[None], kinds, f, sp, r_floor_mm2=[rest_noise_mm2(y_rest)],
-                                 mean_mm=mean if f_res is not None else None, mean_freqs=f_res)
-        e = r.mean_mm[mask] - ref[mask]
-        sd = r.std_mm[mask] * r.gap_std_scale
-        out[name] = {"threshold_mm": thr, "n": int(mask.sum()), "model": r.model_name,
-                     "rmse_mm": float(np.sqrt(np.mean(e ** 2))), "max_abs_mm": float(np.max(np.abs(e))),
-                     "coverage_2sigma": float(np.mean(np.abs(e) <= 2 * sd)), "mean_std_mm": float(np.mean(sd)),
-                     "gap_std_scale": float(r.gap_std_scale),
-                     "base_excitation": None if bfit is None else {**bfit.to_dict(),
-                                                                   "selected": r.mean_model_mm is not None},
-                     "reference": "measured" if truth_mm is None else "truth"}
-        if truth_mm is not None:
-            # the split of the error against truth: the fill against the masked measurements (what
-            # held-out runs can see), and the measurements' own error there (what they cannot)
-            out[name]["rmse_vs_measured_mm"] = float(np.sqrt(np.mean((r.mean_mm[mask] - y[mask]) ** 2)))
-            out[name]["measurement_rmse_mm"] = float(np.sqrt(np.mean((y[mask] - ref[mask]) ** 2)))
-    return out
-
-
-def _rest_samples(t: np.ndarray, y: np.ndarray, rest_window_s=None) -> np.ndarray:
-    """The samples of ``y`` in the rest window; without a window, in the series' first second.
-
-    A window holding few samples of the series stays what it is (:func:`rest_noise_mm2` then
-    gives the floor): its first second is not rest where a view starts late. The `all` rows
-    begin when the last camera starts, after the table had started on a variant campaign;
-    the noise floor was then the motion's (4 mm), and every fill's band collapsed to 0.
-    """
-    if rest_window_s is None:
-        return y[t < t[0] + 1.0]
-    return y[(t >= float(rest_window_s[0])) & (t <= float(rest_window_s[1]))]
-
-
-def _base_on(campaign: Campaign, displacement: pd.DataFrame, view: str, axis: int, t: np.ndarray) -> np.ndarray | None:
-    """The base tags' (level 0) mean measured displacement of ``view`` on ``axis`` at ``t``
-    (:func:`_splined_mean`), None without base tags."""
-    ids = [t_ for t_, tag in campaign.tracked_tags.items() if tag.level == 0]
-    d = displacement[displacement["tag_id"].isin(ids) & (displacement["source"] == "measured")
-                     & (displacement["view"] == view)]
-    tracks = []
-    for _, g in d.groupby("tag_id"):
-        g = g.sort_values("time_s", kind="stable")
-        tracks.append((g["time_s"].to_numpy(float), g[AXES[axis] + "_mm"].to_numpy(float)))
-    return _splined_mean(tracks, t)
-
-
-def pool_virtual_gaps(records: list[dict]) -> dict:
-    """Several tags' :func:`virtual_gap_check` records of one mask pooled over their masked samples.
-
-    The tags of one floor are masked where the floor moves most, so their samples are of one
-    experiment; pooled, the coverage is a share of twice (three times ...) the samples of one
-    tag, which on a few correlated gaps is a coarse estimate (docs/smoothing.md).
-
-    Parameters
-    ----------
-    records : list of dict
-        Per tag, one mask's record (``n``, ``rmse_mm``, ``max_abs_mm``, ``coverage_2sigma``,
-        ``mean_std_mm``); records with ``n == 0`` are skipped.
-
-    Returns
-    -------
-    dict
-        ``n`` (total), ``n_tags``, ``rmse_mm`` (over all samples), ``max_abs_mm``,
-        ``coverage_2sigma`` and ``mean_std_mm`` (sample-weighted means); ``{"n": 0}`` when
-        no record has samples.
-    """
-    recs = [r for r in records if r.get("n")]
-    if not recs:
-        return {"n": 0}
-    n = np.array([r["n"] for r in recs], float)
-    w = n / n.sum()
-    return {"n": int(n.sum()), "n_tags": len(recs),
-            "rmse_mm": float(np.sqrt(np.sum(w * np.array([r["rmse_mm"] for r in recs]) ** 2))),
-            "max_abs_mm": float(max(r["max_abs_mm"] for r in recs)),
-            "coverage_2sigma": float(np.sum(w * np.array([r["coverage_2sigma"] for r in recs]))),
-            "mean_std_mm": float(np.sum(w * np.array([r["mean_std_mm"] for r in recs])))}
-
-
-def _record_on_grid(campaign: Campaign, displacement: pd.DataFrame, tid: int, sp: SmoothParams) -> tuple | None:
-    """One tag's record for the virtual gaps: (t (N,), xyz (N, 3), view) on its reference grid (the
-    fused rows' instants), as :func:`_associate` has the smooth views there: the first multi-view
-    row, else a single view's row at the grid instant itself (the reference camera; none
-    interpolated between frames). None without fused rows or measured smooth views."""
-    fused = displacement[(displacement["tag_id"] == tid) & (displacement["view"] == FUSED_VIEW)]
-    if len(fused) < 2:
-        return None
-    measured = displacement[(displacement["source"] == "measured") & (displacement["view"] != FUSED_VIEW)]
-    try:
-        multi, single = resolve_views(sp.views, campaign, measured["view"].unique())
-    except CampaignError:
-        return None
-    if not multi and not single:
-        return None
-    t = np.sort(fused["time_s"].to_numpy(float))
-    td = _associate(measured, tid, t, multi, single, _single_view_axes(campaign, multi), "gaps")
-    at_grid = td.y[td.grid_pos]  # (N, V, 3): each view at the grid instants themselves
-    xyz = np.full((t.size, 3), np.nan)
-    for v in range(at_grid.shape[1]):
-        m = np.isnan(xyz) & np.isfinite(at_grid[:, v])
-        xyz[m] = at_grid[:, v][m]
-    return t, xyz, (multi[0] if multi else single[0])
-
-
-def _tag_virtual_gaps(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: SmoothParams, truth: dict | None,
-                      tid: int) -> dict:
-    """:func:`virtual_gap_check` on one tag's record ({} when it has none).
-
-    The record (:func:`_record_on_grid`): the tag's multi-view rows on its reference grid,
-    and where there is none, a single view sampled at the grid instant itself, as the smooth
-    step has them; the base tags' the same way. (On the multi-view rows alone, a stretch that
-    only single views measured was a real gap beside the masked peaks: on a campaign whose two
-    cameras both saw the roof only at its turning points for 0.5 s, the peaks beside it were
-    filled across 0.5 s, 5 mm off. Single views interpolated onto the grid, as the fit columns
-    have them, are not used: between two frames at 30 fps they are a share of the amplitude
-    off at a peak.)
-    Without fused rows, the multi-view rows alone (view "all", else the non-fused view with
-    most rows).
-    """
-    d = displacement[(displacement["tag_id"] == tid) & (displacement["source"] == "measured")]
-    d = d[d["view"] != FUSED_VIEW]
-    if d.empty:
-        return {}
-    cols = ["x_mm", "y_mm", "z_mm"]
-    rec = _record_on_grid(campaign, displacement, tid, sp)
-    if rec is None:
-        view = "all" if (d["view"] == "all").any() else str(d["view"].value_counts().idxmax())
-        dv = d[d["view"] == view].sort_values("time_s", kind="stable")
-        t, xyz = dv["time_s"].to_numpy(float), dv[cols].to_numpy(float)
-    else:
-        t, xyz, view = rec
-    a = int(np.nanargmax([np.nanstd(xyz[:, i]) if np.sum(np.isfinite(xyz[:, i])) > 1 else -1.0 for i in range(3)]))
-    y = xyz[:, a]
-    if np.sum(np.isfinite(y)) < _MIN_OBS:
-        return {}
-    if rec is None:
-        base = _base_on(campaign, displacement, view, a, t)
-    else:
-        base_recs = [_record_on_grid(campaign, displacement, b, sp)
-                     for b, tag in campaign.tracked_tags.items() if tag.level == 0]
-        base = _splined_mean([(r[0], r[1][:, a]) for r in base_recs if r is not None], t)
-    true = None
-    if truth is not None and int(tid) in truth:
-        tt, txyz = truth[int(tid)]
-        true = np.where((t >= tt[0]) & (t <= tt[-1]), np.interp(t, tt, txyz[:, a]), np.nan)
-    res = virtual_gap_check(t, y, window_s, sp, truth_mm=true, base_mm=base, rest_window_s=campaign.rest_window_s)
-    log.info("smooth: virtual gaps on tag %d %s (%s): %s", tid, AXES[a], view,
-             {k_: (v.get("rmse_mm"), v.get("coverage_2sigma")) for k_, v in res.items()})
-    return {"tag_id": int(tid), "view": view, "axis": AXES[a], **res}
-
-
-def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s, sp: SmoothParams,
-                        truth: dict | None = None, tag_id: int | None = None) -> dict:
-    """:func:`virtual_gap_check` on the uppermost tracked level's measured motion (metrics.json).
-
-    Each tag of the uppermost level (or ``tag_id`` alone) is checked on the record the smooth
-    step fills from (:func:`_tag_virtual_gaps`), on the axis that moves most.
-    With ``truth`` (:func:`shakecam.evaluate.load_truth_motion`) the fill is scored against it.
-
-    Returns
-    -------
-    dict
-        ``{"tag_id", "view", "axis", "window_s", "medium": {...}, "severe": {...}}`` of the
-        first tag with a usable series; with the whole level also ``"tags"`` (every tag's
-        record by id) and ``"level"`` (per mask, :func:`pool_virtual_gaps` of the tags).
-        ``{}`` when there is no usable series.
-    """
-    if not campaign.tracked_tags or len(window_s) != 2:
-        return {}
-    top = max(tag.level for tag in campaign.tracked_tags.values())
-    ids = (sorted(t for t, tag in campaign.tracked_tags.items() if tag.level == top) if tag_id is None
-           else [int(tag_id)])
-    per_tag = {}
-    for tid in ids:
-        rec = _tag_virtual_gaps(campaign, displacement, window_s, sp, truth, tid)
-        if rec:
-            per_tag[tid] = rec
-    if not per_tag:
-        return {}
-    first = per_tag[min(per_tag)]
-    out = {"tag_id": first["tag_id"], "view": first["view"], "axis": first["axis"],
-           "window_s": [float(w) for w in window_s],
-           **{k: v for k, v in first.items() if k not in ("tag_id", "view", "axis")}}
-    if tag_id is None:
-        masks = [k for k in first if isinstance(first[k], dict)]
-        out["tags"] = {str(t): r for t, r in per_tag.items()}
-        out["level"] = {"level": int(top), **{k: pool_virtual_gaps([r.get(k) or {} for r in per_tag.values()])
-                                              for k in masks}}
-    return out

@@ -499,7 +499,7 @@ def _section_errors(ctx: _Context) -> str:
 
 
 def _section_gap_filling(ctx: _Context) -> str:
-    from .fill import PAPER_VIRTUAL_GAP_RMSE_MM
+    from .fill_check import PAPER_VIRTUAL_GAP_RMSE_MM
 
     m = ctx.json("metrics.json")
     gf = (m or {}).get("gap_filling")

@@ -75,6 +75,9 @@ __all__ = [
 ]
 
 MODEL_KINDS = ("paper_cv", "wna", "wnj", "oscillators")
+#: smooth_tracks fits a series only with at least this many observed samples (fewer leave ML and
+#: the data-scaled priors nothing to stand on); callers check it to leave such series out
+MIN_OBSERVED = 8
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 # Parameters that are arrays per mode / per view; everything else is a scalar.
@@ -1439,8 +1442,8 @@ def smooth_tracks(t_s: np.ndarray, y_mm: np.ndarray, model: str,
     ceiling = None if r_ceiling_mm2 is None else np.broadcast_to(
         np.asarray(r_ceiling_mm2, float).reshape(B, -1), (B, V))
     observed = ~np.all(np.isnan(y), axis=2)  # (B, N)
-    if np.any(observed.sum(axis=1) < 8):
-        raise ValueError("y_mm: every series needs at least 8 observed samples")
+    if np.any(observed.sum(axis=1) < MIN_OBSERVED):
+        raise ValueError(f"y_mm: every series needs at least {MIN_OBSERVED} observed samples")
     if model not in MODEL_KINDS:
         raise ValueError(f"model {model!r}: expected one of {MODEL_KINDS}")
     freqs = None

@@ -182,7 +182,7 @@ def make_results(tmp: Path, seed: int = 2, fused: bool = True, gap_fraction: flo
              "truth": {"sync_error": sync_errors(sync, truth_sync),
                        "displacement_error": displacement_errors(disp, truth, n)}}
         if fused:
-            from shakecam.fill import fill_metrics
+            from shakecam.fill_check import fill_metrics
 
             m["gap_filling"] = fill_metrics(disp, truth)
             # the virtual gap experiment's record as metrics.json holds it (its own run takes ~40 s)

@@ -358,20 +358,31 @@ def test_process_noise_profile_recovers_a_change_of_forcing_level():
 # --------------------------------------------------------------------------- selection and experiment
 
 
-def test_masked_experiment_on_chirp_resonance():
-    t, d = _chirp_oscillator()
-    window = (t > 10.0) & (t < 13.0)  # the 3 s before the response peaks
-    thr = np.quantile(np.abs(d[window]), 1 - 0.3889)  # the paper's severe masked fraction
-    mask = window & (np.abs(d) > thr)
-    from shakecam.fill import masked_experiment
+def test_virtual_gaps_on_chirp_resonance():
+    """The paper's virtual experiment (the smooth step's fill, fill_check.fill_virtual_gaps) on a
+    resonant chirp response with the paper's severe fraction masked: the oscillator fills the peaks
+    10x better than the paper's constant-velocity model and than linear interpolation, and its
+    causal filter (KF) is the better too."""
+    from shakecam.fill import MIN_R_MM2
+    from shakecam.fill_check import PAPER_MASK_FRACTIONS, fill_virtual_gaps, peak_mask
+    from shakecam.params import SmoothParams
 
-    table = masked_experiment(t, d, mask, models={"paper_cv": {}, "oscillators": {}}, noise_std_mm=0.05)
-    rows = table.set_index("model")
-    assert list(table.columns[:4]) == ["model", "fitted", "n_masked", "masked_fraction"]
-    assert rows.loc["oscillators", "rts_rmse_mm"] < 0.1 * rows.loc["paper_cv", "rts_rmse_mm"]
-    assert rows.loc["oscillators", "rts_rmse_mm"] < 0.1 * rows.loc["linear_interp", "rts_rmse_mm"]
-    assert rows.loc["oscillators", "rts_rmse_mm"] < 0.5
-    assert rows.loc["oscillators", "kf_rmse_mm"] < rows.loc["paper_cv", "kf_rmse_mm"]
+    t, d = _chirp_oscillator()
+    mask, _ = peak_mask(t, d, (10.0, 13.0), PAPER_MASK_FRACTIONS["severe"])  # the 3 s before the response peaks
+    y = d + 0.05 * np.random.default_rng(0).standard_normal(t.size)
+
+    def rmse(est):
+        return float(np.sqrt(np.mean((est[mask] - d[mask]) ** 2)))
+
+    fits = {kind: fill_virtual_gaps(t, y, mask, SmoothParams(model=kind), MIN_R_MM2)[0]
+            for kind in ("paper_cv", "oscillators")}
+    osc, cv = fits["oscillators"], fits["paper_cv"]
+    assert osc.model_name.startswith("oscillators[") and cv.model_name == "paper_cv"
+    linear = np.interp(t, t[~mask], y[~mask])
+    assert rmse(osc.mean_mm) < 0.1 * rmse(cv.mean_mm)
+    assert rmse(osc.mean_mm) < 0.1 * rmse(linear)
+    assert rmse(osc.mean_mm) < 0.5
+    assert rmse(osc.filtered_mean_mm) < rmse(cv.filtered_mean_mm)
 
 
 def test_input_validation():

@@ -83,7 +83,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
             return lvdt_comparison(tb, xb, t_lvdt, x_lvdt, campaign.rest_window_s)
 
         metrics["lvdt"] = side_check("lvdt", lvdt_check)
-    from ..fill import fill_metrics, virtual_gap_metrics
+    from ..fill_check import fill_metrics, virtual_gap_metrics
     from ..metrics import restoration_metrics
 
     truth = None
