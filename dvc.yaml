@@ -32,6 +32,7 @@ stages:
       - ${campaign}/campaign.yaml
       - ${campaign}/videos
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/detect.py
@@ -87,6 +88,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/calibrate.py
       - shakecam/campaign.py
       - shakecam/clocks.py
@@ -186,6 +188,7 @@ stages:
       - ${campaign}/campaign.yaml
       - ${results}/displacement.parquet
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/campaign.py
       - shakecam/errors.py
       - shakecam/geometry.py
@@ -213,6 +216,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
@@ -290,6 +294,7 @@ stages:
         - data/campaigns/${item}/campaign.yaml
         - data/campaigns/${item}/videos
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/detect.py
@@ -349,6 +354,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/calibrate.py
         - shakecam/campaign.py
         - shakecam/clocks.py
@@ -452,6 +458,7 @@ stages:
         - data/campaigns/${item}/campaign.yaml
         - data/results/${item}/displacement.parquet
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/campaign.py
         - shakecam/errors.py
         - shakecam/geometry.py
@@ -481,6 +488,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
@@ -554,6 +562,7 @@ stages:
     deps:
       - data/datasets/${deblur.dataset}
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/calibrate.py
       - shakecam/deblur/__init__.py
       - shakecam/deblur/dataset.py
