@@ -70,3 +70,12 @@ def test_pool_virtual_gaps_weights_each_tag_by_its_samples():
     assert p["coverage_2sigma"] == pytest.approx(np.mean(np.abs(e) <= 2 * sd), rel=1e-12)
     assert p["mean_std_mm"] == pytest.approx(np.mean(sd), rel=1e-12)
     assert pool_virtual_gaps([{"n": 0}]) == {"n": 0}
+
+
+def test_the_fusion_does_not_import_its_checks():
+    """The smooth step's code (fill.py and all it imports, lazily too) holds no fill_check: a change
+    to the checks leaves the smooth step, and its DVC stage, as they are."""
+    from shakecam.steps import PACKAGE, STEPS
+
+    assert PACKAGE / "fill_check.py" not in STEPS["smooth"].code_files()
+    assert PACKAGE / "fill_check.py" in STEPS["metrics"].code_files()
