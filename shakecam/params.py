@@ -73,7 +73,7 @@ class MetricsParams:
     #: mild / medium / severe seconds before resonance), or a list of [name, start_s, end_s]
     windows: str | list = "auto"
     #: the paper's virtual gap experiment on the uppermost level's measured motion in those
-    #: windows, every tag of that level and pooled (shakecam.fill.virtual_gap_metrics; ~40 s a tag)
+    #: windows, every tag of that level and pooled (shakecam.fill_check.virtual_gap_metrics; ~40 s a tag)
     virtual_gaps: bool = True
 
     def __post_init__(self):
