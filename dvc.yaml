@@ -224,6 +224,7 @@ stages:
       - shakecam/errors.py
       - shakecam/evaluate.py
       - shakecam/fill.py
+      - shakecam/fill_check.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
@@ -495,6 +496,7 @@ stages:
         - shakecam/errors.py
         - shakecam/evaluate.py
         - shakecam/fill.py
+        - shakecam/fill_check.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
