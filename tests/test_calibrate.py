@@ -22,7 +22,8 @@ from shakecam.calibrate import MIN_VIEWS, BoardSpec, calibrate_video, sharpness
 from shakecam.campaign import check_intrinsics_fit_video, load_campaign
 from shakecam.errors import CampaignError
 from shakecam.geometry import CameraModel, project_points, solve_pose, undistort_points
-from shakecam.simulate.calibration import BOARDS, board_pose, calibration_clips, simulate_calibration
+from shakecam.simulate.calibration import (BOARDS, CalibrationClip, Lens, board_pose, calibration_clips, render_clip,
+                                          simulate_calibration)
 
 #: The clips rendered here (the bench adds fisheye + checkerboard): ChArUco and
 #: checkerboard, pinhole with mild (phone) and strong (action camera) distortion, fisheye.
@@ -219,3 +220,43 @@ def test_board_spec_checks_its_arguments():
     with pytest.raises(ValueError, match="markers"):
         BoardSpec("charuco", 20, 15, 30.0, 22.0, "DICT_5X5_50")
     assert BoardSpec("checkerboard", 9, 6, 25.0).squares == (10, 7)
+
+
+def test_lens_from_given_intrinsics_gives_them_back():
+    K = np.array([[1300.0, 0.0, 963.5], [0.0, 1297.4, 547.5], [0.0, 0.0, 1.0]])
+    lens = Lens.from_intrinsics("cam3", K, [-0.06, 0.035, 0.0004, -0.0003, 0.0], 1920, 1080)
+    np.testing.assert_allclose(lens.K(1920, 1080), K, rtol=0, atol=1e-9)
+    assert lens.model == "pinhole" and lens.dist == (-0.06, 0.035, 0.0004, -0.0003, 0.0)
+    fish = Lens.from_intrinsics("f", K, [0.04, -0.01, 0.006, -0.001], 1920, 1080, model="fisheye")
+    np.testing.assert_allclose(fish.K(1920, 1080), K, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="5 distortion"):
+        Lens.from_intrinsics("cam3", K, [0.1, 0.0, 0.0, 0.0], 1920, 1080)
+    with pytest.raises(ValueError, match="skew"):
+        Lens.from_intrinsics("cam3", K + [[0, 1.0, 0], [0, 0, 0], [0, 0, 0]], [0.0] * 5, 1920, 1080)
+
+
+def test_render_clip_films_a_given_camera(tmp_path):
+    """A clip through a given camera's lens (bench/bench_selfcal.py's use): the video has the camera's
+    size and the board where that lens puts it in a still frame."""
+    from fractions import Fraction
+
+    from shakecam.calibrate import detect_board
+    from shakecam.video import iter_gray_frames, probe_video
+
+    W, H = 320, 240
+    K = np.array([[230.0, 0.0, 161.0], [0.0, 230.5, 118.0], [0.0, 0.0, 1.0]])
+    lens = Lens.from_intrinsics("camX", K, [-0.05, 0.02, 0.0, 0.0, 0.0], W, H)
+    clip = CalibrationClip("camX-checkerboard", lens, BOARDS["checkerboard"], W, H, Fraction(5), 1.2)
+    video = render_clip(clip, tmp_path / "camX.mp4", seed=0)
+    info = probe_video(video)
+    assert (info.width, info.height, info.n_frames) == (W, H, clip.n_frames)
+    path = board_pose(clip, seed=0)
+    errs = []
+    for k, gray in iter_gray_frames(video):
+        hit = detect_board(gray, clip.board)
+        if hit is None:
+            continue
+        R, t = path(k / float(clip.fps) + 0.5 * clip.exposure_s)
+        uv = project_points(hit[0], CameraModel(K, lens.dist, R, t))
+        errs.append(float(np.median(np.linalg.norm(uv - hit[1], axis=1))))
+    assert len(errs) >= 2 and min(errs) < 0.3, errs

@@ -48,7 +48,8 @@ from .writer import CameraVideoWriter
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Lens", "CalibrationClip", "LENSES", "BOARDS", "calibration_clips", "simulate_calibration", "board_pose"]
+__all__ = ["Lens", "CalibrationClip", "LENSES", "BOARDS", "calibration_clips", "simulate_calibration", "board_pose",
+           "render_clip"]
 
 #: Name of the scenario in `shakecam simulate --scenario`.
 SCENARIO_NAME = "calibration"
@@ -86,6 +87,26 @@ class Lens:
     dist: tuple
     principal_offset_px: tuple = (0.0, 0.0)
     aspect: float = 1.0
+
+    @classmethod
+    def from_intrinsics(cls, name: str, K, dist, width: int, height: int, model: str = "pinhole") -> "Lens":
+        """The lens of a camera whose intrinsics are given (a campaign camera's ``K`` and ``dist``
+        at ``width`` x ``height`` px): ``lens.K(width, height)`` gives ``K`` back.
+
+        For filming a calibration clip through a particular camera's optics (bench/bench_selfcal.py);
+        skew is not modelled (K[0, 1] must be 0).
+        """
+        K = np.asarray(K, np.float64)
+        if K.shape != (3, 3) or K[0, 1] != 0.0:
+            raise ValueError(f"{name}: expected a (3, 3) intrinsic matrix without skew, got {K.tolist()}")
+        n_coef = 4 if model == "fisheye" else 5
+        dist = tuple(float(d) for d in np.asarray(dist, np.float64).ravel())
+        if len(dist) != n_coef:
+            raise ValueError(f"{name}: a {model} lens has {n_coef} distortion coefficients, got {len(dist)}")
+        s = width / 1280.0  # principal_offset_px is stated at 1280 px width
+        return cls(name, model, float(K[0, 0]) / width, dist,
+                   ((float(K[0, 2]) - (width - 1) / 2) / s, (float(K[1, 2]) - (height - 1) / 2) / s),
+                   float(K[1, 1]) / float(K[0, 0]))
 
     def K(self, width: int, height: int) -> np.ndarray:
         """(3, 3) true intrinsic matrix for a ``width`` x ``height`` image."""
@@ -458,6 +479,18 @@ def _render_clip(clip: CalibrationClip, path, out_path: Path, seed: int, progres
                 w.write(luma)
         os.chmod(tmp, 0o644)
     log.info("%s: %d frames in %.1f s", clip.name, clip.n_frames, time.perf_counter() - t_start)
+
+
+def render_clip(clip: CalibrationClip, out_path, seed: int = 0, progress: bool = False) -> Path:
+    """Render one clip of any lens and board (e.g. a campaign camera's: :meth:`Lens.from_intrinsics`)
+    to ``out_path`` (MP4); the hand's path is :func:`board_pose` (clip, seed), as in the scenario."""
+    n_threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # identical bytes on reruns
+    try:
+        _render_clip(clip, board_pose(clip, seed), Path(out_path), seed, progress)
+    finally:
+        cv2.setNumThreads(n_threads)
+    return Path(out_path)
 
 
 def simulate_calibration(out_dir, seed: int = 0, preset: str = "test", clips: list[str] | None = None,
