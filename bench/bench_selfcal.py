@@ -27,15 +27,17 @@ from ``--results``/stages/detect (detection reads no intrinsics):
 - ``selfcal``: the calibrated ones, written by ``shakecam.calibrate.write_into_campaign``
   (what ``shakecam calibrate --campaign C --camera NAME`` does).
 
-Steps run: sync, restore, measure, smooth, metrics (shakecam.steps.STEPS; no sysid, no report:
-neither changes the displacement). By default the restore ablation (restore.ablation) and
+Steps run: sync, restore, measure, smooth, sysid, metrics (shakecam.steps.STEPS; no report: it
+changes nothing measured). By default the restore ablation (restore.ablation) and
 the virtual gaps (metrics.virtual_gaps) are off: they add minutes and change neither the
 restored detections nor the displacement; ``--full`` keeps params.yaml as it is.
 
 Printed: per camera the calibration's errors, RMS, coverage, views and wall time; per run the
 base (level 0) and roof (top level) displacement RMSE against truth (metrics.json
 truth.displacement_error: multi-view rows "all", x and 3-D, the level's tags pooled; and the
-fused, smoothed rows), pose reprojection RMS, and the ratios to the ``true`` run. PASS when
+fused, smoothed rows), pose reprojection RMS, and the ratios to the ``true`` run; beside them
+the same figures from ``--results``/metrics.json (the run the detections came from: the
+``campaign`` rerun should repeat them). PASS when
 every selfcal/true ratio is <= 1.10. Without truth/ (a lab campaign with ``--clip``) the
 comparison is against the campaign's own intrinsics and the LVDT (metrics.json lvdt.rmse_mm).
 ``--work``/summary.json holds the figures.
@@ -64,9 +66,9 @@ from shakecam.io import read_json, write_json  # noqa: E402
 from shakecam.params import load_params  # noqa: E402
 from shakecam.steps import STEPS  # noqa: E402
 
-#: the steps after detection that produce the displacement and its errors (sysid and the report
-#: read the displacement, they do not change it)
-RUN_STEPS = ("sync", "restore", "measure", "smooth", "metrics")
+#: the steps after detection that produce the displacement and its errors (the report only shows
+#: them; sysid is there for metrics.json's modes, 2 s)
+RUN_STEPS = ("sync", "restore", "measure", "smooth", "sysid", "metrics")
 #: the Done-when: the self-calibrated run's displacement RMSE at most 10 % above the reference run's
 MAX_RATIO = 1.10
 
@@ -195,6 +197,9 @@ def displacement_figures(metrics: dict, campaign) -> dict:
     lvdt = metrics.get("lvdt") or {}
     if "rmse_mm" in lvdt:
         out["base_vs_lvdt_rmse_mm"] = lvdt["rmse_mm"]
+    modal = ((metrics.get("truth") or {}).get("modal") or {}).get("ssi") or {}
+    if modal.get("frequency_error_pct"):
+        out["ssi_frequency_error_pct"] = modal["frequency_error_pct"]
     errs = (metrics.get("truth") or {}).get("displacement_error")
     if not errs or not levels:
         return out
@@ -323,7 +328,10 @@ def main() -> int:
     figs = [k for k in summary["runs"][runs[0]] if k.endswith("_mm")]
     ref = summary["runs"].get(reference_run, {})
     print(f"\ndisplacement RMSE, mm (ratio to the `{reference_run}` run)")
-    print(f"{'':24s}" + "".join(f"{r:>20s}" for r in runs))
+    recorded_file = results_src / "metrics.json"
+    recorded = displacement_figures(read_json(recorded_file), campaign) if recorded_file.is_file() else {}
+    summary["recorded"] = recorded
+    print(f"{'':24s}" + "".join(f"{r:>20s}" for r in runs) + f"{'recorded':>12s}")
     ok = True
     for k in figs:
         cells = []
@@ -333,10 +341,12 @@ def main() -> int:
             cells.append(f"{v:9.4f} ({ratio:5.3f})" if r != reference_run else f"{v:9.4f}        ")
             if r == "selfcal" and not ratio <= MAX_RATIO:
                 ok = False
-        print(f"{k:24s}" + "".join(f"{c:>20s}" for c in cells))
+        print(f"{k:24s}" + "".join(f"{c:>20s}" for c in cells) + f"{recorded.get(k, float('nan')):12.4f}")
     for r in runs:
         p = summary["runs"][r]["pose_rms_px"]
+        f = summary["runs"][r].get("ssi_frequency_error_pct")
         print(f"pose rms px {r:12s}" + " ".join(f"{c} {v:.3f}" for c, v in p.items())
+              + (f"   SSI frequency errors {' / '.join(f'{e:+.3f}' for e in f)} %" if f else "")
               + f"   wall {summary['runs'][r]['total_s']:.0f} s")
     verdict = None
     if "selfcal" in runs and reference_run != "selfcal":
