@@ -27,6 +27,7 @@ from . import smooth
 from .campaign import Campaign
 from .fill import (AXES, FUSED_VIEW, base_excitation_mean, lowest_frequency, record_on_grid, rest_noise_mm2,
                    select_and_fit, splined_mean)
+from .parallel import map_processes
 from .params import SmoothParams
 
 log = logging.getLogger(__name__)
@@ -396,11 +397,13 @@ def virtual_gap_metrics(campaign: Campaign, displacement: pd.DataFrame, window_s
     top = max(tag.level for tag in campaign.tracked_tags.values())
     ids = (sorted(t for t, tag in campaign.tracked_tags.items() if tag.level == top) if tag_id is None
            else [int(tag_id)])
-    per_tag = {}
-    for tid in ids:
-        rec = _tag_virtual_gaps(campaign, displacement, window_s, sp, truth, tid)
-        if rec:
-            per_tag[tid] = rec
+    # one fill per tag and mask, each a whole model selection (~15 s on the demo): the tags in parallel
+    # (each process gets the rows it reads: the tag's and the base tags')
+    base_ids = [b for b, tag in campaign.tracked_tags.items() if tag.level == 0]
+    recs = map_processes(_tag_virtual_gaps, [
+        (campaign, displacement[displacement["tag_id"].isin([tid, *base_ids])], window_s, sp, truth, tid)
+        for tid in ids])
+    per_tag = {tid: rec for tid, rec in zip(ids, recs) if rec}
     if not per_tag:
         return {}
     first = per_tag[min(per_tag)]

@@ -22,8 +22,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import cv2
@@ -33,6 +31,7 @@ import yaml
 from tqdm import tqdm
 
 from ..io import atomic_path, write_json, write_parquet
+from ..parallel import available_cores, map_processes
 from . import audio, structure
 from .render import CameraRenderer
 from .scenarios import SCENARIOS, CameraParams, Scenario, get_scenario
@@ -221,16 +220,11 @@ def simulate_campaign(
 
     # ---- videos (process pool over cameras, longest first)
     order = sorted(range(len(cams)), key=lambda i: -cams[i].n_frames)
-    n_workers = workers or min(2, len(cams), os.cpu_count() or 1)
     jobs = [
         (sc.name, seed, i, recordings[cams[i].name], str(out / "videos" / f"{cams[i].name}.mp4"), progress, pos, max_frames)
         for pos, i in enumerate(order)
     ]
-    if n_workers <= 1:
-        infos = [_render_camera_video(*j) for j in jobs]
-    else:
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=get_context("spawn")) as pool:
-            infos = list(pool.map(_render_camera_video, *zip(*jobs)))
+    infos = map_processes(_render_camera_video, jobs, max_workers=workers or min(2, available_cores()))
     info_by_cam = {inf["name"]: inf for inf in infos}
 
     # ---- truth and reference files
