@@ -17,6 +17,7 @@ stages:
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
+      - shakecam/parallel.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py
@@ -102,6 +103,7 @@ stages:
       - shakecam/io.py
       - shakecam/layout.py
       - shakecam/params.py
+      - shakecam/parallel.py
       - shakecam/restore.py
       - shakecam/simulate
       - shakecam/steps/__init__.py
@@ -232,6 +234,7 @@ stages:
       - shakecam/metrics.py
       - shakecam/modal.py
       - shakecam/params.py
+      - shakecam/parallel.py
       - shakecam/report.py
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
@@ -270,6 +273,7 @@ stages:
         - shakecam/errors.py
         - shakecam/geometry.py
         - shakecam/io.py
+        - shakecam/parallel.py
         - shakecam/simulate
         - shakecam/subpixel.py
         - shakecam/transfer.py
@@ -368,6 +372,7 @@ stages:
         - shakecam/io.py
         - shakecam/layout.py
         - shakecam/params.py
+        - shakecam/parallel.py
         - shakecam/restore.py
         - shakecam/simulate
         - shakecam/steps/__init__.py
@@ -504,6 +509,7 @@ stages:
         - shakecam/metrics.py
         - shakecam/modal.py
         - shakecam/params.py
+        - shakecam/parallel.py
         - shakecam/report.py
         - shakecam/smooth.py
         - shakecam/steps/__init__.py
@@ -540,6 +546,7 @@ stages:
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
+      - shakecam/parallel.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py
@@ -573,6 +580,7 @@ stages:
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/params.py
+      - shakecam/parallel.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py
