@@ -12,6 +12,7 @@ sync:
   refine_with_motion: true
   max_motion_shift_s: 0.02
   max_drift_std_ppm: 5.0
+  min_audio_confidence: 0.5  # auto: weaker audio -> the table motion alone
 measure:
   max_interp_gap_frames: 1
   min_views: 2

@@ -51,6 +51,9 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9._-]+$")
 #: Lens models a camera may declare (intrinsics.distortion_model) -> number of coefficients
 #: (same table as shakecam.geometry.DISTORTION_MODELS, kept here so loading needs no cv2).
 DISTORTION_MODELS = {"pinhole": 5, "fisheye": 4}
+#: sync.method: audio (cross-correlation, refined by the table motion), motion (the table motion
+#: alone, no audio needed), auto (audio where it is good, motion elsewhere), none (offset 0)
+SYNC_METHODS = ("audio", "motion", "auto", "none")
 #: A principal point farther than this share of the frame size from the image centre is
 #: worth a warning: real lenses sit within a few percent; more suggests intrinsics
 #: calibrated at another resolution or crop (the error proper needs image_size).
@@ -91,7 +94,7 @@ class Campaign:
     tag_size_mm: float
     cameras: dict[str, CameraConfig]
     sync_reference: str
-    sync_method: str  # "audio" | "none"
+    sync_method: str  # one of SYNC_METHODS
     rest_window_s: tuple[float, float]
     reference_tags: dict[int, np.ndarray]  # id -> (3,) world centre at rest, mm
     tracked_tags: dict[int, TrackedTag]
@@ -363,8 +366,8 @@ def load_campaign(path: str | Path) -> Campaign:
     if ref not in cameras:
         raise CampaignError(file, "sync.reference", f"{ref!r} is not one of the cameras {list(cameras)}")
     method = sync.get("method", "audio")
-    if method not in ("audio", "none"):
-        raise CampaignError(file, "sync.method", f"must be 'audio' or 'none', got {method!r}")
+    if method not in SYNC_METHODS:
+        raise CampaignError(file, "sync.method", f"must be one of {', '.join(SYNC_METHODS)}, got {method!r}")
 
     rw = _vec(_require(doc, "rest_window_s", file), 2, file, "rest_window_s")
     if not rw[1] > rw[0]:

@@ -86,16 +86,24 @@ class SyncParams:
     max_offset_s: float = 60.0
     #: audio windows for the drift, s (shorter on short records, >= 1 s)
     audio_window_s: float = 4.0
-    #: sub-frame refinement from the table motion every camera sees (removes acoustic path delays)
+    #: sync.method audio: sub-frame refinement from the table motion every camera sees (removes
+    #: acoustic path delays); motion and auto always refine (the motion's coarse offset is ms-level)
     refine_with_motion: bool = True
     #: how far the motion refinement may move the audio offset, s
     max_motion_shift_s: float = 0.02
     #: above this uncertainty the drift is taken from audio and only the offset is refined, ppm
+    #: (audio drift without a std); with sync.method motion, a warning that the record does not
+    #: pin the drift down
     max_drift_std_ppm: float = 5.0
+    #: sync.method auto: a camera whose audio cross-correlation has a lower confidence than this
+    #: is synchronised by the table motion alone (confidence: shakecam.sync.AudioSync)
+    min_audio_confidence: float = 0.5
 
     def __post_init__(self):
         _check_types(self)
         _positive(self, "sync", "max_offset_s", "audio_window_s", "max_motion_shift_s", "max_drift_std_ppm")
+        if not 0.0 <= self.min_audio_confidence <= 1.0:
+            raise CampaignError("params", "sync.min_audio_confidence", f"must be in [0, 1], got {self.min_audio_confidence}")
 
 
 @dataclass(frozen=True)

@@ -39,6 +39,13 @@ __all__ = [
     "MotionSync",
     "estimate_audio_sync",
     "refine_sync_with_motion",
+    "MotionOffset",
+    "image_motion",
+    "estimate_motion_offset",
+    "motion_timing_floor_s",
+    "acoustic_path_bound_s",
+    "DriftChoice",
+    "choose_drift",
 ]
 
 #: Default whitening band of the audio correlation, Hz (clipped to 0.45 x rate).
@@ -159,6 +166,15 @@ class MotionSync:
         RMS over the used samples of the std of their mapped reference time
         (offset and drift errors combined): the timing precision where the data
         are, s. Smaller than shift_std_s, which extrapolates to tau = 0.
+    offset_drift_cov : float
+        Covariance of offset_s and drift_ppm, s ppm (0 with fit_drift=False).
+    white_shift_std_s : float
+        The std of offset_s the residuals would give were they independent, s: the
+        least-squares textbook figure; shift_std_s allows for their correlation.
+    tau_mean_s : float
+        Mean camera time of the samples used, s: where the offset is best known.
+    timing_floor_s : float
+        The systematic timing std included in shift_std_s and timing_std_s, s.
     """
 
     offset_s: float
@@ -172,6 +188,10 @@ class MotionSync:
     shift_s: float = float("nan")
     n_outliers: int = 0
     timing_std_s: float = float("nan")
+    offset_drift_cov: float = float("nan")
+    white_shift_std_s: float = float("nan")
+    tau_mean_s: float = float("nan")
+    timing_floor_s: float = 0.0
 
     def details_json_dict(self) -> dict[str, Any]:
         """JSON-ready details for sync.json's "details" (non-finite -> None)."""
@@ -591,6 +611,31 @@ def _reference_interpolator(
     return spline, spline.derivative(), t[gaps], t[gaps + 1], dt
 
 
+#: Lags (in samples) over which the motion fit's residuals are taken to be correlated:
+#: neighbouring camera samples share the reference's interpolated noise and the detector's
+#: slowly varying errors (lag-1 correlation 0.2-0.5 and 0.1-0.2 out to 7 lags on the demo
+#: and the smoke campaigns); the Newey-West rule's 4 (m / 100)^(2/9) gives 7 lags for the
+#: demo's ~1300 samples and 4 for the smoke's ~120.
+def _hac_lags(m: int) -> int:
+    return max(1, int(np.floor(4.0 * (m / 100.0) ** (2.0 / 9.0))))
+
+
+def _hac_covariance(J: np.ndarray, r: np.ndarray, tau: np.ndarray, bread: np.ndarray, dof: int) -> np.ndarray:
+    """Least-squares parameter covariance robust to correlated residuals (Newey-West,
+    Bartlett weights over `_hac_lags` lags, samples in time order): (p, p).
+
+    J (m, p) the Jacobian, r (m,) the residuals, tau (m,) the samples' times, bread = (J'J)^-1.
+    Independent residuals give the textbook s^2 (J'J)^-1 back (up to the dof factor)."""
+    order = np.argsort(tau, kind="stable")
+    g = J[order] * r[order, None]
+    meat = g.T @ g
+    for lag in range(1, min(_hac_lags(len(r)), len(r) - 1) + 1):
+        w = 1.0 - lag / (_hac_lags(len(r)) + 1.0)
+        c = g[lag:].T @ g[:-lag]
+        meat += w * (c + c.T)
+    return bread @ meat @ bread * (len(r) / max(dof, 1))
+
+
 def refine_sync_with_motion(
     ref_t_s: Any,
     ref_x_mm: Any,
@@ -600,6 +645,7 @@ def refine_sync_with_motion(
     drift_ppm: float,
     max_shift_s: float = 0.02,
     fit_drift: bool = True,
+    timing_floor_s: float = 0.0,
 ) -> MotionSync:
     """Sub-frame refinement of a camera's clock from a motion both cameras see.
 
@@ -631,6 +677,10 @@ def refine_sync_with_motion(
         Largest correction of offset_s searched, s.
     fit_drift : bool
         Fit the drift too (default); otherwise keep drift_ppm fixed.
+    timing_floor_s : float
+        A systematic timing error of the two series that no residual shows (it looks like
+        an offset), added in quadrature to the offset's and the timing's std, s
+        (`motion_timing_floor_s`).
 
     Returns
     -------
@@ -764,17 +814,24 @@ def refine_sync_with_motion(
     s2 = float(np.sum(r[inl] ** 2) / max(m - n_par, 1))
     JtJ = J.T @ J
     try:
-        cov = s2 * np.linalg.inv(JtJ)
+        bread = np.linalg.inv(JtJ)
+        cov_white = s2 * bread
+        cov = _hac_covariance(J, r[inl], tau_u[inl], bread, m - n_par)
         shift_std = float(np.sqrt(cov[0, 0]))
+        white_std = float(np.sqrt(cov_white[0, 0]))
         if fit_drift:
             drift_std = float(np.sqrt(cov[1, 1]))
+            offset_drift_cov = float(cov[0, 1])
             g = np.column_stack([np.ones(m), tau_u[inl] * 1e-6])  # d t_j / d(shift, drift)
             var_t = np.einsum("ij,jk,ik->i", g, cov[:2, :2], g)
             timing_std = float(np.sqrt(np.mean(np.clip(var_t, 0.0, None))))
         else:
-            drift_std, timing_std = 0.0, shift_std
+            drift_std, offset_drift_cov, timing_std = 0.0, 0.0, shift_std
+        shift_std = float(np.hypot(shift_std, timing_floor_s))
+        timing_std = float(np.hypot(timing_std, timing_floor_s))
     except np.linalg.LinAlgError:
-        shift_std = drift_std = timing_std = np.inf
+        shift_std = drift_std = timing_std = white_std = np.inf
+        offset_drift_cov = np.nan
     if np.abs(sh) >= max_shift_s * (1 - 1e-6):
         logger.warning(
             "motion sync: the shift hit the search limit (%.4f s); the audio offset may be wrong",
@@ -803,4 +860,351 @@ def refine_sync_with_motion(
         shift_s=float(sh),
         n_outliers=int(n_ok - m),
         timing_std_s=timing_std,
+        offset_drift_cov=offset_drift_cov,
+        white_shift_std_s=white_std,
+        tau_mean_s=float(np.mean(tau_u[inl])),
+        timing_floor_s=float(timing_floor_s),
     )
+
+
+# ------------------------------------------------------------------- motion, coarse
+
+#: Two samples of a motion series further apart than this many median sample intervals
+#: bound a gap: nothing is interpolated across it (a lost tag, a dropped frame).
+_MAX_GAP_INTERVALS = 1.5
+#: The correlation grid is this many times finer than the faster series' sample interval,
+#: so that the lag is quantised well below a frame before the parabolic vertex.
+_GRID_OVERSAMPLING = 2
+#: The peak-ratio term of the motion coarse confidence falls from 1 to 0 as the second
+#: lobe rises from (1 - this) of the peak to the peak (the audio's rule, estimate_audio_sync).
+_PEAK_RATIO_SPAN = 0.5
+
+
+@dataclass
+class MotionOffset:
+    """Result of `estimate_motion_offset`: a camera's clock offset from a motion both see.
+
+    Attributes
+    ----------
+    offset_s : float
+        Reference-clock time of camera time tau = 0, s, without drift: the offset where the
+        two motions line up best, to a fraction of the correlation grid (``grid_s``).
+    peak : float
+        Normalised cross-correlation of the two velocities at the offset, in [-1, 1]
+        (~1: the same motion; its sign is the camera's sign relative to the reference's
+        when ``signed`` is False).
+    peak_ratio : float
+        Highest correlation outside the main lobe / the peak's (|.| when not signed): near 1
+        the motion repeats itself (a steady sine) and the offset may be a period off.
+    confidence : float
+        In [0, 1]: |peak| x the peak-ratio term; ~0 for unrelated motions.
+    grid_s : float
+        Interval of the correlation grid, s.
+    overlap_s : float
+        Time both series cover at the offset, s.
+    lag_curve : LagCurve
+        Correlation against offset, for plotting.
+    """
+
+    offset_s: float
+    peak: float
+    peak_ratio: float
+    confidence: float
+    grid_s: float
+    overlap_s: float
+    lag_curve: LagCurve = field(repr=False)
+
+    def details_json_dict(self) -> dict[str, Any]:
+        """JSON-ready details for sync.json's "details" (non-finite -> None)."""
+        out = {}
+        for key in ("offset_s", "peak", "peak_ratio", "confidence", "grid_s", "overlap_s"):
+            v = float(getattr(self, key))
+            out[key] = v if np.isfinite(v) else None
+        return out
+
+
+def image_motion(frame: Any, tag_id: Any, u_px: Any, v_px: Any, tau_s: Any) -> tuple[np.ndarray, np.ndarray]:
+    """One camera's view of the table's motion in its image, without a pose: per frame, the
+    base tags' image displacements along their common main direction of motion.
+
+    The table moves rigidly, so every base tag's image track moves along nearly the same image
+    direction (perspective bends it a little): each tag's median position is removed, the main
+    axis of all the displacements pooled (their first principal component) is the direction,
+    and each frame's value is the mean of its tags' projections onto it. Its sign and scale
+    (px per mm) are the camera's own; `estimate_motion_offset` with ``signed=False`` accepts that.
+
+    Parameters
+    ----------
+    frame, tag_id, u_px, v_px, tau_s : array_like, shape (N,)
+        The base tags' detections (any tags fixed to the table; each camera its own subset):
+        frame index, tag id, image position, px, and time stamp on the camera's clock, s.
+
+    Returns
+    -------
+    tau_s : ndarray, shape (F,)
+        Per frame with a base tag, the mean time stamp of its tags (rolling-shutter rows), s.
+    s_px : ndarray, shape (F,)
+        The displacement along the main direction, px.
+    """
+    frame = np.asarray(frame).ravel()
+    tag = np.asarray(tag_id).ravel()
+    uv = np.column_stack([np.asarray(u_px, float).ravel(), np.asarray(v_px, float).ravel()])
+    tau = np.asarray(tau_s, float).ravel()
+    if not (frame.size == tag.size == uv.shape[0] == tau.size):
+        raise ValueError("image_motion: frame, tag_id, u_px, v_px and tau_s must have the same length")
+    ok = np.all(np.isfinite(uv), axis=1) & np.isfinite(tau)
+    frame, tag, uv, tau = frame[ok], tag[ok], uv[ok], tau[ok]
+    if frame.size == 0:
+        return np.empty(0), np.empty(0)
+    disp = np.empty_like(uv)
+    for t in np.unique(tag):
+        m = tag == t
+        disp[m] = uv[m] - np.median(uv[m], axis=0)
+    # main axis: the first right-singular vector of the pooled displacements
+    _, _, vt = np.linalg.svd(disp - disp.mean(axis=0), full_matrices=False)
+    s = disp @ vt[0]
+    frames, inv = np.unique(frame, return_inverse=True)
+    n = np.bincount(inv)
+    return np.bincount(inv, tau) / n, np.bincount(inv, s) / n
+
+
+def _on_grid(t: np.ndarray, x: np.ndarray, dt: float) -> tuple[float, np.ndarray, np.ndarray]:
+    """A series' velocity on a uniform grid from its first sample: (t0, velocity (G,), valid (G,)).
+
+    Linear interpolation between consecutive samples, none across gaps (_MAX_GAP_INTERVALS);
+    the velocity is the grid's first difference, valid where both its grid points are."""
+    ok = np.isfinite(t) & np.isfinite(x)
+    t, x = t[ok], x[ok]
+    order = np.argsort(t, kind="stable")
+    t, x = t[order], x[order]
+    keep = np.concatenate([[True], np.diff(t) > 0])
+    t, x = t[keep], x[keep]
+    if t.size < 4:
+        raise ValueError(f"estimate_motion_offset: only {t.size} usable samples")
+    step = float(np.median(np.diff(t)))
+    g = t[0] + dt * np.arange(int(np.floor((t[-1] - t[0]) / dt)) + 1)
+    val = np.interp(g, t, x)
+    i = np.clip(np.searchsorted(t, g, side="right"), 1, t.size - 1)
+    valid = (t[i] - t[i - 1]) <= _MAX_GAP_INTERVALS * step
+    vel = np.diff(val) / dt
+    vvalid = valid[1:] & valid[:-1]
+    vel = np.where(vvalid, vel, 0.0)
+    if vvalid.any():
+        vel = np.where(vvalid, vel - vel[vvalid].mean(), 0.0)
+    return float(g[0]), vel, vvalid
+
+
+def estimate_motion_offset(
+    ref_t_s: Any,
+    ref_x: Any,
+    cam_tau_s: Any,
+    cam_x: Any,
+    max_offset_s: float = 60.0,
+    signed: bool = True,
+) -> MotionOffset:
+    """A camera's clock offset from a motion it and the reference camera both see, over the
+    whole plausible range of offsets: no audio, no starting guess.
+
+    Both series' velocities (first differences on a common uniform grid, interpolated within
+    runs of samples, zero across gaps) are cross-correlated and normalised by both series'
+    whole energies, so that an offset where only a little of the motion overlaps cannot win
+    on a high local correlation. The highest peak within |offset| <= max_offset_s, refined by
+    its parabolic vertex, is the offset. Drift is left out: over a record of T s it moves the
+    motions against each other by drift x T (6 ms for 100 ppm over 60 s), well inside the
+    peak; `refine_sync_with_motion` fits it.
+
+    Parameters
+    ----------
+    ref_t_s : array_like, shape (N,)
+        Reference series' time stamps on the reference clock, s.
+    ref_x : array_like, shape (N,)
+        Reference measurement of the motion (any unit; NaN = missing).
+    cam_tau_s : array_like, shape (M,)
+        Camera series' time stamps on the camera's own clock, s (any sample rate).
+    cam_x : array_like, shape (M,)
+        The camera's measurement of the same motion (NaN = missing).
+    max_offset_s : float
+        Largest |offset| searched, s.
+    signed : bool
+        True: the two measure the motion with the same sign (e.g. the table's world X);
+        False: either sign (image motion, whose direction is each camera's own): the peak of
+        |correlation|, and a lobe of either sign counts as a rival in ``peak_ratio``.
+
+    Returns
+    -------
+    MotionOffset
+
+    Raises
+    ------
+    ValueError
+        Too few samples, no motion, or no offset within max_offset_s overlaps the two.
+    """
+    ref_t = np.asarray(ref_t_s, float).ravel()
+    rx = np.asarray(ref_x, float).ravel()
+    tau = np.asarray(cam_tau_s, float).ravel()
+    cx = np.asarray(cam_x, float).ravel()
+    if ref_t.size != rx.size or tau.size != cx.size:
+        raise ValueError("estimate_motion_offset: times and values must have the same length")
+    max_offset_s = _check_positive(max_offset_s, "max_offset_s")
+
+    def interval(t: np.ndarray) -> float:
+        t = np.sort(t[np.isfinite(t)])
+        d = np.diff(t)
+        d = d[d > 0]
+        if d.size == 0:
+            raise ValueError("estimate_motion_offset: fewer than two distinct time stamps")
+        return float(np.median(d))
+
+    dt = min(interval(ref_t), interval(tau)) / _GRID_OVERSAMPLING
+    t0a, a, va = _on_grid(ref_t, rx, dt)
+    t0b, b, vb = _on_grid(tau, cx, dt)
+    ea, eb = float(np.sum(a**2)), float(np.sum(b**2))
+    if not (ea > 0 and eb > 0):
+        raise ValueError("estimate_motion_offset: no motion in one of the series")
+    na, nb = a.size, b.size
+    nfft = sp_fft.next_fast_len(na + nb, real=True)
+    corr = sp_fft.irfft(sp_fft.rfft(a, nfft) * np.conj(sp_fft.rfft(b, nfft)), nfft)
+    corr /= np.sqrt(ea * eb)
+    # a[n + k] ~ b[n]  <=>  offset = t0a - t0b + k dt (camera sample n at reference time t0b + n dt + offset)
+    base = t0a - t0b
+    k_lo = max(int(np.ceil((-max_offset_s - base) / dt)), -(nb - 1))
+    k_hi = min(int(np.floor((max_offset_s - base) / dt)), na - 1)
+    if k_lo > k_hi:
+        raise ValueError("estimate_motion_offset: no offset within max_offset_s overlaps the two series")
+    lags = np.arange(k_lo, k_hi + 1)
+    c = corr[lags % nfft]
+    score = c if signed else np.abs(c)
+    i = int(np.argmax(score))
+    peak = float(c[i])
+    # main lobe: out to the first sign changes on either side of the peak
+    same = (c * np.sign(peak)) > 0
+    lo = i
+    while lo > 0 and same[lo - 1]:
+        lo -= 1
+    hi = i
+    while hi < c.size - 1 and same[hi + 1]:
+        hi += 1
+    outside = np.ones(c.size, bool)
+    outside[lo : hi + 1] = False
+    second = float(score[outside].max()) if outside.any() else 0.0
+    ratio = max(second, 0.0) / abs(peak) if peak != 0 else 1.0
+    ym, y0, yp = (score[max(i - 1, 0)], score[i], score[min(i + 1, c.size - 1)])
+    curv = ym - 2.0 * y0 + yp
+    frac = float(np.clip(0.5 * (ym - yp) / curv, -0.5, 0.5)) if curv < 0 and 0 < i < c.size - 1 else 0.0
+    offset = base + (lags[i] + frac) * dt
+    k = int(lags[i])
+    # the time both series cover at this lag (valid grid points of both)
+    ia = np.arange(max(0, k), min(na, nb + k))
+    overlap = float(np.sum(va[ia] & vb[ia - k]) * dt) if ia.size else 0.0
+    confidence = float(np.clip(abs(peak), 0.0, 1.0) * np.clip((1.0 - ratio) / _PEAK_RATIO_SPAN, 0.0, 1.0))
+    logger.info("motion coarse sync: offset %.4f s, peak %.3f, second/peak %.3f, confidence %.2f, overlap %.1f s",
+                offset, peak, ratio, confidence, overlap)
+    return MotionOffset(
+        offset_s=float(offset),
+        peak=peak,
+        peak_ratio=float(ratio),
+        confidence=confidence,
+        grid_s=float(dt),
+        overlap_s=overlap,
+        lag_curve=_pool_curve(base + lags * dt, c, _LAG_CURVE_POINTS),
+    )
+
+
+
+# ------------------------------------------------------------- audio and motion together
+
+#: Speed of sound in air at 20 C, m/s: the audio offset of a camera is off by the difference
+#: of its and the reference's acoustic paths from the sound, at most their distance / this.
+SPEED_OF_SOUND_M_S = 343.0
+#: Two estimates disagree when they differ by more than this many stds of their difference
+#: (both stds in quadrature): 3 sigma, a chance of 0.3 % for two right estimates.
+DISAGREEMENT_SIGMAS = 3.0
+#: Systematic timing error of a camera's table motion, as a fraction of its frame interval:
+#: on simulated campaigns each camera's table motion is late or early against the truth by
+#: 0.1-0.5 % of a frame interval (demo cam2/cam3 -39/-52 us at 59.94 fps, smoke and rolling
+#: cam2 -138/-84 us at 30 fps), far beyond the fit's statistical std (3-30 us) and invisible
+#: in its residuals (a timing error of a smooth motion is an offset). Calibrated in docs/sync.md
+#: ("Honest stds"): with it the stated offset stds cover the errors.
+MOTION_TIMING_FLOOR_FRACTION = 0.003
+
+
+def motion_timing_floor_s(ref_interval_s: float, cam_interval_s: float) -> float:
+    """The systematic timing std of a camera's motion offset against the reference's, s: each
+    camera's own (MOTION_TIMING_FLOOR_FRACTION of its frame interval) in quadrature."""
+    return float(MOTION_TIMING_FLOOR_FRACTION * np.hypot(ref_interval_s, cam_interval_s))
+
+
+def acoustic_path_bound_s(camera_distance_mm: float) -> float:
+    """The largest audio offset error from the acoustic paths, s: two microphones ``camera_distance_mm``
+    apart hear any sound at most that distance / the speed of sound apart (triangle inequality)."""
+    return float(camera_distance_mm) * 1e-3 / SPEED_OF_SOUND_M_S
+
+
+@dataclass
+class DriftChoice:
+    """Result of `choose_drift`: the drift used and how it compares between audio and motion.
+
+    Attributes
+    ----------
+    drift_ppm, drift_std_ppm : float
+        The drift used and its std, ppm.
+    source : str
+        "audio+motion" (inverse-variance mean of both), "audio" or "motion".
+    difference_ppm : float
+        Motion minus audio drift, ppm (NaN where one is missing).
+    sigmas : float
+        |difference| / std of the difference (NaN where unknown).
+    agree : bool or None
+        Whether the two agree within DISAGREEMENT_SIGMAS (None where not both are known).
+    reason : str
+        Why this drift, in a sentence.
+    """
+
+    drift_ppm: float
+    drift_std_ppm: float
+    source: str
+    difference_ppm: float = float("nan")
+    sigmas: float = float("nan")
+    agree: bool | None = None
+    reason: str = ""
+
+
+def choose_drift(audio_ppm: float | None, audio_std_ppm: float | None, motion_ppm: float,
+                 motion_std_ppm: float, max_motion_std_ppm: float) -> DriftChoice:
+    """The clock drift of a camera from its audio and its table motion.
+
+    Both measure the same clock rate (the acoustic path adds a constant delay, not a rate), so
+    where both are known and agree, their inverse-variance mean is used. Where they disagree
+    beyond DISAGREEMENT_SIGMAS, one of them is wrong: the audio's is used (a direct comparison of
+    two clocks over the whole record, while the motion's leans on the timing of every detection)
+    and ``agree`` is False for the warnings. Without an audio std (fewer than 3 windows) the
+    motion's is used when its std is at most ``max_motion_std_ppm``, else the audio's.
+    Without audio: the motion's.
+    """
+    m_ok = np.isfinite(motion_ppm) and np.isfinite(motion_std_ppm) and motion_std_ppm > 0
+    if audio_ppm is None or not np.isfinite(audio_ppm):
+        return DriftChoice(float(motion_ppm), float(motion_std_ppm), "motion",
+                           reason="no audio drift: the table motion's")
+    a_std = float(audio_std_ppm) if audio_std_ppm is not None and np.isfinite(audio_std_ppm) else float("nan")
+    if not m_ok:
+        return DriftChoice(float(audio_ppm), a_std, "audio", reason="the table motion gives no drift: the audio's")
+    diff = float(motion_ppm - audio_ppm)
+    if not (np.isfinite(a_std) and a_std > 0):
+        if motion_std_ppm <= max_motion_std_ppm:
+            return DriftChoice(float(motion_ppm), float(motion_std_ppm), "motion", diff,
+                               reason=f"audio drift without a std (fewer than 3 windows): the table motion's "
+                                      f"(+-{motion_std_ppm:.2f} ppm <= {max_motion_std_ppm:g})")
+        return DriftChoice(float(audio_ppm), a_std, "audio", diff,
+                           reason=f"audio drift without a std, the table motion's too uncertain "
+                                  f"(+-{motion_std_ppm:.2f} ppm > {max_motion_std_ppm:g}): the audio's")
+    std_diff = float(np.hypot(a_std, motion_std_ppm))
+    sig = abs(diff) / std_diff
+    if sig > DISAGREEMENT_SIGMAS:
+        return DriftChoice(float(audio_ppm), a_std, "audio", diff, sig, False,
+                           reason=f"audio {audio_ppm:.2f} +- {a_std:.2f} ppm and table motion {motion_ppm:.2f} +- "
+                                  f"{motion_std_ppm:.2f} ppm disagree ({sig:.1f} sigma > {DISAGREEMENT_SIGMAS:g}): "
+                                  "the audio's")
+    wa, wm = 1.0 / a_std**2, 1.0 / motion_std_ppm**2
+    return DriftChoice(float((wa * audio_ppm + wm * motion_ppm) / (wa + wm)), float(1.0 / np.sqrt(wa + wm)),
+                       "audio+motion", diff, sig, True,
+                       reason=f"audio and table motion agree ({sig:.1f} sigma): their inverse-variance mean")

@@ -19,9 +19,13 @@ from ..survey import campaign_with_surveyed_reference
 
 log = logging.getLogger(__name__)
 
+#: fewer table-motion samples (frames with >= 2 reference tags) than this in a camera or the
+#: reference: the motion cannot be fitted (a fit has 4 parameters, and the spline needs runs)
+MIN_MOTION_SAMPLES = 50
 
-def _finite_or_none(x: float) -> float | None:
-    return float(x) if np.isfinite(x) else None
+
+def _finite_or_none(x) -> float | None:
+    return float(x) if x is not None and np.isfinite(x) else None
 
 
 def _rest_mask(det: pd.DataFrame, offset_s: float, drift_ppm: float, rest_window_s) -> np.ndarray:
@@ -29,96 +33,285 @@ def _rest_mask(det: pd.DataFrame, offset_s: float, drift_ppm: float, rest_window
     return (t >= rest_window_s[0]) & (t <= rest_window_s[1])
 
 
+def _audio_details(est, bound_s: float | None = None) -> dict:
+    out = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm), "confidence": float(est.confidence),
+           # NaN (fewer than 3 windows): unknown
+           "offset_std_s": _finite_or_none(est.offset_std_s), "drift_std_ppm": _finite_or_none(est.drift_std_ppm)}
+    if bound_s is not None:
+        out["acoustic_path_bound_s"] = float(bound_s)
+    return out
+
+
+def _motion_details(ms) -> dict:
+    return {"offset_s": float(ms.offset_s), "drift_ppm": float(ms.drift_ppm), "rms_mm": float(ms.rms_mm),
+            "n_samples": int(ms.n_samples), "shift_std_s": _finite_or_none(ms.shift_std_s),
+            "drift_std_ppm": _finite_or_none(ms.drift_std_ppm), "timing_std_s": _finite_or_none(ms.timing_std_s),
+            "white_shift_std_s": _finite_or_none(ms.white_shift_std_s),
+            "timing_floor_s": float(ms.timing_floor_s), "scale": _finite_or_none(ms.scale),
+            "n_outliers": int(ms.n_outliers)}
+
+
 # ------------------------------------------------------------------------------------------- sync
 def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     """Clock offsets and drifts of every camera (sync.json) and camera poses (poses.json).
 
-    1. audio cross-correlation against sync.reference (offset below one sample, drift from windows);
-    2. camera poses from the reference tags in the rest window (PnP);
-    3. sub-frame refinement from the table motion that every camera sees: removes the
-       acoustic path differences that audio alone cannot (docs/sync.md).
+    sync.method (docs/sync.md):
+
+    - ``audio``: audio cross-correlation against sync.reference (offset below one sample, drift
+      from windows), then the sub-frame refinement from the table motion every camera sees
+      (removes the acoustic path differences that audio alone cannot; sync.refine_with_motion);
+    - ``motion``: no audio: the table motion's offset over the whole plausible range
+      (image motion of the base tags, then the table's X once the poses are known), then the
+      same refinement, drift included;
+    - ``auto``: per camera, ``audio`` where the camera and the reference have audio with a
+      confidence of at least sync.min_audio_confidence, else ``motion``;
+    - ``none``: offset 0, drift 0.
+
+    Per camera, sync.json says which gave the offset and the drift and why, both estimates with
+    their stds where both exist, and whether they agree (shakecam.conditions turns a
+    disagreement into a warning).
     """
-    from ..sync import estimate_audio_sync, refine_sync_with_motion
-    from ..video import read_audio
+    from ..sync import (DISAGREEMENT_SIGMAS, acoustic_path_bound_s, choose_drift, estimate_audio_sync,
+                        estimate_motion_offset, image_motion, motion_timing_floor_s, refine_sync_with_motion)
+    from ..video import probe_video, read_audio
 
     campaign = load_campaign(campaign_dir)
     layout = ResultsLayout(results_dir)
-    dets, _ = read_raw_detections(campaign, layout)
+    dets, infos = read_raw_detections(campaign, layout)
     ref = campaign.sync_reference
+    method = campaign.sync_method
     sp = section_params(params, "sync")
+    others = [n for n in campaign.cameras if n != ref]
+    file = campaign.root / "campaign.yaml"
     sync = {name: {"offset_s": 0.0, "drift_ppm": 0.0, "confidence": 1.0} for name in campaign.cameras}
     details: dict[str, dict] = {name: {} for name in campaign.cameras}
+    sync[ref].update(method="reference", reason="the reference clock")
+    for name in others:
+        sync[name].update(method="none", reason="sync.method is none: offset 0, drift 0 assumed")
+    active = method != "none" and bool(others)
 
-    if campaign.sync_method == "audio" and len(campaign.cameras) > 1:
-        ref_audio = read_audio(campaign.cameras[ref].video)
-        for name, cam in campaign.cameras.items():
-            if name == ref:
+    # ---- 1. audio
+    audio: dict = {}
+    no_audio: dict[str, str] = {}  # camera -> why it has no audio estimate (auto)
+    if active and method in ("audio", "auto"):
+        has_audio = {name: probe_video(cam.video).has_audio for name, cam in campaign.cameras.items()}
+        missing = [n for n in campaign.cameras if not has_audio[n]]
+        if method == "audio" and missing:
+            # an explicit request for audio that cannot be met: an error that names the fix, not a
+            # guess (auto would fall back to the motion for these cameras, and say so)
+            raise CampaignError(campaign.cameras[missing[0]].video, "audio",
+                                f"camera {missing[0]} has no audio track but sync.method is audio: write "
+                                "sync.method: auto (audio where there is some, the table motion elsewhere) "
+                                "or motion (the table motion alone)")
+        if has_audio[ref]:
+            ref_audio = read_audio(campaign.cameras[ref].video)
+            for name in others:
+                if not has_audio[name]:
+                    no_audio[name] = "no audio track"
+                    continue
+                a = read_audio(campaign.cameras[name].video)
+                # drift needs several windows: on a short record, shorter windows (>= 1 s)
+                shortest_s = min(len(ref_audio.samples) / ref_audio.rate_hz, len(a.samples) / a.rate_hz)
+                window_s = float(min(sp.audio_window_s, max(1.0, shortest_s / 6.0)))
+                try:
+                    audio[name] = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s,
+                                                      a.samples, a.rate_hz, a.start_s,
+                                                      max_offset_s=sp.max_offset_s, window_s=window_s)
+                except ValueError as exc:
+                    if method == "audio":
+                        raise CampaignError(campaign.cameras[name].video, "audio", str(exc)) from None
+                    no_audio[name] = f"audio not usable ({exc})"
+                    continue
+                est = audio[name]
+                details[name]["audio"] = _audio_details(est)
+                log.info("audio sync %s: offset %.6f s, drift %.1f ppm, confidence %.2f", name, est.offset_s,
+                         est.drift_ppm, est.confidence)
+        else:
+            for name in others:
+                no_audio[name] = f"the reference camera {ref} has no audio track"
+
+    # ---- 2. where each camera starts: audio, or the base tags' image motion (no pose needed)
+    start: dict[str, tuple[float, float, str]] = {}  # camera -> (offset, drift, "audio" | "motion")
+    if active:
+        base_tags = list(set(campaign.reference_tags) | {t for t, v in campaign.tracked_tags.items() if v.level == 0})
+
+        def img(name):
+            d = dets[name][dets[name]["tag_id"].isin(base_tags)]
+            return image_motion(d["frame"], d["tag_id"], d["u"], d["v"], d["tau_s"])
+
+        ref_img = img(ref) if method in ("motion", "auto") else None
+        for name in others:
+            est = audio.get(name)
+            if method == "audio":
+                start[name] = (est.offset_s, est.drift_ppm, "audio")
+                sync[name].update(method="audio", confidence=float(est.confidence),
+                                  reason="sync.method is audio: the audio's offset and drift")
+                if est.confidence < sp.min_audio_confidence:
+                    sync[name]["low_audio_confidence"] = True
                 continue
-            audio = read_audio(cam.video)
-            # drift needs several windows: on a short record, shorter windows (>= 1 s)
-            shortest_s = min(len(ref_audio.samples) / ref_audio.rate_hz, len(audio.samples) / audio.rate_hz)
-            window_s = float(min(sp.audio_window_s, max(1.0, shortest_s / 6.0)))
-            est = estimate_audio_sync(ref_audio.samples, ref_audio.rate_hz, ref_audio.start_s,
-                                      audio.samples, audio.rate_hz, audio.start_s,
-                                      max_offset_s=sp.max_offset_s, window_s=window_s)
-            sync[name] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
-                          "confidence": float(est.confidence)}
-            details[name]["audio"] = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm),
-                                      "confidence": float(est.confidence),
-                                      # NaN (fewer than 3 windows): unknown
-                                      "offset_std_s": _finite_or_none(est.offset_std_s),
-                                      "drift_std_ppm": _finite_or_none(est.drift_std_ppm)}
-            log.info("audio sync %s: offset %.6f s, drift %.1f ppm, confidence %.2f", name, est.offset_s,
-                     est.drift_ppm, est.confidence)
+            if method == "auto" and est is not None and est.confidence >= sp.min_audio_confidence:
+                start[name] = (est.offset_s, est.drift_ppm, "audio")
+                sync[name].update(method="audio", confidence=float(est.confidence),
+                                  reason=f"audio confidence {est.confidence:.2f} >= {sp.min_audio_confidence:g}: "
+                                         "the audio's offset and drift")
+            if method == "motion":
+                why = "sync.method is motion"
+            elif name in start:
+                continue  # good audio; the table's motion checks it below
+            elif est is not None:
+                why = f"audio confidence {est.confidence:.2f} < {sp.min_audio_confidence:g}"
+            else:
+                why = no_audio.get(name, "no audio estimate")
+            try:
+                coarse = estimate_motion_offset(*ref_img, *img(name), max_offset_s=sp.max_offset_s, signed=False)
+            except ValueError as exc:
+                if est is not None:  # auto, weak audio and no motion: the audio, said so
+                    start[name] = (est.offset_s, est.drift_ppm, "audio")
+                    sync[name].update(method="audio", confidence=float(est.confidence), motion_failed=str(exc),
+                                      reason=f"{why}, but the table motion gives no offset ({exc}): the audio's anyway")
+                    continue
+                raise CampaignError(file, "sync.method", f"camera {name}: {why}, and the table motion gives no "
+                                                         f"offset: {exc}") from None
+            details[name]["motion_coarse"] = {"image": coarse.details_json_dict()}
+            start[name] = (coarse.offset_s, 0.0, "motion")
+            sync[name].update(method="motion", confidence=float(coarse.confidence),
+                              reason=f"{why}: the table motion's offset and drift")
 
-    def poses_for(sync_now):
+    # ---- 3. poses (reference tags listed without coordinates: surveyed from the rest window)
+    def sync_now():
+        out = {name: dict(sync[name]) for name in campaign.cameras}
+        for name, (off, dr, _) in start.items():
+            out[name]["offset_s"], out[name]["drift_ppm"] = off, dr
+        return out
+
+    def poses_for(s_all, names=None):
         out = {}
-        for name, cam in campaign.cameras.items():
-            s = sync_now[name]
+        for name in names or campaign.cameras:
+            cam, s = campaign.cameras[name], s_all[name]
             rest = _rest_mask(dets[name], s["offset_s"], s["drift_ppm"], campaign.rest_window_s)
             try:
                 out[name] = fit_pose(dets[name], rest, campaign.reference_tags, cam.K, cam.dist, camera_name=name,
                                      model=cam.distortion_model)
             except ValueError as exc:
-                raise CampaignError(campaign.root / "campaign.yaml", "rest_window_s", str(exc)) from None
+                raise CampaignError(file, "rest_window_s", str(exc)) from None
         return out
 
-    # reference tags listed without coordinates: surveyed from the rest window (shakecam/survey.py)
-    campaign, survey = campaign_with_surveyed_reference(campaign, dets, sync)
-    poses = poses_for(sync)
+    campaign, survey = campaign_with_surveyed_reference(campaign, dets, sync_now())
+    poses = poses_for(sync_now())
 
-    if campaign.sync_method == "audio" and sp.refine_with_motion and len(campaign.cameras) > 1:
-        s_ref = sync[ref]
-        d_ref = dets[ref]
-        t_ref = clocks.to_reference_s(d_ref["tau_s"].to_numpy(), s_ref["offset_s"], s_ref["drift_ppm"])
-        rt, rx = table_motion(d_ref, t_ref, _rest_mask(d_ref, 0.0, 0.0, campaign.rest_window_s),
-                              poses[ref].camera, campaign.reference_tags)
-        for name in campaign.cameras:
-            if name == ref:
-                continue
+    refine = active and (method != "audio" or sp.refine_with_motion)
+    if refine:
+        def motion_of(name, s):
             d = dets[name]
-            s = sync[name]
-            ct, cx = table_motion(d, d["tau_s"].to_numpy(), _rest_mask(d, s["offset_s"], s["drift_ppm"],
-                                                                      campaign.rest_window_s),
-                                  poses[name].camera, campaign.reference_tags)
-            if len(ct) < 50 or len(rt) < 50:
+            return table_motion(d, d["tau_s"].to_numpy(), _rest_mask(d, s["offset_s"], s["drift_ppm"],
+                                                                     campaign.rest_window_s),
+                                poses[name].camera, campaign.reference_tags)
+
+        rt, rx = motion_of(ref, sync[ref])
+        centre = {name: -p.camera.R.T @ p.camera.t for name, p in poses.items()}
+        for name in others:
+            ct, cx = motion_of(name, sync_now()[name])
+            offset0, drift0, source = start[name]
+            if len(ct) < MIN_MOTION_SAMPLES or len(rt) < MIN_MOTION_SAMPLES:
+                if source == "motion":
+                    raise CampaignError(file, "sync.method", f"camera {name}: only {min(len(ct), len(rt))} frames "
+                                        f"with >= 2 reference tags (need {MIN_MOTION_SAMPLES}) for the table motion")
                 log.warning("camera %s: too few table-motion samples to refine the sync", name)
+                sync[name]["motion_failed"] = f"only {min(len(ct), len(rt))} table-motion samples"
                 continue
-            ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
-                                         max_shift_s=sp.max_motion_shift_s)
-            if ms.drift_std_ppm > sp.max_drift_std_ppm:
-                # a short record cannot tell drift from noise: keep the audio drift, refine the offset
-                log.info("camera %s: motion drift undetermined (+-%.1f ppm); offset only", name, ms.drift_std_ppm)
-                ms = refine_sync_with_motion(rt, rx, ct, cx, s["offset_s"], s["drift_ppm"],
-                                             max_shift_s=sp.max_motion_shift_s, fit_drift=False)
-            details[name]["motion"] = {"offset_s": float(ms.offset_s), "drift_ppm": float(ms.drift_ppm),
-                                       "rms_mm": float(ms.rms_mm), "n_samples": int(ms.n_samples),
-                                       "shift_std_s": float(ms.shift_std_s),
-                                       "drift_std_ppm": float(ms.drift_std_ppm)}
-            sync[name]["offset_s"] = float(ms.offset_s)
-            sync[name]["drift_ppm"] = float(ms.drift_ppm)
-            log.info("motion refinement %s: offset %.6f s, drift %.1f ppm (shift std %.1e s)", name,
-                     ms.offset_s, ms.drift_ppm, ms.shift_std_s)
+            # 3a. the table's X (one sign for every camera) over the whole offset range: the image
+            # motion's sign is each camera's own, so its peak may be a half period off
+            try:
+                coarse = estimate_motion_offset(rt, rx, ct, cx, max_offset_s=sp.max_offset_s, signed=True)
+            except ValueError as exc:
+                coarse = None
+                details[name].setdefault("motion_coarse", {})["table_error"] = str(exc)
+            if coarse is not None:
+                details[name].setdefault("motion_coarse", {})["table"] = coarse.details_json_dict()
+                if source == "motion":
+                    offset0 = coarse.offset_s
+                    start[name] = (offset0, drift0, source)
+                    sync[name]["confidence"] = float(coarse.confidence)
+                    # the pose's rest window on the new offset
+                    poses.update(poses_for(sync_now(), [name]))
+                    ct, cx = motion_of(name, sync_now()[name])
+            floor_s = motion_timing_floor_s(1.0 / infos[ref]["fps"], 1.0 / infos[name]["fps"])
+            kw = dict(max_shift_s=sp.max_motion_shift_s, timing_floor_s=floor_s)
+            try:
+                ms = refine_sync_with_motion(rt, rx, ct, cx, offset0, drift0, **kw)
+                if source == "audio" and coarse is not None and abs(coarse.offset_s - offset0) > sp.max_motion_shift_s:
+                    # the audio and the motion lock on offsets further apart than the refinement
+                    # reaches: fit from both, keep the one the table motions agree with best
+                    alt = refine_sync_with_motion(rt, rx, ct, cx, coarse.offset_s, drift0, **kw)
+                    details[name]["coarse_disagreement"] = {
+                        "audio_offset_s": float(offset0), "motion_offset_s": float(coarse.offset_s),
+                        "audio_start_rms_mm": float(ms.rms_mm), "motion_start_rms_mm": float(alt.rms_mm)}
+                    if method == "auto" and alt.rms_mm < ms.rms_mm:
+                        ms, source = alt, "motion"
+                        start[name] = (coarse.offset_s, drift0, source)
+                        sync[name].update(method="motion", confidence=float(coarse.confidence),
+                                          reason=f"the audio's offset is {offset0 - coarse.offset_s:+.4f} s from the "
+                                                 "table motion's, which fits the reference's motion better "
+                                                 f"(rms {alt.rms_mm:.4f} vs {ms.rms_mm:.4f} mm): the table motion's")
+            except ValueError as exc:
+                if source == "motion":
+                    raise CampaignError(file, "sync.method", f"camera {name}: the table motion cannot be fitted: "
+                                                             f"{exc}") from None
+                log.warning("camera %s: motion refinement failed (%s); audio sync kept", name, exc)
+                sync[name]["motion_failed"] = str(exc)
+                continue
+            details[name]["motion"] = _motion_details(ms)
+            est = audio.get(name)
+            use_audio = source == "audio"
+            if use_audio:
+                choice = choose_drift(est.drift_ppm, est.drift_std_ppm, ms.drift_ppm, ms.drift_std_ppm,
+                                      sp.max_drift_std_ppm)
+            else:
+                choice = choose_drift(None, None, ms.drift_ppm, ms.drift_std_ppm, sp.max_drift_std_ppm)
+            final = ms
+            if choice.drift_ppm != ms.drift_ppm:
+                # the offset on the drift chosen: refitted with the drift fixed; its std adds the
+                # drift's, carried from where the samples are (tau_mean) back to tau = 0
+                final = refine_sync_with_motion(rt, rx, ct, cx, ms.offset_s, choice.drift_ppm, fit_drift=False, **kw)
+            offset_std = (float(np.hypot(final.shift_std_s, final.tau_mean_s * choice.drift_std_ppm * 1e-6))
+                          if final is not ms else float(ms.shift_std_s))
+            sync[name].update(offset_s=float(final.offset_s), drift_ppm=float(choice.drift_ppm),
+                              offset_std_s=_finite_or_none(offset_std),
+                              drift_std_ppm=_finite_or_none(choice.drift_std_ppm),
+                              offset_from="motion", drift_from=choice.source)
+            sync[name]["method"] = "audio+motion" if use_audio else "motion"
+            sync[name]["reason"] = f"{sync[name]['reason']}; offset refined by the table motion; drift: {choice.reason}"
+            if not use_audio and choice.drift_std_ppm > sp.max_drift_std_ppm:
+                sync[name]["drift_undetermined"] = True  # a warning (shakecam.conditions)
+            # ---- agreement of the two estimates, where both exist
+            if est is not None:
+                bound = acoustic_path_bound_s(float(np.linalg.norm(centre[name] - centre[ref])))
+                details[name]["audio"] = _audio_details(est, bound)
+                agreement = {}
+                a_std = est.offset_std_s if np.isfinite(est.offset_std_s) else 0.0
+                std = float(np.hypot(a_std, offset_std))
+                diff = float(est.offset_s - final.offset_s)
+                allowed = bound + DISAGREEMENT_SIGMAS * std
+                agreement["offset"] = {"difference_s": diff, "allowed_s": allowed, "acoustic_path_bound_s": bound,
+                                       "std_s": std, "agree": bool(abs(diff) <= allowed)}
+                if np.isfinite(choice.sigmas) or np.isfinite(choice.difference_ppm):
+                    agreement["drift"] = {"difference_ppm": _finite_or_none(choice.difference_ppm),
+                                          "std_ppm": _finite_or_none(np.hypot(est.drift_std_ppm, ms.drift_std_ppm)),
+                                          "sigmas": _finite_or_none(choice.sigmas),
+                                          "agree": choice.agree}
+                details[name]["agreement"] = agreement
+            log.info("sync %s (%s): offset %.6f s +- %.1e, drift %.2f +- %.2f ppm", name, sync[name]["method"],
+                     final.offset_s, offset_std, choice.drift_ppm, choice.drift_std_ppm)
+    elif active:
+        for name, (off, dr, _) in start.items():
+            sync[name]["offset_s"], sync[name]["drift_ppm"] = float(off), float(dr)
+            est = audio.get(name)
+            if est is not None:
+                sync[name].update(offset_std_s=_finite_or_none(est.offset_std_s),
+                                  drift_std_ppm=_finite_or_none(est.drift_std_ppm), offset_from="audio",
+                                  drift_from="audio")
+                sync[name]["reason"] += " (sync.refine_with_motion is off)"
+    if active:
         poses = poses_for(sync)
 
     for name in sync:

@@ -18,6 +18,8 @@ def validate_inputs(campaign_dir: str | Path) -> Campaign:
         if info.n_frames < 2:
             raise CampaignError(cam.video, "video", f"only {info.n_frames} frames")
         if campaign.sync_method == "audio" and not info.has_audio:
-            raise CampaignError(cam.video, "audio", f"camera {name} has no audio track but sync.method is audio")
+            raise CampaignError(cam.video, "audio", f"camera {name} has no audio track but sync.method is audio: "
+                                                    "write sync.method: auto (audio where there is some, the table "
+                                                    "motion elsewhere) or motion")
         check_intrinsics_fit_video(campaign, name, info.width, info.height)  # size, cx / cy inside the frame
     return campaign
