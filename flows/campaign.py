@@ -26,8 +26,8 @@ def task_runner_for(dask_address: str | None, max_workers: int | None = None):
 
 
 @flow(name="simulate-campaign")
-def simulate_flow(scenario: str, out_dir: str, seed: int = 0, progress: bool = True) -> str:
-    return steps.simulate(scenario, out_dir, seed, progress)
+def simulate_flow(scenario: str, out_dir: str, seed: int = 0, progress: bool = True, audio: bool = True) -> str:
+    return steps.simulate(scenario, out_dir, seed, progress, audio)
 
 
 def _detect_cameras(campaign_dir: str, results_dir: str, params: dict, progress: bool) -> list[str]:

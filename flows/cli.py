@@ -77,7 +77,7 @@ def cmd_simulate(args) -> int:
 
     if args.scenario not in SCENARIOS:
         raise _usage(f"unknown scenario {args.scenario!r}; known: {', '.join(sorted([*SCENARIOS, CALIBRATION_SCENARIO]))}")
-    out = simulate_flow(args.scenario, str(args.out), args.seed, not args.no_progress)
+    out = simulate_flow(args.scenario, str(args.out), args.seed, not args.no_progress, not args.no_audio)
     print(f"campaign written to {out}")
     return 0
 
@@ -261,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, type=Path)
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--no-progress", action="store_true")
+    s.add_argument("--no-audio", action="store_true",
+                   help="videos without audio tracks, campaign.yaml sync.method motion (the sync from the table motion)")
     s.set_defaults(func=cmd_simulate)
 
     s = sub.add_parser("calibrate", help="camera intrinsics from a clip of a ChArUco board or checkerboard")

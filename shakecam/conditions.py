@@ -12,8 +12,13 @@ from .campaign import Campaign
 
 #: the audio and motion drifts disagree when they differ by more than this many standard
 #: deviations of the difference (both estimates' stds in quadrature): 3 sigma, a chance of
-#: 0.3 % for two right estimates of the same drift
+#: 0.3 % for two right estimates of the same drift (the sync step's own verdict, sync.json's
+#: details.agreement, is read where there is one: shakecam.sync.DISAGREEMENT_SIGMAS, the same)
 DRIFT_DISAGREEMENT_SIGMAS = 3.0
+#: a camera synchronised by the table motion whose correlation peak has less confidence than
+#: this (shakecam.sync.MotionOffset.confidence: a second lobe above 3/4 of the peak) may be a
+#: period of a steady motion off
+MIN_MOTION_CONFIDENCE = 0.5
 
 
 def campaign_conditions(campaign: Campaign) -> list[str]:
@@ -50,18 +55,65 @@ def video_conditions(infos: dict[str, dict]) -> list[str]:
 
 
 def sync_conditions(sync: dict, spans_s: dict[str, list[float]]) -> list[str]:
-    """Where the sync step's estimates disagree with each other (sync.json's details);
-    ``spans_s``: each camera's record [start, end) on the reference clock."""
+    """What the sync step could not settle or only assumed, per camera (sync.json): audio and table
+    motion that disagree, a camera synchronised by the motion because its audio is missing or weak,
+    a drift the record does not pin down, a refinement that failed; ``spans_s``: each camera's record
+    [start, end) on the reference clock."""
     out = []
     for name, s in sync.items():
         details = s.get("details") or {}
         audio, motion = details.get("audio"), details.get("motion")
+        t0, t1 = spans_s.get(name, (0.0, 0.0))
+        if s.get("audio_fallback"):
+            out.append(f"camera {name}: {s['audio_fallback']}: synchronised by the table motion alone "
+                       f"(offset {s['offset_s']:.6f} s, drift {s['drift_ppm']:.2f} ppm)")
+        if s.get("low_audio_confidence"):
+            out.append(f"camera {name}: {s['low_audio_confidence']} and the audio's offset was used"
+                       + (" (the table motion gave none)" if s.get("motion_failed") else
+                          "; sync.method auto would use the table motion instead"))
+        if s.get("motion_failed"):
+            out.append(f"camera {name}: the table-motion refinement failed ({s['motion_failed']}): the audio's "
+                       "offset is kept, off by the difference of the acoustic paths (~2.9 ms per metre)")
+        if s.get("method") == "motion" and s.get("confidence", 1.0) < MIN_MOTION_CONFIDENCE:
+            out.append(f"camera {name}: the table motion's correlation peak is ambiguous (confidence "
+                       f"{s['confidence']:.2f} < {MIN_MOTION_CONFIDENCE:g}): the offset may be a period of the "
+                       "motion off; record a motion that does not repeat (a chirp, a tap) or use the audio")
+        if s.get("drift_undetermined"):
+            std = s.get("drift_std_ppm") or float("nan")
+            out.append(f"camera {name}: the table motion pins the clock drift down only to +-{std:.1f} ppm "
+                       f"(+-{std * (t1 - t0) * 1e-3:.2f} ms over the record): a longer motion, or audio "
+                       "(sync.method auto), would")
+        cd = details.get("coarse_disagreement")
+        if cd:
+            out.append(f"camera {name}: the audio ({cd['audio_offset_s']:.4f} s) and the table motion "
+                       f"({cd['motion_offset_s']:.4f} s) lock on offsets further apart than the refinement reaches; "
+                       f"the fit from the {'motion' if s.get('method') == 'motion' else 'audio'} was used "
+                       f"(rms {cd['motion_start_rms_mm'] if s.get('method') == 'motion' else cd['audio_start_rms_mm']:.4f}"
+                       " mm)")
+        agreement = details.get("agreement")
+        if agreement is not None:
+            off = agreement.get("offset") or {}
+            if off.get("agree") is False:
+                out.append(f"camera {name}: the audio offset and the table motion's differ by "
+                           f"{1e3 * abs(off['difference_s']):.2f} ms, more than the acoustic paths can explain "
+                           f"({1e3 * off['acoustic_path_bound_s']:.2f} ms: the cameras' distance / the speed of "
+                           f"sound) plus {DRIFT_DISAGREEMENT_SIGMAS:g} stds ({1e3 * off['std_s']:.3f} ms): one "
+                           "locked on a wrong peak (an echo, a repeated motion); the table motion's was used")
+            dr = agreement.get("drift") or {}
+            if dr.get("agree") is False:
+                diff = abs(dr["difference_ppm"])
+                out.append(f"camera {name}: the clock drift from the table motion ({motion['drift_ppm']:.2f} +- "
+                           f"{motion['drift_std_ppm']:.2f} ppm) and from the audio ({audio['drift_ppm']:.2f} +- "
+                           f"{audio['drift_std_ppm']:.2f} ppm) differ by {diff:.2f} ppm, {dr['sigmas']:.1f} times "
+                           f"their combined std; the {s.get('drift_from', 'audio')}'s was used: "
+                           f"{diff * (t1 - t0) * 1e-3:.2f} ms apart by the end of the record if it is wrong")
+            continue
         if not (audio and motion):
             continue
+        # a sync.json written before the step compared the two itself
         diff = motion["drift_ppm"] - audio["drift_ppm"]
         std = math.hypot(motion.get("drift_std_ppm") or 0.0, audio.get("drift_std_ppm") or 0.0)
         if std > 0 and math.isfinite(std) and abs(diff) > DRIFT_DISAGREEMENT_SIGMAS * std:
-            t0, t1 = spans_s.get(name, (0.0, 0.0))
             out.append(f"camera {name}: the clock drift from the table motion ({motion['drift_ppm']:.2f} ppm) "
                        f"and from the audio ({audio['drift_ppm']:.2f} ppm) differ by {abs(diff):.2f} ppm, "
                        f"{abs(diff) / std:.1f} times their combined std; the motion's was used: "

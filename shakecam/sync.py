@@ -42,7 +42,7 @@ __all__ = [
     "MotionOffset",
     "image_motion",
     "estimate_motion_offset",
-    "motion_timing_floor_s",
+    "motion_timing_error_s",
     "acoustic_path_bound_s",
     "DriftChoice",
     "choose_drift",
@@ -173,8 +173,9 @@ class MotionSync:
         least-squares textbook figure; shift_std_s allows for their correlation.
     tau_mean_s : float
         Mean camera time of the samples used, s: where the offset is best known.
-    timing_floor_s : float
-        The systematic timing std included in shift_std_s and timing_std_s, s.
+    timing_error_s : (float, float)
+        The stds of the detections' timing error (constant, wandering) allowed for in
+        shift_std_s, drift_std_ppm and timing_std_s, s (`motion_timing_error_s`).
     """
 
     offset_s: float
@@ -191,7 +192,7 @@ class MotionSync:
     offset_drift_cov: float = float("nan")
     white_shift_std_s: float = float("nan")
     tau_mean_s: float = float("nan")
-    timing_floor_s: float = 0.0
+    timing_error_s: tuple = (0.0, 0.0)
 
     def details_json_dict(self) -> dict[str, Any]:
         """JSON-ready details for sync.json's "details" (non-finite -> None)."""
@@ -636,6 +637,26 @@ def _hac_covariance(J: np.ndarray, r: np.ndarray, tau: np.ndarray, bread: np.nda
     return bread @ meat @ bread * (len(r) / max(dof, 1))
 
 
+def _timing_error_covariance(J: np.ndarray, tau: np.ndarray, bread: np.ndarray,
+                             std_s: tuple[float, float]) -> np.ndarray:
+    """Parameter covariance (p, p) from a timing error e(t) of the camera's samples: a part
+    constant over the record (std ``std_s[0]``) plus a stationary part (std ``std_s[1]``,
+    exponential correlation over MOTION_TIMING_WANDER_CORRELATION_S). A sample's residual moves
+    by J[:, 0] e (J's first column is the derivative by the offset), so the parameters by
+    bread J' diag(J[:, 0]) e. Samples are pooled in bins a quarter of the correlation time
+    long, which keeps it O(m) on long records."""
+    bias_s, wander_s = std_s
+    if not (bias_s > 0 or wander_s > 0):
+        return np.zeros_like(bread)
+    tc = MOTION_TIMING_WANDER_CORRELATION_S
+    k = np.floor((tau - tau.min()) / (0.25 * tc)).astype(int)
+    g = np.zeros((k.max() + 1, J.shape[1]))
+    np.add.at(g, k, J * J[:, :1])
+    t_bin = np.bincount(k, tau, minlength=g.shape[0]) / np.maximum(np.bincount(k, minlength=g.shape[0]), 1)
+    kernel = bias_s**2 + wander_s**2 * np.exp(-np.abs(t_bin[:, None] - t_bin[None, :]) / tc)
+    return bread @ (g.T @ kernel @ g) @ bread
+
+
 def refine_sync_with_motion(
     ref_t_s: Any,
     ref_x_mm: Any,
@@ -645,7 +666,7 @@ def refine_sync_with_motion(
     drift_ppm: float,
     max_shift_s: float = 0.02,
     fit_drift: bool = True,
-    timing_floor_s: float = 0.0,
+    timing_error_s: tuple[float, float] = (0.0, 0.0),
 ) -> MotionSync:
     """Sub-frame refinement of a camera's clock from a motion both cameras see.
 
@@ -677,10 +698,13 @@ def refine_sync_with_motion(
         Largest correction of offset_s searched, s.
     fit_drift : bool
         Fit the drift too (default); otherwise keep drift_ppm fixed.
-    timing_floor_s : float
-        A systematic timing error of the two series that no residual shows (it looks like
-        an offset), added in quadrature to the offset's and the timing's std, s
-        (`motion_timing_floor_s`).
+    timing_error_s : (float, float)
+        Stds of the timing error of the camera's samples against the reference's: constant over
+        the record, and wandering (correlation time MOTION_TIMING_WANDER_CORRELATION_S), s
+        (`motion_timing_error_s`).
+        It hardly shows in the residuals (a timing error of a smooth motion looks like an
+        offset, its trend like a drift), so it is propagated through the fit into the stds
+        of offset and drift.
 
     Returns
     -------
@@ -817,6 +841,7 @@ def refine_sync_with_motion(
         bread = np.linalg.inv(JtJ)
         cov_white = s2 * bread
         cov = _hac_covariance(J, r[inl], tau_u[inl], bread, m - n_par)
+        cov = cov + _timing_error_covariance(J, tau_u[inl], bread, timing_error_s)
         shift_std = float(np.sqrt(cov[0, 0]))
         white_std = float(np.sqrt(cov_white[0, 0]))
         if fit_drift:
@@ -827,8 +852,6 @@ def refine_sync_with_motion(
             timing_std = float(np.sqrt(np.mean(np.clip(var_t, 0.0, None))))
         else:
             drift_std, offset_drift_cov, timing_std = 0.0, 0.0, shift_std
-        shift_std = float(np.hypot(shift_std, timing_floor_s))
-        timing_std = float(np.hypot(timing_std, timing_floor_s))
     except np.linalg.LinAlgError:
         shift_std = drift_std = timing_std = white_std = np.inf
         offset_drift_cov = np.nan
@@ -863,7 +886,7 @@ def refine_sync_with_motion(
         offset_drift_cov=offset_drift_cov,
         white_shift_std_s=white_std,
         tau_mean_s=float(np.mean(tau_u[inl])),
-        timing_floor_s=float(timing_floor_s),
+        timing_error_s=tuple(float(v) for v in timing_error_s),
     )
 
 
@@ -1119,19 +1142,28 @@ SPEED_OF_SOUND_M_S = 343.0
 #: Two estimates disagree when they differ by more than this many stds of their difference
 #: (both stds in quadrature): 3 sigma, a chance of 0.3 % for two right estimates.
 DISAGREEMENT_SIGMAS = 3.0
-#: Systematic timing error of a camera's table motion, as a fraction of its frame interval:
-#: on simulated campaigns each camera's table motion is late or early against the truth by
-#: 0.1-0.5 % of a frame interval (demo cam2/cam3 -39/-52 us at 59.94 fps, smoke and rolling
-#: cam2 -138/-84 us at 30 fps), far beyond the fit's statistical std (3-30 us) and invisible
-#: in its residuals (a timing error of a smooth motion is an offset). Calibrated in docs/sync.md
-#: ("Honest stds"): with it the stated offset stds cover the errors.
-MOTION_TIMING_FLOOR_FRACTION = 0.003
+#: Timing error of a camera's detections against the true mid-exposure times, as a share of
+#: its frame interval. Regressed on the true image velocity, the reference tags' detection
+#: errors on simulated campaigns say each camera's detections run early or late by a time that
+#: is partly the camera's own for the whole record and partly wanders along it (smoke cam1
+#: -49..+94 us in 0.55 s slices, cam2 -19..-118 us at 30 fps; demo cam2 -84..-15 us, cam3
+#: -76..-22 us in 2.5 s slices at 59.94 fps): 0.1-0.4 % of a frame interval, far beyond the
+#: motion fit's statistical std (3-30 us) and nearly invisible in its residuals (a timing error
+#: of a smooth motion looks like an offset, its trend like a drift). The shares used are
+#: calibrated on simulated campaigns (docs/sync.md, "Honest stds"). The part constant over
+#: the record (an offset error only):
+MOTION_TIMING_BIAS_FRACTION = 0.0025
+#: ... the part that wanders (the drift's error), and its correlation time, s:
+MOTION_TIMING_WANDER_FRACTION = 0.0015
+MOTION_TIMING_WANDER_CORRELATION_S = 1.5
 
 
-def motion_timing_floor_s(ref_interval_s: float, cam_interval_s: float) -> float:
-    """The systematic timing std of a camera's motion offset against the reference's, s: each
-    camera's own (MOTION_TIMING_FLOOR_FRACTION of its frame interval) in quadrature."""
-    return float(MOTION_TIMING_FLOOR_FRACTION * np.hypot(ref_interval_s, cam_interval_s))
+def motion_timing_error_s(ref_interval_s: float, cam_interval_s: float) -> tuple[float, float]:
+    """The stds of the timing error of a camera's table motion against the reference camera's,
+    s: (constant over the record, wandering); each camera's own share of its frame interval
+    (MOTION_TIMING_BIAS_FRACTION, MOTION_TIMING_WANDER_FRACTION) in quadrature."""
+    pair = float(np.hypot(ref_interval_s, cam_interval_s))
+    return MOTION_TIMING_BIAS_FRACTION * pair, MOTION_TIMING_WANDER_FRACTION * pair
 
 
 def acoustic_path_bound_s(camera_distance_mm: float) -> float:

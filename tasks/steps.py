@@ -32,11 +32,11 @@ def _run(step: str, results_dir: str, *args, **kwargs):
 
 
 @task(name="simulate-campaign", retries=0)
-def simulate(scenario: str, out_dir: str, seed: int, progress: bool = True) -> str:
+def simulate(scenario: str, out_dir: str, seed: int, progress: bool = True, audio: bool = True) -> str:
     from shakecam.simulate import simulate_campaign
 
     get_run_logger().info("simulating scenario %s (seed %d) into %s", scenario, seed, out_dir)
-    return str(simulate_campaign(scenario, out_dir, seed=seed, progress=progress))
+    return str(simulate_campaign(scenario, out_dir, seed=seed, progress=progress, audio=audio))
 
 
 @task(name="validate-campaign")

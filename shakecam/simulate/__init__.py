@@ -138,7 +138,7 @@ def _render_camera_video(
     cam = world.cameras[cam_index]
     renderer = CameraRenderer(world.scene, cam, world.motion, world.scenario.render)
     n_frames = cam.n_frames if max_frames is None else min(cam.n_frames, int(max_frames))
-    if n_frames < cam.n_frames:
+    if n_frames < cam.n_frames and audio_samples is not None:
         audio_samples = audio_samples[: int(round((float(cam.frame_start_tau_s(n_frames - 1)) + 1.0 / float(cam.fps) if n_frames < cam.n_frames else cam.record_end_tau_s()) * world.scenario.audio_rate_hz))]
     out_path = Path(out_path)
     luma = np.empty((cam.height_px, cam.width_px), np.uint8)
@@ -149,7 +149,7 @@ def _render_camera_video(
                 rad = renderer.render_linear(k)
                 renderer.sensor(rad, frame_noise_rng(seed, cam_index, k), out=luma)
                 w.write(luma, None if cam.frame_times_s is None else float(cam.frame_times_s[k]))
-        check = audio_alignment_lag_samples(tmp, audio_samples)
+        check = None if audio_samples is None else audio_alignment_lag_samples(tmp, audio_samples)
         os.chmod(tmp, 0o644)
     wall = time.perf_counter() - t_start
     info = {
@@ -169,7 +169,8 @@ def _render_camera_video(
 
 
 def simulate_campaign(
-    scenario: str, out_dir, seed: int = 0, progress: bool = True, workers: int | None = None, max_frames: int | None = None
+    scenario: str, out_dir, seed: int = 0, progress: bool = True, workers: int | None = None, max_frames: int | None = None,
+    audio: bool = True,
 ) -> Path:
     """Simulate a complete synthetic campaign folder (contract format + truth/).
 
@@ -190,6 +191,10 @@ def simulate_campaign(
     max_frames : int or None
         Preview / test mode: render only the first ``max_frames`` frames of each
         camera (the truth still covers the whole scenario). None: everything.
+    audio : bool
+        False: videos without an audio track and campaign.yaml ``sync.method: motion``
+        (cameras that record no sound; the sync from the table motion alone). The lab sound
+        and each camera's recording are still drawn, so every other byte stays the same.
 
     Returns
     -------
@@ -223,7 +228,8 @@ def simulate_campaign(
     order = sorted(range(len(cams)), key=lambda i: -cams[i].n_frames)
     n_workers = workers or min(2, len(cams), os.cpu_count() or 1)
     jobs = [
-        (sc.name, seed, i, recordings[cams[i].name], str(out / "videos" / f"{cams[i].name}.mp4"), progress, pos, max_frames)
+        (sc.name, seed, i, recordings[cams[i].name] if audio else None, str(out / "videos" / f"{cams[i].name}.mp4"), progress,
+         pos, max_frames)
         for pos, i in enumerate(order)
     ]
     if n_workers <= 1:
@@ -236,7 +242,7 @@ def simulate_campaign(
     # ---- truth and reference files
     _write_truth(out, world, delays, info_by_cam, claps)
     _write_lvdt(out, world)
-    _write_campaign_yaml(out, world)
+    _write_campaign_yaml(out, world, "audio" if audio else "motion")
     log.info(
         "simulated %s (seed %d) into %s in %.1f s: %s",
         sc.name, seed, out, time.perf_counter() - t0,
@@ -245,7 +251,7 @@ def simulate_campaign(
     return out
 
 
-def _write_campaign_yaml(out: Path, world: World) -> None:
+def _write_campaign_yaml(out: Path, world: World, sync_method: str = "audio") -> None:
     sc, scene = world.scenario, world.scene
     doc = {
         "name": sc.campaign_name,
@@ -260,7 +266,7 @@ def _write_campaign_yaml(out: Path, world: World) -> None:
             }
             for c in world.cameras
         },
-        "sync": {"reference": world.cameras[0].name, "method": "audio"},
+        "sync": {"reference": world.cameras[0].name, "method": sync_method},
         "rest_window_s": [float(x) for x in sc.rest_window_s],
         "reference_tags": {str(i): [round(float(v), 4) for v in t.centre_mm] for i, t in scene.reference_tags().items()},
         "tracked_tags": {str(i): {"label": t.label, "level": int(t.level)} for i, t in scene.tracked_tags().items()},
@@ -342,7 +348,9 @@ def _write_truth(out: Path, world: World, delays: dict, info_by_cam: dict, claps
                 "n_frames": c.n_frames, "exposure_s": c.exposure_s, "rolling_shutter_readout_s": c.rolling_shutter_readout_s,
                 "position_mm": c.centre_mm, "mic_mm": c.mic_mm, "acoustic_delay_s": delays[c.name],
                 "audio": {"rate_hz": sc.audio_rate_hz, "gain": c.audio_gain, "noise_std": c.audio_noise_std,
-                          "check": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in info_by_cam[c.name]["audio_check"].items()}},
+                          "check": None if info_by_cam[c.name]["audio_check"] is None else
+                          {k: (round(v, 4) if isinstance(v, float) else v) for k, v in info_by_cam[c.name]["audio_check"].items()},
+                          "in_video": info_by_cam[c.name]["audio_check"] is not None},
                 "sensor": {"full_well_e": c.full_well_e, "read_noise_e": c.read_noise_e, "exposure_gain": c.exposure_gain},
                 "intrinsics_error": c.intrinsics_error,
                 **({} if c.frame_times_s is None else {"frame_start_tau_s": [float(t) for t in c.frame_times_s]}),

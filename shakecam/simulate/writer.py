@@ -29,7 +29,7 @@ import scipy.signal
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CameraVideoWriter", "audio_alignment_lag_samples", "X264_OPTIONS"]
+__all__ = ["CameraVideoWriter", "audio_alignment_lag_samples", "copy_without_audio", "X264_OPTIONS"]
 
 #: libx264 settings that keep sensor noise (grain) at a consumer camera's bit rate.
 X264_OPTIONS = {"crf": "22", "tune": "grain", "preset": "ultrafast", "threads": "1"}
@@ -54,8 +54,9 @@ class CameraVideoWriter:
         Frame size (even numbers, yuv420p).
     fps : Fraction
         Exact frame rate, e.g. ``Fraction(60000, 1001)``.
-    audio : np.ndarray
-        (n,) float32 samples in [-1, 1] on the camera's clock (sample 0 at tau = 0).
+    audio : np.ndarray or None
+        (n,) float32 samples in [-1, 1] on the camera's clock (sample 0 at tau = 0);
+        None: a file without an audio track (a camera that records no sound).
     audio_rate_hz : int
         Audio sampling rate (Hz), 48000.
     x264_options : dict or None
@@ -67,14 +68,14 @@ class CameraVideoWriter:
     ...     w.write(luma)  # (360, 640) uint8, limited range
     """
 
-    def __init__(self, path, width_px: int, height_px: int, fps: Fraction, audio: np.ndarray, audio_rate_hz: int = 48000,
+    def __init__(self, path, width_px: int, height_px: int, fps: Fraction, audio: np.ndarray | None, audio_rate_hz: int = 48000,
                  x264_options: dict | None = None, variable_frame_times: bool = False):
         if width_px % 2 or height_px % 2:
             raise ValueError("yuv420p needs even frame sizes")
         self.path = Path(path)
         self.W, self.H = int(width_px), int(height_px)
         self.fps = Fraction(fps)
-        self.audio = np.asarray(audio, dtype=np.float32)
+        self.audio = None if audio is None else np.asarray(audio, dtype=np.float32)
         self.rate = int(audio_rate_hz)
         self._container = av.open(str(self.path), mode="w", format="mp4", options={"fflags": "+bitexact"})
         self._container.metadata.clear() if hasattr(self._container.metadata, "clear") else None
@@ -90,10 +91,12 @@ class CameraVideoWriter:
         vs.codec_context.thread_count = 1
         vs.codec_context.color_range = 1  # MPEG / limited range
         self._vs = vs
-        aus = self._container.add_stream("aac", rate=self.rate, layout="mono")
-        aus.time_base = Fraction(1, self.rate)
-        aus.codec_context.bit_rate = AAC_BIT_RATE
-        self._as = aus
+        self._as = None
+        if self.audio is not None:
+            aus = self._container.add_stream("aac", rate=self.rate, layout="mono")
+            aus.time_base = Fraction(1, self.rate)
+            aus.codec_context.bit_rate = AAC_BIT_RATE
+            self._as = aus
         self._buf = np.full((self.H * 3 // 2, self.W), 128, np.uint8)
         self._k = 0
         self._a_next = 0
@@ -117,6 +120,8 @@ class CameraVideoWriter:
         self._write_audio_until(int(np.ceil(self._k / self.fps * self.rate)))
 
     def _write_audio_until(self, n_until: int) -> None:
+        if self.audio is None:
+            return
         n_until = min(n_until, len(self.audio))
         while self._a_next + AAC_FRAME <= n_until or (n_until == len(self.audio) and self._a_next < n_until):
             a, b = self._a_next, min(self._a_next + AAC_FRAME, len(self.audio))
@@ -134,15 +139,17 @@ class CameraVideoWriter:
             return
         try:
             if flush:
-                self._write_audio_until(len(self.audio))
+                if self.audio is not None:
+                    self._write_audio_until(len(self.audio))
                 for pkt in self._vs.encode():
                     self._container.mux(pkt)
-                for pkt in self._as.encode():
-                    self._container.mux(pkt)
+                if self._as is not None:
+                    for pkt in self._as.encode():
+                        self._container.mux(pkt)
         finally:
             self._container.close()
             self._container = None
-        log.debug("wrote %s: %d frames, %d audio samples", self.path, self._k, len(self.audio))
+        log.debug("wrote %s: %d frames, %d audio samples", self.path, self._k, 0 if self.audio is None else len(self.audio))
 
 
 def audio_alignment_lag_samples(path, reference: np.ndarray, max_lag: int = 4096, n_compare: int = 48000) -> dict:
@@ -204,3 +211,17 @@ def audio_alignment_lag_samples(path, reference: np.ndarray, max_lag: int = 4096
     seg = seg_all[i : i + m]
     best = cc[i] / max(np.linalg.norm(seg) * np.linalg.norm(r), 1e-30)
     return {"first_pts_s": float(first), "lag_samples": int(best_lag), "correlation": float(best)}
+
+
+def copy_without_audio(src, dst) -> None:
+    """Copy a video file without its audio track (the video packets remuxed, not re-encoded): a
+    simulated camera that recorded no sound, made in a second from one that did."""
+    src, dst = Path(src), Path(dst)
+    with av.open(str(src)) as inp, av.open(str(dst), mode="w", format="mp4", options={"fflags": "+bitexact"}) as out:
+        vin = inp.streams.video[0]
+        vout = out.add_stream_from_template(vin)
+        for pkt in inp.demux(vin):
+            if pkt.dts is None:  # the demuxer's flush packet
+                continue
+            pkt.stream = vout
+            out.mux(pkt)

@@ -33,13 +33,10 @@ def _rest_mask(det: pd.DataFrame, offset_s: float, drift_ppm: float, rest_window
     return (t >= rest_window_s[0]) & (t <= rest_window_s[1])
 
 
-def _audio_details(est, bound_s: float | None = None) -> dict:
-    out = {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm), "confidence": float(est.confidence),
+def _audio_details(est) -> dict:
+    return {"offset_s": float(est.offset_s), "drift_ppm": float(est.drift_ppm), "confidence": float(est.confidence),
            # NaN (fewer than 3 windows): unknown
            "offset_std_s": _finite_or_none(est.offset_std_s), "drift_std_ppm": _finite_or_none(est.drift_std_ppm)}
-    if bound_s is not None:
-        out["acoustic_path_bound_s"] = float(bound_s)
-    return out
 
 
 def _motion_details(ms) -> dict:
@@ -47,7 +44,7 @@ def _motion_details(ms) -> dict:
             "n_samples": int(ms.n_samples), "shift_std_s": _finite_or_none(ms.shift_std_s),
             "drift_std_ppm": _finite_or_none(ms.drift_std_ppm), "timing_std_s": _finite_or_none(ms.timing_std_s),
             "white_shift_std_s": _finite_or_none(ms.white_shift_std_s),
-            "timing_floor_s": float(ms.timing_floor_s), "scale": _finite_or_none(ms.scale),
+            "timing_error_s": list(ms.timing_error_s), "scale": _finite_or_none(ms.scale),
             "n_outliers": int(ms.n_outliers)}
 
 
@@ -72,7 +69,7 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     disagreement into a warning).
     """
     from ..sync import (DISAGREEMENT_SIGMAS, acoustic_path_bound_s, choose_drift, estimate_audio_sync,
-                        estimate_motion_offset, image_motion, motion_timing_floor_s, refine_sync_with_motion)
+                        estimate_motion_offset, image_motion, motion_timing_error_s, refine_sync_with_motion)
     from ..video import probe_video, read_audio
 
     campaign = load_campaign(campaign_dir)
@@ -132,6 +129,7 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
 
     # ---- 2. where each camera starts: audio, or the base tags' image motion (no pose needed)
     start: dict[str, tuple[float, float, str]] = {}  # camera -> (offset, drift, "audio" | "motion")
+    why_used: dict[str, str] = {}  # camera -> why its start was chosen, for sync.json's reason
     if active:
         base_tags = list(set(campaign.reference_tags) | {t for t, v in campaign.tracked_tags.items() if v.level == 0})
 
@@ -146,14 +144,16 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                 start[name] = (est.offset_s, est.drift_ppm, "audio")
                 sync[name].update(method="audio", confidence=float(est.confidence),
                                   reason="sync.method is audio: the audio's offset and drift")
-                if est.confidence < sp.min_audio_confidence:
-                    sync[name]["low_audio_confidence"] = True
+                why_used[name] = "sync.method is audio"
+                if est.confidence < sp.min_audio_confidence:  # a warning (shakecam.conditions)
+                    sync[name]["low_audio_confidence"] = (f"audio confidence {est.confidence:.2f} < "
+                                                          f"{sp.min_audio_confidence:g}")
                 continue
             if method == "auto" and est is not None and est.confidence >= sp.min_audio_confidence:
                 start[name] = (est.offset_s, est.drift_ppm, "audio")
+                why_used[name] = f"audio confidence {est.confidence:.2f} >= {sp.min_audio_confidence:g}"
                 sync[name].update(method="audio", confidence=float(est.confidence),
-                                  reason=f"audio confidence {est.confidence:.2f} >= {sp.min_audio_confidence:g}: "
-                                         "the audio's offset and drift")
+                                  reason=f"{why_used[name]}: the audio's offset and drift")
             if method == "motion":
                 why = "sync.method is motion"
             elif name in start:
@@ -167,15 +167,19 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             except ValueError as exc:
                 if est is not None:  # auto, weak audio and no motion: the audio, said so
                     start[name] = (est.offset_s, est.drift_ppm, "audio")
+                    why_used[name] = f"{why}, but the table motion gives no offset ({exc})"
                     sync[name].update(method="audio", confidence=float(est.confidence), motion_failed=str(exc),
-                                      reason=f"{why}, but the table motion gives no offset ({exc}): the audio's anyway")
+                                      low_audio_confidence=why, reason=f"{why_used[name]}: the audio's anyway")
                     continue
                 raise CampaignError(file, "sync.method", f"camera {name}: {why}, and the table motion gives no "
                                                          f"offset: {exc}") from None
             details[name]["motion_coarse"] = {"image": coarse.details_json_dict()}
             start[name] = (coarse.offset_s, 0.0, "motion")
+            why_used[name] = why
             sync[name].update(method="motion", confidence=float(coarse.confidence),
                               reason=f"{why}: the table motion's offset and drift")
+            if method == "auto":
+                sync[name]["audio_fallback"] = why  # a warning (shakecam.conditions)
 
     # ---- 3. poses (reference tags listed without coordinates: surveyed from the rest window)
     def sync_now():
@@ -235,8 +239,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                     # the pose's rest window on the new offset
                     poses.update(poses_for(sync_now(), [name]))
                     ct, cx = motion_of(name, sync_now()[name])
-            floor_s = motion_timing_floor_s(1.0 / infos[ref]["fps"], 1.0 / infos[name]["fps"])
-            kw = dict(max_shift_s=sp.max_motion_shift_s, timing_floor_s=floor_s)
+            kw = dict(max_shift_s=sp.max_motion_shift_s,
+                      timing_error_s=motion_timing_error_s(1.0 / infos[ref]["fps"], 1.0 / infos[name]["fps"]))
             try:
                 ms = refine_sync_with_motion(rt, rx, ct, cx, offset0, drift0, **kw)
                 if source == "audio" and coarse is not None and abs(coarse.offset_s - offset0) > sp.max_motion_shift_s:
@@ -249,10 +253,11 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                     if method == "auto" and alt.rms_mm < ms.rms_mm:
                         ms, source = alt, "motion"
                         start[name] = (coarse.offset_s, drift0, source)
+                        why_used[name] = (f"the audio's offset is {offset0 - coarse.offset_s:+.4f} s from the table "
+                                          "motion's, which fits the reference camera's motion better (rms "
+                                          f"{alt.rms_mm:.4f} vs {ms.rms_mm:.4f} mm)")
                         sync[name].update(method="motion", confidence=float(coarse.confidence),
-                                          reason=f"the audio's offset is {offset0 - coarse.offset_s:+.4f} s from the "
-                                                 "table motion's, which fits the reference's motion better "
-                                                 f"(rms {alt.rms_mm:.4f} vs {ms.rms_mm:.4f} mm): the table motion's")
+                                          audio_fallback=why_used[name])
             except ValueError as exc:
                 if source == "motion":
                     raise CampaignError(file, "sync.method", f"camera {name}: the table motion cannot be fitted: "
@@ -280,13 +285,18 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                               drift_std_ppm=_finite_or_none(choice.drift_std_ppm),
                               offset_from="motion", drift_from=choice.source)
             sync[name]["method"] = "audio+motion" if use_audio else "motion"
-            sync[name]["reason"] = f"{sync[name]['reason']}; offset refined by the table motion; drift: {choice.reason}"
+            if use_audio:
+                what = ("the audio's offset refined below a frame by the table motion (which removes the acoustic "
+                        f"path); drift: {choice.reason}")
+            else:
+                what = (f"offset and drift from the table motion (correlated over +-{sp.max_offset_s:g} s, refined "
+                        "below a frame)")
+            sync[name]["reason"] = f"{why_used[name]}: {what}"
             if not use_audio and choice.drift_std_ppm > sp.max_drift_std_ppm:
                 sync[name]["drift_undetermined"] = True  # a warning (shakecam.conditions)
             # ---- agreement of the two estimates, where both exist
             if est is not None:
                 bound = acoustic_path_bound_s(float(np.linalg.norm(centre[name] - centre[ref])))
-                details[name]["audio"] = _audio_details(est, bound)
                 agreement = {}
                 a_std = est.offset_std_s if np.isfinite(est.offset_std_s) else 0.0
                 std = float(np.hypot(a_std, offset_std))
