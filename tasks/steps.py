@@ -36,7 +36,7 @@ def simulate(scenario: str, out_dir: str, seed: int, progress: bool = True, audi
     from shakecam.simulate import simulate_campaign
 
     get_run_logger().info("simulating scenario %s (seed %d) into %s", scenario, seed, out_dir)
-    return str(simulate_campaign(scenario, out_dir, seed=seed, progress=progress, audio=audio))
+    return str(simulate_campaign(scenario, out_dir, seed=seed, progress=progress, with_audio=audio))
 
 
 @task(name="validate-campaign")

@@ -50,6 +50,17 @@ def test_good_campaign_loads(tmp_path):
     assert c.sync_reference == "cam1" and c.sync_method == "audio"
 
 
+@pytest.mark.parametrize("method", ["motion", "auto", "none"])
+def test_sync_methods_beyond_audio_load(tmp_path, method):
+    c = load_campaign(write(tmp_path, _mutate("sync.method", method)))
+    assert c.sync_method == method
+
+
+def test_unknown_sync_method_lists_the_known(tmp_path):
+    with pytest.raises(CampaignError, match="must be one of audio, motion, auto, none, got 'clap'"):
+        load_campaign(write(tmp_path, _mutate("sync.method", "clap")))
+
+
 def _mutate(path, value):
     doc = copy.deepcopy(GOOD)
     node = doc

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from shakecam.sync import AudioSync, estimate_audio_sync, refine_sync_with_motion
+from shakecam.sync import (AudioSync, choose_drift, estimate_audio_sync, estimate_motion_offset, image_motion,
+                           motion_timing_error_s, refine_sync_with_motion)
 
 FS = 48_000.0
 OFFSET_S = 2.5432109  # camera tau = 0 at this reference time: not a whole number of samples
@@ -219,3 +220,122 @@ def test_motion_sync_bad_input():
         refine_sync_with_motion(ref_t, ref_x[:-1], tau, cam_x, OFFSET_S, DRIFT_PPM)
     with pytest.raises(ValueError, match="time span"):
         refine_sync_with_motion(ref_t, ref_x, tau, cam_x, 100.0, DRIFT_PPM)
+
+
+# ------------------------------------------------------------------ motion alone, no audio
+
+
+def test_motion_offset_over_the_whole_range_other_rate_other_sign():
+    """A camera 7.3 s late at 30 fps against a 59.94 fps reference, its motion measured with the
+    other sign and another scale (image motion: px along its own direction): the coarse offset
+    lands within a few ms (its grid is half a frame), so the refinement's +-20 ms reaches it."""
+    rng = np.random.default_rng(31)
+    k = np.arange(int(26.0 * FPS))
+    ref_t = k / FPS + 0.5 * EXPOSURE_S
+    ref_x = table_chirp_mm(ref_t - 2.0) + rng.normal(0.0, 0.01, ref_t.size)
+    offset = 7.3123
+    tau = np.arange(int(18.0 * 30)) / 30.0 + 0.004
+    cam = -3.7 * table_chirp_mm(offset + tau - 2.0) + rng.normal(0.0, 0.03, tau.size)
+    cam[200:230] = np.nan  # a lost tag
+    res = estimate_motion_offset(ref_t, ref_x, tau, cam, max_offset_s=60.0, signed=False)
+    assert abs(res.offset_s - offset) < 4e-3, res
+    # part of the reference's motion is outside the camera's record: the peak is below 1; either sign
+    # counts as a rival lobe, so the neighbouring half period lowers the confidence
+    assert res.peak < -0.8 and res.confidence > 0.5 and res.overlap_s > 15.0
+    # signed (the table's X): the other sign is not the same motion; the same sign is
+    signed = estimate_motion_offset(ref_t, ref_x, tau, -cam, max_offset_s=60.0, signed=True)
+    assert abs(signed.offset_s - offset) < 4e-3 and signed.peak > 0.8 and signed.peak_ratio < res.peak_ratio
+    # the search range is respected: nothing within +-5 s overlaps well
+    near = estimate_motion_offset(ref_t, ref_x, tau, -cam, max_offset_s=5.0, signed=True)
+    assert abs(near.offset_s) <= 5.0 and near.confidence < signed.confidence
+    ms = refine_sync_with_motion(ref_t, ref_x, tau, -cam / 3.7, signed.offset_s, 0.0)
+    assert abs(ms.offset_s - offset) < 0.2e-3
+
+
+def test_motion_offset_bad_input():
+    t = np.arange(100) / 30.0
+    with pytest.raises(ValueError, match="no motion"):
+        estimate_motion_offset(t, np.zeros(100), t, np.sin(t))
+    with pytest.raises(ValueError, match="same length"):
+        estimate_motion_offset(t, np.sin(t)[:-1], t, np.sin(t))
+
+
+def test_image_motion_pools_the_tags_each_camera_sees():
+    """Tags at different depths (px per mm) along one image direction, each seen part of the
+    time: the frame series follows the motion, one sign throughout."""
+    rng = np.random.default_rng(32)
+    tau = np.arange(300) / 30.0
+    x = table_chirp_mm(tau + 3.0)
+    direction = np.array([0.96, 0.28])
+    rows = []
+    for tag, (scale, start) in {10: (1.1, 0), 11: (0.9, 100), 12: (1.3, 0)}.items():
+        for j in range(start, 300):
+            if tag == 12 and 150 <= j < 200:
+                continue
+            u, v = np.array([400.0 + 50 * tag, 300.0]) + scale * x[j] * direction + rng.normal(0, 0.02, 2)
+            rows.append((j, tag, u, v, tau[j] + 1e-4 * tag))
+    f, t, u, v, ts = (np.array(c) for c in zip(*rows))
+    t_out, s = image_motion(f, t, u, v, ts)
+    assert t_out.size == 300 and np.all(np.diff(t_out) > 0)
+    c = np.corrcoef(s, x)[0, 1]
+    assert abs(c) > 0.99, c
+
+
+def test_drift_chosen_by_the_stds_of_audio_and_motion():
+    both = choose_drift(35.0, 0.1, 36.0, 1.0, 5.0)  # agree: inverse-variance mean, near the audio's
+    assert both.source == "audio+motion" and both.agree and abs(both.drift_ppm - 35.0099) < 1e-3
+    assert both.drift_std_ppm < 0.1
+    # the held-back campaign: audio 67.19, motion 17.05 +- 3.65 ppm: they disagree, the audio's is used
+    bad = choose_drift(67.19, 0.3, 17.05, 3.65, 5.0)
+    assert bad.source == "audio" and bad.agree is False and bad.drift_ppm == 67.19 and bad.sigmas > 13
+    assert "disagree" in bad.reason
+    alone = choose_drift(None, None, 12.0, 40.0, 5.0)
+    assert alone.source == "motion" and alone.agree is None and alone.drift_std_ppm == 40.0
+    # audio without a std: the motion's where it is precise enough, else the audio's
+    assert choose_drift(30.0, float("nan"), 31.0, 2.0, 5.0).source == "motion"
+    assert choose_drift(30.0, float("nan"), 31.0, 20.0, 5.0).source == "audio"
+
+
+def test_motion_timing_error_widens_the_stds():
+    """The detections' timing error looks like an offset (and its wander like a drift): it is
+    not in the residuals, so it is added through the fit; independent residuals are left as the
+    textbook least-squares std."""
+    rng = np.random.default_rng(33)
+    ref_t, ref_x, tau, cam_x = motion_pair(rng, noise_mm=0.02)
+    plain = refine_sync_with_motion(ref_t, ref_x, tau, cam_x, OFFSET_S + 1e-3, DRIFT_PPM)
+    assert 0.7 < plain.shift_std_s / plain.white_shift_std_s < 1.5  # white noise: HAC ~ textbook
+    err = motion_timing_error_s(1 / FPS, 1 / FPS)
+    assert err[0] > 0 and err[1] > 0 and err[0] == pytest.approx(0.0025 * np.hypot(1 / FPS, 1 / FPS))
+    wide = refine_sync_with_motion(ref_t, ref_x, tau, cam_x, OFFSET_S + 1e-3, DRIFT_PPM, timing_error_s=err)
+    assert wide.offset_s == pytest.approx(plain.offset_s, abs=1e-9)  # the estimate is the same
+    assert wide.shift_std_s > plain.shift_std_s and wide.drift_std_ppm > plain.drift_std_ppm
+    # a timing error constant over the record adds (about) its std to the offset's
+    const = refine_sync_with_motion(ref_t, ref_x, tau, cam_x, OFFSET_S + 1e-3, DRIFT_PPM, fit_drift=False,
+                                    timing_error_s=(50e-6, 0.0))
+    assert np.hypot(const.shift_std_s, 0) == pytest.approx(np.hypot(50e-6, const.white_shift_std_s), rel=0.3)
+
+
+def test_simulated_camera_without_audio(tmp_path):
+    """The simulator's cameras that record no sound (simulate --no-audio): a video stream only;
+    copy_without_audio makes the same from a file with sound, frames untouched."""
+    from fractions import Fraction
+
+    from shakecam.simulate.writer import CameraVideoWriter, copy_without_audio
+    from shakecam.video import iter_gray_frames, probe_video
+
+    rng = np.random.default_rng(34)
+    frames = [rng.integers(16, 235, (64, 96), dtype=np.uint8) for _ in range(5)]
+    with CameraVideoWriter(tmp_path / "silent.mp4", 96, 64, Fraction(30), None) as w:
+        for f in frames:
+            w.write(f)
+    info = probe_video(tmp_path / "silent.mp4")
+    assert not info.has_audio and info.n_frames == 5
+    with CameraVideoWriter(tmp_path / "sound.mp4", 96, 64, Fraction(30), rng.uniform(-0.1, 0.1, 48000 // 6)) as w:
+        for f in frames:
+            w.write(f)
+    assert probe_video(tmp_path / "sound.mp4").has_audio
+    copy_without_audio(tmp_path / "sound.mp4", tmp_path / "stripped.mp4")
+    assert not probe_video(tmp_path / "stripped.mp4").has_audio
+    a = [np.asarray(f[-1]) for f in iter_gray_frames(tmp_path / "sound.mp4")]
+    b = [np.asarray(f[-1]) for f in iter_gray_frames(tmp_path / "stripped.mp4")]
+    assert len(a) == len(b) == 5 and all(np.array_equal(x, y) for x, y in zip(a, b))

@@ -170,7 +170,7 @@ def _render_camera_video(
 
 def simulate_campaign(
     scenario: str, out_dir, seed: int = 0, progress: bool = True, workers: int | None = None, max_frames: int | None = None,
-    audio: bool = True,
+    with_audio: bool = True,
 ) -> Path:
     """Simulate a complete synthetic campaign folder (contract format + truth/).
 
@@ -191,7 +191,7 @@ def simulate_campaign(
     max_frames : int or None
         Preview / test mode: render only the first ``max_frames`` frames of each
         camera (the truth still covers the whole scenario). None: everything.
-    audio : bool
+    with_audio : bool
         False: videos without an audio track and campaign.yaml ``sync.method: motion``
         (cameras that record no sound; the sync from the table motion alone). The lab sound
         and each camera's recording are still drawn, so every other byte stays the same.
@@ -228,7 +228,7 @@ def simulate_campaign(
     order = sorted(range(len(cams)), key=lambda i: -cams[i].n_frames)
     n_workers = workers or min(2, len(cams), os.cpu_count() or 1)
     jobs = [
-        (sc.name, seed, i, recordings[cams[i].name] if audio else None, str(out / "videos" / f"{cams[i].name}.mp4"), progress,
+        (sc.name, seed, i, recordings[cams[i].name] if with_audio else None, str(out / "videos" / f"{cams[i].name}.mp4"), progress,
          pos, max_frames)
         for pos, i in enumerate(order)
     ]
@@ -242,7 +242,7 @@ def simulate_campaign(
     # ---- truth and reference files
     _write_truth(out, world, delays, info_by_cam, claps)
     _write_lvdt(out, world)
-    _write_campaign_yaml(out, world, "audio" if audio else "motion")
+    _write_campaign_yaml(out, world, "audio" if with_audio else "motion")
     log.info(
         "simulated %s (seed %d) into %s in %.1f s: %s",
         sc.name, seed, out, time.perf_counter() - t0,
