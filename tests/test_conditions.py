@@ -58,3 +58,31 @@ def test_modes_not_identified_are_warned():
                "sobi": {"frequencies_hz": [], "not_identified": [], "error": "record too short"}}
     assert modal_conditions(summary) == ["sysid fdd: mode 2 not identified (picked at 16.200 Hz): below the noise floor",
                                          "sysid sobi: could not run: record too short"]
+
+
+def test_sync_fallbacks_and_disagreements_are_warned():
+    """sync.json's own verdicts (details.agreement, the fallback flags) become one sentence each."""
+    motion = {"drift_ppm": 12.0, "drift_std_ppm": 2.0}
+    audio = {"drift_ppm": 30.0, "drift_std_ppm": 0.5, "offset_s": 0.3}
+    sync = {
+        "cam1": {"offset_s": 0.0, "drift_ppm": 0.0, "method": "reference"},
+        "cam2": {"offset_s": 0.31, "drift_ppm": 30.0, "method": "audio+motion", "drift_from": "audio", "details": {
+            "audio": audio, "motion": motion,
+            "agreement": {"offset": {"difference_s": -0.01, "acoustic_path_bound_s": 0.002, "std_s": 1e-4,
+                                     "allowed_s": 0.0023, "agree": False},
+                          "drift": {"difference_ppm": -18.0, "std_ppm": 2.06, "sigmas": 8.7, "agree": False}}}},
+        "cam3": {"offset_s": 1.2, "drift_ppm": -40.0, "drift_std_ppm": 60.0, "method": "motion", "confidence": 0.3,
+                 "audio_fallback": "audio confidence 0.31 < 0.5", "drift_undetermined": True},
+        "cam4": {"offset_s": 0.5, "drift_ppm": 3.0, "method": "audio", "confidence": 0.2,
+                 "low_audio_confidence": "audio confidence 0.20 < 0.5"},
+    }
+    w = sync_conditions(sync, {"cam2": [0.0, 10.0], "cam3": [0.0, 4.0]})
+    assert len(w) == 6, w
+    assert w[0].startswith("camera cam2: the audio offset and the table motion's differ by 10.00 ms, more than")
+    assert "the clock drift from the table motion (12.00 +- 2.00 ppm)" in w[1] and "the audio's was used" in w[1]
+    assert w[2] == ("camera cam3: audio confidence 0.31 < 0.5: synchronised by the table motion alone "
+                    "(offset 1.200000 s, drift -40.00 ppm)")
+    assert w[3].startswith("camera cam3: the table motion's correlation peak is ambiguous (confidence 0.30")
+    assert w[4].startswith("camera cam3: the table motion pins the clock drift down only to +-60.0 ppm (+-0.24 ms")
+    assert w[5] == ("camera cam4: audio confidence 0.20 < 0.5 and the audio's offset was used; sync.method auto "
+                    "would use the table motion instead")
