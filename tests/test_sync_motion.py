@@ -152,3 +152,23 @@ def test_audio_and_motion_disagreeing_is_said(smoke_campaign, smoke_detections, 
     assert len(w) == 2, w
     assert "the audio offset and the table motion's differ by" in w[0]
     assert "the clock drift from the table motion" in w[1] and "the audio's was used" in w[1]
+
+
+def test_a_failed_refinement_keeps_the_audio_and_says_so(smoke_campaign, smoke_detections, tmp_path, monkeypatch):
+    """The table-motion fit failing under audio: the audio's offset and drift, with their stds,
+    and a warning that the offset is off by the acoustic paths."""
+    import shakecam.sync as sync_mod
+
+    def fails(*args, **kwargs):
+        raise ValueError("the camera signal does not follow the reference")
+
+    monkeypatch.setattr(sync_mod, "refine_sync_with_motion", fails)
+    camp = _campaign_copy(smoke_campaign, tmp_path, "audio")
+    sync = _run_sync(camp, smoke_detections, tmp_path)
+    s = sync["cam2"]
+    assert s["method"] == "audio" and s["offset_from"] == "audio" and s["offset_s"] == s["details"]["audio"]["offset_s"]
+    assert s["offset_std_s"] > 0 and "motion_failed" in s
+    e_off, e_drift = _errors(sync, camp)
+    assert 0.1e-3 < abs(e_off) < 3e-3 and abs(e_drift) < 3.0  # the acoustic path's error
+    w = sync_conditions(sync, {"cam2": [0.35, 4.3]})
+    assert len(w) == 1 and "the table-motion refinement failed" in w[0], w

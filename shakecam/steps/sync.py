@@ -203,6 +203,15 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     campaign, survey = campaign_with_surveyed_reference(campaign, dets, sync_now())
     poses = poses_for(sync_now())
 
+    # what each camera has so far: kept where the refinement below cannot run
+    for name, (off, dr, source) in start.items():
+        sync[name]["offset_s"], sync[name]["drift_ppm"] = float(off), float(dr)
+        est = audio.get(name)
+        if source == "audio" and est is not None:
+            sync[name].update(offset_std_s=_finite_or_none(est.offset_std_s),
+                              drift_std_ppm=_finite_or_none(est.drift_std_ppm), offset_from="audio",
+                              drift_from="audio")
+
     refine = active and (method != "audio" or sp.refine_with_motion)
     if refine:
         def motion_of(name, s):
@@ -251,11 +260,11 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
                         "audio_offset_s": float(offset0), "motion_offset_s": float(coarse.offset_s),
                         "audio_start_rms_mm": float(ms.rms_mm), "motion_start_rms_mm": float(alt.rms_mm)}
                     if method == "auto" and alt.rms_mm < ms.rms_mm:
-                        ms, source = alt, "motion"
-                        start[name] = (coarse.offset_s, drift0, source)
                         why_used[name] = (f"the audio's offset is {offset0 - coarse.offset_s:+.4f} s from the table "
                                           "motion's, which fits the reference camera's motion better (rms "
                                           f"{alt.rms_mm:.4f} vs {ms.rms_mm:.4f} mm)")
+                        ms, source = alt, "motion"
+                        start[name] = (coarse.offset_s, drift0, source)
                         sync[name].update(method="motion", confidence=float(coarse.confidence),
                                           audio_fallback=why_used[name])
             except ValueError as exc:
@@ -313,14 +322,8 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             log.info("sync %s (%s): offset %.6f s +- %.1e, drift %.2f +- %.2f ppm", name, sync[name]["method"],
                      final.offset_s, offset_std, choice.drift_ppm, choice.drift_std_ppm)
     elif active:
-        for name, (off, dr, _) in start.items():
-            sync[name]["offset_s"], sync[name]["drift_ppm"] = float(off), float(dr)
-            est = audio.get(name)
-            if est is not None:
-                sync[name].update(offset_std_s=_finite_or_none(est.offset_std_s),
-                                  drift_std_ppm=_finite_or_none(est.drift_std_ppm), offset_from="audio",
-                                  drift_from="audio")
-                sync[name]["reason"] += " (sync.refine_with_motion is off)"
+        for name in start:
+            sync[name]["reason"] += " (sync.refine_with_motion is off)"
     if active:
         poses = poses_for(sync)
 
