@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "code_cells", "projective_centre", "refine_corners",
+__all__ = ["ARUCO_DICTIONARIES", "TemplateFitSettings", "code_cells", "fit_tag", "projective_centre", "refine_corners",
            "refine_corners_ecc", "tag_template", "ECC_REFERENCE"]
 
 #: pupil-apriltags family name -> OpenCV aruco dictionary with the same codes.
@@ -223,7 +223,11 @@ _ALIGNMENT_CACHE_SIZE = 256
 @functools.lru_cache(maxsize=_ALIGNMENT_CACHE_SIZE)
 def _alignment(family: str, tag_id: int, px_per_cell: int, margin_px: int, sigma_centi: int) -> _Alignment:
     """Template gradients and Hessian, once per template (Baker & Matthews 2004, inverse compositional)."""
-    tmpl = _blurred(family, tag_id, px_per_cell, margin_px, sigma_centi)
+    return _alignment_of(_blurred(family, tag_id, px_per_cell, margin_px, sigma_centi), family, px_per_cell, margin_px)
+
+
+def _alignment_of(tmpl: np.ndarray, family: str, px_per_cell: int, margin_px: int) -> _Alignment:
+    """:class:`_Alignment` of a blurred template (the code drawn with ``px_per_cell``, ``margin_px``)."""
     size = tmpl.shape[0]
     cells = code_cells(family)
     lo, hi = margin_px - 0.5, margin_px + cells * px_per_cell - 0.5
@@ -248,6 +252,63 @@ def _alignment(family: str, tag_id: int, px_per_cell: int, margin_px: int, sigma
     for arr in (out.corners, out.corners_norm, out.project, out.hessian_inv, out.to_norm, out.from_norm):
         arr.setflags(write=False)
     return out
+
+
+#: Quantum of the PSF-mapped template's blur covariance, template px^2: ~1 % of the variance of
+#: a 0.8 px blur at 3 template px per image px (a 0.5 % change of its width), so a tag at rest
+#: keeps its template from frame to frame.
+_PSF_COV_STEP = 0.05
+#: The anisotropic kernel spans this many standard deviations of its wider axis each side.
+_PSF_KERNEL_SIGMAS = 4.0
+
+
+def _gaussian_kernel(cov: np.ndarray) -> np.ndarray:
+    """Normalised 2-D Gaussian kernel of covariance ``cov`` (2, 2) [[xx, xy], [xy, yy]], px."""
+    r = int(math.ceil(_PSF_KERNEL_SIGMAS * math.sqrt(float(np.linalg.eigvalsh(cov).max()))))
+    y, x = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
+    inv = np.linalg.inv(cov)
+    k = np.exp(-0.5 * (inv[0, 0] * x * x + 2 * inv[0, 1] * x * y + inv[1, 1] * y * y))
+    return (k / k.sum()).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=_ALIGNMENT_CACHE_SIZE)
+def _psf_alignment(family: str, tag_id: int, px_per_cell: int, margin_px: int, cov_q: tuple[int, int, int]) -> _Alignment:
+    """The alignment of a template blurred by an anisotropic Gaussian (covariance in template px^2,
+    quantised by :data:`_PSF_COV_STEP`): the image's PSF seen through the tag's perspective."""
+    cov = np.array([[cov_q[0], cov_q[1]], [cov_q[1], cov_q[2]]], np.float64) * _PSF_COV_STEP
+    tmpl = cv2.filter2D(_code_image(family, tag_id, px_per_cell, margin_px), -1, _gaussian_kernel(cov),
+                        borderType=cv2.BORDER_REFLECT_101)  # GaussianBlur's border: the white margin goes on
+    tmpl.setflags(write=False)
+    return _alignment_of(tmpl, family, px_per_cell, margin_px)
+
+
+def _template_corners(family: str, px_per_cell: int, margin_px: int) -> np.ndarray:
+    """(4, 2) outer corners of the black border in template px (OpenCV convention), TL TR BR BL."""
+    lo, hi = margin_px - 0.5, margin_px + code_cells(family) * px_per_cell - 0.5
+    return np.array([[lo, lo], [hi, lo], [hi, hi], [lo, hi]], np.float64)
+
+
+def _psf_in_template(H: np.ndarray, point: np.ndarray, psf_px: float) -> np.ndarray:
+    """An isotropic image PSF (std ``psf_px``) as a covariance in template px (2, 2), through the
+    local affine of the homography ``H`` (template px -> image px) at the template ``point``."""
+    p = np.array([point[0], point[1], 1.0])
+    w = float(H[2] @ p)
+    x = (H[:2] @ p) / w
+    A = (H[:2, :2] - np.outer(x, H[2, :2])) / w  # d(image) / d(template)
+    Ai = np.linalg.inv(A)
+    return psf_px ** 2 * (Ai @ Ai.T)
+
+
+def psf_alignment_key(family: str, tag_id: int, corners: np.ndarray, psf_px: float,
+                      settings: TemplateFitSettings) -> tuple:
+    """Which PSF-mapped template fits a tag at ``corners`` (4, 2) image px (:func:`refine_corners`'s
+    ``psf_px``): the isotropic template's size and margin, the PSF's covariance in its px."""
+    family, tag_id, c, margin, _ = _template_key(family, tag_id, _mean_side(corners), settings)
+    tc = _template_corners(family, c, margin)
+    H = cv2.getPerspectiveTransform(tc.astype(np.float32), np.asarray(corners, np.float32)).astype(np.float64)
+    cov = _psf_in_template(H, tc.mean(axis=0), psf_px)
+    q = np.rint(cov / _PSF_COV_STEP).astype(int)
+    return family, tag_id, c, margin, (int(q[0, 0]), int(q[0, 1]), int(q[1, 1]))
 
 
 def _inverse_step(dp) -> np.ndarray:
@@ -302,7 +363,8 @@ def _fit_patch(gray: np.ndarray, corners: np.ndarray, side_px: float, family: st
 
 
 def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int,
-                   settings: TemplateFitSettings | None = None, start: np.ndarray | None = None) -> np.ndarray | None:
+                   settings: TemplateFitSettings | None = None, start: np.ndarray | None = None,
+                   psf_px: float | None = None) -> np.ndarray | None:
     """The tag's corners from a homography fit of its ideal image, or None where it fails.
 
     An inverse-compositional Gauss-Newton alignment (Baker & Matthews 2004) of the
@@ -329,6 +391,11 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         a closer start needs fewer iterations. The corner shift bound is then taken from
         ``start``: a previous fit is a better reference than a detector corner that blur
         or a coarse scan put 1.5-2 px off (a wrong place fails the correlation test).
+    psf_px : float, optional
+        The image's blur as an isotropic Gaussian std, image px: the template is then blurred
+        by it as the tag's perspective maps it (anisotropic in the tag's frame: a tag seen
+        obliquely is blurred more across its foreshortened axis, in cells), instead of by
+        ``settings.blur_px`` scaled by the tag's mean side (:func:`fit_tag`).
 
     Returns
     -------
@@ -338,12 +405,28 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
         moves more than ``max_corner_shift_px`` from where it started (the detector's
         corners are then kept).
     """
+    fit = fit_tag(gray, corners, family, tag_id, settings, start, psf_px)
+    return None if fit is None else fit[0]
+
+
+def fit_tag(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: int,
+            settings: TemplateFitSettings | None = None, start: np.ndarray | None = None,
+            psf_px: float | None = None) -> tuple[np.ndarray, float] | None:
+    """:func:`refine_corners` with the fit's correlation: ((4, 2) corners, correlation) or None.
+
+    The correlation of the image with the template is what tells a template blur that
+    matches the image from one that does not (``shakecam.survey`` picks each camera's
+    ``psf_px`` by it).
+    """
     if family not in ARUCO_DICTIONARIES:
         return None
     s = settings or TemplateFitSettings()
     corners = np.asarray(corners, np.float64)
     side = _mean_side(corners)
-    al = _alignment(*_template_key(family, tag_id, side, s))
+    if psf_px is None:
+        al = _alignment(*_template_key(family, tag_id, side, s))
+    else:
+        al = _psf_alignment(*psf_alignment_key(family, tag_id, corners if start is None else start, psf_px, s))
     found = _fit_patch(gray, corners, side, family, s.margin_cells + 1.0)
     if found is None:
         return None
@@ -400,7 +483,7 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, family: str, tag_id: i
     refined = cur.T + [x0, y0]
     if np.max(np.linalg.norm(refined - begin, axis=1)) > s.max_corner_shift_px:
         return None
-    return refined
+    return refined, float(rho)
 
 
 #: The template fit before issue 25: ECC with a template blurred by 0.5 px (the reference
