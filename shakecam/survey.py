@@ -56,6 +56,35 @@ ROBUST_SCALE_PX = 1.0
 #: ~1e-6 px on the corners, far below their noise; tighter ones only spin in round-off.
 BA_TOL = 1e-10
 BA_MAX_NFEV = 200
+#: Intrinsics adjusted per camera with ``refine_intrinsics``: fx, fy, cx, cy (px).
+N_INTRINSICS = 4
+#: The bundle adjusts the lenses too (fx, fy, cx, cy of every camera), against a prior of a
+#: calibration's typical error: the survey's shape follows the lens model, and a lens
+#: calibrated 0.26 % off in focal length and 2 px in its principal point (the demo's
+#: simulated calibration errors) puts the demo's roof tags 4.4 mm off in depth, its surveyed
+#: reference tags 0.34 mm rms, although the corners are right (docs/survey.md). The corrected
+#: lenses serve the survey only: the poses and the measurement keep the campaign's lenses,
+#: which the surveyed coordinates then suit as the true ones would.
+REFINE_INTRINSICS = True
+#: The prior: a calibration's focal length within ~0.3 % and principal point within ~2 px
+#: (docs/calibration.md: 0.02-0.17 % and 0.0-0.8 px on its clips; a lab's calibration of a
+#: phone or action camera is rarely better than its own clips).
+INTRINSICS_PRIOR_FOCAL_SHARE = 0.003
+INTRINSICS_PRIOR_CENTRE_PX = 2.0
+#: The lens correction is used only where the rest geometry pins every parameter this much
+#: better than the prior (posterior std / prior std): a geometry that pins the lens barely
+#: (two 640x360 cameras, 17-25 px tags: 0.5-0.6) lets the corners' own systematic errors,
+#: correlated over each tag's four corners and so not in the std, move it instead (on
+#: tiny-independent cam2's cx moved 3.7 px, away from the truth, and the survey got worse);
+#: the demo's three 1080p cameras pin it to 0.12-0.14.
+LENS_PINNED_SHARE = 1.0 / 3.0
+#: A used lens correction is named in the warnings when it exceeds 3 of its std and half the
+#: prior's: a calibration that the rest geometry contradicts.
+LENS_WARN_STD = 3.0
+LENS_WARN_PRIOR_SHARE = 0.5
+#: Tolerance of the bundle with the lenses: the lens and the poses trade slowly (the
+#: evaluations after 1e-8 moved no corrected parameter by 0.01 px on tiny-independent).
+LENS_TOL = 1e-8
 #: Fewest rest frames a tag needs in a camera for its median corners to count.
 MIN_REST_FRAMES = 3
 #: The x direction needs table motion well above the rest noise: a sample counts as moving
@@ -83,6 +112,23 @@ TRANSFER_CURVE = "bt709"
 #: Rest frames per camera whose corners are refitted on linear light (their median is used):
 #: enough to average the fit noise, few enough to decode in a second.
 MAX_REFIT_FRAMES = 15
+#: White margin of the refit's template, cells. The detector's one cell reaches the paper's edge
+#: where a tag's quiet zone is narrow: tiny-independent prints 1.25 cells, and its table tags,
+#: foreshortened to ~0.6, have ~2 px of white across the short axis, within 2.5 blur std of the
+#: paper's darker surround, which pulls the fit inwards (its squares 0.03 px small on each side at
+#: 1 cell, 0.07 at 1.25). Much less margin cuts the outer edge's own profile instead (0.35 cell:
+#: 0.05 px small). 0.75 cell is within 0.005 px on synthetic renders with 1.25 and 2 cells of
+#: quiet zone, square and foreshortened (docs/survey.md).
+REFIT_MARGIN_CELLS = 0.75
+#: The camera blur searched (Gaussian std, image px; optics, sensor area and compression
+#: together): the demo's cameras come out at 0.52, tiny-independent's at 0.73; a template
+#: blurred by 0.3 px less or more than the image puts the squares 0.02-0.04 px off.
+PSF_SEARCH_PX = (0.3, 1.6)
+#: Grid step of the search (the peak is refined by a parabola through its neighbours).
+PSF_SEARCH_STEP_PX = 0.1
+#: Rest frames per camera the blur is estimated on (every tag in them): the blur is the
+#: camera's, and 14 candidates x tags x frames fits is the survey's largest cost.
+PSF_FRAMES = 3
 
 
 def _to_linear(gray: np.ndarray, curve: str) -> np.ndarray:
@@ -123,6 +169,9 @@ class SurveyResult:
             "tracked_tags_rest_mm": {str(k): r(v) for k, v in sorted(self.tracked_mm.items())},
             "tracked_tags_rest_std_mm": {str(k): r(v, 5) for k, v in sorted(self.tracked_std_mm.items())},
             "camera_centres_mm": {c: r(m.centre_mm(), 2) for c, m in self.cameras.items()},
+            "camera_intrinsics_px": {c: {"fx": round(float(m.K[0, 0]), 3), "fy": round(float(m.K[1, 1]), 3),
+                                         "cx": round(float(m.K[0, 2]), 3), "cy": round(float(m.K[1, 2]), 3)}
+                                     for c, m in self.cameras.items()},
             "residual_rms_px": round(float(self.residual_rms_px), 5),
             "camera_rms_px": {c: round(float(v), 5) for c, v in self.camera_rms_px.items()},
             "tag_rms_px": {c: {str(t): round(float(v), 4) for t, v in sorted(d.items())}
@@ -156,40 +205,101 @@ def rest_corners(det: pd.DataFrame, in_rest: np.ndarray, ids) -> dict[int, np.nd
     return out
 
 
+def _psf_peak(grid: np.ndarray, score: np.ndarray) -> float:
+    """Where ``score`` (over the regular ``grid``) peaks, refined by the parabola through the peak's neighbours."""
+    i = int(np.argmax(score))
+    if 0 < i < len(grid) - 1:
+        y0, y1, y2 = score[i - 1:i + 2]
+        curv = y0 - 2 * y1 + y2
+        if curv < 0:
+            return float(grid[i] + (grid[1] - grid[0]) * 0.5 * (y0 - y2) / curv)
+    return float(grid[i])
+
+
+def estimate_psf(crops: list[tuple[np.ndarray, np.ndarray, int]], family: str,
+                 settings=None) -> tuple[float | None, float]:
+    """The image blur (Gaussian std, image px) whose PSF-mapped template correlates best with the tags.
+
+    crops: (linear-light image, its tag's (4, 2) corners in it, tag id), one camera's. The mean
+    correlation over the crops every candidate fits is maximised over :data:`PSF_SEARCH_PX`.
+    Returns (std px, its mean correlation), or (None, nan) when no crop fits every candidate.
+    """
+    from .subpixel import fit_tag
+
+    grid = np.arange(PSF_SEARCH_PX[0], PSF_SEARCH_PX[1] + 1e-9, PSF_SEARCH_STEP_PX)
+    rho = np.full((len(crops), grid.size), np.nan)
+    for i, (img, cor, tid) in enumerate(crops):
+        for j, sg in enumerate(grid):
+            fit = fit_tag(img, cor, family, tid, settings, psf_px=float(sg))
+            if fit is not None:
+                rho[i, j] = fit[1]
+    ok = np.all(np.isfinite(rho), axis=1)
+    if not ok.any():
+        return None, float("nan")
+    score = rho[ok].mean(axis=0)
+    return _psf_peak(grid, score), float(score.max())
+
+
+def _crop(img: np.ndarray, corners: np.ndarray, pad_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The neighbourhood of a tag (its corners' box + ``pad_px``), the corners in it, its origin (2,)."""
+    h, w = img.shape
+    lo = np.maximum(np.floor(corners.min(axis=0) - pad_px).astype(int), 0)
+    hi = np.minimum(np.ceil(corners.max(axis=0) + pad_px).astype(int) + 1, [w, h])
+    return np.ascontiguousarray(img[lo[1]:hi[1], lo[0]:hi[0]]), corners - lo, lo.astype(float)
+
+
 def linear_light_rest_corners(video, det: pd.DataFrame, in_rest: np.ndarray, ids, family: str,
                               curve: str = TRANSFER_CURVE,
-                              max_frames: int = MAX_REFIT_FRAMES) -> tuple[dict[int, np.ndarray], int]:
-    """Like :func:`rest_corners`, with each tag's corners refitted (``subpixel.refine_corners``,
-    started at the detected ones) on rest frames converted to linear light by ``curve``.
+                              max_frames: int = MAX_REFIT_FRAMES) -> tuple[dict[int, np.ndarray], dict]:
+    """Like :func:`rest_corners`, with each tag's corners refitted on rest frames converted to
+    linear light by ``curve``: the template blurred by the camera's own PSF as each tag's
+    perspective maps it (:func:`estimate_psf`; ``subpixel.fit_tag``), with a white margin of
+    :data:`REFIT_MARGIN_CELLS`, started at the detected corners.
 
     Tags whose refit fails on every chosen frame keep their detected median corners.
-    Returns (tag id -> (4, 2) px, number of tags refitted).
+    Returns (tag id -> (4, 2) px, {"tags_refitted": n, "psf_px": std or None, "psf_correlation": ...}).
     """
-    from .subpixel import ARUCO_DICTIONARIES, refine_corners
+    from .subpixel import ARUCO_DICTIONARIES, TemplateFitSettings, code_cells, fit_tag
     from .video import iter_gray_frames
 
     detected = rest_corners(det, in_rest, ids)
+    info = {"tags_refitted": 0, "psf_px": None}
     if curve == "linear" or family not in ARUCO_DICTIONARIES or not detected:
-        return detected, 0
+        return detected, info
+    settings = TemplateFitSettings(margin_cells=REFIT_MARGIN_CELLS)
     rest = det[np.asarray(in_rest, bool) & det["tag_id"].isin(list(detected)).to_numpy()]
     frames = np.unique(rest["frame"].to_numpy())
     if frames.size > max_frames:
         frames = frames[np.round(np.linspace(0, frames.size - 1, max_frames)).astype(int)]
     by_frame = {int(f): g for f, g in rest[rest["frame"].isin(frames)].groupby("frame")}
-    fits: dict[int, list[np.ndarray]] = {}
+    crops: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []  # frame, tag, image, corners, origin
     for k, gray in iter_gray_frames(video, int(frames[0]), int(frames[-1]) + 1):
         if k not in by_frame:
             continue
         img = _to_linear(gray, curve)
         for tid, cor in zip(by_frame[k]["tag_id"].to_numpy(), _corner_array(by_frame[k]["corners"])):
-            refined = refine_corners(img, cor, family, int(tid))
-            if refined is not None:
-                fits.setdefault(int(tid), []).append(refined)
+            side = float(np.mean(np.linalg.norm(cor - cor[[1, 2, 3, 0]], axis=1)))
+            # the fit's own patch (subpixel._fit_patch) and the corner shift it allows fit inside
+            pad = side / code_cells(family) * (REFIT_MARGIN_CELLS + 1.0) + 3.0 + 2 * settings.max_corner_shift_px
+            crops.append((k, int(tid), *_crop(img, cor, pad)))
+    # the blur on a few frames' tags (it is the camera's, not the frame's)
+    est_frames = set(frames[np.round(np.linspace(0, frames.size - 1, min(PSF_FRAMES, frames.size))).astype(int)])
+    psf, rho = estimate_psf([(im, c, t) for k, t, im, c, _ in crops if k in est_frames], family, settings)
+    info.update(psf_px=None if psf is None else round(psf, 4),
+                psf_correlation=None if psf is None else round(rho, 5))
+    if psf is None:
+        return detected, info
+    fits: dict[int, list[np.ndarray]] = {}
+    for _, tid, im, c, origin in crops:
+        fit = fit_tag(im, c, family, tid, settings, psf_px=psf)
+        if fit is not None:
+            fits.setdefault(tid, []).append(fit[0] + origin)
     out = dict(detected)
     for tid, f in fits.items():
         if len(f) >= min(MIN_REST_FRAMES, len(frames)):
             out[tid] = np.median(np.array(f), axis=0)
-    return out, sum(1 for t in fits if t in out and out[t] is not detected[t])
+    info["tags_refitted"] = sum(1 for t in fits if out[t] is not detected[t])
+    return out, info
 
 
 def _tag_model(tag_size_mm: float) -> np.ndarray:
@@ -348,7 +458,8 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
                 tag_size_mm: float,
                 reference_ids,
                 tracked_levels: dict[int, int] | None = None,
-                motion: dict[str, pd.DataFrame] | None = None) -> SurveyResult:
+                motion: dict[str, pd.DataFrame] | None = None,
+                refine_intrinsics: bool = False) -> SurveyResult:
     """Survey tag positions by bundle adjustment over all cameras; fix the world frame.
 
     intrinsics: camera -> (K (3, 3), dist); the first camera fixes the gauge while adjusting.
@@ -383,13 +494,15 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     if not multi:
         raise ValueError("no reference tag is seen at rest by two cameras")
 
-    # parameters: cameras but the first (6 each: rvec, tvec), then tags (6 each)
+    # parameters: cameras but the first (6 each: rvec, tvec), then tags (6 each), then (with
+    # refine_intrinsics) every camera's fx, fy, cx, cy corrections (px)
     free_cams = names[1:]
     ci = {c: k for k, c in enumerate(free_cams)}
     ti = {t: k for k, t in enumerate(tags)}
     n_cam = 6 * len(free_cams)
-    x0 = np.concatenate([np.concatenate(cam_pose[c]) for c in free_cams]
-                        + [np.concatenate(tag_pose[t]) for t in tags])
+    x_pose0 = np.concatenate([np.concatenate(cam_pose[c]) for c in free_cams]
+                             + [np.concatenate(tag_pose[t]) for t in tags])
+    n_pose = x_pose0.size
     obs_list = [(c, t) for c in names for t in tags if t in obs[c]]
     uv_obs = np.concatenate([obs[c][t] for c, t in obs_list])  # (4 * n_obs, 2)
 
@@ -398,8 +511,21 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         for c in free_cams:
             k = 6 * ci[c]
             cams[c] = (x[k:k + 3], x[k + 3:k + 6])
-        T = x[n_cam:].reshape(-1, 6)
+        T = x[n_cam:n_pose].reshape(-1, 6)
         return cams, T
+
+    def lens(x, c):
+        """Camera c's K with the adjusted focal lengths and principal point (px), its distortion."""
+        K, dist = intrinsics[c]
+        if x.size == n_pose:
+            return np.asarray(K, float), dist
+        d = x[n_pose + N_INTRINSICS * names.index(c):][:N_INTRINSICS]
+        K = np.array(K, float).copy()
+        K[0, 0] += d[0]
+        K[1, 1] += d[1]
+        K[0, 2] += d[2]
+        K[1, 2] += d[3]
+        return K, dist
 
     def corners_world(T):
         R = Rotation.from_rotvec(T[:, :3]).as_matrix()  # (n_tags, 3, 3)
@@ -414,7 +540,7 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
             tl = [t for t in tags if t in obs[c]]
             if not tl:
                 continue
-            K, dist = intrinsics[c]
+            K, dist = lens(x, c)
             cm = CameraModel(K=K, dist=dist, R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1])
             pts = W[[ti[t] for t in tl]].reshape(-1, 3)
             out[row:row + len(pts)] = project_points(pts, cm)
@@ -425,25 +551,77 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         return (project_all(x) - uv_obs).ravel()
 
     m = uv_obs.size
-    sparsity = lil_matrix((m, x0.size), dtype=int)
-    for k, (c, t) in enumerate(obs_list):
-        rows = slice(8 * k, 8 * k + 8)
-        if c in ci:
-            sparsity[rows, 6 * ci[c]:6 * ci[c] + 6] = 1
-        sparsity[rows, n_cam + 6 * ti[t]:n_cam + 6 * ti[t] + 6] = 1
-    if m <= x0.size:
-        raise ValueError(f"{m} corner coordinates for {x0.size} unknowns: too few observations")
-    sol = least_squares(fun, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=ROBUST_SCALE_PX,
-                        x_scale="jac", method="trf", xtol=BA_TOL, ftol=BA_TOL, gtol=BA_TOL, max_nfev=BA_MAX_NFEV)
+    if m <= n_pose:
+        raise ValueError(f"{m} corner coordinates for {n_pose} unknowns: too few observations")
+
+    def sparsity_of(n_params, n_rows):
+        sp = lil_matrix((n_rows, n_params), dtype=int)
+        for k, (c, t) in enumerate(obs_list):
+            rows = slice(8 * k, 8 * k + 8)
+            if c in ci:
+                sp[rows, 6 * ci[c]:6 * ci[c] + 6] = 1
+            sp[rows, n_cam + 6 * ti[t]:n_cam + 6 * ti[t] + 6] = 1
+            if n_params > n_pose:
+                k0 = n_pose + N_INTRINSICS * names.index(c)
+                sp[rows, k0:k0 + N_INTRINSICS] = 1
+        for j in range(n_rows - m):  # the intrinsics' prior rows: one parameter each
+            sp[m + j, n_pose + j] = 1
+        return sp
+
+    def adjust(f, x_start, n_rows, tol):
+        sol = least_squares(f, x_start, jac_sparsity=sparsity_of(x_start.size, n_rows), loss="soft_l1",
+                            f_scale=ROBUST_SCALE_PX, x_scale="jac", method="trf", xtol=tol, ftol=tol,
+                            gtol=tol, max_nfev=BA_MAX_NFEV)
+        return sol
+
+    def covariance(sol):
+        r = fun(sol.x)
+        s2 = float(np.sum(r ** 2) / (m - n_pose))
+        J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+        # least_squares returns the Jacobian weighted by the robust loss (~1 for inliers, less
+        # for down-weighted corners): the covariance of the robust estimate (with the lenses' prior)
+        return r, s2 * np.linalg.pinv(J.T @ J)
+
+    sol = adjust(fun, x_pose0, m, BA_TOL)
+    n_evaluations = int(sol.nfev)
+    r, cov = covariance(sol)
+    lens_info = None
+    if refine_intrinsics:
+        # Then the lenses too, each correction weighed against a calibration's typical error
+        # (a prior): the corners' noise (the fixed-lens bundle's residual) over the prior std,
+        # so a geometry that pins the lens moves it and one that does not leaves it as given.
+        noise_px = float(np.sqrt(np.sum(r ** 2) / (m - n_pose)))
+        prior_std = np.concatenate([[INTRINSICS_PRIOR_FOCAL_SHARE * intrinsics[c][0][0, 0],
+                                     INTRINSICS_PRIOR_FOCAL_SHARE * intrinsics[c][0][1, 1],
+                                     INTRINSICS_PRIOR_CENTRE_PX, INTRINSICS_PRIOR_CENTRE_PX] for c in names])
+
+        def fun_lens(x):
+            return np.concatenate([fun(x), noise_px * x[n_pose:] / prior_std])
+
+        sol_lens = adjust(fun_lens, np.concatenate([sol.x, np.zeros(prior_std.size)]), m + prior_std.size, LENS_TOL)
+        n_evaluations += int(sol_lens.nfev)
+        r_lens, cov_lens = covariance(sol_lens)
+        lens_std = np.sqrt(np.clip(np.diag(cov_lens)[n_pose:], 0, None))
+        pinned = bool(np.all(lens_std <= LENS_PINNED_SHARE * prior_std))
+        lens_info = {"used": pinned,
+                     "rule": f"used where every std <= {LENS_PINNED_SHARE:.2f} x the prior "
+                             f"({INTRINSICS_PRIOR_FOCAL_SHARE * 100:.1f} % focal, {INTRINSICS_PRIOR_CENTRE_PX} px centre)",
+                     "residual_rms_px": round(float(np.sqrt(np.mean(r_lens ** 2))), 5),
+                     **{c: {"change_px": {k: round(float(v), 3) for k, v in
+                                          zip(("fx", "fy", "cx", "cy"), sol_lens.x[n_pose + N_INTRINSICS * i:][:N_INTRINSICS])},
+                            "std_px": {k: round(float(v), 3) for k, v in
+                                       zip(("fx", "fy", "cx", "cy"), lens_std[N_INTRINSICS * i:][:N_INTRINSICS])}}
+                        for i, c in enumerate(names)}}
+        if pinned:
+            sol, r, cov = sol_lens, r_lens, cov_lens
+            big = [f"{c} {k} {v:+.2f} px" for c in names for k, v in lens_info[c]["change_px"].items()
+                   if abs(v) > LENS_WARN_STD * lens_info[c]["std_px"][k] and abs(v) > LENS_WARN_PRIOR_SHARE * prior_std[
+                       N_INTRINSICS * names.index(c) + ("fx", "fy", "cx", "cy").index(k)]]
+            if big:
+                warnings.append("the rest geometry finds the campaign's intrinsics off (" + ", ".join(big) +
+                                "): the survey used its own; the poses and measurement keep the campaign's")
     if sol.status == 0:
         warnings.append(f"bundle adjustment stopped after {sol.nfev} evaluations before converging")
-    r = fun(sol.x)
-    dof = m - x0.size
-    s2 = float(np.sum(r ** 2) / dof)
-    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
-    # least_squares returns the Jacobian weighted by the robust loss (~1 for inliers, less for
-    # down-weighted corners): the covariance of the robust estimate
-    cov = s2 * np.linalg.pinv(J.T @ J)
     rms = float(np.sqrt(np.mean(r ** 2)))
     per_corner = np.hypot(r[0::2], r[1::2]).reshape(-1, 4)
     cam_rms = {}
@@ -460,7 +638,8 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
 
     cams, T = unpack(sol.x)
     centres = {t: T[ti[t], 3:].copy() for t in tags}
-    cams_init = {c: CameraModel(K=intrinsics[c][0], dist=intrinsics[c][1],
+    lenses = {c: lens(sol.x, c) for c in names}
+    cams_init = {c: CameraModel(K=lenses[c][0], dist=lenses[c][1],
                                 R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1]) for c in names}
 
     # the frame: z from the reference tags' plane, up towards the structure (else the cameras)
@@ -550,6 +729,8 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
              "origin": "centroid of the reference tags (on the table plane)",
              "scale": f"tag size {tag_size_mm} mm",
              "table_flatness_rms_mm": round(flatness, 4),
+             "bundle_evaluations": n_evaluations,
+             **({"lenses": lens_info} if lens_info else {}),
              "motion": {k: v for k, v in motion_info.items() if k != "x_source"}}
     for w in warnings:
         log.warning("survey: %s", w)
@@ -585,13 +766,17 @@ def campaign_with_surveyed_reference(campaign, dets: dict[str, pd.DataFrame], sy
                                      "time_s": t[m], "rest": rest[m]})
     levels = {t: v.level for t, v in campaign.tracked_tags.items()}
     try:
-        res = survey_tags(intr, corners, campaign.tag_size_mm, sorted(campaign.reference_tags), levels, motion)
+        res = survey_tags(intr, corners, campaign.tag_size_mm, sorted(campaign.reference_tags), levels, motion,
+                          refine_intrinsics=REFINE_INTRINSICS)
     except ValueError as exc:
         raise CampaignError(file, "reference_tags", f"survey from the rest window failed: {exc}") from None
-    if not any(refitted.values()):
+    if not any(r["tags_refitted"] for r in refitted.values()):
         res.warnings.append(f"rest corners not refitted on linear light (family {campaign.tag_family}, curve "
                             f"{TRANSFER_CURVE}): the survey's scale may be ~1 % large on small tags")
-    res.frame["corners"] = {"transfer_curve": TRANSFER_CURVE, "tags_refitted": refitted}
+    res.frame["corners"] = {"transfer_curve": TRANSFER_CURVE, "template_margin_cells": REFIT_MARGIN_CELLS,
+                            "tags_refitted": {c: r["tags_refitted"] for c, r in refitted.items()},
+                            "psf_px": {c: r["psf_px"] for c, r in refitted.items()},
+                            "psf_correlation": {c: r.get("psf_correlation") for c, r in refitted.items()}}
     changes = {"reference_tags": res.reference_mm}
     if campaign.motion_plane_estimated:
         if res.motion_plane_point is None:
