@@ -276,8 +276,13 @@ def _psf_alignment(family: str, tag_id: int, px_per_cell: int, margin_px: int, c
     """The alignment of a template blurred by an anisotropic Gaussian (covariance in template px^2,
     quantised by :data:`_PSF_COV_STEP`): the image's PSF seen through the tag's perspective."""
     cov = np.array([[cov_q[0], cov_q[1]], [cov_q[1], cov_q[2]]], np.float64) * _PSF_COV_STEP
-    tmpl = cv2.filter2D(_code_image(family, tag_id, px_per_cell, margin_px), -1, _gaussian_kernel(cov),
+    # drawn with a cell of white beyond the window, so that the blur sees the white around the
+    # tag, then cut to the window (a negative margin: a window inside the black border)
+    drawn = max(margin_px, 0) + px_per_cell
+    tmpl = cv2.filter2D(_code_image(family, tag_id, px_per_cell, drawn), -1, _gaussian_kernel(cov),
                         borderType=cv2.BORDER_REFLECT_101)  # GaussianBlur's border: the white margin goes on
+    cut = drawn - margin_px
+    tmpl = np.ascontiguousarray(tmpl[cut:tmpl.shape[0] - cut, cut:tmpl.shape[1] - cut])
     tmpl.setflags(write=False)
     return _alignment_of(tmpl, family, px_per_cell, margin_px)
 

@@ -85,6 +85,10 @@ LENS_WARN_PRIOR_SHARE = 0.5
 #: Tolerance of the bundle with the lenses: the lens and the poses trade slowly (the
 #: evaluations after 1e-8 moved no corrected parameter by 0.01 px on tiny-independent).
 LENS_TOL = 1e-8
+#: Evaluations the bundle with the lenses may take: a focal length and its camera's distance
+#: trade along a shallow valley (the synthetic scene of tests/test_survey.py takes ~270, the
+#: demo ~40).
+LENS_MAX_NFEV = 1000
 #: Fewest rest frames a tag needs in a camera for its median corners to count.
 MIN_REST_FRAMES = 3
 #: The x direction needs table motion well above the rest noise: a sample counts as moving
@@ -112,14 +116,15 @@ TRANSFER_CURVE = "bt709"
 #: Rest frames per camera whose corners are refitted on linear light (their median is used):
 #: enough to average the fit noise, few enough to decode in a second.
 MAX_REFIT_FRAMES = 15
-#: White margin of the refit's template, cells. The detector's one cell reaches the paper's edge
-#: where a tag's quiet zone is narrow: tiny-independent prints 1.25 cells, and its table tags,
-#: foreshortened to ~0.6, have ~2 px of white across the short axis, within 2.5 blur std of the
-#: paper's darker surround, which pulls the fit inwards (its squares 0.03 px small on each side at
-#: 1 cell, 0.07 at 1.25). Much less margin cuts the outer edge's own profile instead (0.35 cell:
-#: 0.05 px small). 0.75 cell is within 0.005 px on synthetic renders with 1.25 and 2 cells of
-#: quiet zone, square and foreshortened (docs/survey.md).
-REFIT_MARGIN_CELLS = 0.75
+#: White margin of the refit's window, cells: none, the window ends at the black border's
+#: outside (the template is still blurred with the white beyond it). The detector's one cell
+#: reaches the paper's edge where the quiet zone is narrow: tiny-independent prints 1.25
+#: cells, and its table tags, foreshortened to ~0.6, have ~2 px of white across their short
+#: axis, within 2.5 blur std of the paper's darker surround, which pulls the fit (renders of
+#: such tags: -0.12 px across with the detector's template; with the PSF-mapped template
+#: 0.75 / 0.5 / 0.25 / 0 cell of margin: +0.03 / +0.03 / +0.01 / 0.00 px down the short axis;
+#: with 2 cells of quiet zone every margin is within 0.003 px; tests/test_survey.py).
+REFIT_MARGIN_CELLS = 0.0
 #: The camera blur searched (Gaussian std, image px; optics, sensor area and compression
 #: together): the demo's cameras come out at 0.52, tiny-independent's at 0.73; a template
 #: blurred by 0.3 px less or more than the image puts the squares 0.02-0.04 px off.
@@ -568,10 +573,10 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
             sp[m + j, n_pose + j] = 1
         return sp
 
-    def adjust(f, x_start, n_rows, tol):
+    def adjust(f, x_start, n_rows, tol, max_nfev=BA_MAX_NFEV):
         sol = least_squares(f, x_start, jac_sparsity=sparsity_of(x_start.size, n_rows), loss="soft_l1",
                             f_scale=ROBUST_SCALE_PX, x_scale="jac", method="trf", xtol=tol, ftol=tol,
-                            gtol=tol, max_nfev=BA_MAX_NFEV)
+                            gtol=tol, max_nfev=max_nfev)
         return sol
 
     def covariance(sol):
@@ -598,7 +603,8 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         def fun_lens(x):
             return np.concatenate([fun(x), noise_px * x[n_pose:] / prior_std])
 
-        sol_lens = adjust(fun_lens, np.concatenate([sol.x, np.zeros(prior_std.size)]), m + prior_std.size, LENS_TOL)
+        sol_lens = adjust(fun_lens, np.concatenate([sol.x, np.zeros(prior_std.size)]), m + prior_std.size, LENS_TOL,
+                          LENS_MAX_NFEV)
         n_evaluations += int(sol_lens.nfev)
         r_lens, cov_lens = covariance(sol_lens)
         lens_std = np.sqrt(np.clip(np.diag(cov_lens)[n_pose:], 0, None))

@@ -4,6 +4,9 @@
   surveyed centres against the truth, in the frame the survey defines (no alignment);
 - the frame convention: z towards the structure, x along the table's first swing, origin at
   the reference tags' centroid; the fallback without motion warns;
+- the lenses adjusted with the tags where the rest geometry pins them;
+- the rest corners' refit: each camera's blur found from the tags, the template blurred by
+  it as a tag's perspective maps it, on renders of foreshortened tags with a narrow quiet zone;
 - campaign.yaml's list form and its validation;
 - tiny-independent (an independent simulator): the sync step surveys the reference tags.
 """
@@ -163,6 +166,134 @@ def test_cameras_without_a_shared_tag_cannot_be_chained():
         survey_tags(intr, corners, TAG_MM, ids, {}, None)
 
 
+def test_lenses_adjusted_where_the_geometry_pins_them():
+    # the campaign's lenses calibrated 0.2-0.25 % off in focal length and 1.5-2 px in their
+    # principal points (a calibration's usual errors, the demo's simulated ones)
+    ref, tracked, cams, direction = _scene()
+    corners, motion = _observe(ref, tracked, cams, direction)
+    truth_ref, _ = _truth_in_survey_frame(ref, tracked, direction)
+
+    def off(cam, sign):
+        K = cam.K.copy()
+        K[0, 0] *= 1 + 0.0025 * sign
+        K[1, 1] *= 1 + 0.002 * sign
+        K[0, 2] += 2.0 * sign
+        K[1, 2] -= 1.5
+        return K
+
+    intr = {n: (off(c, (-1) ** i), c.dist) for i, (n, c) in enumerate(cams.items())}
+    levels = {t: v[3] for t, v in tracked.items()}
+    rms = {}
+    for refine in (False, True):
+        res = survey_tags(intr, corners, TAG_MM, sorted(ref), levels, motion, refine_intrinsics=refine)
+        err = np.array([res.reference_mm[t] - truth_ref[t] for t in ref])
+        rms[refine] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=1))))
+    # measured: 0.35 mm with the lenses as given, 0.11 adjusted (corner noise 0.05 px / sqrt(20))
+    assert rms[True] < 0.2 < rms[False], rms
+    lenses = res.frame["lenses"]
+    assert lenses["used"]
+    assert res.residual_rms_px < 0.015
+    assert any("intrinsics off" in w for w in res.warnings)
+    assert not any("before converging" in w for w in res.warnings)
+    # the corrections go back towards the true lenses: cam2's fx was 0.25 % short
+    assert lenses["cam2"]["change_px"]["fx"] > 0.5 * 0.0025 * cams["cam2"].K[0, 0]
+
+
+def test_lenses_kept_where_the_geometry_does_not_pin_them():
+    # two cameras, the tags 5x smaller in the image: the lens prior dominates, the lenses stay
+    ref, tracked, cams, direction = _scene(seed=4, n_cams=2)
+    small = {n: CameraModel(K=np.diag([220.0, 220.0, 1.0]) + np.array([[0, 0, 128.0], [0, 0, 72.0], [0, 0, 0]]),
+                            dist=np.zeros(5), R=c.R, t=c.t) for n, c in cams.items()}
+    corners, motion = _observe(ref, tracked, small, direction, noise_px=0.1)
+    intr = {n: (c.K, c.dist) for n, c in small.items()}
+    res = survey_tags(intr, corners, TAG_MM, sorted(ref), {t: v[3] for t, v in tracked.items()}, motion,
+                      refine_intrinsics=True)
+    assert res.frame["lenses"]["used"] is False
+    for n, c in small.items():
+        np.testing.assert_array_equal(res.cameras[n].K, c.K)
+
+
+FAMILY = "tag25h9"
+
+
+def _render_tag(tag_id, side_px, squash, offset_px, psf_px, quiet_cells, fine=8):
+    """A tag in linear light, exact geometry: ``side_px`` across, ``squash`` x that down (a tag
+    seen obliquely), printed with ``quiet_cells`` of white on a darker surround, blurred by a
+    Gaussian PSF, integrated over each pixel, encoded by BT.709 to 8 bits. Returns (gray, corners)."""
+    import cv2
+
+    from shakecam.subpixel import ARUCO_DICTIONARIES, code_cells
+    from shakecam.transfer import bt709_oetf
+
+    cells = code_cells(FAMILY)
+    bits = cv2.aruco.generateImageMarker(cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[FAMILY]), tag_id,
+                                         cells, borderBits=1) > 127
+    cell_u, cell_v = side_px / cells, side_px * squash / cells
+    size = int(np.ceil(side_px + 2 * quiet_cells * cell_u + 16))
+    xs = (np.arange(size * fine) + 0.5) / fine - 0.5  # the fine grid's pixel centres, OpenCV convention
+    X, Y = np.meshgrid(xs, xs)
+    cu, cv_ = size / 2 + offset_px[0], size / 2 + offset_px[1]
+    a, b = (X - cu) / cell_u + cells / 2, (Y - cv_) / cell_v + cells / 2
+    inside = (a >= 0) & (a < cells) & (b >= 0) & (b < cells)
+    white = np.where(inside, bits[np.clip(b.astype(int), 0, cells - 1), np.clip(a.astype(int), 0, cells - 1)], True)
+    paper = (a >= -quiet_cells) & (a < cells + quiet_cells) & (b >= -quiet_cells) & (b < cells + quiet_cells)
+    linear = np.where(paper, np.where(white, 0.9, 0.03), 0.25).astype(np.float32)
+    linear = cv2.GaussianBlur(linear, (0, 0), psf_px * fine).reshape(size, fine, size, fine).mean(axis=(1, 3))
+    gray = np.rint(255 * bt709_oetf(linear)).astype(np.uint8)
+    h, k = side_px / 2, side_px * squash / 2
+    return gray, np.array([[cu - h, cv_ - k], [cu + h, cv_ - k], [cu + h, cv_ + k], [cu - h, cv_ + k]])
+
+
+def _edge_shift_px(corners, truth):
+    """How far each side of the found square lies outside the true one, across (u) and down (v), px."""
+    du = 0.5 * (corners[1, 0] - corners[0, 0] + corners[2, 0] - corners[3, 0]) - (truth[1, 0] - truth[0, 0])
+    dv = 0.5 * (corners[3, 1] - corners[0, 1] + corners[2, 1] - corners[1, 1]) - (truth[3, 1] - truth[0, 1])
+    return np.array([du, dv]) / 2
+
+
+def test_refit_finds_foreshortened_tags_true_size_with_a_narrow_quiet_zone():
+    # tiny-independent's table tags: 17-24 px, foreshortened to 0.6, 1.25 cells of white
+    from shakecam.subpixel import TemplateFitSettings, fit_tag, refine_corners
+    from shakecam.survey import REFIT_MARGIN_CELLS, _to_linear, estimate_psf
+
+    rng = np.random.default_rng(0)
+    tags = []
+    for tid in range(12):
+        gray, truth = _render_tag(tid, rng.uniform(17, 24), 0.6, rng.uniform(-0.5, 0.5, 2), 0.75, 1.25)
+        tags.append((_to_linear(gray, "bt709"), truth, truth + rng.normal(0, 0.2, truth.shape), tid))
+    settings = TemplateFitSettings(margin_cells=REFIT_MARGIN_CELLS)
+    psf, rho = estimate_psf([(img, start, tid) for img, _, start, tid in tags], FAMILY, settings)
+    # a 0.75 px Gaussian on 1 px pixels: measured 0.91 px as one Gaussian
+    assert 0.8 < psf < 1.0 and rho > 0.99, (psf, rho)
+    found = np.array([_edge_shift_px(fit_tag(img, start, FAMILY, tid, settings, psf_px=psf)[0], truth)
+                      for img, truth, start, tid in tags])
+    # the detector's template (isotropic 0.9 px blur, one cell of margin reaching the paper's
+    # edge): measured -0.12 px across, +0.01 down (the PSF-mapped one with 0.75 cell of
+    # margin: -0.03 / +0.04)
+    detector = np.array([_edge_shift_px(refine_corners(img, start, FAMILY, tid), truth)
+                         for img, truth, start, tid in tags])
+    assert detector[:, 0].mean() < -0.06, detector.mean(axis=0)
+    # measured +0.005 / -0.001 px; a tag's own error (its sub-pixel placement) is 0.02-0.03 px
+    assert np.all(np.abs(found.mean(axis=0)) < 0.012), found.mean(axis=0)
+
+
+def test_psf_estimate_follows_the_blur():
+    from shakecam.subpixel import TemplateFitSettings
+    from shakecam.survey import REFIT_MARGIN_CELLS, _to_linear, estimate_psf
+
+    settings = TemplateFitSettings(margin_cells=REFIT_MARGIN_CELLS)
+    found = []
+    for psf in (0.4, 1.0):
+        rng = np.random.default_rng(1)
+        tags = []
+        for tid in range(4):
+            gray, truth = _render_tag(tid, 22.0, 1.0, rng.uniform(-0.5, 0.5, 2), psf, 2.0)
+            tags.append((_to_linear(gray, "bt709"), truth, tid))
+        found.append(estimate_psf(tags, FAMILY, settings)[0])
+    # a Gaussian on 1 px pixels, seen through the fit's bilinear resampling: measured 0.65, 1.12
+    assert 0.5 < found[0] < 0.8 and 1.0 < found[1] < 1.25, found
+
+
 # --------------------------------------------------------------------------- campaign.yaml
 def _campaign_copy(tmp_path, edit) -> "object":
     dst = tmp_path / "c"
@@ -253,12 +384,18 @@ def test_tiny_independent_survey_against_truth(tiny_surveyed):
     B0 = B - B.mean(axis=0)
     # the truth's frame has the survey's convention (z up, the first swing +x): no rotation needed
     direct = np.sqrt(np.mean(np.sum((A - B0) ** 2, axis=1)))
-    # scale: the detector's quads of these 17-25 px tags are ~0.9 % small (measured against the
-    # truth's projected corners); refitted on BT.709-linearised rest frames ~0.4 % small, so the
-    # survey comes out ~0.5 % large (docs/survey.md)
+    # scale: the detector's quads of these 17-25 px tags are ~0.6 % small (measured against the
+    # truth's projected corners), and the survey with them ~0.8 % large; refitted on BT.709-
+    # linearised rest frames with each camera's PSF, within the tags' narrow quiet zone, the
+    # survey is 0.06 % large (docs/survey.md)
     scale = np.sqrt(np.sum(B0 ** 2) / np.sum(A ** 2))
-    assert 0.990 < scale < 0.999, scale
-    assert survey["frame"]["corners"]["tags_refitted"] == {"cam1": 18, "cam2": 18}
+    assert 0.9975 < scale < 1.0025, scale
+    corners = survey["frame"]["corners"]
+    assert corners["tags_refitted"] == {"cam1": 18, "cam2": 18}
+    # each camera's blur: 0.74 px
+    assert all(0.6 < v < 0.9 for v in corners["psf_px"].values()), corners
+    # two 640x360 cameras do not pin the lenses: the campaign's are kept
+    assert survey["frame"]["lenses"]["used"] is False
     # the frame: the best rotation from the survey's frame onto the truth's is small
     U, _, Vt = np.linalg.svd(A.T @ B0)
     R = (U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt).T
@@ -266,7 +403,10 @@ def test_tiny_independent_survey_against_truth(tiny_surveyed):
     assert angle < 0.2, angle
     shape = np.sqrt(np.mean(np.sum((scale * A @ R.T - B0) ** 2, axis=1)))
     assert shape < 0.3, shape
-    assert direct < 1.3, direct
+    # measured 0.45 mm (1.16 before the PSF-mapped refit); rigid 0.23 (1.11)
+    assert direct < 0.9, direct
+    rigid = np.sqrt(np.mean(np.sum((A @ R.T - B0) ** 2, axis=1)))
+    assert rigid < 0.5, rigid
     assert survey["residual_rms_px"] < 0.1
     # the estimated motion plane: the tracked tags' face, normal y
     assert survey["motion_plane"]["normal"] == [0.0, 1.0, 0.0]
