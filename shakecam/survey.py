@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
+from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from . import clocks
@@ -71,13 +71,19 @@ REFINE_INTRINSICS = True
 #: phone or action camera is rarely better than its own clips).
 INTRINSICS_PRIOR_FOCAL_SHARE = 0.003
 INTRINSICS_PRIOR_CENTRE_PX = 2.0
-#: The lens correction is used only where the rest geometry pins every parameter this much
-#: better than the prior (posterior std / prior std): a geometry that pins the lens barely
-#: (two 640x360 cameras, 17-25 px tags: 0.5-0.6) lets the corners' own systematic errors,
-#: correlated over each tag's four corners and so not in the std, move it instead (on
-#: tiny-independent cam2's cx moved 3.7 px, away from the truth, and the survey got worse);
-#: the demo's three 1080p cameras pin it to 0.12-0.14.
-LENS_PINNED_SHARE = 1.0 / 3.0
+#: The lens correction is used only where it predicts the corners of tags left out of the
+#: bundle better than the lenses as given, over this many folds of the tags: a geometry that
+#: pins the lens barely (two 640x360 cameras, 17-25 px tags) lets the corners' own errors,
+#: correlated over each tag's four corners and so not in the correction's std, move it
+#: instead (on tiny-independent cam2's cx moved 3.6 px, away from the truth, and the survey
+#: got worse).
+LENS_CV_FOLDS = 4
+#: ... by at least this share of the held-out rms: a correction must explain a real part of
+#: what the lenses as given leave (the demo: 57 %, the synthetic scene of tests/test_survey.py
+#: 63 %), not a rounding of it (tiny-independent: 0.2 %, with cam2's cx 3.6 px off the truth).
+LENS_CV_MIN_GAIN = 0.1
+#: The cross-validation's bundles stop earlier: it compares held-out rms to a few %.
+LENS_CV_TOL = 1e-6
 #: A used lens correction is named in the warnings when it exceeds 3 of its std and half the
 #: prior's: a calibration that the rest geometry contradicts.
 LENS_WARN_STD = 3.0
@@ -458,13 +464,73 @@ def _frame(ref_centres: np.ndarray, up_hint: np.ndarray):
     return n, c, sv
 
 
+def _held_out_sse(res: "SurveyResult", obs: dict[str, dict[int, np.ndarray]], tags, model) -> tuple[float, int]:
+    """Squared corner residuals (px^2) and their count of ``tags`` left out of the survey ``res``:
+    each tag's pose alone fitted to its corners in every camera, the cameras as surveyed."""
+    sse, n = 0.0, 0
+    for t in tags:
+        seen = [c for c in res.cameras if t in obs[c]]
+        if not seen:
+            continue
+        cam = res.cameras[seen[0]]
+        r, tv = _ippe(obs[seen[0]][t], cam.K, cam.dist, model)
+        R0 = Rotation.from_rotvec(r)
+        # the tag's pose in the survey's frame: x_w = R^T (x_c - t)
+        x0 = np.concatenate([(Rotation.from_matrix(cam.R.T) * R0).as_rotvec(), cam.R.T @ (tv - cam.t)])
+
+        def res_t(x, seen=seen, t=t):
+            W = Rotation.from_rotvec(x[:3]).apply(model) + x[3:]
+            return np.concatenate([(project_points(W, res.cameras[c]) - obs[c][t]).ravel() for c in seen])
+
+        sol = least_squares(res_t, x0, loss="soft_l1", f_scale=ROBUST_SCALE_PX, method="trf", xtol=BA_TOL,
+                            ftol=BA_TOL, gtol=BA_TOL)
+        e = res_t(sol.x)
+        sse += float(np.sum(e ** 2))
+        n += e.size
+    return sse, n
+
+
+def _lenses_cross_validated(intrinsics, corners, tag_size_mm, reference_ids, tracked_levels) -> dict:
+    """Do adjusted lenses predict tags left out of the bundle better than the lenses as given?
+
+    The tags are split into :data:`LENS_CV_FOLDS` folds; each fold is left out in turn, the rest
+    surveyed with the lenses as given and with them adjusted, and the left-out tags' corners
+    predicted by each (a pose of their own, the cameras as surveyed). A correction that
+    follows the geometry predicts better; one that absorbs the corners' own errors (which
+    its std does not show: they are correlated over a tag's four corners) predicts worse.
+    """
+    ids = sorted({int(t) for c in corners for t in corners[c]} & ({*reference_ids} | set(tracked_levels)))
+    model = _tag_model(tag_size_mm)
+    obs = {c: {int(t): np.asarray(v, float) for t, v in corners[c].items()} for c in corners}
+    sse = {False: 0.0, True: 0.0}
+    count = 0
+    for k in range(LENS_CV_FOLDS):
+        out = ids[k::LENS_CV_FOLDS]
+        keep = {c: {t: v for t, v in corners[c].items() if int(t) not in out} for c in corners}
+        for lenses in (False, True):
+            try:
+                res = survey_tags(intrinsics, keep, tag_size_mm, [t for t in reference_ids if t not in out],
+                                  {t: v for t, v in tracked_levels.items() if t not in out}, None,
+                                  refine_intrinsics=lenses, _check_lenses=False)
+            except ValueError as exc:
+                return {"lenses_better": False, "reason": f"fold {k}: {exc}"}
+            e, n = _held_out_sse(res, obs, out, model)
+            sse[lenses] += e
+        count += n
+    if count == 0:
+        return {"lenses_better": False, "reason": "no tag left out"}
+    given, adjusted = (float(np.sqrt(sse[m] / count)) for m in (False, True))
+    return {"lenses_better": adjusted < (1.0 - LENS_CV_MIN_GAIN) * given,
+            "held_out_rms_px": {"given": round(given, 5), "adjusted": round(adjusted, 5)}}
+
+
 def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
                 corners: dict[str, dict[int, np.ndarray]],
                 tag_size_mm: float,
                 reference_ids,
                 tracked_levels: dict[int, int] | None = None,
                 motion: dict[str, pd.DataFrame] | None = None,
-                refine_intrinsics: bool = False) -> SurveyResult:
+                refine_intrinsics: bool = False, _check_lenses: bool = True) -> SurveyResult:
     """Survey tag positions by bundle adjustment over all cameras; fix the world frame.
 
     intrinsics: camera -> (K (3, 3), dist); the first camera fixes the gauge while adjusting.
@@ -473,7 +539,10 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     level (level 0 = the table base). motion: camera -> detections of the table tags
     (reference and level-0 tracked) with columns tag_id, u, v, frame, time_s (reference clock)
     and rest (bool, in the rest window), for the x direction; None or no motion: x is the
-    first camera's image x axis projected on the table (warned).
+    first camera's image x axis projected on the table (warned). refine_intrinsics: adjust
+    every camera's fx, fy, cx, cy too, against a calibration prior, and keep the correction
+    where it predicts tags left out of the bundle better than the lenses as given
+    (:func:`_lenses_cross_validated`; ``_check_lenses`` False: keep it unchecked, that test's own fits).
 
     Raises ValueError when the geometry does not allow a survey.
     """
@@ -536,48 +605,80 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         R = Rotation.from_rotvec(T[:, :3]).as_matrix()  # (n_tags, 3, 3)
         return np.einsum("nij,kj->nki", R, model) + T[:, None, 3:]  # (n_tags, 4, 3)
 
-    def project_all(x):
+    cam_tags = {c: [t for t in tags if t in obs[c]] for c in names}
+
+    def project_all(x, with_jacobian=False):
+        """Every observed corner projected (4 * n_obs, 2), and (with_jacobian) per camera the
+        points' world coordinates and cv2.projectPoints' Jacobian (rvec, tvec, f, c, dist)."""
         cams, T = unpack(x)
         W = corners_world(T)
         out = np.empty_like(uv_obs)
+        parts = {}
         row = 0
         for c in names:
-            tl = [t for t in tags if t in obs[c]]
+            tl = cam_tags[c]
             if not tl:
                 continue
             K, dist = lens(x, c)
-            cm = CameraModel(K=K, dist=dist, R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1])
-            pts = W[[ti[t] for t in tl]].reshape(-1, 3)
-            out[row:row + len(pts)] = project_points(pts, cm)
+            pts = W[[ti[t] for t in tl]].reshape(-1, 1, 3)
+            uv, jac = cv2.projectPoints(pts, np.asarray(cams[c][0], float), np.asarray(cams[c][1], float), K, dist)
+            out[row:row + len(pts)] = uv.reshape(-1, 2)
+            parts[c] = (row, jac)
             row += len(pts)
-        return out
+        return (out, parts, T) if with_jacobian else out
 
     def fun(x):
         return (project_all(x) - uv_obs).ravel()
+
+    def jacobian(x, prior_weights=None):
+        """The corners' analytic Jacobian (sparse: a corner depends on its camera's pose and lens
+        and its tag's pose), plus the lens prior's diagonal rows; the bundle's cost is in it."""
+        _, parts, T = project_all(x, with_jacobian=True)
+        cams = unpack(x)[0]
+        with_lens = x.size > n_pose
+        # d(R m)/d rvec of each tag's corners: (n_tags, 4 corners, 3 xyz, 3 rvec)
+        dRm = np.empty((len(tags), 4, 3, 3))
+        for k in range(len(tags)):
+            dR = cv2.Rodrigues(T[k, :3])[1].reshape(3, 3, 3)  # [j, a, b] = d R_ab / d rvec_j
+            dRm[k] = np.einsum("jab,ib->iaj", dR, model)
+        rows, cols, vals = [], [], []
+        for c, (row0, J) in parts.items():
+            n_pts = J.shape[0] // 2
+            r_idx = row0 * 2 + np.arange(2 * n_pts)
+            Rc = cv2.Rodrigues(np.asarray(cams[c][0], float))[0]
+            dX = (J[:, 3:6] @ Rc).reshape(n_pts, 2, 3)  # d uv / d world point
+            tag_of = np.repeat([ti[t] for t in cam_tags[c]], 4)
+            d_rot = np.einsum("pax,pxj->paj", dX, dRm[tag_of, np.tile(np.arange(4), len(cam_tags[c]))])
+            blk = np.concatenate([d_rot, dX], axis=2).reshape(2 * n_pts, 6)
+            tag_cols = n_cam + 6 * np.repeat(tag_of, 2)[:, None] + np.arange(6)
+            rows.append(np.repeat(r_idx, 6))
+            cols.append(tag_cols.ravel())
+            vals.append(blk.ravel())
+            if c in ci:
+                rows.append(np.repeat(r_idx, 6))
+                cols.append(np.tile(6 * ci[c] + np.arange(6), 2 * n_pts))
+                vals.append(J[:, 0:6].ravel())
+            if with_lens:
+                rows.append(np.repeat(r_idx, N_INTRINSICS))
+                cols.append(np.tile(n_pose + N_INTRINSICS * names.index(c) + np.arange(N_INTRINSICS), 2 * n_pts))
+                vals.append(J[:, 6:6 + N_INTRINSICS].ravel())
+        n_rows = m
+        if prior_weights is not None:
+            k = np.arange(prior_weights.size)
+            rows.append(m + k)
+            cols.append(n_pose + k)
+            vals.append(prior_weights)
+            n_rows += prior_weights.size
+        return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(n_rows, x.size)).tocsr()
 
     m = uv_obs.size
     if m <= n_pose:
         raise ValueError(f"{m} corner coordinates for {n_pose} unknowns: too few observations")
 
-    def sparsity_of(n_params, n_rows):
-        sp = lil_matrix((n_rows, n_params), dtype=int)
-        for k, (c, t) in enumerate(obs_list):
-            rows = slice(8 * k, 8 * k + 8)
-            if c in ci:
-                sp[rows, 6 * ci[c]:6 * ci[c] + 6] = 1
-            sp[rows, n_cam + 6 * ti[t]:n_cam + 6 * ti[t] + 6] = 1
-            if n_params > n_pose:
-                k0 = n_pose + N_INTRINSICS * names.index(c)
-                sp[rows, k0:k0 + N_INTRINSICS] = 1
-        for j in range(n_rows - m):  # the intrinsics' prior rows: one parameter each
-            sp[m + j, n_pose + j] = 1
-        return sp
-
-    def adjust(f, x_start, n_rows, tol, max_nfev=BA_MAX_NFEV):
-        sol = least_squares(f, x_start, jac_sparsity=sparsity_of(x_start.size, n_rows), loss="soft_l1",
-                            f_scale=ROBUST_SCALE_PX, x_scale="jac", method="trf", xtol=tol, ftol=tol,
-                            gtol=tol, max_nfev=max_nfev)
-        return sol
+    def adjust(f, jac, x_start, tol, max_nfev=BA_MAX_NFEV):
+        return least_squares(f, x_start, jac=jac, loss="soft_l1", f_scale=ROBUST_SCALE_PX, x_scale="jac",
+                             method="trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=max_nfev)
 
     def covariance(sol):
         r = fun(sol.x)
@@ -587,7 +688,7 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         # for down-weighted corners): the covariance of the robust estimate (with the lenses' prior)
         return r, s2 * np.linalg.pinv(J.T @ J)
 
-    sol = adjust(fun, x_pose0, m, BA_TOL)
+    sol = adjust(fun, jacobian, x_pose0, BA_TOL)
     n_evaluations = int(sol.nfev)
     r, cov = covariance(sol)
     lens_info = None
@@ -603,15 +704,22 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         def fun_lens(x):
             return np.concatenate([fun(x), noise_px * x[n_pose:] / prior_std])
 
-        sol_lens = adjust(fun_lens, np.concatenate([sol.x, np.zeros(prior_std.size)]), m + prior_std.size, LENS_TOL,
-                          LENS_MAX_NFEV)
+        sol_lens = adjust(fun_lens, lambda x: jacobian(x, noise_px / prior_std),
+                          np.concatenate([sol.x, np.zeros(prior_std.size)]),
+                          LENS_TOL if _check_lenses else LENS_CV_TOL, LENS_MAX_NFEV)
         n_evaluations += int(sol_lens.nfev)
         r_lens, cov_lens = covariance(sol_lens)
         lens_std = np.sqrt(np.clip(np.diag(cov_lens)[n_pose:], 0, None))
-        pinned = bool(np.all(lens_std <= LENS_PINNED_SHARE * prior_std))
+        if _check_lenses:
+            check = _lenses_cross_validated(intrinsics, corners, tag_size_mm, reference_ids, tracked_levels)
+            pinned = bool(check.get("lenses_better", False))
+        else:
+            check, pinned = {}, True
         lens_info = {"used": pinned,
-                     "rule": f"used where every std <= {LENS_PINNED_SHARE:.2f} x the prior "
-                             f"({INTRINSICS_PRIOR_FOCAL_SHARE * 100:.1f} % focal, {INTRINSICS_PRIOR_CENTRE_PX} px centre)",
+                     "rule": f"used where it predicts tags left out of the bundle >= {LENS_CV_MIN_GAIN:.0%} better "
+                             f"({LENS_CV_FOLDS} folds); "
+                             f"prior {INTRINSICS_PRIOR_FOCAL_SHARE * 100:.1f} % focal, {INTRINSICS_PRIOR_CENTRE_PX} px centre",
+                     "cross_validation": check,
                      "residual_rms_px": round(float(np.sqrt(np.mean(r_lens ** 2))), 5),
                      **{c: {"change_px": {k: round(float(v), 3) for k, v in
                                           zip(("fx", "fy", "cx", "cy"), sol_lens.x[n_pose + N_INTRINSICS * i:][:N_INTRINSICS])},
@@ -738,7 +846,7 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
              "bundle_evaluations": n_evaluations,
              **({"lenses": lens_info} if lens_info else {}),
              "motion": {k: v for k, v in motion_info.items() if k != "x_source"}}
-    for w in warnings:
+    for w in warnings if _check_lenses else []:  # the cross-validation's own fits are not the survey
         log.warning("survey: %s", w)
     return SurveyResult(ref_mm, ref_std, trk_mm, trk_std, cams_world, rms, cam_rms, tag_rms, m // 2, frame,
                         plane_point, plane_normal, warnings)
