@@ -144,6 +144,11 @@ def main() -> int:
     print(f"campaign {src.name}: {len(ids)} reference tags, survey residual {survey['residual_rms_px']:.3f} px rms "
           f"over {survey['n_corners']} corners; warnings: {survey['warnings'] or 'none'}")
     print(f"  x: {survey['frame']['x']}; motion {survey['frame']['motion']}")
+    corners = survey["frame"].get("corners", {})
+    print(f"  rest corners: PSF {corners.get('psf_px')} px, template margin {corners.get('template_margin_cells')} cell")
+    lenses = survey["frame"].get("lenses")
+    if lenses:
+        print(f"  lenses adjusted: used {lenses['used']}, tags left out predicted {lenses['cross_validation']}")
     print("surveyed centres vs the given coordinates (rms over tags, mm):")
     print(f"  in the survey's own frame (given ones centred): {_rms(A - (B - B.mean(0))):.3f}")
     print(f"  after the best rigid transform:                 {_rms(_align(A, B, False) - B):.3f}")

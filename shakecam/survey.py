@@ -3,12 +3,17 @@
 A campaign may list its reference tags without coordinates (``reference_tags: [10, 11, ...]``).
 Their world positions then come from the rest window of the videos:
 
-1. every tag's 4 corners at rest, per camera (median over the rest frames);
+1. every tag's 4 corners at rest, per camera: refitted on linear-light rest frames with a
+   template blurred by the camera's own blur (found from the tags: best correlation) as each
+   tag's perspective maps it, its window ending at the black border (median over the frames);
 2. initial poses: each tag's pose in a camera from its own 4 corners (IPPE square, the known
    tag size fixes the scale); cameras chained through the tags they share (PnP on the shared
    tags' corners), starting from the sync reference camera;
 3. bundle adjustment of every tag pose and every camera pose but the first (which fixes the
-   gauge) on all corners, robust loss, sparse Jacobian (scipy.optimize.least_squares);
+   gauge) on all corners, robust loss, sparse analytic Jacobian (scipy.optimize.least_squares);
+   then with every camera's fx, fy, cx, cy too, against a calibration prior, kept where it
+   predicts tags left out of the bundle clearly better (the poses and the measurement keep
+   the campaign's lenses);
 4. the world frame, fixed without a ruler: z normal to the plane of the reference tags (the
    table), pointing to the structure standing on it; x along the direction the table tags
    (reference tags and level-0 tracked tags) move once the excitation starts, its sign that of
@@ -131,9 +136,11 @@ MAX_REFIT_FRAMES = 15
 #: 0.75 / 0.5 / 0.25 / 0 cell of margin: +0.03 / +0.03 / +0.01 / 0.00 px down the short axis;
 #: with 2 cells of quiet zone every margin is within 0.003 px; tests/test_survey.py).
 REFIT_MARGIN_CELLS = 0.0
-#: The camera blur searched (Gaussian std, image px; optics, sensor area and compression
-#: together): the demo's cameras come out at 0.52, tiny-independent's at 0.73; a template
-#: blurred by 0.3 px less or more than the image puts the squares 0.02-0.04 px off.
+#: The camera blur searched (Gaussian std, image px; optics, sensor area, compression and the
+#: fit's own resampling together): the demo's cameras come out at 0.51-0.52, tiny-independent's
+#: at 0.74. Why search: a template blurred unlike the image puts the squares off (tiny-
+#: independent, the detector's isotropic template with 0.5 cell of margin, blur 0.6 / 0.9 /
+#: 1.2 px: -0.04 / +0.01 / +0.07 px on each side).
 PSF_SEARCH_PX = (0.3, 1.6)
 #: Grid step of the search (the peak is refined by a parabola through its neighbours).
 PSF_SEARCH_STEP_PX = 0.1
