@@ -64,15 +64,18 @@ def _bench_params(path: Path | None) -> dict:
 
 def _run_after_detect(campaign: Path, out: Path, detect_from: Path, params: dict) -> None:
     """The detect stage copied from ``detect_from``, then every step after it, in this process."""
-    from shakecam.layout import ResultsLayout
+    from shakecam.layout import ResultsLayout, write_timing
     from shakecam.steps import MERGE_STEPS, STEPS
 
-    dst = ResultsLayout(out).detect_dir
+    layout = ResultsLayout(out)
+    dst = layout.detect_dir
     if dst.exists():
         shutil.rmtree(dst)
     shutil.copytree(ResultsLayout(detect_from).detect_dir, dst)
     for name in MERGE_STEPS:
+        t0 = time.perf_counter()
         STEPS[name].load()(campaign, out, params)
+        write_timing(layout, name, time.perf_counter() - t0)  # as the Prefect tasks do (tasks/steps.py)
     STEPS["metrics"].load()(campaign, out, params, with_truth=True)
 
 
@@ -182,7 +185,9 @@ def main() -> int:
         for name, tags in (("base", base), ("roof", roof)):
             g, s = _level_rmse(m["given"], tags, view), _level_rmse(m["surveyed"], tags, view)
             print(f"  {view:<16} {name:<6} {g:8.4f} {s:9.4f} {s / g:7.2f}")
-    print(f"wall: {wall} s")
+    sync_s = {k: json.loads(p.read_text())["wall_s"] if (p := a.work / f"res_{k}" / "stages" / "timing" / "sync.json").is_file()
+              else float("nan") for k in ("given", "surveyed")}
+    print(f"wall: {wall} s; the sync step (the survey in it): {sync_s} s")
     return 0
 
 
