@@ -730,10 +730,10 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         lens_std = np.sqrt(np.clip(np.diag(cov_lens)[n_pose:], 0, None))
         if _check_lenses:
             check = _lenses_cross_validated(intrinsics, corners, tag_size_mm, reference_ids, tracked_levels)
-            pinned = bool(check.get("lenses_better", False))
+            kept = bool(check.get("lenses_better", False))
         else:
-            check, pinned = {}, True
-        lens_info = {"used": pinned,
+            check, kept = {}, True
+        lens_info = {"used": kept,
                      "rule": f"used where it predicts tags left out of the bundle >= {LENS_CV_MIN_GAIN:.0%} better "
                              f"({LENS_CV_FOLDS} folds); "
                              f"prior {INTRINSICS_PRIOR_FOCAL_SHARE * 100:.1f} % focal, {INTRINSICS_PRIOR_CENTRE_PX} px centre",
@@ -744,7 +744,7 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
                             "std_px": {k: round(float(v), 3) for k, v in
                                        zip(("fx", "fy", "cx", "cy"), lens_std[N_INTRINSICS * i:][:N_INTRINSICS])}}
                         for i, c in enumerate(names)}}
-        if pinned:
+        if kept:
             sol, r, cov = sol_lens, r_lens, cov_lens
             big = [f"{c} {k} {v:+.2f} px" for c in names for k, v in lens_info[c]["change_px"].items()
                    if abs(v) > LENS_WARN_STD * lens_info[c]["std_px"][k] and abs(v) > LENS_WARN_PRIOR_SHARE * prior_std[
