@@ -3,12 +3,17 @@
 A campaign may list its reference tags without coordinates (``reference_tags: [10, 11, ...]``).
 Their world positions then come from the rest window of the videos:
 
-1. every tag's 4 corners at rest, per camera (median over the rest frames);
+1. every tag's 4 corners at rest, per camera: refitted on linear-light rest frames with a
+   template blurred by the camera's own blur (found from the tags: best correlation) as each
+   tag's perspective maps it, its window ending at the black border (median over the frames);
 2. initial poses: each tag's pose in a camera from its own 4 corners (IPPE square, the known
    tag size fixes the scale); cameras chained through the tags they share (PnP on the shared
    tags' corners), starting from the sync reference camera;
 3. bundle adjustment of every tag pose and every camera pose but the first (which fixes the
-   gauge) on all corners, robust loss, sparse Jacobian (scipy.optimize.least_squares);
+   gauge) on all corners, robust loss, sparse analytic Jacobian (scipy.optimize.least_squares);
+   then with every camera's fx, fy, cx, cy too, against a calibration prior, kept where it
+   predicts tags left out of the bundle clearly better (the poses and the measurement keep
+   the campaign's lenses);
 4. the world frame, fixed without a ruler: z normal to the plane of the reference tags (the
    table), pointing to the structure standing on it; x along the direction the table tags
    (reference tags and level-0 tracked tags) move once the excitation starts, its sign that of
@@ -24,6 +29,7 @@ each tag relative to the surveyed frame.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -31,7 +37,7 @@ import cv2
 import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
+from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from . import clocks
@@ -56,6 +62,45 @@ ROBUST_SCALE_PX = 1.0
 #: ~1e-6 px on the corners, far below their noise; tighter ones only spin in round-off.
 BA_TOL = 1e-10
 BA_MAX_NFEV = 200
+#: Intrinsics adjusted per camera with ``refine_intrinsics``: fx, fy, cx, cy (px).
+N_INTRINSICS = 4
+#: The bundle adjusts the lenses too (fx, fy, cx, cy of every camera), against a prior of a
+#: calibration's typical error: the survey's shape follows the lens model, and a lens
+#: calibrated 0.26 % off in focal length and 2 px in its principal point (the demo's
+#: simulated calibration errors) puts the demo's roof tags 4.4 mm off in depth, its surveyed
+#: reference tags 0.34 mm rms, although the corners are right (docs/survey.md). The corrected
+#: lenses serve the survey only: the poses and the measurement keep the campaign's lenses,
+#: which the surveyed coordinates then suit as the true ones would.
+REFINE_INTRINSICS = True
+#: The prior: a calibration's focal length within ~0.3 % and principal point within ~2 px
+#: (docs/calibration.md: 0.02-0.17 % and 0.0-0.8 px on its clips; a lab's calibration of a
+#: phone or action camera is rarely better than its own clips).
+INTRINSICS_PRIOR_FOCAL_SHARE = 0.003
+INTRINSICS_PRIOR_CENTRE_PX = 2.0
+#: The lens correction is used only where it predicts the corners of tags left out of the
+#: bundle better than the lenses as given, over this many folds of the tags: a geometry that
+#: pins the lens barely (two 640x360 cameras, 17-25 px tags) lets the corners' own errors,
+#: correlated over each tag's four corners and so not in the correction's std, move it
+#: instead (on tiny-independent cam2's cx moved 3.6 px, away from the truth, and the survey
+#: got worse).
+LENS_CV_FOLDS = 4
+#: ... by at least this share of the held-out rms: a correction must explain a real part of
+#: what the lenses as given leave (the demo: 57 %, the synthetic scene of tests/test_survey.py
+#: 63 %), not a rounding of it (tiny-independent: 0.2 %, with cam2's cx 3.6 px off the truth).
+LENS_CV_MIN_GAIN = 0.1
+#: The cross-validation's bundles stop earlier: it compares held-out rms to a few %.
+LENS_CV_TOL = 1e-6
+#: A used lens correction is named in the warnings when it exceeds 3 of its std and half the
+#: prior's: a calibration that the rest geometry contradicts.
+LENS_WARN_STD = 3.0
+LENS_WARN_PRIOR_SHARE = 0.5
+#: Tolerance of the bundle with the lenses: the lens and the poses trade slowly (the
+#: evaluations after 1e-8 moved no corrected parameter by 0.01 px on tiny-independent).
+LENS_TOL = 1e-8
+#: Evaluations the bundle with the lenses may take: a focal length and its camera's distance
+#: trade along a shallow valley (the synthetic scene of tests/test_survey.py takes ~270, the
+#: demo ~40).
+LENS_MAX_NFEV = 1000
 #: Fewest rest frames a tag needs in a camera for its median corners to count.
 MIN_REST_FRAMES = 3
 #: The x direction needs table motion well above the rest noise: a sample counts as moving
@@ -83,16 +128,46 @@ TRANSFER_CURVE = "bt709"
 #: Rest frames per camera whose corners are refitted on linear light (their median is used):
 #: enough to average the fit noise, few enough to decode in a second.
 MAX_REFIT_FRAMES = 15
+#: White margin of the refit's window, cells: none, the window ends at the black border's
+#: outside (the template is still blurred with the white beyond it). The detector's one cell
+#: reaches the paper's edge where the quiet zone is narrow: tiny-independent prints 1.25
+#: cells, and its table tags, foreshortened to ~0.6, have ~2 px of white across their short
+#: axis, within 2.5 blur std of the paper's darker surround, which pulls the fit (renders of
+#: such tags: -0.12 px across with the detector's template; with the PSF-mapped template
+#: 0.75 / 0.5 / 0.25 / 0 cell of margin: +0.03 / +0.03 / +0.01 / 0.00 px down the short axis;
+#: with 2 cells of quiet zone every margin is within 0.003 px; tests/test_survey.py).
+REFIT_MARGIN_CELLS = 0.0
+#: The camera blur searched (Gaussian std, image px; optics, sensor area, compression and the
+#: fit's own resampling together): the demo's cameras come out at 0.51-0.52, tiny-independent's
+#: at 0.74. Why search: a template blurred unlike the image puts the squares off (tiny-
+#: independent, the detector's isotropic template with 0.5 cell of margin, blur 0.6 / 0.9 /
+#: 1.2 px: -0.04 / +0.01 / +0.07 px on each side).
+PSF_SEARCH_PX = (0.3, 1.6)
+#: Grid step of the search (the peak is refined by a parabola through its neighbours).
+PSF_SEARCH_STEP_PX = 0.1
+#: Rest frames per camera the blur is estimated on (every tag in them): the blur is the
+#: camera's, and 14 candidates x tags x frames fits is the survey's largest cost.
+PSF_FRAMES = 3
 
 
-def _to_linear(gray: np.ndarray, curve: str) -> np.ndarray:
+@functools.lru_cache(maxsize=None)
+def _linear_table(curve: str) -> np.ndarray:
+    """Linear light (0-255, float32) of each 8-bit gray level under ``curve``."""
     if curve == "linear":
-        return gray.astype(np.float32)
+        return np.arange(256, dtype=np.float32)
     if curve == "bt709":
         from .transfer import bt709_inverse_oetf
 
-        return (255.0 * bt709_inverse_oetf(gray / 255.0)).astype(np.float32)
+        return (255.0 * bt709_inverse_oetf(np.arange(256) / 255.0)).astype(np.float32)
     raise ValueError(f"unknown transfer curve {curve!r} (known: bt709, linear)")
+
+
+def _to_linear(gray: np.ndarray, curve: str) -> np.ndarray:
+    """An 8-bit frame in linear light (float32, 0-255): a table of its 256 levels (a 1080p frame's
+    power function costs ~0.3 s, the table ~5 ms)."""
+    if gray.dtype != np.uint8:
+        raise ValueError(f"expected an 8-bit frame, got {gray.dtype}")
+    return _linear_table(curve)[gray]
 
 
 @dataclass
@@ -123,6 +198,9 @@ class SurveyResult:
             "tracked_tags_rest_mm": {str(k): r(v) for k, v in sorted(self.tracked_mm.items())},
             "tracked_tags_rest_std_mm": {str(k): r(v, 5) for k, v in sorted(self.tracked_std_mm.items())},
             "camera_centres_mm": {c: r(m.centre_mm(), 2) for c, m in self.cameras.items()},
+            "camera_intrinsics_px": {c: {"fx": round(float(m.K[0, 0]), 3), "fy": round(float(m.K[1, 1]), 3),
+                                         "cx": round(float(m.K[0, 2]), 3), "cy": round(float(m.K[1, 2]), 3)}
+                                     for c, m in self.cameras.items()},
             "residual_rms_px": round(float(self.residual_rms_px), 5),
             "camera_rms_px": {c: round(float(v), 5) for c, v in self.camera_rms_px.items()},
             "tag_rms_px": {c: {str(t): round(float(v), 4) for t, v in sorted(d.items())}
@@ -156,40 +234,101 @@ def rest_corners(det: pd.DataFrame, in_rest: np.ndarray, ids) -> dict[int, np.nd
     return out
 
 
+def _psf_peak(grid: np.ndarray, score: np.ndarray) -> float:
+    """Where ``score`` (over the regular ``grid``) peaks, refined by the parabola through the peak's neighbours."""
+    i = int(np.argmax(score))
+    if 0 < i < len(grid) - 1:
+        y0, y1, y2 = score[i - 1:i + 2]
+        curv = y0 - 2 * y1 + y2
+        if curv < 0:
+            return float(grid[i] + (grid[1] - grid[0]) * 0.5 * (y0 - y2) / curv)
+    return float(grid[i])
+
+
+def estimate_psf(crops: list[tuple[np.ndarray, np.ndarray, int]], family: str,
+                 settings=None) -> tuple[float | None, float]:
+    """The image blur (Gaussian std, image px) whose PSF-mapped template correlates best with the tags.
+
+    crops: (linear-light image, its tag's (4, 2) corners in it, tag id), one camera's. The mean
+    correlation over the crops every candidate fits is maximised over :data:`PSF_SEARCH_PX`.
+    Returns (std px, its mean correlation), or (None, nan) when no crop fits every candidate.
+    """
+    from .subpixel import fit_tag
+
+    grid = np.arange(PSF_SEARCH_PX[0], PSF_SEARCH_PX[1] + 1e-9, PSF_SEARCH_STEP_PX)
+    rho = np.full((len(crops), grid.size), np.nan)
+    for i, (img, cor, tid) in enumerate(crops):
+        for j, sg in enumerate(grid):
+            fit = fit_tag(img, cor, family, tid, settings, psf_px=float(sg))
+            if fit is not None:
+                rho[i, j] = fit[1]
+    ok = np.all(np.isfinite(rho), axis=1)
+    if not ok.any():
+        return None, float("nan")
+    score = rho[ok].mean(axis=0)
+    return _psf_peak(grid, score), float(score.max())
+
+
+def _crop(img: np.ndarray, corners: np.ndarray, pad_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The neighbourhood of a tag (its corners' box + ``pad_px``), the corners in it, its origin (2,)."""
+    h, w = img.shape
+    lo = np.maximum(np.floor(corners.min(axis=0) - pad_px).astype(int), 0)
+    hi = np.minimum(np.ceil(corners.max(axis=0) + pad_px).astype(int) + 1, [w, h])
+    return np.ascontiguousarray(img[lo[1]:hi[1], lo[0]:hi[0]]), corners - lo, lo.astype(float)
+
+
 def linear_light_rest_corners(video, det: pd.DataFrame, in_rest: np.ndarray, ids, family: str,
                               curve: str = TRANSFER_CURVE,
-                              max_frames: int = MAX_REFIT_FRAMES) -> tuple[dict[int, np.ndarray], int]:
-    """Like :func:`rest_corners`, with each tag's corners refitted (``subpixel.refine_corners``,
-    started at the detected ones) on rest frames converted to linear light by ``curve``.
+                              max_frames: int = MAX_REFIT_FRAMES) -> tuple[dict[int, np.ndarray], dict]:
+    """Like :func:`rest_corners`, with each tag's corners refitted on rest frames converted to
+    linear light by ``curve``: the template blurred by the camera's own PSF as each tag's
+    perspective maps it (:func:`estimate_psf`; ``subpixel.fit_tag``), with a white margin of
+    :data:`REFIT_MARGIN_CELLS`, started at the detected corners.
 
     Tags whose refit fails on every chosen frame keep their detected median corners.
-    Returns (tag id -> (4, 2) px, number of tags refitted).
+    Returns (tag id -> (4, 2) px, {"tags_refitted": n, "psf_px": std or None, "psf_correlation": ...}).
     """
-    from .subpixel import ARUCO_DICTIONARIES, refine_corners
+    from .subpixel import ARUCO_DICTIONARIES, TemplateFitSettings, code_cells, fit_tag
     from .video import iter_gray_frames
 
     detected = rest_corners(det, in_rest, ids)
+    info = {"tags_refitted": 0, "psf_px": None}
     if curve == "linear" or family not in ARUCO_DICTIONARIES or not detected:
-        return detected, 0
+        return detected, info
+    settings = TemplateFitSettings(margin_cells=REFIT_MARGIN_CELLS)
     rest = det[np.asarray(in_rest, bool) & det["tag_id"].isin(list(detected)).to_numpy()]
     frames = np.unique(rest["frame"].to_numpy())
     if frames.size > max_frames:
         frames = frames[np.round(np.linspace(0, frames.size - 1, max_frames)).astype(int)]
     by_frame = {int(f): g for f, g in rest[rest["frame"].isin(frames)].groupby("frame")}
-    fits: dict[int, list[np.ndarray]] = {}
+    crops: list[tuple[int, int, np.ndarray, np.ndarray, np.ndarray]] = []  # frame, tag, image, corners, origin
     for k, gray in iter_gray_frames(video, int(frames[0]), int(frames[-1]) + 1):
         if k not in by_frame:
             continue
         img = _to_linear(gray, curve)
         for tid, cor in zip(by_frame[k]["tag_id"].to_numpy(), _corner_array(by_frame[k]["corners"])):
-            refined = refine_corners(img, cor, family, int(tid))
-            if refined is not None:
-                fits.setdefault(int(tid), []).append(refined)
+            side = float(np.mean(np.linalg.norm(cor - cor[[1, 2, 3, 0]], axis=1)))
+            # the fit's own patch (subpixel._fit_patch) and the corner shift it allows fit inside
+            pad = side / code_cells(family) * (REFIT_MARGIN_CELLS + 1.0) + 3.0 + 2 * settings.max_corner_shift_px
+            crops.append((k, int(tid), *_crop(img, cor, pad)))
+    # the blur on a few frames' tags (it is the camera's, not the frame's)
+    est_frames = set(frames[np.round(np.linspace(0, frames.size - 1, min(PSF_FRAMES, frames.size))).astype(int)])
+    psf, rho = estimate_psf([(im, c, t) for k, t, im, c, _ in crops if k in est_frames], family, settings)
+    info.update(psf_px=None if psf is None else round(psf, 4),
+                psf_correlation=None if psf is None else round(rho, 5))
+    if psf is None:
+        return detected, info
+    fits: dict[int, list[np.ndarray]] = {}
+    for _, tid, im, c, origin in crops:
+        fit = fit_tag(im, c, family, tid, settings, psf_px=psf)
+        if fit is not None:
+            fits.setdefault(tid, []).append(fit[0] + origin)
     out = dict(detected)
     for tid, f in fits.items():
         if len(f) >= min(MIN_REST_FRAMES, len(frames)):
             out[tid] = np.median(np.array(f), axis=0)
-    return out, sum(1 for t in fits if t in out and out[t] is not detected[t])
+    info["tags_refitted"] = sum(1 for t in fits if out[t] is not detected[t])
+    return out, info
 
 
 def _tag_model(tag_size_mm: float) -> np.ndarray:
@@ -343,12 +482,73 @@ def _frame(ref_centres: np.ndarray, up_hint: np.ndarray):
     return n, c, sv
 
 
+def _held_out_sse(res: "SurveyResult", obs: dict[str, dict[int, np.ndarray]], tags, model) -> tuple[float, int]:
+    """Squared corner residuals (px^2) and their count of ``tags`` left out of the survey ``res``:
+    each tag's pose alone fitted to its corners in every camera, the cameras as surveyed."""
+    sse, n = 0.0, 0
+    for t in tags:
+        seen = [c for c in res.cameras if t in obs[c]]
+        if not seen:
+            continue
+        cam = res.cameras[seen[0]]
+        r, tv = _ippe(obs[seen[0]][t], cam.K, cam.dist, model)
+        R0 = Rotation.from_rotvec(r)
+        # the tag's pose in the survey's frame: x_w = R^T (x_c - t)
+        x0 = np.concatenate([(Rotation.from_matrix(cam.R.T) * R0).as_rotvec(), cam.R.T @ (tv - cam.t)])
+
+        def res_t(x, seen=seen, t=t):
+            W = Rotation.from_rotvec(x[:3]).apply(model) + x[3:]
+            return np.concatenate([(project_points(W, res.cameras[c]) - obs[c][t]).ravel() for c in seen])
+
+        sol = least_squares(res_t, x0, loss="soft_l1", f_scale=ROBUST_SCALE_PX, method="trf", xtol=BA_TOL,
+                            ftol=BA_TOL, gtol=BA_TOL)
+        e = res_t(sol.x)
+        sse += float(np.sum(e ** 2))
+        n += e.size
+    return sse, n
+
+
+def _lenses_cross_validated(intrinsics, corners, tag_size_mm, reference_ids, tracked_levels) -> dict:
+    """Do adjusted lenses predict tags left out of the bundle better than the lenses as given?
+
+    The tags are split into :data:`LENS_CV_FOLDS` folds; each fold is left out in turn, the rest
+    surveyed with the lenses as given and with them adjusted, and the left-out tags' corners
+    predicted by each (a pose of their own, the cameras as surveyed). A correction that
+    follows the geometry predicts better; one that absorbs the corners' own errors (which
+    its std does not show: they are correlated over a tag's four corners) predicts worse.
+    """
+    ids = sorted({int(t) for c in corners for t in corners[c]} & ({*reference_ids} | set(tracked_levels)))
+    model = _tag_model(tag_size_mm)
+    obs = {c: {int(t): np.asarray(v, float) for t, v in corners[c].items()} for c in corners}
+    sse = {False: 0.0, True: 0.0}
+    count = 0
+    for k in range(LENS_CV_FOLDS):
+        out = ids[k::LENS_CV_FOLDS]
+        keep = {c: {t: v for t, v in corners[c].items() if int(t) not in out} for c in corners}
+        for lenses in (False, True):
+            try:
+                res = survey_tags(intrinsics, keep, tag_size_mm, [t for t in reference_ids if t not in out],
+                                  {t: v for t, v in tracked_levels.items() if t not in out}, None,
+                                  refine_intrinsics=lenses, _check_lenses=False)
+            except ValueError as exc:
+                return {"lenses_better": False, "reason": f"fold {k}: {exc}"}
+            e, n = _held_out_sse(res, obs, out, model)
+            sse[lenses] += e
+        count += n
+    if count == 0:
+        return {"lenses_better": False, "reason": "no tag left out"}
+    given, adjusted = (float(np.sqrt(sse[m] / count)) for m in (False, True))
+    return {"lenses_better": adjusted < (1.0 - LENS_CV_MIN_GAIN) * given,
+            "held_out_rms_px": {"given": round(given, 5), "adjusted": round(adjusted, 5)}}
+
+
 def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
                 corners: dict[str, dict[int, np.ndarray]],
                 tag_size_mm: float,
                 reference_ids,
                 tracked_levels: dict[int, int] | None = None,
-                motion: dict[str, pd.DataFrame] | None = None) -> SurveyResult:
+                motion: dict[str, pd.DataFrame] | None = None,
+                refine_intrinsics: bool = False, _check_lenses: bool = True) -> SurveyResult:
     """Survey tag positions by bundle adjustment over all cameras; fix the world frame.
 
     intrinsics: camera -> (K (3, 3), dist); the first camera fixes the gauge while adjusting.
@@ -357,7 +557,10 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     level (level 0 = the table base). motion: camera -> detections of the table tags
     (reference and level-0 tracked) with columns tag_id, u, v, frame, time_s (reference clock)
     and rest (bool, in the rest window), for the x direction; None or no motion: x is the
-    first camera's image x axis projected on the table (warned).
+    first camera's image x axis projected on the table (warned). refine_intrinsics: adjust
+    every camera's fx, fy, cx, cy too, against a calibration prior, and keep the correction
+    where it predicts tags left out of the bundle better than the lenses as given
+    (:func:`_lenses_cross_validated`; ``_check_lenses`` False: keep it unchecked, that test's own fits).
 
     Raises ValueError when the geometry does not allow a survey.
     """
@@ -383,13 +586,15 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
     if not multi:
         raise ValueError("no reference tag is seen at rest by two cameras")
 
-    # parameters: cameras but the first (6 each: rvec, tvec), then tags (6 each)
+    # parameters: cameras but the first (6 each: rvec, tvec), then tags (6 each), then (with
+    # refine_intrinsics) every camera's fx, fy, cx, cy corrections (px)
     free_cams = names[1:]
     ci = {c: k for k, c in enumerate(free_cams)}
     ti = {t: k for k, t in enumerate(tags)}
     n_cam = 6 * len(free_cams)
-    x0 = np.concatenate([np.concatenate(cam_pose[c]) for c in free_cams]
-                        + [np.concatenate(tag_pose[t]) for t in tags])
+    x_pose0 = np.concatenate([np.concatenate(cam_pose[c]) for c in free_cams]
+                             + [np.concatenate(tag_pose[t]) for t in tags])
+    n_pose = x_pose0.size
     obs_list = [(c, t) for c in names for t in tags if t in obs[c]]
     uv_obs = np.concatenate([obs[c][t] for c, t in obs_list])  # (4 * n_obs, 2)
 
@@ -398,52 +603,157 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
         for c in free_cams:
             k = 6 * ci[c]
             cams[c] = (x[k:k + 3], x[k + 3:k + 6])
-        T = x[n_cam:].reshape(-1, 6)
+        T = x[n_cam:n_pose].reshape(-1, 6)
         return cams, T
+
+    def lens(x, c):
+        """Camera c's K with the adjusted focal lengths and principal point (px), its distortion."""
+        K, dist = intrinsics[c]
+        if x.size == n_pose:
+            return np.asarray(K, float), dist
+        d = x[n_pose + N_INTRINSICS * names.index(c):][:N_INTRINSICS]
+        K = np.array(K, float).copy()
+        K[0, 0] += d[0]
+        K[1, 1] += d[1]
+        K[0, 2] += d[2]
+        K[1, 2] += d[3]
+        return K, dist
 
     def corners_world(T):
         R = Rotation.from_rotvec(T[:, :3]).as_matrix()  # (n_tags, 3, 3)
         return np.einsum("nij,kj->nki", R, model) + T[:, None, 3:]  # (n_tags, 4, 3)
 
-    def project_all(x):
+    cam_tags = {c: [t for t in tags if t in obs[c]] for c in names}
+
+    def project_all(x, with_jacobian=False):
+        """Every observed corner projected (4 * n_obs, 2), and (with_jacobian) per camera the
+        points' world coordinates and cv2.projectPoints' Jacobian (rvec, tvec, f, c, dist)."""
         cams, T = unpack(x)
         W = corners_world(T)
         out = np.empty_like(uv_obs)
+        parts = {}
         row = 0
         for c in names:
-            tl = [t for t in tags if t in obs[c]]
+            tl = cam_tags[c]
             if not tl:
                 continue
-            K, dist = intrinsics[c]
-            cm = CameraModel(K=K, dist=dist, R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1])
-            pts = W[[ti[t] for t in tl]].reshape(-1, 3)
-            out[row:row + len(pts)] = project_points(pts, cm)
+            K, dist = lens(x, c)
+            pts = W[[ti[t] for t in tl]].reshape(-1, 1, 3)
+            uv, jac = cv2.projectPoints(pts, np.asarray(cams[c][0], float), np.asarray(cams[c][1], float), K, dist)
+            out[row:row + len(pts)] = uv.reshape(-1, 2)
+            parts[c] = (row, jac)
             row += len(pts)
-        return out
+        return (out, parts, T) if with_jacobian else out
 
     def fun(x):
         return (project_all(x) - uv_obs).ravel()
 
+    def jacobian(x, prior_weights=None):
+        """The corners' analytic Jacobian (sparse: a corner depends on its camera's pose and lens
+        and its tag's pose), plus the lens prior's diagonal rows; the bundle's cost is in it."""
+        _, parts, T = project_all(x, with_jacobian=True)
+        cams = unpack(x)[0]
+        with_lens = x.size > n_pose
+        # d(R m)/d rvec of each tag's corners: (n_tags, 4 corners, 3 xyz, 3 rvec)
+        dRm = np.empty((len(tags), 4, 3, 3))
+        for k in range(len(tags)):
+            dR = cv2.Rodrigues(T[k, :3])[1].reshape(3, 3, 3)  # [j, a, b] = d R_ab / d rvec_j
+            dRm[k] = np.einsum("jab,ib->iaj", dR, model)
+        rows, cols, vals = [], [], []
+        for c, (row0, J) in parts.items():
+            n_pts = J.shape[0] // 2
+            r_idx = row0 * 2 + np.arange(2 * n_pts)
+            Rc = cv2.Rodrigues(np.asarray(cams[c][0], float))[0]
+            dX = (J[:, 3:6] @ Rc).reshape(n_pts, 2, 3)  # d uv / d world point
+            tag_of = np.repeat([ti[t] for t in cam_tags[c]], 4)
+            d_rot = np.einsum("pax,pxj->paj", dX, dRm[tag_of, np.tile(np.arange(4), len(cam_tags[c]))])
+            blk = np.concatenate([d_rot, dX], axis=2).reshape(2 * n_pts, 6)
+            tag_cols = n_cam + 6 * np.repeat(tag_of, 2)[:, None] + np.arange(6)
+            rows.append(np.repeat(r_idx, 6))
+            cols.append(tag_cols.ravel())
+            vals.append(blk.ravel())
+            if c in ci:
+                rows.append(np.repeat(r_idx, 6))
+                cols.append(np.tile(6 * ci[c] + np.arange(6), 2 * n_pts))
+                vals.append(J[:, 0:6].ravel())
+            if with_lens:
+                rows.append(np.repeat(r_idx, N_INTRINSICS))
+                cols.append(np.tile(n_pose + N_INTRINSICS * names.index(c) + np.arange(N_INTRINSICS), 2 * n_pts))
+                vals.append(J[:, 6:6 + N_INTRINSICS].ravel())
+        n_rows = m
+        if prior_weights is not None:
+            k = np.arange(prior_weights.size)
+            rows.append(m + k)
+            cols.append(n_pose + k)
+            vals.append(prior_weights)
+            n_rows += prior_weights.size
+        return coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                          shape=(n_rows, x.size)).tocsr()
+
     m = uv_obs.size
-    sparsity = lil_matrix((m, x0.size), dtype=int)
-    for k, (c, t) in enumerate(obs_list):
-        rows = slice(8 * k, 8 * k + 8)
-        if c in ci:
-            sparsity[rows, 6 * ci[c]:6 * ci[c] + 6] = 1
-        sparsity[rows, n_cam + 6 * ti[t]:n_cam + 6 * ti[t] + 6] = 1
-    if m <= x0.size:
-        raise ValueError(f"{m} corner coordinates for {x0.size} unknowns: too few observations")
-    sol = least_squares(fun, x0, jac_sparsity=sparsity, loss="soft_l1", f_scale=ROBUST_SCALE_PX,
-                        x_scale="jac", method="trf", xtol=BA_TOL, ftol=BA_TOL, gtol=BA_TOL, max_nfev=BA_MAX_NFEV)
+    if m <= n_pose:
+        raise ValueError(f"{m} corner coordinates for {n_pose} unknowns: too few observations")
+
+    def adjust(f, jac, x_start, tol, max_nfev=BA_MAX_NFEV):
+        return least_squares(f, x_start, jac=jac, loss="soft_l1", f_scale=ROBUST_SCALE_PX, x_scale="jac",
+                             method="trf", xtol=tol, ftol=tol, gtol=tol, max_nfev=max_nfev)
+
+    def covariance(sol):
+        r = fun(sol.x)
+        s2 = float(np.sum(r ** 2) / (m - n_pose))
+        J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
+        # least_squares returns the Jacobian weighted by the robust loss (~1 for inliers, less
+        # for down-weighted corners): the covariance of the robust estimate (with the lenses' prior)
+        return r, s2 * np.linalg.pinv(J.T @ J)
+
+    sol = adjust(fun, jacobian, x_pose0, BA_TOL)
+    n_evaluations = int(sol.nfev)
+    r, cov = covariance(sol)
+    lens_info = None
+    if refine_intrinsics:
+        # Then the lenses too, each correction weighed against a calibration's typical error
+        # (a prior): the corners' noise (the fixed-lens bundle's residual) over the prior std,
+        # so a geometry that pins the lens moves it and one that does not leaves it as given.
+        noise_px = float(np.sqrt(np.sum(r ** 2) / (m - n_pose)))
+        prior_std = np.concatenate([[INTRINSICS_PRIOR_FOCAL_SHARE * intrinsics[c][0][0, 0],
+                                     INTRINSICS_PRIOR_FOCAL_SHARE * intrinsics[c][0][1, 1],
+                                     INTRINSICS_PRIOR_CENTRE_PX, INTRINSICS_PRIOR_CENTRE_PX] for c in names])
+
+        def fun_lens(x):
+            return np.concatenate([fun(x), noise_px * x[n_pose:] / prior_std])
+
+        sol_lens = adjust(fun_lens, lambda x: jacobian(x, noise_px / prior_std),
+                          np.concatenate([sol.x, np.zeros(prior_std.size)]),
+                          LENS_TOL if _check_lenses else LENS_CV_TOL, LENS_MAX_NFEV)
+        n_evaluations += int(sol_lens.nfev)
+        r_lens, cov_lens = covariance(sol_lens)
+        lens_std = np.sqrt(np.clip(np.diag(cov_lens)[n_pose:], 0, None))
+        if _check_lenses:
+            check = _lenses_cross_validated(intrinsics, corners, tag_size_mm, reference_ids, tracked_levels)
+            kept = bool(check.get("lenses_better", False))
+        else:
+            check, kept = {}, True
+        lens_info = {"used": kept,
+                     "rule": f"used where it predicts tags left out of the bundle >= {LENS_CV_MIN_GAIN:.0%} better "
+                             f"({LENS_CV_FOLDS} folds); "
+                             f"prior {INTRINSICS_PRIOR_FOCAL_SHARE * 100:.1f} % focal, {INTRINSICS_PRIOR_CENTRE_PX} px centre",
+                     "cross_validation": check,
+                     "residual_rms_px": round(float(np.sqrt(np.mean(r_lens ** 2))), 5),
+                     **{c: {"change_px": {k: round(float(v), 3) for k, v in
+                                          zip(("fx", "fy", "cx", "cy"), sol_lens.x[n_pose + N_INTRINSICS * i:][:N_INTRINSICS])},
+                            "std_px": {k: round(float(v), 3) for k, v in
+                                       zip(("fx", "fy", "cx", "cy"), lens_std[N_INTRINSICS * i:][:N_INTRINSICS])}}
+                        for i, c in enumerate(names)}}
+        if kept:
+            sol, r, cov = sol_lens, r_lens, cov_lens
+            big = [f"{c} {k} {v:+.2f} px" for c in names for k, v in lens_info[c]["change_px"].items()
+                   if abs(v) > LENS_WARN_STD * lens_info[c]["std_px"][k] and abs(v) > LENS_WARN_PRIOR_SHARE * prior_std[
+                       N_INTRINSICS * names.index(c) + ("fx", "fy", "cx", "cy").index(k)]]
+            if big:
+                warnings.append("the rest geometry finds the campaign's intrinsics off (" + ", ".join(big) +
+                                "): the survey used its own; the poses and measurement keep the campaign's")
     if sol.status == 0:
         warnings.append(f"bundle adjustment stopped after {sol.nfev} evaluations before converging")
-    r = fun(sol.x)
-    dof = m - x0.size
-    s2 = float(np.sum(r ** 2) / dof)
-    J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
-    # least_squares returns the Jacobian weighted by the robust loss (~1 for inliers, less for
-    # down-weighted corners): the covariance of the robust estimate
-    cov = s2 * np.linalg.pinv(J.T @ J)
     rms = float(np.sqrt(np.mean(r ** 2)))
     per_corner = np.hypot(r[0::2], r[1::2]).reshape(-1, 4)
     cam_rms = {}
@@ -460,7 +770,8 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
 
     cams, T = unpack(sol.x)
     centres = {t: T[ti[t], 3:].copy() for t in tags}
-    cams_init = {c: CameraModel(K=intrinsics[c][0], dist=intrinsics[c][1],
+    lenses = {c: lens(sol.x, c) for c in names}
+    cams_init = {c: CameraModel(K=lenses[c][0], dist=lenses[c][1],
                                 R=Rotation.from_rotvec(cams[c][0]).as_matrix(), t=cams[c][1]) for c in names}
 
     # the frame: z from the reference tags' plane, up towards the structure (else the cameras)
@@ -550,8 +861,10 @@ def survey_tags(intrinsics: dict[str, tuple[np.ndarray, np.ndarray]],
              "origin": "centroid of the reference tags (on the table plane)",
              "scale": f"tag size {tag_size_mm} mm",
              "table_flatness_rms_mm": round(flatness, 4),
+             "bundle_evaluations": n_evaluations,
+             **({"lenses": lens_info} if lens_info else {}),
              "motion": {k: v for k, v in motion_info.items() if k != "x_source"}}
-    for w in warnings:
+    for w in warnings if _check_lenses else []:  # the cross-validation's own fits are not the survey
         log.warning("survey: %s", w)
     return SurveyResult(ref_mm, ref_std, trk_mm, trk_std, cams_world, rms, cam_rms, tag_rms, m // 2, frame,
                         plane_point, plane_normal, warnings)
@@ -585,13 +898,17 @@ def campaign_with_surveyed_reference(campaign, dets: dict[str, pd.DataFrame], sy
                                      "time_s": t[m], "rest": rest[m]})
     levels = {t: v.level for t, v in campaign.tracked_tags.items()}
     try:
-        res = survey_tags(intr, corners, campaign.tag_size_mm, sorted(campaign.reference_tags), levels, motion)
+        res = survey_tags(intr, corners, campaign.tag_size_mm, sorted(campaign.reference_tags), levels, motion,
+                          refine_intrinsics=REFINE_INTRINSICS)
     except ValueError as exc:
         raise CampaignError(file, "reference_tags", f"survey from the rest window failed: {exc}") from None
-    if not any(refitted.values()):
+    if not any(r["tags_refitted"] for r in refitted.values()):
         res.warnings.append(f"rest corners not refitted on linear light (family {campaign.tag_family}, curve "
                             f"{TRANSFER_CURVE}): the survey's scale may be ~1 % large on small tags")
-    res.frame["corners"] = {"transfer_curve": TRANSFER_CURVE, "tags_refitted": refitted}
+    res.frame["corners"] = {"transfer_curve": TRANSFER_CURVE, "template_margin_cells": REFIT_MARGIN_CELLS,
+                            "tags_refitted": {c: r["tags_refitted"] for c, r in refitted.items()},
+                            "psf_px": {c: r["psf_px"] for c, r in refitted.items()},
+                            "psf_correlation": {c: r.get("psf_correlation") for c, r in refitted.items()}}
     changes = {"reference_tags": res.reference_mm}
     if campaign.motion_plane_estimated:
         if res.motion_plane_point is None:
