@@ -35,7 +35,7 @@ from ..parallel import available_cores, map_processes
 from . import audio, structure
 from .render import CameraRenderer
 from .scenarios import SCENARIOS, CameraParams, Scenario, get_scenario
-from .scene import CameraSpec, build_scene, camera_from_orbit, look_at
+from .scene import CameraBump, CameraSpec, build_scene, bump_rotation, camera_from_orbit, look_at
 from .writer import CameraVideoWriter, audio_alignment_lag_samples
 
 log = logging.getLogger(__name__)
@@ -103,12 +103,23 @@ def _camera_spec(p: CameraParams, sc: Scenario, rng: np.random.Generator) -> Cam
         t_nom = np.delete(t_nom, [k for k in p.dropped_frames if 0 < k < n_frames])
         frame_times = t_nom - t_nom[0]  # the camera's clock is 0 at its first written frame
         n_frames = len(frame_times)
-    return CameraSpec(
+    spec = CameraSpec(
         name=p.name, width_px=p.width_px, height_px=p.height_px, fps=p.fps, K=K, dist=np.asarray(p.dist, float), R=R, t_mm=t,
         exposure_s=p.exposure_s, rolling_shutter_readout_s=p.rolling_shutter_readout_s, offset_s=p.offset_s, drift_ppm=p.drift_ppm,
         n_frames=n_frames, full_well_e=p.full_well_e, read_noise_e=p.read_noise_e, exposure_gain=p.exposure_gain,
         audio_gain=p.audio_gain, audio_noise_std=p.audio_noise_std, intrinsics_error=err, frame_times_s=frame_times,
     )
+    if p.bump_time_s is not None:
+        # turned about its own centre: x_cam' = dR x_cam, so R' = dR R and t' = dR t (the centre
+        # -R'^T t' = -R^T t stays); from the first frame whose exposure starts after the bump
+        starts = spec.to_reference_s(spec.frame_start_tau_s(np.arange(n_frames)))
+        first = int(np.searchsorted(starts, p.bump_time_s, side="left"))
+        if not 0 < first < n_frames:
+            raise ValueError(f"camera {p.name}: bump_time_s {p.bump_time_s} is outside its record")
+        dR = bump_rotation(K, p.bump_shift_px, p.bump_roll_deg)
+        spec.bump = CameraBump(float(p.bump_time_s), first, np.asarray(p.bump_shift_px, float), float(p.bump_roll_deg),
+                               dR @ R, dR @ t)
+    return spec
 
 
 # --------------------------------------------------------------------------- per-camera worker
@@ -136,6 +147,9 @@ def _render_camera_video(
     world = build_world(scenario_name, seed)
     cam = world.cameras[cam_index]
     renderer = CameraRenderer(world.scene, cam, world.motion, world.scenario.render)
+    # a bumped camera: the frames after the bump through a renderer of the new pose (its own static
+    # background and face plans: the whole image moves), built when the first such frame comes
+    renderer_after = None
     n_frames = cam.n_frames if max_frames is None else min(cam.n_frames, int(max_frames))
     if n_frames < cam.n_frames and audio_samples is not None:
         audio_samples = audio_samples[: int(round((float(cam.frame_start_tau_s(n_frames - 1)) + 1.0 / float(cam.fps) if n_frames < cam.n_frames else cam.record_end_tau_s()) * world.scenario.audio_rate_hz))]
@@ -145,7 +159,12 @@ def _render_camera_video(
         with CameraVideoWriter(tmp, cam.width_px, cam.height_px, cam.fps, audio_samples, world.scenario.audio_rate_hz,
                                world.scenario.x264_options, variable_frame_times=cam.frame_times_s is not None) as w:
             for k in tqdm(range(n_frames), desc=cam.name, position=position, disable=not progress, leave=True, mininterval=1.0):
-                rad = renderer.render_linear(k)
+                if cam.bump is not None and k >= cam.bump.first_frame:
+                    if renderer_after is None:
+                        renderer_after = CameraRenderer(world.scene, cam.pose_at_frame(k), world.motion, world.scenario.render)
+                    rad = renderer_after.render_linear(k)
+                else:
+                    rad = renderer.render_linear(k)
                 renderer.sensor(rad, frame_noise_rng(seed, cam_index, k), out=luma)
                 w.write(luma, None if cam.frame_times_s is None else float(cam.frame_times_s[k]))
         check = None if audio_samples is None else audio_alignment_lag_samples(tmp, audio_samples)
@@ -156,8 +175,8 @@ def _render_camera_video(
         "n_frames": n_frames,
         "render_s": wall,
         "file_bytes": out_path.stat().st_size,
-        "subframes": renderer.stats["subframes"],
-        "cached_frames": renderer.stats["cached"],
+        "subframes": renderer.stats["subframes"] + (renderer_after.stats["subframes"] if renderer_after else 0),
+        "cached_frames": renderer.stats["cached"] + (renderer_after.stats["cached"] if renderer_after else 0),
         "audio_check": check,
     }
     log.info("%s: %d frames in %.1f s (%.1f ms/frame), %.1f MB", cam.name, n_frames, wall, 1e3 * wall / max(n_frames, 1), info["file_bytes"] / 1e6)
@@ -348,6 +367,11 @@ def _write_truth(out: Path, world: World, delays: dict, info_by_cam: dict, claps
                 "sensor": {"full_well_e": c.full_well_e, "read_noise_e": c.read_noise_e, "exposure_gain": c.exposure_gain},
                 "intrinsics_error": c.intrinsics_error,
                 **({} if c.frame_times_s is None else {"frame_start_tau_s": [float(t) for t in c.frame_times_s]}),
+                # truth/cameras.json holds the pose before the bump; this one from first_frame on
+                **({} if c.bump is None else {"bump": {
+                    "time_s": c.bump.time_s, "first_frame": c.bump.first_frame, "shift_px": c.bump.shift_px,
+                    "roll_deg": c.bump.roll_deg, "R": c.bump.R, "t": c.bump.t_mm,
+                    "first_frame_time_s": float(c.to_reference_s(c.frame_start_tau_s(c.bump.first_frame)))}}),
             }
             for c in cams
         },

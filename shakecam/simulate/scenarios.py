@@ -13,6 +13,9 @@
 - ``vfr``: like ``smoke``, the second camera a phone's clock (variable frame rate, dropped frames).
 - ``blur``: like ``smoke``, a 1/30 s exposure: the roof's tags are missed near resonance, so a
   short run exercises restoration (tests/test_end_to_end.py).
+- ``bump``: like ``smoke``, 8 s with 6 s of band-limited random table motion (stationary, so the
+  errors before and after compare), and cam2 knocked at mid-record (4.0 s): its image shifts by
+  2 px and turns by 0.1 deg (docs/measurement.md, "A camera that moves").
 
 A scenario is a :class:`Scenario` built by ``SCENARIOS[name](seed)``; the seed
 sets the random parts (textures, intrinsics errors, sensor and audio noise, the
@@ -64,6 +67,14 @@ class CameraParams:
         from its nominal ``k / fps``; 0: a constant frame rate.
     dropped_frames : tuple of int
         Nominal frames the camera never writes (the file's time stamps skip them).
+    bump_time_s : float or None
+        The camera is knocked at this reference time (s): from the first frame exposed after it on
+        it is turned about its own centre by ``bump_shift_px`` and ``bump_roll_deg``
+        (``scene.CameraBump``); None: it stays put.
+    bump_shift_px : tuple
+        (2,) how far the bump moves the image at the principal point (px): pan and tilt.
+    bump_roll_deg : float
+        The bump's rotation about the optical axis (deg).
     """
 
     name: str
@@ -89,6 +100,9 @@ class CameraParams:
     audio_noise_std: float = 0.002
     frame_jitter_s: float = 0.0
     dropped_frames: tuple = ()
+    bump_time_s: float | None = None
+    bump_shift_px: tuple = (0.0, 0.0)
+    bump_roll_deg: float = 0.0
 
 
 @dataclass
@@ -288,9 +302,39 @@ def blur(seed: int = 0) -> Scenario:
     return sc
 
 
+#: the bump scenario's knock: how far cam2's image moves (px, 2 px in all: a pan and a tilt) and
+#: turns (deg), and when (reference clock, s: mid-record)
+BUMP_SHIFT_PX = (1.6, -1.2)
+BUMP_ROLL_DEG = 0.1
+BUMP_TIME_S = 4.0
+
+
+def bump(seed: int = 0) -> Scenario:
+    """Like :func:`smoke`, 8 s long: 1 s at rest, 6 s of band-limited random table motion (1.5-6 Hz,
+    2.5 mm rms, through f1 = 4 Hz: the roof's response is stationary, so its errors before and after
+    the knock compare), 1 s of the table still; cam2 knocked at :data:`BUMP_TIME_S` (mid-record,
+    during the motion) by :data:`BUMP_SHIFT_PX` and :data:`BUMP_ROLL_DEG`, a turn about its centre."""
+    start_s, dur_s, tail_s = 1.0, 6.0, 1.0
+    sc = _small(seed, "bump", rolling=False, cam2_timing=dict(bump_time_s=BUMP_TIME_S, bump_shift_px=BUMP_SHIFT_PX,
+                                                              bump_roll_deg=BUMP_ROLL_DEG))
+    band, rms_mm, vmax = (1.5, 6.0), 2.5, 120.0
+    sc.excitation = lambda: structure.band_limited_random(dur_s, band[0], band[1], rms_mm, seed=seed, start_s=start_s,
+                                                          end_s=start_s + dur_s + tail_s, taper_s=0.3,
+                                                          max_velocity_mm_s=vmax)
+    sc.excitation_info = {"kind": "band_limited_random", "f_low_hz": band[0], "f_high_hz": band[1], "rms_mm": rms_mm,
+                          "max_velocity_mm_s": vmax, "taper_s": 0.3, "duration_s": dur_s, "start_s": start_s,
+                          "f1_design_hz": 4.0}
+    sc.excitation_start_s, sc.excitation_end_s = start_s, start_s + dur_s
+    sc.free_vibration_end_s = sc.record_end_s = start_s + dur_s + tail_s
+    sc.resonance_s = start_s + 0.5 * dur_s  # no sweep: the whole motion excites f1
+    sc.description = (f"bump: two stories, {dur_s:g} s of band-limited random motion, two 640x360 cameras, cam2 "
+                      f"knocked at {BUMP_TIME_S:g} s ({BUMP_SHIFT_PX} px, {BUMP_ROLL_DEG:g} deg)")
+    return sc
+
+
 #: name -> factory(seed) -> Scenario
 SCENARIOS: dict[str, Callable[[int], Scenario]] = {"demo": demo, "smoke": smoke, "rolling": rolling, "vfr": vfr,
-                                                   "blur": blur}
+                                                   "blur": blur, "bump": bump}
 
 
 def get_scenario(name: str, seed: int = 0) -> Scenario:

@@ -29,7 +29,7 @@ on texture-pixel edges; their exact centres are recorded in :class:`TagSpec`.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from fractions import Fraction
 
 import cv2
@@ -47,6 +47,8 @@ __all__ = [
     "Column",
     "StaticRect",
     "CameraSpec",
+    "CameraBump",
+    "bump_rotation",
     "Scene",
     "look_at",
     "camera_from_orbit",
@@ -264,6 +266,55 @@ class StaticRect:
 
 
 @dataclass
+class CameraBump:
+    """A camera knocked during the record: from frame ``first_frame`` on it looks along another
+    direction, rotated about its own centre (a tripod's head turned by a touch).
+
+    Attributes
+    ----------
+    time_s : float
+        When it happened, reference clock (s): frame ``first_frame`` is the first whose exposure
+        starts at or after it (the pose changes between two frames, never within one).
+    first_frame : int
+    shift_px : np.ndarray
+        (2,) how far the image of the principal point's ray moved (px): the pan and tilt.
+    roll_deg : float
+        Rotation about the optical axis (deg).
+    R : np.ndarray
+        (3, 3) world -> camera rotation after the bump.
+    t_mm : np.ndarray
+        (3,) translation after the bump (the centre is unchanged).
+    """
+
+    time_s: float
+    first_frame: int
+    shift_px: np.ndarray
+    roll_deg: float
+    R: np.ndarray
+    t_mm: np.ndarray
+
+
+def bump_rotation(K: np.ndarray, shift_px, roll_deg: float) -> np.ndarray:
+    """(3, 3) camera-frame rotation ``dR`` (``x_cam' = dR x_cam``) of a camera turned about its centre:
+    a roll of ``roll_deg`` about its optical axis, then the turn that moves the image of the principal
+    point's ray by exactly ``shift_px`` (2,) px (the shortest rotation between the two rays)."""
+    a = np.deg2rad(roll_deg)
+    roll = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    du, dv = (float(x) for x in shift_px)
+    # the ray that lands on principal point + shift: (du / fx, dv / fy, 1) for a skew-free K
+    ray = np.array([du / K[0, 0], dv / K[1, 1], 1.0])
+    ray /= np.linalg.norm(ray)
+    axis = np.cross([0.0, 0.0, 1.0], ray)
+    s, c = np.linalg.norm(axis), ray[2]
+    if s < 1e-15:
+        return roll
+    k = axis / s
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    turn = np.eye(3) + s * kx + (1.0 - c) * kx @ kx  # Rodrigues
+    return turn @ roll
+
+
+@dataclass
 class CameraSpec:
     """One camera: true optics, pose, clock, sensor and microphone.
 
@@ -326,6 +377,14 @@ class CameraSpec:
     # (n_frames,) camera-clock exposure start of each written frame where it is not k / fps (a
     # variable frame rate, dropped frames); None: k / fps
     frame_times_s: np.ndarray | None = None
+    # a camera bumped during the record: its pose from this frame on (None: never bumped)
+    bump: "CameraBump | None" = None
+
+    def pose_at_frame(self, k: int) -> "CameraSpec":
+        """This camera with the pose it has in frame ``k``: after a bump, the bumped pose."""
+        if self.bump is None or k < self.bump.first_frame:
+            return self
+        return replace(self, R=self.bump.R, t_mm=self.bump.t_mm, bump=None)
 
     @property
     def centre_mm(self) -> np.ndarray:
