@@ -58,6 +58,7 @@ stages:
       - ${campaign}/videos
       - ${results}/stages/detect
       - shakecam/__init__.py
+      - shakecam/camera_motion.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -130,6 +131,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/camera_motion.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -219,6 +221,7 @@ stages:
       - ${results}/poses.json
       - shakecam/__init__.py
       - shakecam/blas.py
+      - shakecam/camera_motion.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
@@ -325,6 +328,7 @@ stages:
         - data/campaigns/${item}/videos
         - data/results/${item}/stages/detect
         - shakecam/__init__.py
+        - shakecam/camera_motion.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -399,6 +403,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/camera_motion.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -494,6 +499,7 @@ stages:
         - data/results/${item}/poses.json
         - shakecam/__init__.py
         - shakecam/blas.py
+        - shakecam/camera_motion.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py

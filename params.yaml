@@ -13,6 +13,7 @@ sync:
   max_motion_shift_s: 0.02
   max_drift_std_ppm: 5.0
   min_audio_confidence: 0.5  # auto: weaker audio -> the table motion alone
+  camera_motion: true  # watch each camera's pose over the record; a moved camera is re-posed (docs/measurement.md)
 measure:
   max_interp_gap_frames: 1
   min_views: 2

@@ -98,6 +98,10 @@ class SyncParams:
     #: sync.method auto: a camera whose audio cross-correlation has a lower confidence than this
     #: is synchronised by the table motion alone (confidence: shakecam.sync.AudioSync)
     min_audio_confidence: float = 0.5
+    #: watch each camera's pose over the whole record from its reference tags: a camera knocked
+    #: during the test is found (when, how far), re-posed from the frames after it, and named in the
+    #: warnings (shakecam/camera_motion.py, docs/measurement.md); false: the rest pose throughout
+    camera_motion: bool = True
 
     def __post_init__(self):
         _check_types(self)

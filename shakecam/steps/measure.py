@@ -7,6 +7,7 @@ from pathlib import Path
 import pandas as pd
 
 from .. import clocks
+from ..camera_motion import segments_from_json, steady_detections
 from ..io import read_json, read_parquet, write_parquet
 from ..layout import ResultsLayout, read_poses, read_raw_detections
 from ..measure import exposure_corrected, multi_view_displacement, reference_grid, single_view_displacement
@@ -25,6 +26,10 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     dets, infos = read_raw_detections(campaign, layout)
     sync = read_json(layout.sync)
     cameras = read_poses(layout)
+    # a camera that moved during the record: its later segments' pixels read in its rest pose, its
+    # transition frames left out (shakecam/camera_motion.py); None for a camera that never moved
+    poses_doc = read_json(layout.poses)
+    moved = {name: segments_from_json(poses_doc[name]) for name in campaign.cameras}
     mp = section_params(params, "measure")
     tracked = list(campaign.tracked_tags)
 
@@ -39,6 +44,8 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
         d["time_s"] = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
         d = d.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
         write_parquet(d[[c for c in DETECTION_COLUMNS if c in d.columns]], layout.detections(name))
+        if moved[name] is not None:  # the contract's detections stay as recorded; the geometry reads these
+            d = steady_detections(d, moved[name], cameras[name])
         tr = d[d["tag_id"].isin(tracked)]
         if mp.exposure_correction:  # mid-exposure positions (measure.exposure_corrected)
             tr = exposure_corrected(tr, campaign.cameras[name].exposure_s)

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import logging
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from .. import clocks
+from ..camera_motion import camera_motion, steady_detections, still_table_x
 from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json
@@ -203,6 +205,60 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     campaign, survey = campaign_with_surveyed_reference(campaign, dets, sync_now())
     poses = poses_for(sync_now())
 
+    # ---- 3b. each camera watched over the whole record: a camera knocked during the test steps to
+    # another pose (shakecam/camera_motion.py). Its later frames are read in its rest pose from here on,
+    # so the table motion of the refinement below does not step with it; a camera that never moved
+    # keeps its detections as they are (the same object: nothing downstream changes)
+    raw_dets = dict(dets)
+    motion: dict = {}
+
+    def watch(s_all, final=False):
+        if not sp.camera_motion:  # the rest pose throughout, as asked
+            return
+        for name in campaign.cameras:
+            d, s = raw_dets[name], s_all[name]
+            rest = _rest_mask(d, s["offset_s"], s["drift_ppm"], campaign.rest_window_s)
+            motion[name] = camera_motion(d, rest, campaign.reference_tags, poses[name].camera, infos[name]["fps"],
+                                         int(infos[name]["n_frames"]))
+            dets[name] = steady_detections(d, motion[name], poses[name].camera)
+        if not final:
+            return
+        # a moved camera's later poses again, with the table's X fixed where the other cameras see the
+        # table still: free, the table's X and the turn that mimics it share the tags' errors (0.05 px
+        # of the lab's 2 px bump); fixed, the turn is within 0.01 px (docs/measurement.md)
+        moved = [n for n in campaign.cameras if motion[n].moved]
+        if moved and len(campaign.cameras) > 1:
+            still = {}
+            for other in campaign.cameras:
+                d, s = dets[other], s_all[other]
+                t_ref = clocks.to_reference_s(d["tau_s"].to_numpy(), s["offset_s"], s["drift_ppm"])
+                rest = (t_ref >= campaign.rest_window_s[0]) & (t_ref <= campaign.rest_window_s[1])
+                tt, xx = table_motion(d, t_ref, rest, poses[other].camera, campaign.reference_tags)
+                tt_rest = (tt >= campaign.rest_window_s[0]) & (tt <= campaign.rest_window_s[1])
+                still[other] = still_table_x(tt, xx, tt_rest)
+            for name in moved:
+                s = s_all[name]
+
+                def x_at(tau, name=name, s=s):
+                    t = clocks.to_reference_s(np.asarray(tau, float), s["offset_s"], s["drift_ppm"])
+                    xs = np.array([still[o](t) for o in campaign.cameras if o != name])
+                    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)  # no other camera sees it still: NaN
+                        return np.nanmean(xs, axis=0)
+
+                d = raw_dets[name]
+                rest = _rest_mask(d, s["offset_s"], s["drift_ppm"], campaign.rest_window_s)
+                motion[name] = camera_motion(d, rest, campaign.reference_tags, poses[name].camera, infos[name]["fps"],
+                                             int(infos[name]["n_frames"]), table_x_at=x_at)
+                dets[name] = steady_detections(d, motion[name], poses[name].camera)
+        for name in campaign.cameras:
+            for c in motion[name].changes:
+                log.warning("camera %s moved between frames %d and %d: %.2f px (shift %s px, roll %.3f deg)", name,
+                            c.last_frame_before, c.first_frame_after, c.image_motion_px, np.round(c.shift_px, 2),
+                            c.roll_deg)
+
+    watch(sync_now())
+
     # what each camera has so far: kept where the refinement below cannot run
     for name, (off, dr, source) in start.items():
         sync[name]["offset_s"], sync[name]["drift_ppm"] = float(off), float(dr)
@@ -326,14 +382,23 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
             sync[name]["reason"] += " (sync.refine_with_motion is off)"
     if active:
         poses = poses_for(sync)
+    watch(sync, final=True)  # on the final clocks and poses
 
     for name in sync:
         if details[name]:
             sync[name]["details"] = details[name]
     write_json(sync, layout.sync)
+    def to_ref(name):
+        return lambda tau: float(clocks.to_reference_s(np.asarray(tau, float), sync[name]["offset_s"],
+                                                       sync[name]["drift_ppm"]))
+
+    # the contract's pose of a camera is its rest pose (the first segment's where it never moved in the
+    # rest window); "segments" the poses over its record, "camera_motion" what moved, when, how far
     write_json({name: {**p.camera.to_json_dict(), "reprojection_rms_px": p.rms_px,
                        "residuals_px": {str(k): v for k, v in p.residuals_px.items()},
                        "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames,
+                       **({"segments": [sg.to_json_dict() for sg in motion[name].segments],
+                           "camera_motion": motion[name].to_json_dict(to_ref(name))} if name in motion else {}),
                        **({"survey": survey} if survey else {})}
                 for name, p in poses.items()}, layout.poses)
     return layout.sync, layout.poses
