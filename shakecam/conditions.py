@@ -121,6 +121,41 @@ def sync_conditions(sync: dict, spans_s: dict[str, list[float]]) -> list[str]:
     return out
 
 
+def pose_conditions(poses: dict) -> list[str]:
+    """A camera that moved during the record (poses.json's ``camera_motion``, shakecam/camera_motion.py):
+    when, how far, how it was handled, and what the re-posing could not settle."""
+    from .camera_motion import MAX_SEGMENT_RMS_PX
+
+    out = []
+    for name, p in poses.items():
+        cm = p.get("camera_motion") or {}
+        segments = p.get("segments") or []
+        for i, c in enumerate(cm.get("changes", [])):
+            after = segments[i + 1] if i + 1 < len(segments) else {}
+            gap = c["first_frame_after"] - c["last_frame_before"] - 1
+            still = after.get("n_frames_table_still", 0)
+            how = (f"from its {still} frames with the table still" if still >= 5 else
+                   f"from its {after.get('n_frames', '?')} frames during the motion (the table's X told apart from "
+                   "the camera's turn by the reference tags' perspective)")
+            out.append(f"camera {name} moved at {c['time_s']:.3f} s (between frames {c['last_frame_before']} and "
+                       f"{c['first_frame_after']}): its image shifted by {math.hypot(*c['shift_px']):.2f} px "
+                       f"({c['shift_px'][0]:+.2f}, {c['shift_px'][1]:+.2f}) and turned {c['roll_deg']:+.3f} deg; "
+                       f"the frames after it are measured in a pose re-solved {how}"
+                       + (f"; {gap} frames of the transition are left out" if gap > 0 else "")
+                       + ". Fix the camera's mount; a tag fixed to the floor or a wall would measure such a move "
+                         "directly")
+            rms = after.get("reprojection_rms_px")
+            if isinstance(rms, (int, float)) and rms > MAX_SEGMENT_RMS_PX:
+                out.append(f"camera {name}: after its move at {c['time_s']:.3f} s the reference tags fit a turn of "
+                           f"the camera about its centre only to {rms:.2f} px rms (> {MAX_SEGMENT_RMS_PX:g}): it was "
+                           "displaced too, and its measurement after the move is less accurate than before")
+        if cm.get("change_in_rest_window"):
+            out.append(f"camera {name} moved inside the rest window: its rest positions mix two poses, so its "
+                       "pose and every displacement it measures are off by part of the move; choose a rest window "
+                       "the camera held still through")
+    return out
+
+
 def modal_conditions(modal_summary: dict) -> list[str]:
     """Modes a method picked that the record cannot show (metrics.json's ``modal`` entry,
     shakecam.modal.modal_summary): named with their reason, never given as results."""

@@ -13,7 +13,8 @@ from .layout import ResultsLayout
 
 log = logging.getLogger(__name__)
 
-__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "true_image_positions", "restoration_identity_check"]
+__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "true_image_positions", "restoration_identity_check",
+           "camera_motion_errors"]
 
 
 def sync_errors(sync: dict, truth_sync: dict) -> dict:
@@ -99,12 +100,44 @@ def true_image_positions(truth_dir: Path, camera: str, tag_ids, tau_s: np.ndarra
     motion = load_truth_motion(truth_dir) if motion is None else motion
     model = CameraModel(cam["K"], cam["dist"], cam["R"], cam["t"])
     t = s["offset_s"] + np.asarray(tau_s, float) * (1.0 + s["drift_ppm"] * 1e-6)
+    # a camera knocked during the record (scene.json's bump): its pose from the bump's first frame on
+    bump = (scene.get("cameras", {}).get(camera) or {}).get("bump")
+    after = (t >= bump["first_frame_time_s"]) if bump else np.zeros(len(t), bool)
+    bumped = CameraModel(cam["K"], cam["dist"], bump["R"], bump["t"]) if bump else None
     out = {}
     for tid in tag_ids:
         tt, xyz = motion[int(tid)]
         X = np.asarray(scene["tags"][str(int(tid))]["centre_mm"], float)[None, :] + np.column_stack(
             [np.interp(t, tt, xyz[:, k]) for k in range(3)])
-        out[int(tid)] = project_points(X, model)
+        uv = project_points(X, model)
+        if after.any():
+            uv[after] = project_points(X[after], bumped)
+        out[int(tid)] = uv
+    return out
+
+
+def camera_motion_errors(poses: dict, scene: dict) -> dict:
+    """Per camera, the moves found (poses.json's camera_motion) against the simulator's bump
+    (truth/scene.json ``cameras.<name>.bump``): when (the found change's time minus the bump's), how
+    far (shift px, roll deg), and any change found where the camera never moved."""
+    out = {}
+    for name, p in poses.items():
+        true = (scene.get("cameras", {}).get(name) or {}).get("bump")
+        found = (p.get("camera_motion") or {}).get("changes") or []
+        if true is None and not found:
+            continue
+        rec: dict = {"moved": true is not None, "n_found": len(found)}
+        if true is not None:
+            rec.update(true_time_s=float(true["time_s"]), true_shift_px=[float(x) for x in true["shift_px"]],
+                       true_roll_deg=float(true["roll_deg"]), found=bool(found))
+            if found:
+                c = min(found, key=lambda c: abs(c["time_s"] - true["time_s"]))
+                rec.update(time_s=c["time_s"], time_error_s=float(c["time_s"] - true["time_s"]),
+                           frame_error=int(c["first_frame_after"] - true["first_frame"]),
+                           shift_px=c["shift_px"],
+                           shift_error_px=float(np.hypot(*(np.asarray(c["shift_px"]) - np.asarray(true["shift_px"])))),
+                           roll_deg=c["roll_deg"], roll_error_deg=float(c["roll_deg"] - true["roll_deg"]))
+        out[name] = rec
     return out
 
 
@@ -163,6 +196,10 @@ def evaluate_results(campaign, results_dir: Path, disp: pd.DataFrame, n_referenc
     truth = load_truth_motion(truth_dir)
     errs = displacement_errors(disp, truth, n_reference_frames)
     out["displacement_error"] = errs
+    if (truth_dir / "scene.json").is_file() and layout.poses.is_file():
+        moves = camera_motion_errors(read_json(layout.poses), read_json(truth_dir / "scene.json"))
+        if moves:
+            out["camera_motion"] = moves
     ablation = layout.ablation
     if ablation.is_file() and (truth_dir / "scene.json").is_file() and (truth_dir / "cameras.json").is_file():
         abl = read_parquet(ablation)

@@ -86,3 +86,23 @@ def test_sync_fallbacks_and_disagreements_are_warned():
     assert w[4].startswith("camera cam3: the table motion pins the clock drift down only to +-60.0 ppm (+-0.24 ms")
     assert w[5] == ("camera cam4: audio confidence 0.20 < 0.5 and the audio's offset was used; sync.method auto "
                     "would use the table motion instead")
+
+
+def test_a_camera_that_moved_is_warned_with_when_and_how_far():
+    from shakecam.conditions import pose_conditions
+
+    seg = {"n_frames": 121, "n_frames_table_still": 16, "reprojection_rms_px": 0.07}
+    poses = {"cam1": {"camera_motion": {"moved": False, "changes": []}, "segments": [seg]},
+             "cam2": {"camera_motion": {"moved": True, "change_in_rest_window": False, "changes": [
+                 {"time_s": 4.0042, "last_frame_before": 109, "first_frame_after": 112, "shift_px": [1.59, -1.2],
+                  "roll_deg": 0.098, "image_motion_px": 1.95, "sigmas": 155.0}]}, "segments": [seg, seg]},
+             "cam3": {}}  # a poses.json written before the segments
+    w = pose_conditions(poses)
+    assert len(w) == 1, w
+    assert w[0].startswith("camera cam2 moved at 4.004 s (between frames 109 and 112): its image shifted by 1.99 px "
+                           "(+1.59, -1.20) and turned +0.098 deg"), w
+    assert "16 frames with the table still" in w[0] and "2 frames of the transition are left out" in w[0], w
+    poses["cam2"]["segments"][1] = {**seg, "n_frames_table_still": 0, "reprojection_rms_px": 0.9}
+    poses["cam2"]["camera_motion"]["change_in_rest_window"] = True
+    w = pose_conditions(poses)
+    assert len(w) == 3 and "during the motion" in w[0] and "0.90 px rms" in w[1] and "inside the rest window" in w[2], w

@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from ..conditions import campaign_conditions, modal_conditions, sync_conditions, video_conditions
+from ..conditions import campaign_conditions, modal_conditions, pose_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
 from ..layout import ResultsLayout, read_displacement, read_video_info
@@ -53,13 +53,17 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         "provenance": provenance(params),
         "detection": table,
         "sync": {c: {k: v for k, v in s.items() if k != "details"} for c, s in sync.items()},
-        "poses": {c: {"reprojection_rms_px": p["reprojection_rms_px"], "n_reference_tags": p["n_reference_tags"]}
+        "poses": {c: {"reprojection_rms_px": p["reprojection_rms_px"], "n_reference_tags": p["n_reference_tags"],
+                      # a camera that moved: when and how far (poses.json's camera_motion)
+                      **({"moved": p["camera_motion"]["changes"]} if (p.get("camera_motion") or {}).get("moved")
+                         else {})}
                   for c, p in poses.items()},
         "n_reference_frames": int(infos[campaign.sync_reference]["n_frames"]),
         "n_multiview_frames": multiview_frames(campaign, infos, spans),
         "recording_spans_s": spans,
     }
-    warnings = campaign_conditions(campaign) + video_conditions(infos) + sync_conditions(sync, spans)
+    warnings = (campaign_conditions(campaign) + video_conditions(infos) + sync_conditions(sync, spans)
+                + pose_conditions(poses))
 
     def side_check(name: str, check):
         """A check beside the measurement (LVDT, truth, the virtual gaps) fails alone: its error
