@@ -602,10 +602,15 @@ def _section_poses(ctx: _Context) -> str:
         R, t = np.asarray(v["R"], float), np.asarray(v["t"], float)
         C = -R.T @ t
         centres[c], dirs[c] = C, R[2]
+        # a camera that moved during the record (poses.json camera_motion): when and how far
+        moves = ((v.get("camera_motion") or {}).get("changes") or [])
+        moved = "; ".join(f"at {m['time_s']:.3f} s: {np.hypot(*m['shift_px']):.2f} px, {m['roll_deg']:+.3f} deg"
+                          for m in moves) or ("no" if "camera_motion" in v else "not watched")
         rows.append([_e(c), _fmt(v.get("reprojection_rms_px"), 3), _fmt(v.get("n_reference_tags")),
-                     _fmt(v.get("n_rest_frames")), ", ".join(f"{x:.0f}" for x in C), _fmt(np.linalg.norm(C), 0)])
+                     _fmt(v.get("n_rest_frames")), ", ".join(f"{x:.0f}" for x in C), _fmt(np.linalg.norm(C), 0),
+                     _e(moved)])
     out = _table([[("camera", 1), ("reprojection rms (px)", 1), ("reference tags", 1), ("rest frames", 1),
-                   ("centre X, Y, Z (mm)", 1), ("distance (mm)", 1)]], rows)
+                   ("centre X, Y, Z (mm)", 1), ("distance (mm)", 1), ("moved during the record", 1)]], rows)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(14, 4.2), gridspec_kw={"width_ratios": [1, 1.4]})
     if ctx.reference_tags:
         rt = np.array(list(ctx.reference_tags.values()))

@@ -163,3 +163,63 @@ def test_the_segments_come_back_from_poses_json():
     pd.testing.assert_frame_equal(steady_detections(det, back, cam), steady_detections(det, m, cam))
     one = {**cam.to_json_dict(), "segments": [m.segments[0].to_json_dict()]}
     assert segments_from_json(one) is None and segments_from_json(cam.to_json_dict()) is None
+
+
+@pytest.mark.slow
+def test_the_simulators_bumped_camera_is_found_and_its_roof_measured_after_it(tmp_path):
+    """The bump scenario (cam2 turned by 2 px and 0.1 deg at 4.0 s, during the table's random motion):
+    detect, sync, measure in-process. Bounds ~2x of what it measured (2026-12-22, docs/measurement.md):
+    found 4 ms after the bump, at its frame; shift 0.012 px and roll 0.002 deg off; the roof's `all`
+    x RMSE 0.021 / 0.023 mm before (1.5-4.0 s), 0.031 / 0.033 mm after (4.0-6.5 s); cam2 alone
+    0.044 / 0.045 -> 0.092 / 0.075 mm; without re-posing cam2 is 4.1 / 3.8 mm off after it."""
+    import json
+    import shutil
+
+    from conftest import REPO
+    from shakecam.evaluate import load_truth_motion
+    from shakecam.params import load_params_file
+    from shakecam.simulate import simulate_campaign
+    from shakecam.steps.detect import detect_step
+    from shakecam.steps.measure import measure_step
+    from shakecam.steps.sync import sync_step
+
+    from shakecam.evaluate import displacement_errors
+
+    def window_rmse(disp, truth, window):  # {view: {roof tag: x RMSE, mm}}, as bench/bench_camera_bump.py
+        t = disp["time_s"].to_numpy()
+        e = displacement_errors(disp[(t >= window[0]) & (t < window[1])], truth)
+        return {v: {tag: e[v][str(tag)]["rmse_x_mm"] for tag in (0, 1)} for v in ("cam2", "all")}
+
+    BEFORE_S, AFTER_S = (1.5, 4.0), (4.0, 6.5)
+    camp = simulate_campaign("bump", tmp_path / "bump", seed=0, progress=False)
+    res = tmp_path / "res"
+    params = load_params_file(str(REPO / "params.yaml"))
+    for cam in ("cam1", "cam2"):
+        detect_step(camp, res, cam, params, progress=False)
+    sync_step(camp, res, params)
+    measure_step(camp, res, params)
+    poses = json.loads((res / "poses.json").read_text())
+    assert not poses["cam1"]["camera_motion"]["moved"] and len(poses["cam1"]["segments"]) == 1
+    changes = poses["cam2"]["camera_motion"]["changes"]
+    assert len(changes) == 1, changes
+    bump = json.loads((camp / "truth" / "scene.json").read_text())["cameras"]["cam2"]["bump"]
+    c = changes[0]
+    assert abs(c["time_s"] - bump["time_s"]) < 0.5 and abs(c["first_frame_after"] - bump["first_frame"]) <= 1, c
+    assert np.hypot(*(np.asarray(c["shift_px"]) - bump["shift_px"])) < 0.03, c
+    assert abs(c["roll_deg"] - bump["roll_deg"]) < 0.005, c
+
+    truth = load_truth_motion(camp / "truth")
+    disp = pd.read_parquet(res / "stages" / "measure" / "displacement.parquet")
+    before, after = window_rmse(disp, truth, BEFORE_S), window_rmse(disp, truth, AFTER_S)
+    for tag in (0, 1):
+        assert after["all"][tag] < 0.065 and after["all"][tag] < 2.0 * before["all"][tag], (before, after)
+        assert after["cam2"][tag] < 0.18, (before, after)
+    # the same without the re-posing: the rest pose throughout for the measurement
+    off = tmp_path / "off"
+    shutil.copytree(res, off)
+    for p in poses.values():
+        p.pop("segments"), p.pop("camera_motion")
+    (off / "poses.json").write_text(json.dumps(poses))
+    measure_step(camp, off, params)
+    stale = window_rmse(pd.read_parquet(off / "stages" / "measure" / "displacement.parquet"), truth, AFTER_S)
+    assert min(stale["cam2"].values()) > 1.0, stale
