@@ -448,6 +448,9 @@ def find_pose_changes(series: PoseSeries, fps: float, camera: CameraModel) -> Ca
     w = series.rotation
     n = len(w)
     frames = series.frame
+    if n == 0:  # no frame with enough reference tags: the rest pose, nothing watched
+        return CameraMotion([PoseSegment(0, 0, camera, np.zeros(3), np.zeros(2), 0.0, 0, float("nan"))], [],
+                            np.empty(0, np.int64), float("nan"), series)
     white = _noise_std(w) if n > 1 else np.full(3, np.nan)
     window = max(MIN_WINDOW_FRAMES, int(round(CHANGE_WINDOW_S * fps)))
     cov = (DETECTION_BIAS_PX ** 2 * series.rotation_cov if series.rotation_cov is not None

@@ -223,3 +223,12 @@ def test_the_simulators_bumped_camera_is_found_and_its_roof_measured_after_it(tm
     measure_step(camp, off, params)
     stale = window_rmse(pd.read_parquet(off / "stages" / "measure" / "displacement.parquet"), truth, AFTER_S)
     assert min(stale["cam2"].values()) > 1.0, stale
+
+
+def test_a_camera_without_enough_reference_tags_keeps_its_rest_pose():
+    cam = _camera(24.0)
+    det, rest, tags, _ = _record(cam, n_frames=60)
+    few = det[det["tag_id"] < 11].reset_index(drop=True)  # 3 tags: no frame can be solved
+    m = camera_motion(few, rest[(det["tag_id"] < 11).to_numpy()], tags, cam, FPS, 60)
+    assert not m.moved and [(s.first_frame, s.last_frame) for s in m.segments] == [(0, 59)]
+    assert steady_detections(few, m, cam) is few
