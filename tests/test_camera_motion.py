@@ -168,7 +168,7 @@ def test_the_segments_come_back_from_poses_json():
 @pytest.mark.slow
 def test_the_simulators_bumped_camera_is_found_and_its_roof_measured_after_it(tmp_path):
     """The bump scenario (cam2 turned by 2 px and 0.1 deg at 4.0 s, during the table's random motion):
-    detect, sync, measure in-process. Bounds ~2x of what it measured (2026-12-22, docs/measurement.md):
+    detect, sync, measure in-process. Bounds ~2x of what it measured (2026-12-21, docs/measurement.md):
     found 4 ms after the bump, at its frame; shift 0.012 px and roll 0.002 deg off; the roof's `all`
     x RMSE 0.021 / 0.023 mm before (1.5-4.0 s), 0.031 / 0.033 mm after (4.0-6.5 s); cam2 alone
     0.044 / 0.045 -> 0.092 / 0.075 mm; without re-posing cam2 is 4.1 / 3.8 mm off after it."""
