@@ -77,9 +77,9 @@ OUTLIER_MIN_PX = 0.3
 CHANGE_WINDOW_S = 0.5
 MIN_WINDOW_FRAMES = 5
 #: a step is a camera move when the two windows' medians differ by more than this many stds of
-#: their difference. The unmoved cameras of the demo and the lab campaigns reach 1.3-2.0 somewhere
+#: their difference. The unmoved cameras of the demo and the lab campaigns reach 0.7-1.8 somewhere
 #: in their records (the excitation's start, where the detector's bias steps); a 2 px move of the
-#: lab's cameras is 26-100
+#: lab's cameras is 130-160 (docs/measurement.md)
 CHANGE_SIGMAS = 6.0
 #: a systematic error of every reference tag's detected centre that the windows do not average away:
 #: the detector's rest-to-motion step (docs/measurement.md: at most 0.031 px over the demo's 24
