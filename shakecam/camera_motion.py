@@ -406,7 +406,8 @@ def _best_step(w: np.ndarray, cov: np.ndarray, white: np.ndarray, window: int) -
     for j in range(MIN_WINDOW_FRAMES, n - MIN_WINDOW_FRAMES + 1):
         lo, hi = max(0, j - window), min(n, j + window)
         step = np.median(w[j:hi], axis=0) - np.median(w[lo:j], axis=0)
-        var = np.mean(cov[lo:hi], axis=0) + np.diag(MEDIAN_STD_FACTOR ** 2 * white ** 2 * (1.0 / (j - lo) + 1.0 / (hi - j)))
+        white_var = MEDIAN_STD_FACTOR ** 2 * white ** 2 * (1.0 / (j - lo) + 1.0 / (hi - j))
+        var = np.mean(cov[lo:hi], axis=0) + np.diag(white_var)
         z = _sigmas(step, var)
         if z > best[1]:
             best = (j, z, step)
@@ -442,8 +443,8 @@ def find_pose_changes(series: PoseSeries, fps: float, camera: CameraModel) -> Ca
     A segment's pose is the rest pose turned by its median rotation: over its frames where the table's
     X is known from elsewhere (``series.rotation_known_x``: the other cameras, where the table is still)
     when it has :data:`MIN_SEGMENT_FRAMES` of them, else over all its frames (the table's X free); the
-    segment holding the rest window keeps the rest pose itself. Frames next to a change further than :data:`TRANSITION_SIGMAS` from their segment's pose
-    are a transition.
+    segment holding the rest window keeps the rest pose itself. Frames next to a change further than
+    :data:`TRANSITION_SIGMAS` from their segment's pose are a transition.
     """
     w = series.rotation
     n = len(w)

@@ -124,7 +124,7 @@ def sync_conditions(sync: dict, spans_s: dict[str, list[float]]) -> list[str]:
 def pose_conditions(poses: dict) -> list[str]:
     """A camera that moved during the record (poses.json's ``camera_motion``, shakecam/camera_motion.py):
     when, how far, how it was handled, and what the re-posing could not settle."""
-    from .camera_motion import MAX_SEGMENT_RMS_PX
+    from .camera_motion import MAX_SEGMENT_RMS_PX, MIN_SEGMENT_FRAMES
 
     out = []
     for name, p in poses.items():
@@ -134,7 +134,7 @@ def pose_conditions(poses: dict) -> list[str]:
             after = segments[i + 1] if i + 1 < len(segments) else {}
             gap = c["first_frame_after"] - c["last_frame_before"] - 1
             still = after.get("n_frames_table_still", 0)
-            how = (f"from its {still} frames with the table still" if still >= 5 else
+            how = (f"from its {still} frames with the table still" if still >= MIN_SEGMENT_FRAMES else
                    f"from its {after.get('n_frames', '?')} frames during the motion (the table's X told apart from "
                    "the camera's turn by the reference tags' perspective)")
             out.append(f"camera {name} moved at {c['time_s']:.3f} s (between frames {c['last_frame_before']} and "

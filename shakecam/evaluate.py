@@ -13,8 +13,8 @@ from .layout import ResultsLayout
 
 log = logging.getLogger(__name__)
 
-__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "true_image_positions", "restoration_identity_check",
-           "camera_motion_errors"]
+__all__ = ["sync_errors", "displacement_errors", "load_truth_motion", "true_image_positions",
+           "restoration_identity_check", "camera_motion_errors"]
 
 
 def sync_errors(sync: dict, truth_sync: dict) -> dict:
