@@ -58,6 +58,7 @@ stages:
       - ${campaign}/videos
       - ${results}/stages/detect
       - shakecam/__init__.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -67,6 +68,7 @@ stages:
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
+      - shakecam/readout.py
       - shakecam/steps/__init__.py
       - shakecam/steps/sync.py
       - shakecam/subpixel.py
@@ -91,6 +93,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/blas.py
       - shakecam/calibrate.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/deblur/__init__.py
@@ -102,8 +105,8 @@ stages:
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
-      - shakecam/params.py
       - shakecam/parallel.py
+      - shakecam/params.py
       - shakecam/restore.py
       - shakecam/simulate
       - shakecam/steps/__init__.py
@@ -130,6 +133,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -160,6 +164,7 @@ stages:
       - ${results}/detections
       - ${results}/stages/measure
       - shakecam/__init__.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -219,6 +224,7 @@ stages:
       - ${results}/poses.json
       - shakecam/__init__.py
       - shakecam/blas.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
@@ -233,8 +239,8 @@ stages:
       - shakecam/measure.py
       - shakecam/metrics.py
       - shakecam/modal.py
-      - shakecam/params.py
       - shakecam/parallel.py
+      - shakecam/params.py
       - shakecam/report.py
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
@@ -325,6 +331,7 @@ stages:
         - data/campaigns/${item}/videos
         - data/results/${item}/stages/detect
         - shakecam/__init__.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -334,6 +341,7 @@ stages:
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
+        - shakecam/readout.py
         - shakecam/steps/__init__.py
         - shakecam/steps/sync.py
         - shakecam/subpixel.py
@@ -360,6 +368,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/blas.py
         - shakecam/calibrate.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/deblur/__init__.py
@@ -371,8 +380,8 @@ stages:
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
-        - shakecam/params.py
         - shakecam/parallel.py
+        - shakecam/params.py
         - shakecam/restore.py
         - shakecam/simulate
         - shakecam/steps/__init__.py
@@ -399,6 +408,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -431,6 +441,7 @@ stages:
         - data/results/${item}/detections
         - data/results/${item}/stages/measure
         - shakecam/__init__.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -494,6 +505,7 @@ stages:
         - data/results/${item}/poses.json
         - shakecam/__init__.py
         - shakecam/blas.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
@@ -508,8 +520,8 @@ stages:
         - shakecam/measure.py
         - shakecam/metrics.py
         - shakecam/modal.py
-        - shakecam/params.py
         - shakecam/parallel.py
+        - shakecam/params.py
         - shakecam/report.py
         - shakecam/smooth.py
         - shakecam/steps/__init__.py

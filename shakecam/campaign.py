@@ -58,6 +58,9 @@ SYNC_METHODS = ("audio", "motion", "auto", "none")
 #: worth a warning: real lenses sit within a few percent; more suggests intrinsics
 #: calibrated at another resolution or crop (the error proper needs image_size).
 PRINCIPAL_POINT_WARN_SHARE = 0.15
+#: What cameras.<name>.exposure_s / rolling_shutter_readout_s may say instead of seconds: estimate
+#: it from the footage (the same as leaving it out; shakecam.camera_timing)
+ESTIMATE = "estimate"
 _VIDEO_EXTS = {".mp4", ".mov", ".m4v", ".mkv", ".avi"}
 
 
@@ -73,8 +76,11 @@ class CameraConfig:
     rolling_shutter_readout_s: float = 0.0
     distortion_model: str = "pinhole"  # "pinhole" | "fisheye"
     image_size: tuple[int, int] | None = None  # (width, height) px the intrinsics hold for, if given
-    # campaign.yaml named a readout (0 included: a global shutter); left out, 0 is an assumption
+    # campaign.yaml named a readout (0 included: a global shutter); left out (or ``estimate``) it is
+    # estimated from the footage (shakecam.camera_timing), and 0 until then
     readout_given: bool = True
+    # the same for the shutter time
+    exposure_given: bool = True
 
 
 @dataclass(frozen=True)
@@ -242,16 +248,27 @@ def _camera(name: str, doc, root: Path, file) -> CameraConfig:
             raise CampaignError(file, q + "image_size", f"expected [width, height] in whole pixels > 0, got {intr['image_size']!r}")
         image_size = (int(size[0]), int(size[1]))
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    exposure = _num(doc.get("exposure_s", 0.0) or 0.0, file, p + "exposure_s", nonneg=True)
-    if exposure > 1.0:
-        raise CampaignError(file, p + "exposure_s", f"{exposure} s is not a shutter time (seconds)")
-    readout = _num(
-        doc.get("rolling_shutter_readout_s", 0.0) or 0.0, file, p + "rolling_shutter_readout_s", nonneg=True
-    )
-    if readout > 1.0:
-        raise CampaignError(file, p + "rolling_shutter_readout_s", f"{readout} s is not a readout time (seconds)")
+    exposure, exposure_given = _timing(doc, "exposure_s", file, p, "a shutter time")
+    readout, readout_given = _timing(doc, "rolling_shutter_readout_s", file, p, "a readout time")
     return CameraConfig(name, video, K, dist, exposure, readout, model, image_size,
-                        readout_given=doc.get("rolling_shutter_readout_s") is not None)
+                        readout_given=readout_given, exposure_given=exposure_given)
+
+
+def _timing(doc: dict, key: str, file, prefix: str, what: str) -> tuple[float, bool]:
+    """A camera's exposure_s or rolling_shutter_readout_s: (seconds, whether campaign.yaml gave it).
+
+    Left out, or written :data:`ESTIMATE`, it is estimated from the footage (shakecam.camera_timing);
+    until then it is 0 (the detect step's time stamps) and ``False`` says so. A number is used as
+    written, never replaced by an estimate."""
+    value = doc.get(key)
+    if value is None or (isinstance(value, str) and value.strip() == ESTIMATE):
+        return 0.0, False
+    if isinstance(value, str):
+        raise CampaignError(file, prefix + key, f"expected seconds or {ESTIMATE!r}, got {value!r}")
+    x = _num(value, file, prefix + key, nonneg=True)
+    if x > 1.0:
+        raise CampaignError(file, prefix + key, f"{x} s is not {what} (seconds)")
+    return x, True
 
 
 def check_intrinsics_fit_video(campaign: "Campaign", camera: str, width: int, height: int) -> None:

@@ -21,17 +21,42 @@ DRIFT_DISAGREEMENT_SIGMAS = 3.0
 MIN_MOTION_CONFIDENCE = 0.5
 
 
-def campaign_conditions(campaign: Campaign) -> list[str]:
-    """What campaign.yaml leaves out that the measurement needs."""
+def campaign_conditions(campaign: Campaign, camera_timing: dict | None = None) -> list[str]:
+    """What campaign.yaml leaves out that the measurement needs and the footage did not give.
+
+    ``camera_timing``: metrics.json's block of that name (shakecam.camera_timing.camera_timing_summary:
+    per camera the exposure and readout used and where each came from); left out, whatever
+    campaign.yaml leaves out counts as assumed."""
+    from .camera_timing import MAX_READOUT_STD_S, camera_timing_summary
+
+    timing = camera_timing if camera_timing is not None else camera_timing_summary(campaign, {}, {})
     out = []
     for name, cam in campaign.cameras.items():
-        if cam.exposure_s <= 0:
-            out.append(f"camera {name}: exposure_s not given (0): the blur of a moving tag cannot be predicted, "
-                       "so tags lost to motion blur are not restored by deconvolution; set the shutter time")
+        t = timing.get(name) or {}
+        if cam.exposure_given and cam.exposure_s <= 0:
+            out.append(f"camera {name}: exposure_s is 0: the blur of a moving tag cannot be predicted, so tags lost "
+                       "to motion blur are not restored by deconvolution; set the shutter time")
+        elif not cam.exposure_given and t.get("exposure_from") != "estimated":
+            why = (t.get("exposure_estimate") or {}).get("not_estimable")
+            out.append(f"camera {name}: exposure_s not given" + (f" and not estimable from the footage ({why})"
+                                                                  if why else "") +
+                       ": the blur of a moving tag cannot be predicted, so tags lost to motion blur are not "
+                       "restored by deconvolution, and positions are not corrected to mid-exposure; set the "
+                       "shutter time")
         if not cam.readout_given:
-            out.append(f"camera {name}: rolling_shutter_readout_s not given: a global shutter is assumed; phones "
-                       "and action cameras read out over 10-30 ms, which mistimes each row by up to that "
-                       "(write 0 for a global shutter)")
+            est = t.get("readout_estimate") or {}
+            std = t.get("rolling_shutter_readout_std_s")
+            if t.get("readout_from") != "estimated":
+                why = est.get("not_estimable")
+                out.append(f"camera {name}: rolling_shutter_readout_s not given" +
+                           (f" and not estimable from the footage ({why})" if why else "") +
+                           ": a global shutter is assumed; phones and action cameras read out over 10-30 ms, which "
+                           "mistimes each row by up to that (write 0 for a global shutter)")
+            elif std is not None and std > MAX_READOUT_STD_S:
+                out.append(f"camera {name}: rolling_shutter_readout_s not given; the footage gives "
+                           f"{1e3 * t['rolling_shutter_readout_s']:.1f} +- {1e3 * std:.1f} ms only, so rows are "
+                           f"mistimed by up to ~{1e3 * std:.1f} ms (more tags at other heights of the image, "
+                           "or the readout written in campaign.yaml, would pin it down)")
     if len(campaign.cameras) > 1 and campaign.sync_method == "none":
         out.append("sync.method is none: the cameras are taken to have started together with equal clocks "
                    "(offset 0, drift 0); their records are misaligned by however far apart they started")

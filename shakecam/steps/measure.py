@@ -8,10 +8,10 @@ import pandas as pd
 
 from .. import clocks
 from ..io import read_json, read_parquet, write_parquet
-from ..layout import ResultsLayout, read_poses, read_raw_detections
+from ..layout import ResultsLayout, read_poses
 from ..measure import exposure_corrected, multi_view_displacement, reference_grid, single_view_displacement
 from ..params import section_params
-from .common import load_campaign_as_measured
+from .common import load_campaign_as_measured, read_timed_detections
 
 DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
 
@@ -22,7 +22,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     displacement.parquet)."""
     layout = ResultsLayout(results_dir)
     campaign = load_campaign_as_measured(campaign_dir, layout)
-    dets, infos = read_raw_detections(campaign, layout)
+    dets, infos = read_timed_detections(campaign, layout)  # readouts estimated by the sync step applied
     sync = read_json(layout.sync)
     cameras = read_poses(layout)
     mp = section_params(params, "measure")

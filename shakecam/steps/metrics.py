@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from ..camera_timing import camera_timing_summary
 from ..conditions import campaign_conditions, modal_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
@@ -52,14 +53,19 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
         "campaign": campaign.name,
         "provenance": provenance(params),
         "detection": table,
-        "sync": {c: {k: v for k, v in s.items() if k != "details"} for c, s in sync.items()},
+        # the readout estimate is camera_timing's (below)
+        "sync": {c: {k: v for k, v in s.items() if k not in ("details", "readout_estimate")} for c, s in sync.items()},
         "poses": {c: {"reprojection_rms_px": p["reprojection_rms_px"], "n_reference_tags": p["n_reference_tags"]}
                   for c, p in poses.items()},
         "n_reference_frames": int(infos[campaign.sync_reference]["n_frames"]),
         "n_multiview_frames": multiview_frames(campaign, infos, spans),
         "recording_spans_s": spans,
     }
-    warnings = campaign_conditions(campaign) + video_conditions(infos) + sync_conditions(sync, spans)
+    # the exposure and readout used: campaign.yaml's, or estimated from the footage (with its std)
+    metrics["camera_timing"] = camera_timing_summary(campaign, {c: i.get("exposure_estimate") for c, i in infos.items()},
+                                                     {c: s.get("readout_estimate") for c, s in sync.items()})
+    warnings = (campaign_conditions(campaign, metrics["camera_timing"]) + video_conditions(infos)
+                + sync_conditions(sync, spans))
 
     def side_check(name: str, check):
         """A check beside the measurement (LVDT, truth, the virtual gaps) fails alone: its error

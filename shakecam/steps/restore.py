@@ -14,11 +14,11 @@ from .. import clocks
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
-from ..layout import ResultsLayout, read_poses, read_raw_detections
+from ..layout import ResultsLayout, read_poses
 from ..params import section_params
 from ..restore import (ABLATION_COLUMNS, LEARNED_METHODS, METHODS, DeblurFn, OtherView, RestoreStats, TrackModel,
                        find_missing, predict_missing, restore_video)
-from .common import load_campaign_as_measured
+from .common import load_campaign_as_measured, read_timed_detections
 
 log = logging.getLogger(__name__)
 
@@ -74,7 +74,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     sync = read_json(paths.sync)
     poses = read_poses(paths) if paths.poses.is_file() else {}
     names = list(cameras) if cameras is not None else list(campaign.cameras)
-    raws, infos = read_raw_detections(campaign, paths)
+    raws, infos = read_timed_detections(campaign, paths)  # readouts estimated by the sync step applied
     tag_ids = sorted(campaign.tracked_tags)
     level_of = {tid: t.level for tid, t in campaign.tracked_tags.items()}
     tracks = {name: {int(t): TrackModel.from_detections(d, infos[name]["fps"])

@@ -9,12 +9,14 @@ import numpy as np
 import pandas as pd
 
 from .. import clocks
+from ..camera_timing import detected_exposure_s, retimed
 from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json
 from ..layout import ResultsLayout, read_raw_detections
 from ..measure import fit_pose, table_motion
 from ..params import section_params
+from ..readout import campaign_readouts
 from ..survey import campaign_with_surveyed_reference
 
 log = logging.getLogger(__name__)
@@ -67,14 +69,41 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     Per camera, sync.json says which gave the offset and the drift and why, both estimates with
     their stds where both exist, and whether they agree (shakecam.conditions turns a
     disagreement into a warning).
+
+    A readout campaign.yaml leaves out is estimated on that sync from the tags' time shifts by image
+    row (shakecam.readout; sync.json's ``readout_estimate``), the camera's rows retimed with it and
+    the whole sync done again on them.
     """
+    campaign = load_campaign(campaign_dir)
+    layout = ResultsLayout(results_dir)
+    dets, infos = read_raw_detections(campaign, layout)
+    sync, poses, survey = _synchronise(campaign, dets, infos, params)
+    # readouts campaign.yaml leaves out: estimated on this sync, the time stamps redone, synced again
+    readouts, not_estimable = campaign_readouts(campaign, dets, infos, sync)
+    if readouts:
+        exposure = detected_exposure_s(campaign, infos)
+        dets = {name: retimed(d, infos[name], exposure[name], readouts[name].applied_s) if name in readouts else d
+                for name, d in dets.items()}
+        sync, poses, survey = _synchronise(campaign, dets, infos, params)
+        for name, est in readouts.items():
+            sync[name]["readout_estimate"] = est.to_json()
+    for name, why in not_estimable.items():  # a warning (shakecam.conditions)
+        sync[name]["readout_estimate"] = {"rolling_shutter_readout_s": None, "not_estimable": why}
+    write_json(sync, layout.sync)
+    write_json({name: {**p.camera.to_json_dict(), "reprojection_rms_px": p.rms_px,
+                       "residuals_px": {str(k): v for k, v in p.residuals_px.items()},
+                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames,
+                       **({"survey": survey} if survey else {})}
+                for name, p in poses.items()}, layout.poses)
+    return layout.sync, layout.poses
+
+
+def _synchronise(campaign, dets: dict[str, pd.DataFrame], infos: dict[str, dict], params: dict):
+    """sync_step's work on the time stamps ``dets`` carry: (sync.json's dict, camera -> PoseFit, the survey)."""
     from ..sync import (DISAGREEMENT_SIGMAS, acoustic_path_bound_s, choose_drift, estimate_audio_sync,
                         estimate_motion_offset, image_motion, motion_timing_error_s, refine_sync_with_motion)
     from ..video import probe_video, read_audio
 
-    campaign = load_campaign(campaign_dir)
-    layout = ResultsLayout(results_dir)
-    dets, infos = read_raw_detections(campaign, layout)
     ref = campaign.sync_reference
     method = campaign.sync_method
     sp = section_params(params, "sync")
@@ -330,10 +359,4 @@ def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     for name in sync:
         if details[name]:
             sync[name]["details"] = details[name]
-    write_json(sync, layout.sync)
-    write_json({name: {**p.camera.to_json_dict(), "reprojection_rms_px": p.rms_px,
-                       "residuals_px": {str(k): v for k, v in p.residuals_px.items()},
-                       "n_reference_tags": p.n_tags, "n_rest_frames": p.n_frames,
-                       **({"survey": survey} if survey else {})}
-                for name, p in poses.items()}, layout.poses)
-    return layout.sync, layout.poses
+    return sync, poses, survey
