@@ -38,6 +38,7 @@ stages:
       - shakecam/clocks.py
       - shakecam/detect.py
       - shakecam/errors.py
+      - shakecam/exposure.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
@@ -45,6 +46,7 @@ stages:
       - shakecam/steps/__init__.py
       - shakecam/steps/detect.py
       - shakecam/subpixel.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - detect
@@ -309,6 +311,7 @@ stages:
         - shakecam/clocks.py
         - shakecam/detect.py
         - shakecam/errors.py
+        - shakecam/exposure.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
@@ -316,6 +319,7 @@ stages:
         - shakecam/steps/__init__.py
         - shakecam/steps/detect.py
         - shakecam/subpixel.py
+        - shakecam/transfer.py
         - shakecam/video.py
       params:
         - detect

@@ -173,3 +173,62 @@ def test_camera_timing_summary_says_where_each_value_came_from_and_warns_what_is
     s = camera_timing_summary(c, {}, {"cam1": {**est, "rolling_shutter_readout_s": 0.02,
                                                "rolling_shutter_readout_std_s": 0.004}})
     assert any("20.0 +- 4.0 ms" in x for x in campaign_conditions(c, s))
+
+
+# ------------------------------------------------------------------------------------ exposure
+def _tag_image(centre, side_px, shape=(120, 160), blur=(0.0, 0.0), rng=None, noise=0.004):
+    """A linear-light tag (8 x 8 cells, black border, random code) on white, centred at ``centre``
+    (px), smeared along ``blur`` (du, dv px over the exposure), blurred by a lens and box-filtered
+    to pixels (4 x 4 supersampling), with noise; and its corners (4, 2)."""
+    code = np.random.default_rng(0).integers(0, 2, (8, 8)).astype(float)
+    code[0, :] = code[-1, :] = code[:, 0] = code[:, -1] = 0.0
+    ss = 4
+    ys, xs = np.mgrid[0:shape[0] * ss, 0:shape[1] * ss]
+    x0, y0 = (xs + 0.5) / ss - 0.5, (ys + 0.5) / ss - 0.5
+    acc = np.zeros(x0.shape)
+    steps = 33
+    for f in (np.arange(steps) + 0.5) / steps - 0.5:
+        cx, cy = centre[0] + f * blur[0], centre[1] + f * blur[1]
+        i = np.floor((y0 - cy) / side_px * 8 + 4).astype(int)
+        j = np.floor((x0 - cx) / side_px * 8 + 4).astype(int)
+        inside = (i >= 0) & (i < 8) & (j >= 0) & (j < 8)
+        acc += np.where(inside, code[np.clip(i, 0, 7), np.clip(j, 0, 7)], 1.0)
+    # a lens's blur (a Gaussian of 0.6 px) before the pixels' box
+    from scipy import ndimage
+
+    acc = ndimage.gaussian_filter(acc / steps, 0.6 * ss)
+    img = 0.05 + 0.8 * acc.reshape(shape[0], ss, shape[1], ss).mean(axis=(1, 3))
+    h = side_px / 2
+    corners = np.array([[-h, h], [h, h], [h, -h], [-h, -h]]) + centre
+    return img + (rng.normal(0, noise, img.shape) if rng is not None else 0.0), corners
+
+
+@pytest.mark.parametrize("length", [2.0, 6.0, 12.0])
+def test_blur_length_of_a_moving_tag_against_its_rest_picture(length):
+    from shakecam.exposure import fit_blur_length
+
+    rng = np.random.default_rng(7)
+    d = np.array([np.cos(0.3), np.sin(0.3)])
+    rest, rc = _tag_image((60.3, 58.7), 32.0, rng=rng)
+    moving, mc = _tag_image((95.6, 61.2), 32.0, blur=tuple(length * d), rng=rng)
+    got = fit_blur_length(rest, rc, moving, mc + 0.3, d, max_length_px=2.0 * length)  # corners a bit off
+    assert got is not None
+    # the rest picture read between its pixels (cubic) is a little smoother than the tag: a streak
+    # of 2 px reads 1.93-1.97 px, of 4 px 3.98-3.99 px (noise-free)
+    assert abs(got[0] - length) < max(0.03 * length, 0.1), got
+
+
+def test_image_speed_of_a_30_fps_sinusoid_within_a_fraction_of_a_percent():
+    from shakecam.exposure import image_speeds
+
+    k = np.arange(60)
+    tau = k / 30.0
+    w = 2 * np.pi * 4.0
+    d = pd.DataFrame({"tag_id": 0, "frame": k, "u": 10 * np.sin(w * tau), "v": 5.0, "tau_s": tau})
+    s = image_speeds(d)
+    assert len(s) == 60 - 4  # the 5-point rule next to the ends, none at them
+    true = np.abs(10 * w * np.cos(w * s["frame"].to_numpy() / 30.0))
+    err = s["speed_px_s"].to_numpy() / true - 1
+    fast = true > 0.8 * true.max()
+    seven = (s["frame"] >= 3) & (s["frame"] <= 56)
+    assert np.all(np.abs(err[fast & seven]) < 0.004) and np.all(np.abs(err[fast]) < 0.02)

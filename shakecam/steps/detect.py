@@ -49,11 +49,18 @@ def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: 
     wall_s = time.perf_counter() - t0
     df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), clock,
                                             cam.exposure_s, cam.rolling_shutter_readout_s, info.height)
+    exposure_facts = {}
+    if not cam.exposure_given:  # left out of campaign.yaml: the blur of the fastest tags (shakecam.exposure)
+        from ..exposure import exposure_from_footage
+
+        exposure_s, exposure_facts = exposure_from_footage(cam.video, df, info.fps)
+        df["tau_s"] = clocks.exposure_mid_tau_s(df["frame"].to_numpy(), df["v"].to_numpy(), clock,
+                                                exposure_s, cam.rolling_shutter_readout_s, info.height)
     write_json({"camera": camera, "fps": info.fps, "fps_fraction": str(info.fps_fraction),
                 "n_frames": info.n_frames, "width": info.width, "height": info.height,
                 "duration_s": info.duration_s, "frame_times": {"time_base_s": tick_s, **facts,
-                                                               "from_time_stamps": bool(np.ndim(clock))}},
-               layout.video_info(camera))
+                                                               "from_time_stamps": bool(np.ndim(clock))},
+                **exposure_facts}, layout.video_info(camera))
     write_timing(layout, f"detect-{camera}", wall_s, n_frames=info.n_frames,
                  frames_per_s=info.n_frames / max(wall_s, 1e-9), stats=df.attrs.get("detect_stats", {}))
     return write_parquet(df, layout.raw_detections(camera))
