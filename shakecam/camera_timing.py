@@ -189,7 +189,8 @@ def camera_timing_summary(campaign: Campaign, exposure_estimates: dict[str, dict
                           readout_estimates: dict[str, dict]) -> dict[str, dict]:
     """metrics.json's ``camera_timing``: per camera, the exposure and readout used, where each came
     from (``campaign``: campaign.yaml; ``estimated``: the footage, with its std; ``assumed``: left out
-    and not estimable, the value a warning names) and the estimate's details."""
+    and not estimable, the value a warning names) and the estimate's details (without its per-tag or
+    per-detection lists: those stay in sync.json and the detect step's video facts)."""
     out = {}
     for name, cam in campaign.cameras.items():
         e, r = exposure_estimates.get(name), readout_estimates.get(name)
@@ -198,7 +199,7 @@ def camera_timing_summary(campaign: Campaign, exposure_estimates: dict[str, dict
             entry.update(exposure_s=cam.exposure_s, exposure_std_s=None, exposure_from="campaign")
         elif e and e.get("exposure_s") is not None:
             entry.update(exposure_s=e["exposure_s"], exposure_std_s=e.get("exposure_std_s"), exposure_from="estimated",
-                         exposure_estimate=e)
+                         exposure_estimate={k: v for k, v in e.items() if k != "samples"})
         else:
             entry.update(exposure_s=cam.exposure_s, exposure_std_s=None, exposure_from="assumed",
                          **({"exposure_estimate": e} if e else {}))

@@ -336,10 +336,27 @@ def base_displacement(disp: pd.DataFrame, base_ids: list[int]) -> tuple[np.ndarr
     view = "all" if "all" in views else (sorted(views)[0] if views else None)
     if view is None:
         return np.empty(0), np.empty(0)
-    d = d[d["view"] == view]
-    # tags of one level share the grid times in multi-view; round to group single-view stamps too
-    g = d.groupby(d["time_s"].round(6))["x_mm"].mean()
-    return g.index.to_numpy(float), g.to_numpy(float)
+    d = d[d["view"] == view].sort_values("time_s", kind="stable")
+    # one instant per frame: the tags' rows of one frame lie within a rolling shutter's readout of
+    # each other (the same instant with a global shutter), frames a frame interval apart (the tag
+    # seen most often gives it); a new instant where a row is more than half an interval after the
+    # instant's first
+    t = d["time_s"].to_numpy(float)
+    if t.size == 0:
+        return np.empty(0), np.empty(0)
+    first = d.groupby("tag_id")["time_s"].size().idxmax()
+    ta = np.sort(d.loc[d["tag_id"] == first, "time_s"].to_numpy(float))
+    half = 0.5 * float(np.median(np.diff(ta))) if ta.size > 1 else np.inf
+    group = np.zeros(t.size, np.int64)
+    start = t[0]
+    for i in range(1, t.size):
+        if t[i] - start > half:
+            start = t[i]
+            group[i] = group[i - 1] + 1
+        else:
+            group[i] = group[i - 1]
+    g = d.assign(_g=group).groupby("_g").agg(t=("time_s", "mean"), x=("x_mm", "mean"))
+    return g["t"].to_numpy(float), g["x"].to_numpy(float)
 
 
 def lvdt_comparison(t_meas: np.ndarray, x_meas: np.ndarray, t_lvdt: np.ndarray, x_lvdt: np.ndarray,

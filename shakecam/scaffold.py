@@ -462,9 +462,11 @@ def campaign_yaml_text(p: InitProposal, campaign_dir: str | Path, name: str) -> 
             L.append(f"    exposure_s: {s.exposure_s:g}  # from the container's metadata")
         else:
             L.append(f"    exposure_s: {T}  # shutter time, s (the camera's setting, e.g. 1/500 -> 0.002; not in "
-                     "the container); delete the line if unknown (0 is then assumed, with a warning)")
+                     "the container); write estimate (or delete the line) if unknown: the blur of the fastest tags gives it "
+                     "(docs/camera-timing.md)")
         L.append(f"    rolling_shutter_readout_s: {T}  # top-to-bottom readout, s (0 for a global shutter; phones "
-                 "~0.01-0.03); delete the line if unknown (0 assumed, with a warning)")
+                 "~0.01-0.03); write estimate (or delete the line) if unknown: the tags' timing by image row against "
+                 "another camera gives it (docs/camera-timing.md)")
     ref = p.cameras[0].name
     L.append("sync:")
     L.append(f"  reference: {ref}  # the clock every result is expressed on")

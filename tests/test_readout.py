@@ -232,3 +232,20 @@ def test_image_speed_of_a_30_fps_sinusoid_within_a_fraction_of_a_percent():
     fast = true > 0.8 * true.max()
     seven = (s["frame"] >= 3) & (s["frame"] <= 56)
     assert np.all(np.abs(err[fast & seven]) < 0.004) and np.all(np.abs(err[fast]) < 0.02)
+
+
+def test_base_displacement_one_instant_per_frame_under_a_rolling_shutter():
+    """The reference camera's rows are timed apart by its readout: the table's tags of one frame
+    are one instant of the base's motion (they were 236 instants 20-130 us apart for 118 frames, and
+    the LVDT check failed on the rolling campaign with its readouts estimated)."""
+    from shakecam.metrics import base_displacement
+
+    t = np.arange(100) / 30.0
+    x = np.sin(2 * np.pi * t)
+    disp = pd.concat([pd.DataFrame({"time_s": t + dt, "tag_id": tid, "view": "all", "source": "measured",
+                                    "x_mm": x + e}) for tid, dt, e in ((4, 0.0, 0.01), (5, 0.0021, -0.01))])
+    tb, xb = base_displacement(disp, [4, 5])
+    assert len(tb) == 100 and np.allclose(tb, t + 0.00105) and np.allclose(xb, x)
+    disp["time_s"] = np.r_[t, t]  # a global shutter: the same instants
+    tb, xb = base_displacement(disp, [4, 5])
+    assert np.array_equal(tb, t) and np.allclose(xb, x)
