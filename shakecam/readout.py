@@ -2,7 +2,7 @@
 (docs/camera-timing.md).
 
 A phone reads its rows out over 10-30 ms; timed as a global shutter's, a tag at the top of the
-image is stamped up to that much early against one at the bottom, and at the 0.1-2 m/s of a
+image is stamped up to that much late against one at the bottom, and at the 0.1-2 m/s of a
 structure near resonance that is 1-60 mm.
 
 The time shift of each tag's track against the same tag in another camera (every tag both see:

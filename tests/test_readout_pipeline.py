@@ -36,9 +36,9 @@ def _run(campaign, out):
 
 def test_rolling_shutter_readout_left_out_is_estimated(tmp_path):
     """The rolling campaign without cam2's rolling_shutter_readout_s (24 ms). Measured 2026-12-21
-    (docs/camera-timing.md): 23.89 +- 0.13 ms; cam2 offset error -0.06 ms (-0.11 ms knowing it), roof
-    fused x 0.028 / 0.029 mm (0.029 / 0.032 knowing it); assumed 0 (before) the offset was 19 ms and
-    the roof 0.9 mm off. Bounds ~2x."""
+    (docs/camera-timing.md): 23.89 +- 0.13 ms; cam2 offset error -0.025 ms (-0.114 ms knowing it),
+    roof fused x 0.027 / 0.028 mm (0.029 / 0.032 knowing it); with 0 assumed (before) the offset was
+    19.9 ms and the roof 1.1-1.8 mm off. Bounds ~2x."""
     from shakecam.simulate import simulate_campaign
 
     campaign = simulate_campaign("rolling", tmp_path / "rolling", seed=0, progress=False)
@@ -59,7 +59,10 @@ def test_rolling_shutter_readout_left_out_is_estimated(tmp_path):
 def test_every_exposure_and_readout_left_out_on_the_smoke_campaign(smoke_campaign, tmp_path):
     """The smoke campaign (global shutters, 1/120 s) with no exposure_s and no readout at all: the
     exposures from the blur, the readouts near 0 within their stds, the run's figures as with them.
-    Measured 2026-12-21 (docs/camera-timing.md)."""
+    Measured 2026-12-21 (docs/camera-timing.md): exposures 8.48 +- 0.17 / 8.47 +- 0.18 ms (8.33),
+    readouts -0.06 +- 0.34 / -0.26 +- 0.38 ms (used as 0), cam2 offset error -0.140 ms (-0.149 knowing
+    them), fused rows x 0.038 mm, z 0.027 mm. Bounds ~2x (the exposure's: 5 %, twice its
+    systematic share)."""
     campaign = tmp_path / "smoke"
     shutil.copytree(smoke_campaign, campaign)
     _left_out(campaign, r"(exposure_s|rolling_shutter_readout_s):")
