@@ -590,7 +590,27 @@ def _section_sync(ctx: _Context) -> str:
              ("drift std (ppm)", 1), ("samples", 1)]]
     note = (f'<p class="note">Reference clock: {_e(ref or "?")}. Camera time t = offset + tau (1 + drift 1e-6). '
             'The audio confidence is the normalised cross-correlation peak.</p>')
-    return _table(head, rows) + note
+    return _table(head, rows) + note + _camera_timing_note(ctx)
+
+
+def _camera_timing_note(ctx: _Context) -> str:
+    """The exposures and readouts campaign.yaml left out and the footage gave (metrics.json's
+    camera_timing; docs/camera-timing.md), one sentence per camera."""
+    timing = (ctx.json("metrics.json") or {}).get("camera_timing") or {}
+    parts = []
+    for cam, t in timing.items():
+        what = []
+        for name, key, std, src in (("exposure", "exposure_s", "exposure_std_s", "exposure_from"),
+                                    ("readout", "rolling_shutter_readout_s", "rolling_shutter_readout_std_s",
+                                     "readout_from")):
+            if t.get(src) == "estimated" and t.get(key) is not None and t.get(std) is not None:
+                what.append(f"{name} {1e3 * t[key]:.2f} &plusmn; {1e3 * t[std]:.2f} ms")
+        if what:
+            parts.append(f"{_e(cam)}: {', '.join(what)}")
+    if not parts:
+        return ""
+    return ('<p class="note">Estimated from the footage (left out of campaign.yaml; docs/camera-timing.md): '
+            + "; ".join(parts) + ".</p>")
 
 
 def _section_poses(ctx: _Context) -> str:
