@@ -38,6 +38,7 @@ stages:
       - shakecam/clocks.py
       - shakecam/detect.py
       - shakecam/errors.py
+      - shakecam/exposure.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
@@ -45,6 +46,7 @@ stages:
       - shakecam/steps/__init__.py
       - shakecam/steps/detect.py
       - shakecam/subpixel.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - detect
@@ -59,6 +61,7 @@ stages:
       - ${results}/stages/detect
       - shakecam/__init__.py
       - shakecam/camera_motion.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -68,6 +71,7 @@ stages:
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
+      - shakecam/readout.py
       - shakecam/steps/__init__.py
       - shakecam/steps/sync.py
       - shakecam/subpixel.py
@@ -92,6 +96,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/blas.py
       - shakecam/calibrate.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/deblur/__init__.py
@@ -103,8 +108,8 @@ stages:
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
-      - shakecam/params.py
       - shakecam/parallel.py
+      - shakecam/params.py
       - shakecam/restore.py
       - shakecam/simulate
       - shakecam/steps/__init__.py
@@ -132,6 +137,7 @@ stages:
       - ${results}/poses.json
       - shakecam/__init__.py
       - shakecam/camera_motion.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -162,6 +168,7 @@ stages:
       - ${results}/detections
       - ${results}/stages/measure
       - shakecam/__init__.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -222,6 +229,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/blas.py
       - shakecam/camera_motion.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
@@ -236,8 +244,8 @@ stages:
       - shakecam/measure.py
       - shakecam/metrics.py
       - shakecam/modal.py
-      - shakecam/params.py
       - shakecam/parallel.py
+      - shakecam/params.py
       - shakecam/report.py
       - shakecam/smooth.py
       - shakecam/steps/__init__.py
@@ -306,6 +314,7 @@ stages:
         - shakecam/clocks.py
         - shakecam/detect.py
         - shakecam/errors.py
+        - shakecam/exposure.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
@@ -313,6 +322,7 @@ stages:
         - shakecam/steps/__init__.py
         - shakecam/steps/detect.py
         - shakecam/subpixel.py
+        - shakecam/transfer.py
         - shakecam/video.py
       params:
         - detect
@@ -329,6 +339,7 @@ stages:
         - data/results/${item}/stages/detect
         - shakecam/__init__.py
         - shakecam/camera_motion.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -338,6 +349,7 @@ stages:
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
+        - shakecam/readout.py
         - shakecam/steps/__init__.py
         - shakecam/steps/sync.py
         - shakecam/subpixel.py
@@ -364,6 +376,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/blas.py
         - shakecam/calibrate.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/deblur/__init__.py
@@ -375,8 +388,8 @@ stages:
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
-        - shakecam/params.py
         - shakecam/parallel.py
+        - shakecam/params.py
         - shakecam/restore.py
         - shakecam/simulate
         - shakecam/steps/__init__.py
@@ -404,6 +417,7 @@ stages:
         - data/results/${item}/poses.json
         - shakecam/__init__.py
         - shakecam/camera_motion.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -436,6 +450,7 @@ stages:
         - data/results/${item}/detections
         - data/results/${item}/stages/measure
         - shakecam/__init__.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -500,6 +515,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/blas.py
         - shakecam/camera_motion.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
@@ -514,8 +530,8 @@ stages:
         - shakecam/measure.py
         - shakecam/metrics.py
         - shakecam/modal.py
-        - shakecam/params.py
         - shakecam/parallel.py
+        - shakecam/params.py
         - shakecam/report.py
         - shakecam/smooth.py
         - shakecam/steps/__init__.py
