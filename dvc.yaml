@@ -17,6 +17,7 @@ stages:
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
+      - shakecam/parallel.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py
@@ -37,6 +38,7 @@ stages:
       - shakecam/clocks.py
       - shakecam/detect.py
       - shakecam/errors.py
+      - shakecam/exposure.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
@@ -44,6 +46,7 @@ stages:
       - shakecam/steps/__init__.py
       - shakecam/steps/detect.py
       - shakecam/subpixel.py
+      - shakecam/transfer.py
       - shakecam/video.py
     params:
       - detect
@@ -57,6 +60,8 @@ stages:
       - ${campaign}/videos
       - ${results}/stages/detect
       - shakecam/__init__.py
+      - shakecam/camera_motion.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -66,6 +71,7 @@ stages:
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/params.py
+      - shakecam/readout.py
       - shakecam/steps/__init__.py
       - shakecam/steps/sync.py
       - shakecam/subpixel.py
@@ -90,6 +96,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/blas.py
       - shakecam/calibrate.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/deblur/__init__.py
@@ -101,6 +108,7 @@ stages:
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
+      - shakecam/parallel.py
       - shakecam/params.py
       - shakecam/restore.py
       - shakecam/simulate
@@ -128,6 +136,8 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/camera_motion.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -158,6 +168,7 @@ stages:
       - ${results}/detections
       - ${results}/stages/measure
       - shakecam/__init__.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
@@ -217,6 +228,8 @@ stages:
       - ${results}/poses.json
       - shakecam/__init__.py
       - shakecam/blas.py
+      - shakecam/camera_motion.py
+      - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
       - shakecam/conditions.py
@@ -224,12 +237,14 @@ stages:
       - shakecam/errors.py
       - shakecam/evaluate.py
       - shakecam/fill.py
+      - shakecam/fill_check.py
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/layout.py
       - shakecam/measure.py
       - shakecam/metrics.py
       - shakecam/modal.py
+      - shakecam/parallel.py
       - shakecam/params.py
       - shakecam/report.py
       - shakecam/smooth.py
@@ -269,6 +284,7 @@ stages:
         - shakecam/errors.py
         - shakecam/geometry.py
         - shakecam/io.py
+        - shakecam/parallel.py
         - shakecam/simulate
         - shakecam/subpixel.py
         - shakecam/transfer.py
@@ -298,6 +314,7 @@ stages:
         - shakecam/clocks.py
         - shakecam/detect.py
         - shakecam/errors.py
+        - shakecam/exposure.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
@@ -305,6 +322,7 @@ stages:
         - shakecam/steps/__init__.py
         - shakecam/steps/detect.py
         - shakecam/subpixel.py
+        - shakecam/transfer.py
         - shakecam/video.py
       params:
         - detect
@@ -320,6 +338,8 @@ stages:
         - data/campaigns/${item}/videos
         - data/results/${item}/stages/detect
         - shakecam/__init__.py
+        - shakecam/camera_motion.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -329,6 +349,7 @@ stages:
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/params.py
+        - shakecam/readout.py
         - shakecam/steps/__init__.py
         - shakecam/steps/sync.py
         - shakecam/subpixel.py
@@ -355,6 +376,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/blas.py
         - shakecam/calibrate.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/deblur/__init__.py
@@ -366,6 +388,7 @@ stages:
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
+        - shakecam/parallel.py
         - shakecam/params.py
         - shakecam/restore.py
         - shakecam/simulate
@@ -393,6 +416,8 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/camera_motion.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -425,6 +450,7 @@ stages:
         - data/results/${item}/detections
         - data/results/${item}/stages/measure
         - shakecam/__init__.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
@@ -488,6 +514,8 @@ stages:
         - data/results/${item}/poses.json
         - shakecam/__init__.py
         - shakecam/blas.py
+        - shakecam/camera_motion.py
+        - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py
         - shakecam/conditions.py
@@ -495,12 +523,14 @@ stages:
         - shakecam/errors.py
         - shakecam/evaluate.py
         - shakecam/fill.py
+        - shakecam/fill_check.py
         - shakecam/geometry.py
         - shakecam/io.py
         - shakecam/layout.py
         - shakecam/measure.py
         - shakecam/metrics.py
         - shakecam/modal.py
+        - shakecam/parallel.py
         - shakecam/params.py
         - shakecam/report.py
         - shakecam/smooth.py
@@ -538,6 +568,7 @@ stages:
       - shakecam/errors.py
       - shakecam/geometry.py
       - shakecam/io.py
+      - shakecam/parallel.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py
@@ -571,6 +602,7 @@ stages:
       - shakecam/geometry.py
       - shakecam/io.py
       - shakecam/params.py
+      - shakecam/parallel.py
       - shakecam/simulate
       - shakecam/subpixel.py
       - shakecam/transfer.py

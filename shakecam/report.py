@@ -499,7 +499,7 @@ def _section_errors(ctx: _Context) -> str:
 
 
 def _section_gap_filling(ctx: _Context) -> str:
-    from .fill import PAPER_VIRTUAL_GAP_RMSE_MM
+    from .fill_check import PAPER_VIRTUAL_GAP_RMSE_MM
 
     m = ctx.json("metrics.json")
     gf = (m or {}).get("gap_filling")
@@ -590,7 +590,27 @@ def _section_sync(ctx: _Context) -> str:
              ("drift std (ppm)", 1), ("samples", 1)]]
     note = (f'<p class="note">Reference clock: {_e(ref or "?")}. Camera time t = offset + tau (1 + drift 1e-6). '
             'The audio confidence is the normalised cross-correlation peak.</p>')
-    return _table(head, rows) + note
+    return _table(head, rows) + note + _camera_timing_note(ctx)
+
+
+def _camera_timing_note(ctx: _Context) -> str:
+    """The exposures and readouts campaign.yaml left out and the footage gave (metrics.json's
+    camera_timing; docs/camera-timing.md), one sentence per camera."""
+    timing = (ctx.json("metrics.json") or {}).get("camera_timing") or {}
+    parts = []
+    for cam, t in timing.items():
+        what = []
+        for name, key, std, src in (("exposure", "exposure_s", "exposure_std_s", "exposure_from"),
+                                    ("readout", "rolling_shutter_readout_s", "rolling_shutter_readout_std_s",
+                                     "readout_from")):
+            if t.get(src) == "estimated" and t.get(key) is not None and t.get(std) is not None:
+                what.append(f"{name} {1e3 * t[key]:.2f} &plusmn; {1e3 * t[std]:.2f} ms")
+        if what:
+            parts.append(f"{_e(cam)}: {', '.join(what)}")
+    if not parts:
+        return ""
+    return ('<p class="note">Estimated from the footage (left out of campaign.yaml; docs/camera-timing.md): '
+            + "; ".join(parts) + ".</p>")
 
 
 def _section_poses(ctx: _Context) -> str:
@@ -602,10 +622,15 @@ def _section_poses(ctx: _Context) -> str:
         R, t = np.asarray(v["R"], float), np.asarray(v["t"], float)
         C = -R.T @ t
         centres[c], dirs[c] = C, R[2]
+        # a camera that moved during the record (poses.json camera_motion): when and how far
+        moves = ((v.get("camera_motion") or {}).get("changes") or [])
+        moved = "; ".join(f"at {m['time_s']:.3f} s: {np.hypot(*m['shift_px']):.2f} px, {m['roll_deg']:+.3f} deg"
+                          for m in moves) or ("no" if "camera_motion" in v else "not watched")
         rows.append([_e(c), _fmt(v.get("reprojection_rms_px"), 3), _fmt(v.get("n_reference_tags")),
-                     _fmt(v.get("n_rest_frames")), ", ".join(f"{x:.0f}" for x in C), _fmt(np.linalg.norm(C), 0)])
+                     _fmt(v.get("n_rest_frames")), ", ".join(f"{x:.0f}" for x in C), _fmt(np.linalg.norm(C), 0),
+                     _e(moved)])
     out = _table([[("camera", 1), ("reprojection rms (px)", 1), ("reference tags", 1), ("rest frames", 1),
-                   ("centre X, Y, Z (mm)", 1), ("distance (mm)", 1)]], rows)
+                   ("centre X, Y, Z (mm)", 1), ("distance (mm)", 1), ("moved during the record", 1)]], rows)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(14, 4.2), gridspec_kw={"width_ratios": [1, 1.4]})
     if ctx.reference_tags:
         rt = np.array(list(ctx.reference_tags.values()))

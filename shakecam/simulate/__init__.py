@@ -22,8 +22,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import cv2
@@ -33,10 +31,11 @@ import yaml
 from tqdm import tqdm
 
 from ..io import atomic_path, write_json, write_parquet
+from ..parallel import available_cores, map_processes
 from . import audio, structure
 from .render import CameraRenderer
 from .scenarios import SCENARIOS, CameraParams, Scenario, get_scenario
-from .scene import CameraSpec, build_scene, camera_from_orbit, look_at
+from .scene import CameraBump, CameraSpec, build_scene, bump_rotation, camera_from_orbit, look_at
 from .writer import CameraVideoWriter, audio_alignment_lag_samples
 
 log = logging.getLogger(__name__)
@@ -104,12 +103,23 @@ def _camera_spec(p: CameraParams, sc: Scenario, rng: np.random.Generator) -> Cam
         t_nom = np.delete(t_nom, [k for k in p.dropped_frames if 0 < k < n_frames])
         frame_times = t_nom - t_nom[0]  # the camera's clock is 0 at its first written frame
         n_frames = len(frame_times)
-    return CameraSpec(
+    spec = CameraSpec(
         name=p.name, width_px=p.width_px, height_px=p.height_px, fps=p.fps, K=K, dist=np.asarray(p.dist, float), R=R, t_mm=t,
         exposure_s=p.exposure_s, rolling_shutter_readout_s=p.rolling_shutter_readout_s, offset_s=p.offset_s, drift_ppm=p.drift_ppm,
         n_frames=n_frames, full_well_e=p.full_well_e, read_noise_e=p.read_noise_e, exposure_gain=p.exposure_gain,
         audio_gain=p.audio_gain, audio_noise_std=p.audio_noise_std, intrinsics_error=err, frame_times_s=frame_times,
     )
+    if p.bump_time_s is not None:
+        # turned about its own centre: x_cam' = dR x_cam, so R' = dR R and t' = dR t (the centre
+        # -R'^T t' = -R^T t stays); from the first frame whose exposure starts after the bump
+        starts = spec.to_reference_s(spec.frame_start_tau_s(np.arange(n_frames)))
+        first = int(np.searchsorted(starts, p.bump_time_s, side="left"))
+        if not 0 < first < n_frames:
+            raise ValueError(f"camera {p.name}: bump_time_s {p.bump_time_s} is outside its record")
+        dR = bump_rotation(K, p.bump_shift_px, p.bump_roll_deg)
+        spec.bump = CameraBump(float(p.bump_time_s), first, np.asarray(p.bump_shift_px, float), float(p.bump_roll_deg),
+                               dR @ R, dR @ t)
+    return spec
 
 
 # --------------------------------------------------------------------------- per-camera worker
@@ -137,8 +147,11 @@ def _render_camera_video(
     world = build_world(scenario_name, seed)
     cam = world.cameras[cam_index]
     renderer = CameraRenderer(world.scene, cam, world.motion, world.scenario.render)
+    # a bumped camera: the frames after the bump through a renderer of the new pose (its own static
+    # background and face plans: the whole image moves), built when the first such frame comes
+    renderer_after = None
     n_frames = cam.n_frames if max_frames is None else min(cam.n_frames, int(max_frames))
-    if n_frames < cam.n_frames:
+    if n_frames < cam.n_frames and audio_samples is not None:
         audio_samples = audio_samples[: int(round((float(cam.frame_start_tau_s(n_frames - 1)) + 1.0 / float(cam.fps) if n_frames < cam.n_frames else cam.record_end_tau_s()) * world.scenario.audio_rate_hz))]
     out_path = Path(out_path)
     luma = np.empty((cam.height_px, cam.width_px), np.uint8)
@@ -146,10 +159,15 @@ def _render_camera_video(
         with CameraVideoWriter(tmp, cam.width_px, cam.height_px, cam.fps, audio_samples, world.scenario.audio_rate_hz,
                                world.scenario.x264_options, variable_frame_times=cam.frame_times_s is not None) as w:
             for k in tqdm(range(n_frames), desc=cam.name, position=position, disable=not progress, leave=True, mininterval=1.0):
-                rad = renderer.render_linear(k)
+                if cam.bump is not None and k >= cam.bump.first_frame:
+                    if renderer_after is None:
+                        renderer_after = CameraRenderer(world.scene, cam.pose_at_frame(k), world.motion, world.scenario.render)
+                    rad = renderer_after.render_linear(k)
+                else:
+                    rad = renderer.render_linear(k)
                 renderer.sensor(rad, frame_noise_rng(seed, cam_index, k), out=luma)
                 w.write(luma, None if cam.frame_times_s is None else float(cam.frame_times_s[k]))
-        check = audio_alignment_lag_samples(tmp, audio_samples)
+        check = None if audio_samples is None else audio_alignment_lag_samples(tmp, audio_samples)
         os.chmod(tmp, 0o644)
     wall = time.perf_counter() - t_start
     info = {
@@ -157,8 +175,8 @@ def _render_camera_video(
         "n_frames": n_frames,
         "render_s": wall,
         "file_bytes": out_path.stat().st_size,
-        "subframes": renderer.stats["subframes"],
-        "cached_frames": renderer.stats["cached"],
+        "subframes": renderer.stats["subframes"] + (renderer_after.stats["subframes"] if renderer_after else 0),
+        "cached_frames": renderer.stats["cached"] + (renderer_after.stats["cached"] if renderer_after else 0),
         "audio_check": check,
     }
     log.info("%s: %d frames in %.1f s (%.1f ms/frame), %.1f MB", cam.name, n_frames, wall, 1e3 * wall / max(n_frames, 1), info["file_bytes"] / 1e6)
@@ -169,7 +187,8 @@ def _render_camera_video(
 
 
 def simulate_campaign(
-    scenario: str, out_dir, seed: int = 0, progress: bool = True, workers: int | None = None, max_frames: int | None = None
+    scenario: str, out_dir, seed: int = 0, progress: bool = True, workers: int | None = None, max_frames: int | None = None,
+    with_audio: bool = True,
 ) -> Path:
     """Simulate a complete synthetic campaign folder (contract format + truth/).
 
@@ -190,6 +209,10 @@ def simulate_campaign(
     max_frames : int or None
         Preview / test mode: render only the first ``max_frames`` frames of each
         camera (the truth still covers the whole scenario). None: everything.
+    with_audio : bool
+        False: videos without an audio track and campaign.yaml ``sync.method: motion``
+        (cameras that record no sound; the sync from the table motion alone). The lab sound
+        and each camera's recording are still drawn, so every other byte stays the same.
 
     Returns
     -------
@@ -221,22 +244,18 @@ def simulate_campaign(
 
     # ---- videos (process pool over cameras, longest first)
     order = sorted(range(len(cams)), key=lambda i: -cams[i].n_frames)
-    n_workers = workers or min(2, len(cams), os.cpu_count() or 1)
     jobs = [
-        (sc.name, seed, i, recordings[cams[i].name], str(out / "videos" / f"{cams[i].name}.mp4"), progress, pos, max_frames)
+        (sc.name, seed, i, recordings[cams[i].name] if with_audio else None, str(out / "videos" / f"{cams[i].name}.mp4"), progress,
+         pos, max_frames)
         for pos, i in enumerate(order)
     ]
-    if n_workers <= 1:
-        infos = [_render_camera_video(*j) for j in jobs]
-    else:
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=get_context("spawn")) as pool:
-            infos = list(pool.map(_render_camera_video, *zip(*jobs)))
+    infos = map_processes(_render_camera_video, jobs, max_workers=workers or min(2, available_cores()))
     info_by_cam = {inf["name"]: inf for inf in infos}
 
     # ---- truth and reference files
     _write_truth(out, world, delays, info_by_cam, claps)
     _write_lvdt(out, world)
-    _write_campaign_yaml(out, world)
+    _write_campaign_yaml(out, world, "audio" if with_audio else "motion")
     log.info(
         "simulated %s (seed %d) into %s in %.1f s: %s",
         sc.name, seed, out, time.perf_counter() - t0,
@@ -245,7 +264,7 @@ def simulate_campaign(
     return out
 
 
-def _write_campaign_yaml(out: Path, world: World) -> None:
+def _write_campaign_yaml(out: Path, world: World, sync_method: str = "audio") -> None:
     sc, scene = world.scenario, world.scene
     doc = {
         "name": sc.campaign_name,
@@ -260,7 +279,7 @@ def _write_campaign_yaml(out: Path, world: World) -> None:
             }
             for c in world.cameras
         },
-        "sync": {"reference": world.cameras[0].name, "method": "audio"},
+        "sync": {"reference": world.cameras[0].name, "method": sync_method},
         "rest_window_s": [float(x) for x in sc.rest_window_s],
         "reference_tags": {str(i): [round(float(v), 4) for v in t.centre_mm] for i, t in scene.reference_tags().items()},
         "tracked_tags": {str(i): {"label": t.label, "level": int(t.level)} for i, t in scene.tracked_tags().items()},
@@ -342,10 +361,17 @@ def _write_truth(out: Path, world: World, delays: dict, info_by_cam: dict, claps
                 "n_frames": c.n_frames, "exposure_s": c.exposure_s, "rolling_shutter_readout_s": c.rolling_shutter_readout_s,
                 "position_mm": c.centre_mm, "mic_mm": c.mic_mm, "acoustic_delay_s": delays[c.name],
                 "audio": {"rate_hz": sc.audio_rate_hz, "gain": c.audio_gain, "noise_std": c.audio_noise_std,
-                          "check": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in info_by_cam[c.name]["audio_check"].items()}},
+                          "check": None if info_by_cam[c.name]["audio_check"] is None else
+                          {k: (round(v, 4) if isinstance(v, float) else v) for k, v in info_by_cam[c.name]["audio_check"].items()},
+                          "in_video": info_by_cam[c.name]["audio_check"] is not None},
                 "sensor": {"full_well_e": c.full_well_e, "read_noise_e": c.read_noise_e, "exposure_gain": c.exposure_gain},
                 "intrinsics_error": c.intrinsics_error,
                 **({} if c.frame_times_s is None else {"frame_start_tau_s": [float(t) for t in c.frame_times_s]}),
+                # truth/cameras.json holds the pose before the bump; this one from first_frame on
+                **({} if c.bump is None else {"bump": {
+                    "time_s": c.bump.time_s, "first_frame": c.bump.first_frame, "shift_px": c.bump.shift_px,
+                    "roll_deg": c.bump.roll_deg, "R": c.bump.R, "t": c.bump.t_mm,
+                    "first_frame_time_s": float(c.to_reference_s(c.frame_start_tau_s(c.bump.first_frame)))}}),
             }
             for c in cams
         },
