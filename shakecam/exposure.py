@@ -28,6 +28,7 @@ import pandas as pd
 from scipy import ndimage, optimize
 
 from .transfer import bt709_inverse_oetf
+from .video import iter_gray_frames_at
 
 log = logging.getLogger(__name__)
 
@@ -248,36 +249,6 @@ def fit_blur_length(rest: np.ndarray, rest_corners: np.ndarray, moving: np.ndarr
     return length, float(np.sqrt(max(cov[0, 0], 0.0))), rms / contrast
 
 
-def _selected_frames(path: Path, wanted: set[int]):
-    """(k, gray (H, W) uint8) for the frames in ``wanted``, decoded in order; the gray conversion
-    (the costly part) only for those (as shakecam.video.iter_gray_frames converts every frame)."""
-    import av
-
-    from .errors import VideoError
-    from .video import _GrayConverter, _open, _video_stream
-
-    if not wanted:
-        return
-    last = max(wanted)
-    container = _open(path)
-    try:
-        stream = _video_stream(container, path)
-        stream.thread_type = "AUTO"
-        to_gray = _GrayConverter()
-        k = -1
-        try:
-            for frame in container.decode(stream):
-                k += 1
-                if k > last:
-                    break
-                if k in wanted:
-                    yield k, to_gray(frame)
-        except av.error.FFmpegError as exc:
-            raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
-    finally:
-        container.close()
-
-
 def estimate_exposure(video: str | Path, det: pd.DataFrame, fps: float) -> tuple[ExposureEstimate | None, str]:
     """A camera's exposure from the blur of its fastest detections.
 
@@ -312,7 +283,7 @@ def estimate_exposure(video: str | Path, det: pd.DataFrame, fps: float) -> tuple
         rest[int(tid)] = (int(s["frame"]), float(s["speed_px_s"]))
     by_key = det.set_index(["frame", "tag_id"])["corners"]
     wanted = set(fast["frame"].astype(int)) | {f for f, _ in rest.values()}
-    frames = {k: _linear(g) for k, g in _selected_frames(Path(video), wanted)}
+    frames = {k: _linear(g) for k, g in iter_gray_frames_at(video, wanted)}
     samples = []
     for r in fast.itertuples():
         tid, k = int(r.tag_id), int(r.frame)

@@ -46,7 +46,7 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -1157,40 +1157,6 @@ class RestoreStats:
         }
 
 
-def _iter_selected_frames(path: str | Path, wanted: set[int]) -> Iterator[tuple[int, np.ndarray]]:
-    """Decode a video and yield (k, gray (H, W) uint8) only for frames in ``wanted``.
-
-    Every frame must be decoded (H.264 references), but the conversion to a numpy
-    luma array, the costly part, is done only for the wanted ones. Frame counting and
-    errors as :func:`shakecam.video.iter_gray_frames`.
-    """
-    import av
-
-    from .errors import VideoError
-    from .video import _open, _video_stream
-
-    if not wanted:
-        return
-    path = Path(path)
-    last = max(wanted)
-    container = _open(path)
-    try:
-        stream = _video_stream(container, path)
-        stream.thread_type = "AUTO"
-        k = -1
-        try:
-            for frame in container.decode(stream):
-                k += 1
-                if k > last:
-                    break
-                if k in wanted:
-                    yield k, frame.to_ndarray(format="gray")
-        except av.error.FFmpegError as exc:
-            raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
-    finally:
-        container.close()
-
-
 def _pred_of(row) -> Prediction:
     return Prediction(float(row.u), float(row.v), float(row.vu_px_s), float(row.vv_px_s), float(row.sigma_px),
                       float(row.sigma_v_px_s), float(row.side_px), str(row.pred_source))
@@ -1240,7 +1206,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
         with ``ablation``, ``attrs["ablation"]`` one row per (sample, method)
         (:data:`ABLATION_COLUMNS` without "camera").
     """
-    from .video import probe_video
+    from .video import iter_gray_frames_at, probe_video
 
     unknown = [m for m in methods if m not in METHODS]
     if unknown or len(set(methods)) != len(methods):
@@ -1271,7 +1237,7 @@ def restore_video(video_path: str | Path, raw: pd.DataFrame, tag_ids: Sequence[i
     abl_rows = []
     t_dec = time.perf_counter()
     t_restore = 0.0
-    for k, gray in _iter_selected_frames(video_path, set(by_frame)):
+    for k, gray in iter_gray_frames_at(video_path, set(by_frame)):
         t1 = time.perf_counter()
         preds = {int(row.tag_id): _pred_of(row) for row in by_frame[k].itertuples(index=False)}
         tried: dict[int, dict[str, RestoreOutcome]] = {t: {} for t in preds}

@@ -375,6 +375,36 @@ def iter_gray_frames(
         container.close()
 
 
+def iter_gray_frames_at(path: str | Path, wanted: set[int]) -> Iterator[tuple[int, np.ndarray]]:
+    """Like :func:`iter_gray_frames`, for the frames in ``wanted`` only, in order.
+
+    Every frame up to the last wanted one is decoded (H.264 references), but the conversion to
+    gray, the costly part, is done only for the wanted ones (the restore step's misses, the
+    exposure estimate's fastest tags).
+    """
+    if not wanted:
+        return
+    path = Path(path)
+    last = max(wanted)
+    container = _open(path)
+    try:
+        stream = _video_stream(container, path)
+        stream.thread_type = "AUTO"
+        to_gray = _GrayConverter()
+        k = -1
+        try:
+            for frame in container.decode(stream):
+                k += 1
+                if k > last:
+                    break
+                if k in wanted:
+                    yield k, to_gray(frame)
+        except av.error.FFmpegError as exc:
+            raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
+    finally:
+        container.close()
+
+
 def _audio_frame_to_channels(frame) -> np.ndarray:
     """Decoded audio frame -> (C, n) float32 in [-1, 1]."""
     arr = frame.to_ndarray()
