@@ -1,26 +1,73 @@
-"""One BLAS thread around the computations whose bits must not depend on the caller's thread count.
+"""One BLAS thread, one OpenCV thread: around the computations whose bits must not depend on the thread count.
 
 OpenBLAS splits a product between its threads and sums the parts in an order set by how many
 there are, so the last bits of a result move between a 2-core local run, a Dask worker (which
 starts with ``OMP_NUM_THREADS=1``) and a larger machine. For the template fit's (10 x 10^4)
 products one thread is also the faster (7.5 us against 9 us with two, measured on 2 cores).
+OpenCV likewise splits a warp of the fit's 80-144 px templates between its threads, which
+costs more than it saves (best of 30 x 200 warps of 99 x 99 px, 2 shared cores: 32 us at one
+thread, 39 us at two) and moved 1 in 7500 of the demo's rows by 1e-14 px.
 
-Pin and restore in the same thread: with numpy 2.4's OpenBLAS 0.3.31, a count set from a
-worker thread (a Prefect task's) holds for that thread only (measured: a restore from another
-thread left the main thread at one), so a limit shared and counted across threads would
-restore the wrong one. Each caller's ``with`` block is its own.
+Both counts are process-wide. OpenBLAS's ``openblas_set_num_threads`` (which threadpoolctl
+calls) sets one global count, whichever thread calls it (measured with numpy 2.4's OpenBLAS
+0.3.31: a limit set and left by one thread changed the count another thread was working
+under). So a block per caller that restores what it found is wrong when callers overlap: the
+demo's three cameras detect in threads of one process, the first to finish restored two BLAS
+threads under the two still running, and 2 of cam3's 36483 rows moved by 9e-8 px between
+reruns (DVC then reran every stage after detect). The pins here are counted across threads:
+the first block in sets one thread, the last one out restores the count found.
 """
 
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 
 from threadpoolctl import threadpool_limits
 
+__all__ = ["one_blas_thread", "one_opencv_thread"]
+
+_LOCK = threading.Lock()
+_blas_users = 0
+_blas_limits: threadpool_limits | None = None
+_opencv_users = 0
+_opencv_threads_before = 0
+
 
 @contextlib.contextmanager
 def one_blas_thread() -> Iterator[None]:
-    """Run the block with one BLAS thread in this thread; the caller's limits come back after."""
-    with threadpool_limits(limits=1, user_api="blas"):
+    """One BLAS thread in the process while any such block runs; the count found comes back after the last."""
+    global _blas_users, _blas_limits
+    with _LOCK:
+        if _blas_users == 0:
+            _blas_limits = threadpool_limits(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
         yield
+    finally:
+        with _LOCK:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limits.restore_original_limits()
+                _blas_limits = None
+
+
+@contextlib.contextmanager
+def one_opencv_thread() -> Iterator[None]:
+    """One OpenCV thread in the process while any such block runs; the count found comes back after the last."""
+    import cv2  # here: identification pins BLAS only and never needs OpenCV
+
+    global _opencv_users, _opencv_threads_before
+    with _LOCK:
+        if _opencv_users == 0:
+            _opencv_threads_before = cv2.getNumThreads()
+            cv2.setNumThreads(1)
+        _opencv_users += 1
+    try:
+        yield
+    finally:
+        with _LOCK:
+            _opencv_users -= 1
+            if _opencv_users == 0:
+                cv2.setNumThreads(_opencv_threads_before)

@@ -22,7 +22,6 @@ at interpreter exit).
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import functools
 import logging
@@ -42,7 +41,7 @@ from pupil_apriltags import Detector
 from pupil_apriltags.bindings import _ApriltagDetection, _ImageU8, _ZArray
 from tqdm.auto import tqdm
 
-from shakecam.blas import one_blas_thread
+from shakecam.blas import one_blas_thread, one_opencv_thread
 from shakecam.errors import VideoError
 from shakecam.params import DetectParams
 from shakecam.subpixel import (ARUCO_DICTIONARIES, TemplateFitSettings, mean_side_px, projective_centre,
@@ -815,36 +814,6 @@ def observations_to_frame(rows: list[tuple[int, TagObservation]], source: str = 
     return df.sort_values(["frame", "tag_id"], kind="stable").reset_index(drop=True)
 
 
-_OPENCV_THREADS_LOCK = threading.Lock()
-_opencv_one_thread_users = 0
-_opencv_threads_before = 0
-
-
-@contextlib.contextmanager
-def one_opencv_thread() -> Iterator[None]:
-    """OpenCV at one thread while the block runs (its count before, after the last such block ends).
-
-    OpenCV 5 splits a warp of the fit's 80-144 px templates between its threads; that costs
-    more than it saves (best of 30 x 200 warps of 99 x 99 px, 2 shared cores: 32 us at one
-    thread, 39 us at two; medians 111 / 125 us). The count is process-wide: nested and
-    concurrent blocks (cameras detected in threads) are counted, and the first sets it, the
-    last restores it.
-    """
-    global _opencv_one_thread_users, _opencv_threads_before
-    with _OPENCV_THREADS_LOCK:
-        if _opencv_one_thread_users == 0:
-            _opencv_threads_before = cv2.getNumThreads()
-            cv2.setNumThreads(1)
-        _opencv_one_thread_users += 1
-    try:
-        yield
-    finally:
-        with _OPENCV_THREADS_LOCK:
-            _opencv_one_thread_users -= 1
-            if _opencv_one_thread_users == 0:
-                cv2.setNumThreads(_opencv_threads_before)
-
-
 #: Frames the decode thread may run ahead of detection (4 x 2 MB at 1080p): enough to
 #: absorb the frames with a full scan (~4x a crop frame's work), little memory.
 _DECODE_AHEAD_FRAMES = 4
@@ -951,9 +920,9 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     info = probe_video(path)
     rows: list[tuple[int, TagObservation]] = []
     stop = info.n_frames if stop_frame is None else min(stop_frame, info.n_frames)
-    # one BLAS thread: the template fit's products otherwise change their last bits with the
-    # thread count (1 in ~3 fits), and DVC would rerun every stage after detect; one OpenCV
-    # thread: faster for the fit's small warps
+    # one BLAS and one OpenCV thread (shakecam.blas): the template fit's products and warps
+    # otherwise change their last bits with the thread count, and DVC would rerun every stage
+    # after detect; both are also the faster for the fit's small sizes
     with one_blas_thread(), one_opencv_thread():
         tracker = _TagTracker(set(expected_ids), config, info.width, info.height)
         with tqdm(total=max(stop - start_frame, 0), desc=desc or path.name, unit="frame",

@@ -358,10 +358,14 @@ def propose_campaign(videos: list[str | Path], tag_family: str | None = None) ->
                             "works on the stored frames (calibrate from a clip filmed the same way)")
         scans.append(scan)
         times_of[scan.name] = times
-    sync_method = "audio" if len(scans) > 1 and all(s.info.has_audio for s in scans) else "none"
+    # several cameras, some without audio: auto (audio where both have it, the table motion elsewhere)
+    sync_method = ("none" if len(scans) < 2 else "audio" if all(s.info.has_audio for s in scans) else "auto")
     offsets = {s.name: 0.0 for s in scans}
     if sync_method == "audio":
         offsets = _audio_offsets(scans, warnings)
+    elif sync_method == "auto":
+        warnings.append(f"no audio in {', '.join(s.name for s in scans if not s.info.has_audio)}: the rest window "
+                        "is proposed as if every camera started together; check it against each video")
     # the scanned seconds start when the last camera has started (on the reference clock)
     all_start = max(offsets.values())
     for s in scans:
@@ -476,8 +480,8 @@ def campaign_yaml_text(p: InitProposal, campaign_dir: str | Path, name: str) -> 
         L.append("  method: none  # one camera: nothing to synchronise")
     else:
         no_audio = [s.name for s in p.cameras if not s.info.has_audio]
-        L.append(f"  method: none  # no audio in {', '.join(no_audio)}: the videos must start together (better: "
-                 "film with audio and a clap)")
+        L.append(f"  method: auto  # no audio in {', '.join(no_audio)}: those cameras are synchronised from the "
+                 "table motion they see (docs/sync.md; better still: film with audio and a clap)")
     if p.rest_window_s is not None:
         L.append(f"rest_window_s: [{p.rest_window_s[0]:g}, {p.rest_window_s[1]:g}]  # on {ref}'s clock: every "
                  f"tag still in every camera (the first {SCAN_SECONDS:g} s all cameras record, every {SCAN_EVERY_FRAMES}th "

@@ -73,3 +73,36 @@ def smoke_campaign(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("campaigns") / "smoke"
     simulate_campaign("smoke", out, seed=0, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def rolling_campaign(tmp_path_factory) -> Path:
+    """The simulator's rolling-shutter campaign, made once per test session (tests copy it to change it)."""
+    from shakecam.simulate import simulate_campaign
+
+    return Path(simulate_campaign("rolling", tmp_path_factory.mktemp("campaigns") / "rolling", seed=0,
+                                  progress=False))
+
+
+#: The two side experiments that cost the most per campaign: the virtual gaps (metrics) and the
+#: restoration ablation (restore). Off in the runs whose tests check neither (lab orchestration,
+#: rolling shutter, readout, the independent campaign); the smoke run keeps the project's
+#: params.yaml as a user runs it, and the blur run keeps its ablation.
+SIDE_EXPERIMENTS_OFF = {"metrics": {"virtual_gaps": False}, "restore": {"ablation": False}}
+
+
+def params_file(path: Path, overrides: dict) -> str:
+    """The project's params.yaml with ``overrides`` ({section: {key: value}}) written to ``path``."""
+    import yaml
+
+    doc = yaml.safe_load((REPO / "params.yaml").read_text())
+    for section, values in overrides.items():
+        doc[section].update(values)
+    path.write_text(yaml.safe_dump(doc))
+    return str(path)
+
+
+@pytest.fixture(scope="session")
+def core_params(tmp_path_factory) -> str:
+    """params.yaml without the side experiments (SIDE_EXPERIMENTS_OFF), for ``--params``."""
+    return params_file(tmp_path_factory.mktemp("params") / "params.yaml", SIDE_EXPERIMENTS_OFF)

@@ -245,7 +245,7 @@ def test_full_frame_decimation_scans_only_what_it_needs(monkeypatch):
 
 def test_detection_does_not_depend_on_opencv_threads(sharp_clip):
     """detect_video runs OpenCV at one thread (the warps' last bits depend on the count) and restores it."""
-    from shakecam.detect import one_opencv_thread
+    from shakecam.blas import one_opencv_thread
 
     path, _ = sharp_clip
     before = cv2.getNumThreads()

@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from conftest import DATA, REPO, run_cli
+from conftest import DATA, REPO, params_file, run_cli
 from shakecam.io import read_json
 
 pytestmark = pytest.mark.slow
@@ -100,12 +100,12 @@ def test_smoke_rerun_of_a_step_is_byte_identical(smoke_results, smoke_campaign, 
         assert (res / rel).read_bytes() == (out / rel).read_bytes(), rel
 
 
-def test_independent_campaign(tmp_path):
+def test_independent_campaign(tmp_path, core_params):
     """A campaign from a simulator that is not ours: clocks, signs, units and conventions."""
     campaign = tmp_path / "tiny"
     shutil.copytree(DATA / "tiny-independent", campaign)
     out = tmp_path / "res"
-    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress", "--params", core_params)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     m = read_json(out / "metrics.json")
     # bounds ~2x of what it measured (2026-12-21): cam2 offset +0.003 ms, drift -1.14 ppm of 30;
@@ -148,14 +148,12 @@ def test_bad_input_is_one_line_naming_file_and_field(tmp_path):
     assert not out.exists()
 
 
-def test_rolling_shutter_and_distortion_campaign(tmp_path):
+def test_rolling_shutter_and_distortion_campaign(rolling_campaign, tmp_path, core_params):
     """cam2 with a 24 ms rolling shutter and lens distortion: row-time stamps keep the sync
     sub-frame (ignoring the readout puts it ~20 ms off) and the base measurement sub-mm."""
-    from shakecam.simulate import simulate_campaign
-
-    campaign = simulate_campaign("rolling", tmp_path / "rolling", seed=0, progress=False)
     out = tmp_path / "res"
-    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+    r = run_cli("run", str(rolling_campaign), "--out", str(out), "--evaluate", "--no-progress", "--params",
+                core_params)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     m = read_json(out / "metrics.json")
     _assert_small_campaign_figures(m)
@@ -171,7 +169,9 @@ def test_blur_campaign_restores_its_misses_without_wrong_ids(tmp_path):
 
     campaign = simulate_campaign("blur", tmp_path / "blur", seed=0, progress=False)
     out = tmp_path / "res"
-    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+    # the ablation is this test's subject; the virtual gaps are not (conftest.SIDE_EXPERIMENTS_OFF)
+    params = params_file(tmp_path / "params.yaml", {"metrics": {"virtual_gaps": False}})
+    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress", "--params", params)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     m = read_json(out / "metrics.json")
     raw = m["detection"]["table"]["raw"]["severe"]

@@ -207,3 +207,20 @@ def test_one_camera_needs_coordinates_and_a_motion_plane(tmp_path):
     fields = placeholder_fields(doc)
     assert "reference_tags.10" in fields and "motion_plane" in fields
     assert p.rest_window_s[1] <= 0.955  # truth: the excitation starts at 0.955 s on cam1's clock
+
+
+def test_a_camera_without_audio_is_proposed_auto_sync(tmp_path):
+    """cam2's video stream copied without its audio: sync.method auto (audio where there is some, the
+    table motion for cam2), and the rest window flagged as assuming the cameras started together."""
+    silent = tmp_path / "cam2.mp4"
+    with av.open(str(VIDEOS[1])) as src, av.open(str(silent), "w") as dst:
+        stream = dst.add_stream_from_template(src.streams.video[0])
+        for packet in src.demux(src.streams.video[0]):
+            if packet.dts is not None:
+                packet.stream = stream
+                dst.mux(packet)
+    file, p = init_campaign([VIDEOS[0], silent], tmp_path / "camp")
+    assert p.sync_method == "auto"
+    doc = yaml.safe_load(file.read_text())
+    assert doc["sync"] == {"reference": "cam1", "method": "auto"}
+    assert any("no audio in cam2" in w and "started together" in w for w in p.warnings), p.warnings

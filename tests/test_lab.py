@@ -59,22 +59,11 @@ def campaigns(smoke_campaign, tmp_path_factory) -> dict[str, Path]:
     return {"s0": s0, "s1": Path(s1), "corrupt": corrupt}
 
 
-#: the lab tests check orchestration (parallelism, failure isolation, resume, Dask), not the
-#: figures: the project's params.yaml without the two side experiments that cost the most
-#: per campaign (the virtual gaps, the restoration ablation); every run-all here uses it
-LAB_TEST_OVERRIDES = {"metrics": {"virtual_gaps": False}, "restore": {"ablation": False}}
-
-
 @pytest.fixture(scope="module")
-def lab_params(tmp_path_factory) -> str:
-    import yaml
-
-    doc = yaml.safe_load((REPO / "params.yaml").read_text())
-    for section, values in LAB_TEST_OVERRIDES.items():
-        doc[section].update(values)
-    path = tmp_path_factory.mktemp("lab-params") / "params.yaml"
-    path.write_text(yaml.safe_dump(doc))
-    return str(path)
+def lab_params(core_params) -> str:
+    """The lab tests check orchestration (parallelism, failure isolation, resume, Dask), not the
+    figures: every run-all here runs without the side experiments (conftest.SIDE_EXPERIMENTS_OFF)."""
+    return core_params
 
 
 @pytest.fixture(scope="module")

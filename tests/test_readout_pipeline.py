@@ -28,22 +28,21 @@ def _left_out(campaign, pattern: str, camera: str | None = None) -> None:
     path.write_text("".join(out))
 
 
-def _run(campaign, out):
-    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress")
+def _run(campaign, out, params):
+    r = run_cli("run", str(campaign), "--out", str(out), "--evaluate", "--no-progress", "--params", params)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-5000:]
     return read_json(out / "metrics.json"), read_json(out / "sync.json")
 
 
-def test_rolling_shutter_readout_left_out_is_estimated(tmp_path):
+def test_rolling_shutter_readout_left_out_is_estimated(rolling_campaign, tmp_path, core_params):
     """The rolling campaign without cam2's rolling_shutter_readout_s (24 ms). Measured 2026-12-21
     (docs/camera-timing.md): 23.89 +- 0.13 ms; cam2 offset error -0.025 ms (-0.114 ms knowing it),
     roof fused x 0.027 / 0.028 mm (0.029 / 0.032 knowing it); with 0 assumed (before) the offset was
     19.9 ms and the roof 1.1-1.8 mm off. Bounds ~2x."""
-    from shakecam.simulate import simulate_campaign
-
-    campaign = simulate_campaign("rolling", tmp_path / "rolling", seed=0, progress=False)
+    campaign = tmp_path / "rolling"
+    shutil.copytree(rolling_campaign, campaign)
     _left_out(campaign, r"rolling_shutter_readout_s", "cam2")
-    m, sync = _run(campaign, tmp_path / "res")
+    m, sync = _run(campaign, tmp_path / "res", core_params)
     est = sync["cam2"]["readout_estimate"]
     assert abs(est["rolling_shutter_readout_s"] - 0.024) < 0.00025, est  # 1 %; the issue asks 10 %
     assert 0.06e-3 < est["rolling_shutter_readout_std_s"] < 0.3e-3, est
@@ -56,7 +55,7 @@ def test_rolling_shutter_readout_left_out_is_estimated(tmp_path):
         assert fused[tag]["rmse_x_mm"] < 0.06, (tag, fused[tag])
 
 
-def test_every_exposure_and_readout_left_out_on_the_smoke_campaign(smoke_campaign, tmp_path):
+def test_every_exposure_and_readout_left_out_on_the_smoke_campaign(smoke_campaign, tmp_path, core_params):
     """The smoke campaign (global shutters, 1/120 s) with no exposure_s and no readout at all: the
     exposures from the blur, the readouts near 0 within their stds, the run's figures as with them.
     Measured 2026-12-21 (docs/camera-timing.md): exposures 8.48 +- 0.17 / 8.47 +- 0.18 ms (8.33),
@@ -66,7 +65,7 @@ def test_every_exposure_and_readout_left_out_on_the_smoke_campaign(smoke_campaig
     campaign = tmp_path / "smoke"
     shutil.copytree(smoke_campaign, campaign)
     _left_out(campaign, r"(exposure_s|rolling_shutter_readout_s):")
-    m, sync = _run(campaign, tmp_path / "res")
+    m, sync = _run(campaign, tmp_path / "res", core_params)
     for cam, t in m["camera_timing"].items():
         assert t["exposure_from"] == "estimated" and t["readout_from"] == "estimated", (cam, t)
         assert abs(t["exposure_s"] / (1 / 120) - 1) < 0.05, (cam, t)
