@@ -63,6 +63,7 @@ stages:
       - shakecam/camera_motion.py
       - shakecam/camera_timing.py
       - shakecam/campaign.py
+      - shakecam/campaign_sync.py
       - shakecam/clocks.py
       - shakecam/dynamics.py
       - shakecam/errors.py
@@ -341,6 +342,7 @@ stages:
         - shakecam/camera_motion.py
         - shakecam/camera_timing.py
         - shakecam/campaign.py
+        - shakecam/campaign_sync.py
         - shakecam/clocks.py
         - shakecam/dynamics.py
         - shakecam/errors.py
