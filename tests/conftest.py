@@ -44,13 +44,15 @@ DATA = Path(__file__).resolve().parent / "data"
 _SHARED_SERVER = None
 
 
-def cli_env(**extra: str) -> dict:
+def cli_env(server: bool = True, **extra: str) -> dict:
     """The environment of a `shakecam` subprocess: this repository on the path, and one temporary
     Prefect server for the whole session (started on first use, in this private PREFECT_HOME).
     Without it every command would start its own (12-35 s each on 2 cores: stages/timing/
     orchestration-*.json); the in-process flows of the tests reuse the same one (Prefect keeps one
     temporary server per process)."""
     global _SHARED_SERVER
+    if not server:  # a command that must fail before it reaches Prefect: no server to start
+        return {**os.environ, "PYTHONPATH": str(REPO), **extra}
     if _SHARED_SERVER is None:
         from prefect.server.api.server import SubprocessASGIServer
 

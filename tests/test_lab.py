@@ -36,10 +36,11 @@ CONTRACT_FILES = ["displacement.parquet", "detections/cam1.parquet", "detections
                   "poses.json", "modal.json"]
 
 
-def run_lab_cli(*args: str, env: dict | None = None, timeout: float = 600) -> subprocess.CompletedProcess:
-    """`shakecam run-all|compare ...` in a subprocess."""
+def run_lab_cli(*args: str, env: dict | None = None, timeout: float = 600,
+                server: bool = True) -> subprocess.CompletedProcess:
+    """`shakecam run-all|compare ...` in a subprocess (``server=False``: without the session's Prefect server)."""
     return subprocess.run([sys.executable, "-m", "flows.cli", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env=cli_env(**(env or {})))
+                          timeout=timeout, env=cli_env(server, **(env or {})))
 
 
 @pytest.fixture(scope="module")
@@ -250,7 +251,8 @@ def test_registry_and_names(tmp_path):
 
 
 def test_run_all_bad_invocation_exits_2(tmp_path):
-    r = run_lab_cli("run-all", "--registry", str(tmp_path / "missing"), "--out", str(tmp_path / "o"))
+    # an error before any flow runs: found without a Prefect server (the fast suite starts none)
+    r = run_lab_cli("run-all", "--registry", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), server=False)
     assert r.returncode == 2 and "campaign registry not found" in r.stderr
     assert not (tmp_path / "o").exists()
 
