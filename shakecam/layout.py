@@ -86,6 +86,19 @@ def write_timing(layout: ResultsLayout, name: str, wall_s: float, **extra) -> Pa
                       layout.timing(name))
 
 
+def write_timing_facts(layout: ResultsLayout, name: str, facts: dict) -> Path:
+    """stages/timing/<name>.json: a step's own times (per method, per camera), apart from the cached outputs."""
+    from .io import write_json
+
+    return write_json(facts, layout.timing(name))
+
+
+def read_timing_facts(layout: ResultsLayout, name: str) -> dict | None:
+    """stages/timing/<name>.json as written by :func:`write_timing_facts`, or None where there is none."""
+    path = layout.timing(name)
+    return read_json(path) if path.is_file() else None
+
+
 # ------------------------------------------------------------------------------------- readers
 def read_raw_detections(campaign: Campaign, layout: ResultsLayout) -> tuple[dict[str, pd.DataFrame], dict[str, dict]]:
     """Every camera's raw detections and video facts (the detect step's files)."""

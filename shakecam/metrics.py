@@ -228,35 +228,12 @@ def ablation_table(campaign, detections: dict[str, pd.DataFrame], ablation: pd.D
             "order": {"rows": [n for n, _ in rows], "windows": hm["order"]["windows"]}}
 
 
-def ablation_timing(ablation: pd.DataFrame) -> dict:
-    """ms per frame (gdd: deblur of the region's tiles + detection) and per crop (ldd,
-    deconv), from the per-method outcomes (``ms``, ``n_crops``); samples a method could not
-    try (no streak, outside, no model) left out."""
-    out = {}
-    skip = ["no_exposure", "blur_too_small", "blur_too_large", "outside", "no_model"]
-    for m, a in ablation.groupby("method", sort=False):
-        tried = a[~a["reason"].isin(skip) | a["success"].astype(bool)]
-        if not len(tried):
-            continue
-        d = {"ms_per_attempt": float(tried["ms"].mean()), "attempts": int(len(tried))}
-        if m == "gdd":
-            per_frame = a.groupby(["camera", "frame"])["ms"].sum()  # a frame's time is shared by its rows
-            keys = set(zip(tried["camera"], tried["frame"]))
-            per_frame = per_frame[[k in keys for k in per_frame.index]]
-            d.update(ms_per_frame=float(per_frame.mean()), ms_per_frame_median=float(per_frame.median()),
-                     frames=int(len(per_frame)))
-        else:
-            n = int(tried["n_crops"].sum())
-            d.update(ms_per_crop=float(tried["ms"].sum() / n) if n else None, crops=n)
-        out[str(m)] = d
-    return out
-
-
 def restoration_metrics(campaign, ablation_path, detections: dict[str, pd.DataFrame], infos: dict[str, dict],
-                        sync: dict, windows: dict) -> dict | None:
-    """metrics.json "restoration": ``ablation`` (:func:`ablation_table`) and ``timing_ms``
-    (:func:`ablation_timing`) from the ablation table (stages/restore/ablation.parquet); None
-    when the restore step ran without ``restore.ablation``."""
+                        sync: dict, windows: dict, timing_ms: dict | None = None) -> dict | None:
+    """metrics.json "restoration": ``ablation`` (:func:`ablation_table`) from the ablation table
+    (stages/restore/ablation.parquet) and ``timing_ms``, the restore step's times per method
+    (:func:`shakecam.restore.ablation_timing`, in stages/timing/), where given; None when the
+    restore step ran without ``restore.ablation``."""
     from pathlib import Path
 
     from .io import read_parquet
@@ -268,7 +245,7 @@ def restoration_metrics(campaign, ablation_path, detections: dict[str, pd.DataFr
     if not len(abl):
         return None
     return {"ablation": ablation_table(campaign, detections, abl, infos, sync, windows),
-            "timing_ms": ablation_timing(abl)}
+            "timing_ms": timing_ms or {}}
 
 
 def format_ablation_table(restoration: dict, identity: dict | None = None) -> list[str]:

@@ -80,6 +80,8 @@ __all__ = [
     "restore_video",
     "RESTORED_COLUMNS",
     "ABLATION_COLUMNS",
+    "ABLATION_TIME_COLUMN",
+    "ablation_timing",
     "METHODS",
 ]
 
@@ -1124,37 +1126,79 @@ class RestoreStats:
     gdd_region_px: int = 0
     gdd_other_ids: int = 0
 
-    def timing_json(self) -> dict:
-        """Per method: tries, restorations, ms per try / per crop (deconv, ldd) / per frame (gdd)."""
+    def methods_json(self) -> dict:
+        """Per method: tries, restorations, rejections; gdd's frames, tiles and regions (no times)."""
         out = {}
         for m in [m for m in METHODS if self.method_attempts.get(m)]:
-            n, sec = self.method_attempts[m], self.method_seconds[m]
-            d = {"attempts": int(n), "restored": int(self.method_restored[m]), "ms_per_attempt": 1e3 * sec / n,
+            d = {"attempts": int(self.method_attempts[m]), "restored": int(self.method_restored[m]),
                  "rejected": dict(self.method_rejections.get(m, {}))}
             if m == "gdd":
                 d.update(frames=self.gdd_frames, tiles=self.gdd_tiles,
-                         ms_per_frame=1e3 * sec / self.gdd_frames if self.gdd_frames else None,
                          mean_region_px=self.gdd_region_px / self.gdd_frames if self.gdd_frames else None,
                          other_id_in_region=self.gdd_other_ids)
             else:
-                c = self.method_crops[m]
-                d.update(crops=int(c), ms_per_crop=1e3 * sec / c if c else None)
+                d.update(crops=int(self.method_crops[m]))
             out[m] = d
         return out
 
+    def timing_json(self) -> dict:
+        """The times: ms per try and per crop of the chosen methods, the restore and decode seconds, and per
+        method ms per try / per crop (deconv, ldd) / per frame (gdd). Apart from :meth:`to_json`: a
+        time differs between identical runs, so it goes to stages/timing/, not into a cached output."""
+        methods = {}
+        for m in [m for m in METHODS if self.method_attempts.get(m)]:
+            n, sec = self.method_attempts[m], self.method_seconds[m]
+            d = {"ms_per_attempt": 1e3 * sec / n}
+            if m == "gdd":
+                d["ms_per_frame"] = 1e3 * sec / self.gdd_frames if self.gdd_frames else None
+            else:
+                c = self.method_crops[m]
+                d["ms_per_crop"] = 1e3 * sec / c if c else None
+            methods[m] = d
+        return {"ms_per_crop": 1e3 * self.chosen_seconds / self.n_crops if self.n_crops else None,
+                "ms_per_attempt": 1e3 * self.chosen_seconds / self.attempts if self.attempts else None,
+                "restore_seconds": self.seconds, "decode_seconds": self.decode_seconds, "methods": methods}
+
     def to_json(self) -> dict:
+        """The counts (stages/restore/summary.json); the times are :meth:`timing_json`'s."""
         return {
             "missing": self.missing, "unpredicted": self.unpredicted, "attempts": self.attempts,
             "restored": dict(self.restored), "restored_total": int(sum(self.restored.values())),
             "failed": dict(self.failed), "rejected": dict(self.rejections),
             "rejected_total": int(sum(v for k, v in self.rejections.items() if k != "other_id_in_crop")),
             "n_crops": self.n_crops,
-            "ms_per_crop": 1e3 * self.chosen_seconds / self.n_crops if self.n_crops else None,
-            "ms_per_attempt": 1e3 * self.chosen_seconds / self.attempts if self.attempts else None,
-            "restore_seconds": self.seconds, "decode_seconds": self.decode_seconds,
             "by_tag": {str(k): v for k, v in sorted(self.by_tag.items())},
-            "ablation": self.ablation, "methods": self.timing_json(),
+            "ablation": self.ablation, "methods": self.methods_json(),
         }
+
+
+#: the ablation table's column that is a time (ms of a sample's try): left out of the cached
+#: stages/restore/ablation.parquet, summed into stages/timing/ by :func:`ablation_timing`
+ABLATION_TIME_COLUMN = "ms"
+
+
+def ablation_timing(ablation: pd.DataFrame) -> dict:
+    """ms per frame (gdd: deblur of the region's tiles + detection) and per crop (ldd,
+    deconv), from the per-method outcomes (``ms``, ``n_crops``); samples a method could not
+    try (no streak, outside, no model) left out."""
+    out = {}
+    skip = ["no_exposure", "blur_too_small", "blur_too_large", "outside", "no_model"]
+    for m, a in ablation.groupby("method", sort=False):
+        tried = a[~a["reason"].isin(skip) | a["success"].astype(bool)]
+        if not len(tried):
+            continue
+        d = {"ms_per_attempt": float(tried["ms"].mean()), "attempts": int(len(tried))}
+        if m == "gdd":
+            per_frame = a.groupby(["camera", "frame"])["ms"].sum()  # a frame's time is shared by its rows
+            keys = set(zip(tried["camera"], tried["frame"]))
+            per_frame = per_frame[[k in keys for k in per_frame.index]]
+            d.update(ms_per_frame=float(per_frame.mean()), ms_per_frame_median=float(per_frame.median()),
+                     frames=int(len(per_frame)))
+        else:
+            n = int(tried["n_crops"].sum())
+            d.update(ms_per_crop=float(tried["ms"].sum() / n) if n else None, crops=n)
+        out[str(m)] = d
+    return out
 
 
 def _pred_of(row) -> Prediction:

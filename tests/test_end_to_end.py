@@ -48,8 +48,8 @@ def test_smoke_run_writes_the_contract(smoke_results, smoke_campaign):
     assert "Table 2" in stdout and "mis" in stdout
     # timings apart from the cached outputs: a rerun with identical results changes no hash DVC sees
     timing = {p.stem for p in (out / "stages" / "timing").glob("*.json")}
-    assert timing == {*(f"detect-{c}" for c in cams), "sync", "restore", "measure", "smooth", "sysid", "metrics",
-                      "report", "orchestration-run"}, timing
+    assert timing == {*(f"detect-{c}" for c in cams), "sync", "restore", "restore-methods", "measure", "smooth",
+                      "sysid", "metrics", "report", "orchestration-run"}, timing
     assert read_json(out / "stages" / "timing" / "smooth.json")["wall_s"] > 0
     # the session's shared Prefect server (tests/conftest.py): reached, not started, by the command
     assert read_json(out / "stages" / "timing" / "orchestration-run.json")["api"] == "configured server"

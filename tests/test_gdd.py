@@ -15,9 +15,10 @@ import pandas as pd
 import pytest
 
 from shakecam.detect import DetectorConfig, detect_frame
-from shakecam.metrics import ablation_methods, ablation_table, ablation_timing, format_ablation_table
+from shakecam.metrics import ablation_methods, ablation_table, format_ablation_table
 from shakecam.restore import (
     ABLATION_COLUMNS,
+    ablation_timing,
     Prediction,
     _chain,
     RestoreOutcome,

@@ -346,7 +346,9 @@ def test_ablation_tries_every_method_and_keeps_the_pipelines_choice(blurred_clip
     ok = abl[abl["success"] & (abl.method == "deconv")]
     assert np.allclose(np.sort(ok["tau_s"]), np.sort(df["tau_s"]))
     st = df.attrs["restore_stats"].to_json()
-    assert st["ablation"] and st["methods"]["gdd"]["frames"] > 0 and st["methods"]["deconv"]["ms_per_crop"] > 0
+    assert st["ablation"] and st["methods"]["gdd"]["frames"] > 0 and st["methods"]["deconv"]["crops"] > 0
+    assert not [k for k in json.dumps(st).split('"') if k.startswith("ms_") or k.endswith("_seconds")]  # no times
+    assert df.attrs["restore_stats"].timing_json()["methods"]["deconv"]["ms_per_crop"] > 0
     # the identity "model" + detection over the region finds the least blurred tags (3-9 px
     # near the turning points) that the raw pass missed: gdd restores them, raw detection
     # in the region being what GDD amounts to with a model that does nothing
@@ -393,9 +395,12 @@ def test_restore_step_writes_tables_and_summary(blurred_clip):
     pp = restore_step(camp, res, pa)
     assert [p.name for p in pp] == ["cam1.parquet", "ablation.parquet", "summary.json"]
     abl = read_parquet(pp[1])
-    assert list(abl.columns) == ABLATION_COLUMNS and set(abl["method"]) == {"deconv"}
+    # the times (ms per try) apart from the cached table: in stages/timing/restore-methods.json
+    assert list(abl.columns) == [c for c in ABLATION_COLUMNS if c != "ms"] and set(abl["method"]) == {"deconv"}
+    times = json.loads((res / "stages" / "timing" / "restore-methods.json").read_text())
+    assert times["ablation"]["deconv"]["ms_per_crop"] > 0 and times["cameras"]["cam1"]["ms_per_crop"] > 0
     assert int(abl["success"].sum()) == len(read_parquet(pp[0])) == len(df)
     restore_step(camp, res, params)
     assert not (res / "stages" / "restore" / "ablation.parquet").exists()  # no stale ablation
     assert summary["by_level"]["1"]["restored"] == len(df)
-    assert summary["ms_per_crop"] > 0
+    assert summary["n_crops"] > 0 and "ms_per_crop" not in summary

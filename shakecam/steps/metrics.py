@@ -10,7 +10,7 @@ from ..camera_timing import camera_timing_summary
 from ..conditions import campaign_conditions, modal_conditions, pose_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
-from ..layout import ResultsLayout, read_displacement, read_video_info
+from ..layout import ResultsLayout, read_displacement, read_timing_facts, read_video_info
 from ..params import section_params
 from .common import load_campaign_as_measured
 
@@ -105,7 +105,9 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     if (disp["source"] != "measured").any():
         metrics["gap_filling"] = fill_metrics(disp, truth)
     # the restoration ablation (restore.ablation: stages/restore/ablation.parquet), when the restore step ran it
-    restoration = restoration_metrics(campaign, paths.ablation, dets, infos, sync, windows)
+    restore_times = read_timing_facts(paths, "restore-methods") or {}
+    restoration = restoration_metrics(campaign, paths.ablation, dets, infos, sync, windows,
+                                      restore_times.get("ablation"))
     if restoration:
         metrics["restoration"] = restoration
     if mp.virtual_gaps and all(k in windows for k in ("mild", "severe")):

@@ -14,10 +14,10 @@ from .. import clocks
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
-from ..layout import ResultsLayout, read_poses
+from ..layout import ResultsLayout, read_poses, write_timing_facts
 from ..params import section_params
-from ..restore import (ABLATION_COLUMNS, LEARNED_METHODS, METHODS, DeblurFn, OtherView, RestoreStats, TrackModel,
-                       find_missing, predict_missing, restore_video)
+from ..restore import (ABLATION_COLUMNS, ABLATION_TIME_COLUMN, LEARNED_METHODS, METHODS, DeblurFn, OtherView,
+                       RestoreStats, TrackModel, ablation_timing, find_missing, predict_missing, restore_video)
 from .common import load_campaign_as_measured, read_timed_detections
 
 log = logging.getLogger(__name__)
@@ -86,6 +86,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
         summary["ablation"] = {"methods": [m for m in METHODS if deblur_fn is not None or m not in LEARNED_METHODS],
                                "deblur_model": str(model) if deblur_fn is not None else None}
     ablation_parts = []
+    times: dict = {"cameras": {}}  # stages/timing/restore-methods.json: apart from the cached outputs
     for name in names:
         cam = campaign.cameras[name]
         info = infos[name]
@@ -121,6 +122,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
             if "ablation" in df.attrs:
                 ablation_parts.append(df.attrs["ablation"].assign(camera=name))
         entry = stats.to_json()
+        times["cameras"][name] = stats.timing_json()
         per_level: dict = {}
         for tid, n_miss in missing.groupby("tag_id").size().items():
             lv = str(level_of.get(int(tid), "reference"))
@@ -142,8 +144,11 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
             {c: pd.Series(dtype="object" if c in ("camera", "method", "reason") else "float64")
              for c in ABLATION_COLUMNS})
         abl = abl[ABLATION_COLUMNS].sort_values(["camera", "frame", "tag_id", "method"], kind="stable")
-        written.append(write_parquet(abl.reset_index(drop=True), abl_path))
+        times["ablation"] = ablation_timing(abl)
+        # a try's time differs between identical runs: summed into stages/timing/, not cached
+        written.append(write_parquet(abl.drop(columns=ABLATION_TIME_COLUMN).reset_index(drop=True), abl_path))
     elif abl_path.is_file():
         abl_path.unlink()  # a stale ablation of an earlier run would be read as this run's
     written.append(write_json(summary, paths.restore_summary))
+    write_timing_facts(paths, "restore-methods", times)
     return written
