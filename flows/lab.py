@@ -130,8 +130,8 @@ def git_commit() -> str | None:
 
 def step_key(step: str, campaign_fp: dict, upstream: list[str], params: dict, evaluate: bool = False) -> str:
     """Key of a merge step: the campaign's files, the keys of every step before it, its
-    parameters and its code. metrics.json records the git commit (provenance), so a new
-    commit redoes metrics (and report, which follows it): cheap, and keeps provenance true."""
+    parameters and its code. metrics.json records the code's last commit (provenance), so a
+    commit that changes the code redoes metrics (and report, which follows it): cheap, and keeps provenance true."""
     return hash_json({"v": MANIFEST_VERSION, "step": step, "inputs": campaign_fp, "upstream": upstream,
                       "params": params_for(step, params), "code": code_hash(step),
                       "evaluate": bool(evaluate) if step == "metrics" else None,

@@ -104,7 +104,7 @@ def headline(m: dict) -> dict:
     modal = {meth: r.get("frequencies_hz") for meth, r in (m.get("modal") or {}).items()}
     return {
         "campaign": m.get("campaign"),
-        "git_commit": prov.get("git_commit"),
+        "code_commit": prov.get("code_commit") or prov.get("git_commit"),  # the latter: metrics.json before 2026-12-21
         "version": prov.get("shakecam_version"),
         "model_version": prov.get("model_version"),
         "dataset_version": prov.get("dataset_version"),
@@ -138,7 +138,7 @@ def compare_table(paths) -> list[str]:
         flat = _flat(h["params"])
         diff = [f"{k}={flat.get(k)}" for k in sorted(set(flat) | set(ref)) if flat.get(k) != ref.get(k)]
         rows.append([
-            _label(f), h["campaign"] or "-", (h["git_commit"] or "-")[:8],
+            _label(f), h["campaign"] or "-", (h["code_commit"] or "-")[:8],
             hash_json(h["params"])[:8] if h["params"] is not None else "-",
             ", ".join(diff) or "-",
             _fmt(h["sync_offset_error_ms"]), _fmt(h["sync_drift_error_ppm"], ".2f"),

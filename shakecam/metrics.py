@@ -229,11 +229,11 @@ def ablation_table(campaign, detections: dict[str, pd.DataFrame], ablation: pd.D
 
 
 def restoration_metrics(campaign, ablation_path, detections: dict[str, pd.DataFrame], infos: dict[str, dict],
-                        sync: dict, windows: dict, timing_ms: dict | None = None) -> dict | None:
+                        sync: dict, windows: dict) -> dict | None:
     """metrics.json "restoration": ``ablation`` (:func:`ablation_table`) from the ablation table
-    (stages/restore/ablation.parquet) and ``timing_ms``, the restore step's times per method
-    (:func:`shakecam.restore.ablation_timing`, in stages/timing/), where given; None when the
-    restore step ran without ``restore.ablation``."""
+    (stages/restore/ablation.parquet); None when the restore step ran without ``restore.ablation``.
+    The methods' times are not in it (they differ between identical runs, and metrics.json is a
+    cached output): stages/timing/restore-methods.json, printed by :func:`summary_lines`."""
     from pathlib import Path
 
     from .io import read_parquet
@@ -244,11 +244,10 @@ def restoration_metrics(campaign, ablation_path, detections: dict[str, pd.DataFr
     abl = read_parquet(path)
     if not len(abl):
         return None
-    return {"ablation": ablation_table(campaign, detections, abl, infos, sync, windows),
-            "timing_ms": timing_ms or {}}
+    return {"ablation": ablation_table(campaign, detections, abl, infos, sync, windows)}
 
 
-def format_ablation_table(restoration: dict, identity: dict | None = None) -> list[str]:
+def format_ablation_table(restoration: dict, identity: dict | None = None, timing_ms: dict | None = None) -> list[str]:
     """The ablation as console lines: misses left and restored share of the raw misses
     per window, camera and multi-view; ms per frame / crop; rejected candidates per
     method; with ``identity`` (metrics.json truth.restoration) the wrong-id count against truth."""
@@ -268,7 +267,7 @@ def format_ablation_table(restoration: dict, identity: dict | None = None) -> li
                 sh = ab["restored_share"][r][w][c]
                 cells.append(f"{ab['misses_left'][r][w][c]:>4} {'' if sh is None else f'{100 * sh:.0f}%':>5}")
         lines.append(f"  {r:<13}" + "".join(f"{x:>11}" for x in cells))
-    t = restoration.get("timing_ms") or {}
+    t = timing_ms or {}
     parts = []
     for m in ("gdd", "ldd", "deconv"):
         if m in t:
@@ -375,10 +374,15 @@ def lvdt_comparison(t_meas: np.ndarray, x_meas: np.ndarray, t_lvdt: np.ndarray, 
 
 
 def summary_lines(metrics_path) -> list[str]:
-    """The headline figures of a metrics.json, as lines for the console."""
+    """The headline figures of a metrics.json, as lines for the console (with the restore methods'
+    times of stages/timing/ beside it, where present)."""
+    from pathlib import Path
+
     from .io import read_json
+    from .layout import ResultsLayout, read_timing_facts
 
     m = read_json(metrics_path)
+    restore_times = read_timing_facts(ResultsLayout(Path(metrics_path).parent), "restore-methods") or {}
     lines = ["", "Sync (reference clock):"]
     for cam, s in m.get("sync", {}).items():
         lines.append(f"  {cam:<8} offset {s['offset_s']:+.6f} s  drift {s['drift_ppm']:+7.2f} ppm  "
@@ -401,7 +405,7 @@ def summary_lines(metrics_path) -> list[str]:
         lines.append(f"  base level, multi-view: RMSE x {b['rmse_x_mm']:.3f} mm, 3-D {b['rmse_3d_mm']:.3f} mm, "
                      f"coverage >= {100 * b['coverage_min']:.1f}% of frames")
     if m.get("restoration"):
-        lines += format_ablation_table(m["restoration"], tr.get("restoration"))
+        lines += format_ablation_table(m["restoration"], tr.get("restoration"), restore_times.get("ablation"))
     if m.get("warnings"):
         lines.append(f"Warnings ({len(m['warnings'])}, also at the top of report.html):")
         lines += [f"  - {w}" for w in m["warnings"]]

@@ -252,7 +252,8 @@ def _section_summary(ctx: _Context) -> str:
             ["reference frames", _fmt(m.get("n_reference_frames"))],
             ["multi-view frames", _fmt(m.get("n_multiview_frames"))],
             ["shakecam version", _e(prov.get("shakecam_version", "?"))],
-            ["git commit", _e(prov.get("git_commit") or "?")]]
+            ["code commit (the last that changed shakecam/, flows/, tasks/)",
+             _e(prov.get("code_commit") or prov.get("git_commit") or "?")]]
     return _table([], rows, left_cols=1)
 
 
@@ -368,13 +369,12 @@ def _ablation_table(m: dict) -> str:
                 sh = ab["restored_share"][r][w][c]
                 cells.append(f"{ab['misses_left'][r][w][c]} ({'' if sh is None else f'{100 * sh:.0f}%'})")
         rows.append(cells)
-    t = m["restoration"].get("timing_ms") or {}
-    tm = ", ".join(f"{k} {v['ms_per_frame']:.0f} ms per frame" if k == "gdd" else f"{k} {v['ms_per_crop']:.1f} ms per crop"
-                   for k, v in t.items() if (v.get("ms_per_frame") if k == "gdd" else v.get("ms_per_crop")) is not None)
     note = ('<p class="note">Restoration ablation (restore.ablation; the paper\'s Table 2): misses left after each '
             'method row and, in brackets, the share of the raw misses it restored. GDD: the learned model over the '
             'region of the frame\'s missing tags, GLDD: GDD then the model on each tag\'s crop, +deconv: then '
-            f'Wiener deconvolution with the predicted blur; "alone": one method on the raw misses. {_e(tm)}.</p>')
+            'Wiener deconvolution with the predicted blur; "alone": one method on the raw misses. Each method\'s '
+            'time per frame or crop: stages/timing/restore-methods.json (times differ between runs; this '
+            'report does not).</p>')
     return "<h3>Restoration ablation</h3>" + _table([h1, h2], rows, left_cols=1) + note
 
 

@@ -214,8 +214,7 @@ def test_ablation_table_counts_a_constructed_case():
     # gdd: a frame's time is the sum of its rows (5 samples in 5 distinct (camera, frame) here)
     assert t["gdd"]["frames"] == 5 and t["gdd"]["ms_per_frame"] == pytest.approx(30.0)
     assert t["deconv"]["ms_per_crop"] == pytest.approx(2.0) and t["ldd"]["crops"] == 10
-    lines = format_ablation_table({"ablation": tab, "timing_ms": t},
-                                  {"gdd": {"n": 1, "wrong_id": 0, "err_px_median": 0.1}})
+    lines = format_ablation_table({"ablation": tab}, {"gdd": {"n": 1, "wrong_id": 0, "err_px_median": 0.1}}, t)
     assert any("GLDD" in ln for ln in lines) and any("ms/frame" in ln for ln in lines)
     assert any("wrong-id restorations gdd 0/1" in ln for ln in lines)
 
@@ -228,5 +227,6 @@ def test_report_ablation_table_from_metrics():
           "hit_miss": {"table": {"raw": {"mild": {"cam1": {"mis": 4}, "multi": {"mis": 2}}}}},
           "restored_share": {"GDD": {"mild": {"cam1": 0.25, "multi": None}}},
           "misses_left": {"GDD": {"mild": {"cam1": 3, "multi": 2}}}}
-    html = _ablation_table({"restoration": {"ablation": ab, "timing_ms": {"gdd": {"ms_per_frame": 120.0}}}})
-    assert "Restoration ablation" in html and "3 (25%)" in html and "gdd 120 ms per frame" in html
+    html = _ablation_table({"restoration": {"ablation": ab}})
+    # no times in the report (a cached output; they differ between identical runs): where they are
+    assert "Restoration ablation" in html and "3 (25%)" in html and "stages/timing/restore-methods.json" in html

@@ -154,7 +154,7 @@ def test_compare_prints_a_row_per_metrics_file(local_run, tmp_path, capsys):
     ref, _ = local_run
     other = json.loads((ref / "s0" / "metrics.json").read_text())
     other["provenance"]["params"]["detect"]["min_decision_margin"] = 30.0
-    other["provenance"]["git_commit"] = "0123456789abcdef"
+    other["provenance"]["code_commit"] = "0123456789abcdef"
     exp = tmp_path / "exp-margin30" / "metrics.json"
     exp.parent.mkdir()
     exp.write_text(json.dumps(other))

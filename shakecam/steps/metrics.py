@@ -10,7 +10,7 @@ from ..camera_timing import camera_timing_summary
 from ..conditions import campaign_conditions, modal_conditions, pose_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
 from ..io import read_json, read_parquet, sha256_file, write_json
-from ..layout import ResultsLayout, read_displacement, read_timing_facts, read_video_info
+from ..layout import ResultsLayout, read_displacement, read_video_info
 from ..params import section_params
 from .common import load_campaign_as_measured
 
@@ -105,9 +105,7 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     if (disp["source"] != "measured").any():
         metrics["gap_filling"] = fill_metrics(disp, truth)
     # the restoration ablation (restore.ablation: stages/restore/ablation.parquet), when the restore step ran it
-    restore_times = read_timing_facts(paths, "restore-methods") or {}
-    restoration = restoration_metrics(campaign, paths.ablation, dets, infos, sync, windows,
-                                      restore_times.get("ablation"))
+    restoration = restoration_metrics(campaign, paths.ablation, dets, infos, sync, windows)
     if restoration:
         metrics["restoration"] = restoration
     if mp.virtual_gaps and all(k in windows for k in ("mild", "severe")):
@@ -136,23 +134,31 @@ def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = Fal
     return paths.metrics, text
 
 
+#: the folders whose files are the pipeline's code (the repository's; params and models are recorded apart)
+CODE_PATHS = ("shakecam", "flows", "tasks")
+
+
 def code_commit() -> str | None:
-    """The git commit of the code, when it runs from a git checkout."""
+    """The last git commit that changed the code (CODE_PATHS), when it runs from a git checkout.
+
+    Not HEAD: a commit of results alone (dvc.lock) changes HEAD, not the code, and metrics.json,
+    a cached output, would then differ between two runs of the same code, so that a fresh clone's
+    `make demo` could never leave dvc.lock as committed."""
     import subprocess
 
     try:
-        here = Path(__file__).resolve().parent
-        return subprocess.run(["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or None
+        root = Path(__file__).resolve().parents[2]
+        return subprocess.run(["git", "-C", str(root), "log", "-1", "--format=%H", "--", *CODE_PATHS],
+                              capture_output=True, text=True, timeout=5).stdout.strip() or None
     except (OSError, subprocess.SubprocessError):
         return None
 
 
 def provenance(params: dict) -> dict:
-    """Code version (git commit when available), shakecam version and the parameters used."""
+    """Code version (the code's last git commit when available), shakecam version and the parameters used."""
     from .. import __version__
 
-    out = {"shakecam_version": __version__, "git_commit": code_commit(), "params": params}
+    out = {"shakecam_version": __version__, "code_commit": code_commit(), "params": params}
     # the deblurring model and the dataset it was trained on (versions of the learned parts)
     rp = section_params(params, "restore")
     model = Path(rp.deblur_model)
