@@ -60,6 +60,7 @@ stages:
       - ${campaign}/videos
       - ${results}/stages/detect
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/camera_motion.py
       - shakecam/camera_timing.py
       - shakecam/campaign.py
@@ -137,6 +138,7 @@ stages:
       - ${results}/sync.json
       - ${results}/poses.json
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/camera_motion.py
       - shakecam/camera_timing.py
       - shakecam/campaign.py
@@ -169,6 +171,7 @@ stages:
       - ${results}/detections
       - ${results}/stages/measure
       - shakecam/__init__.py
+      - shakecam/blas.py
       - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
@@ -339,6 +342,7 @@ stages:
         - data/campaigns/${item}/videos
         - data/results/${item}/stages/detect
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/camera_motion.py
         - shakecam/camera_timing.py
         - shakecam/campaign.py
@@ -418,6 +422,7 @@ stages:
         - data/results/${item}/sync.json
         - data/results/${item}/poses.json
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/camera_motion.py
         - shakecam/camera_timing.py
         - shakecam/campaign.py
@@ -452,6 +457,7 @@ stages:
         - data/results/${item}/detections
         - data/results/${item}/stages/measure
         - shakecam/__init__.py
+        - shakecam/blas.py
         - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py

@@ -16,6 +16,15 @@ demo's three cameras detect in threads of one process, the first to finish resto
 threads under the two still running, and 2 of cam3's 36483 rows moved by 9e-8 px between
 reruns (DVC then reran every stage after detect). The pins here are counted across threads:
 the first block in sets one thread, the last one out restores the count found.
+
+There are two OpenBLAS libraries in the process, NumPy's and SciPy's (loaded when scipy.linalg or
+a module using it is first imported), each with its own count. Every block pins whatever BLAS
+library is loaded when it starts and was not pinned yet: a block entered while another holds the
+pin still pins SciPy's if it was loaded since (measured: the lab's local run identified the modes
+with SciPy's OpenBLAS at two threads while a detection elsewhere held the pin, a Dask worker at one,
+and modal.json's SSI modes differed in their last bits). So every pipeline step (shakecam/steps)
+runs inside one block, whatever it computes: a step's bits then depend neither on what other
+threads of the process are doing nor on the machine's core count, and match a Dask worker's.
 """
 
 from __future__ import annotations
@@ -24,13 +33,13 @@ import contextlib
 import threading
 from collections.abc import Iterator
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 __all__ = ["one_blas_thread", "one_opencv_thread"]
 
 _LOCK = threading.Lock()
 _blas_users = 0
-_blas_limits: threadpool_limits | None = None
+_blas_pinned: dict[str, tuple[object, int]] = {}  # library file -> (its controller, its count before the pin)
 _opencv_users = 0
 _opencv_threads_before = 0
 
@@ -38,19 +47,22 @@ _opencv_threads_before = 0
 @contextlib.contextmanager
 def one_blas_thread() -> Iterator[None]:
     """One BLAS thread in the process while any such block runs; the count found comes back after the last."""
-    global _blas_users, _blas_limits
+    global _blas_users
     with _LOCK:
-        if _blas_users == 0:
-            _blas_limits = threadpool_limits(limits=1, user_api="blas")
         _blas_users += 1
+        for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
+            if lib.filepath not in _blas_pinned:
+                _blas_pinned[lib.filepath] = (lib, lib.num_threads)
+                lib.set_num_threads(1)
     try:
         yield
     finally:
         with _LOCK:
             _blas_users -= 1
             if _blas_users == 0:
-                _blas_limits.restore_original_limits()
-                _blas_limits = None
+                for lib, before in _blas_pinned.values():
+                    lib.set_num_threads(before)
+                _blas_pinned.clear()
 
 
 @contextlib.contextmanager

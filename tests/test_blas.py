@@ -56,3 +56,31 @@ def test_overlapping_blas_pins_across_threads():
     assert _blas_threads() == before  # the count found comes back after the last block
     if before == 2 and one != two:  # the control: the bits do tell the counts apart here
         assert (a @ b).tobytes() == two
+
+
+def test_a_blas_library_loaded_while_pinned_is_pinned_by_the_next_block():
+    # NumPy and SciPy each bring an OpenBLAS with its own count. A block entered while another
+    # holds the pin must still pin SciPy's where it was loaded in between (the lab's local run
+    # identified modes with SciPy's at two threads, a Dask worker at one: modal.json differed).
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import numpy\n"
+        "from threadpoolctl import threadpool_info\n"
+        "from shakecam.blas import one_blas_thread\n"
+        "with one_blas_thread():\n"
+        "    import scipy.linalg\n"
+        "    with one_blas_thread():\n"
+        "        counts = sorted((i['filepath'].rsplit('/', 1)[-1], i['num_threads']) for i in threadpool_info()\n"
+        "                        if i['user_api'] == 'blas')\n"
+        "print('IN', counts)\n"
+        "print('AFTER', sorted(i['num_threads'] for i in threadpool_info() if i['user_api'] == 'blas'))\n")
+    repo = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-c", code], cwd=repo, capture_output=True, text=True, timeout=120,
+                       env={"PYTHONPATH": str(repo), "PATH": "/usr/bin:/bin", "OPENBLAS_NUM_THREADS": "2"})
+    assert r.returncode == 0, r.stderr
+    inside = eval(r.stdout.split("IN ", 1)[1].splitlines()[0])
+    assert len(inside) == 2 and all(n == 1 for _, n in inside), inside  # NumPy's and SciPy's
+    assert r.stdout.split("AFTER ", 1)[1].strip() == "[2, 2]", r.stdout  # both restored

@@ -9,6 +9,7 @@ import numpy as np
 import pandas as pd
 
 from .. import clocks
+from ..blas import one_blas_thread
 from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json, write_parquet
@@ -16,6 +17,7 @@ from ..layout import ResultsLayout, write_timing
 from ..params import section_params
 
 
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def detect_step(campaign_dir, results_dir, camera: str, params: dict, progress: bool = True) -> Path:
     """Detect every expected tag on every frame of one camera -> stages/detect/<camera>.parquet.
 

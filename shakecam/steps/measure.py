@@ -7,6 +7,7 @@ from pathlib import Path
 import pandas as pd
 
 from .. import clocks
+from ..blas import one_blas_thread
 from ..camera_motion import segments_from_json, steady_detections
 from ..io import read_json, read_parquet, write_parquet
 from ..layout import ResultsLayout, read_poses
@@ -17,6 +18,7 @@ from .common import load_campaign_as_measured, read_timed_detections
 DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
 
 
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     """Contract detections (time on the reference clock, raw + restored) and the measured
     displacements (stages/measure/displacement.parquet; the smooth step completes them into

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
+from ..blas import one_blas_thread
 from ..camera_timing import camera_timing_summary
 from ..conditions import campaign_conditions, modal_conditions, pose_conditions, sync_conditions, video_conditions
 from ..errors import CampaignError
@@ -17,6 +18,7 @@ from .common import load_campaign_as_measured
 log = logging.getLogger(__name__)
 
 
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def metrics_step(campaign_dir, results_dir, params: dict, with_truth: bool = False) -> tuple[Path, str]:
     """metrics.json: hit/miss table (paper Table 2 layout), poses, sync, LVDT RMSE, provenance;
     with ``with_truth`` and a truth/ folder, the errors against truth too.

@@ -11,6 +11,7 @@ import numpy as np
 import pandas as pd
 
 from .. import clocks
+from ..blas import one_blas_thread
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
@@ -23,6 +24,7 @@ from .common import load_campaign_as_measured, read_timed_detections
 log = logging.getLogger(__name__)
 
 
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | None = None,
                  cameras: Sequence[str] | None = None) -> list[Path]:
     """The pipeline's "restore" step (after sync): stages/restore/<camera>.parquet + summary.json

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from ..blas import one_blas_thread
 from ..campaign import Campaign
 from ..errors import CampaignError
 from ..fill import fuse_and_fill
@@ -32,6 +33,7 @@ def _reference_tracks(campaign: Campaign, layout: ResultsLayout) -> tuple[pd.Dat
                          "v": pd.Series(dtype=float)}), info
 
 
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def smooth_step(campaign_dir, results_dir, params: dict) -> Path:
     """The pipeline's smooth step: measured rows + fused, gap-filled rows -> displacement.parquet.
 

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import clocks
+from ..blas import one_blas_thread
 from ..camera_timing import detected_exposure_s, retimed
 from ..campaign import load_campaign
 from ..campaign_sync import synchronise_campaign
@@ -15,6 +16,7 @@ from ..layout import ResultsLayout, read_raw_detections
 from ..readout import campaign_readouts
 
 # ------------------------------------------------------------------------------------------- sync
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def sync_step(campaign_dir, results_dir, params: dict) -> tuple[Path, Path]:
     """Clock offsets and drifts of every camera (sync.json) and camera poses (poses.json).
 

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from .. import sysid
+from ..blas import one_blas_thread
 from ..campaign import load_campaign
 from ..errors import CampaignError
 from ..io import write_json
@@ -19,6 +20,7 @@ from ..params import section_params
 log = logging.getLogger(__name__)
 
 
+@one_blas_thread()  # the step's bits must not depend on other threads or the core count (shakecam.blas)
 def sysid_step(campaign_dir, results_dir, params: dict) -> Path:
     """Identify the modes from the tracked levels' displacement -> results/modal.json.
 
