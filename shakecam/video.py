@@ -11,6 +11,7 @@ decoded video frame's presentation time stamp.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -352,27 +353,15 @@ def iter_gray_frames(
     VideoError
         Missing file, not a video, no video stream, a decoding failure.
     """
-    path = Path(path)
     if start_frame < 0:
         raise ValueError(f"start_frame must be >= 0, got {start_frame}")
-    container = _open(path)
-    try:
-        stream = _video_stream(container, path)
-        stream.thread_type = "AUTO"
-        to_gray = _GrayConverter()
-        k = -1
-        try:
-            for frame in container.decode(stream):
-                k += 1
-                if stop_frame is not None and k >= stop_frame:
-                    break
-                if k < start_frame:
-                    continue
+    to_gray = _GrayConverter()
+    with contextlib.closing(_decoded_frames(path)) as frames:
+        for k, frame in frames:
+            if stop_frame is not None and k >= stop_frame:
+                break
+            if k >= start_frame:
                 yield k, to_gray(frame)
-        except av.error.FFmpegError as exc:
-            raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
-    finally:
-        container.close()
 
 
 def iter_gray_frames_at(path: str | Path, wanted: set[int]) -> Iterator[tuple[int, np.ndarray]]:
@@ -384,21 +373,34 @@ def iter_gray_frames_at(path: str | Path, wanted: set[int]) -> Iterator[tuple[in
     """
     if not wanted:
         return
-    path = Path(path)
     last = max(wanted)
+    to_gray = _GrayConverter()
+    with contextlib.closing(_decoded_frames(path)) as frames:
+        for k, frame in frames:
+            if k > last:
+                break
+            if k in wanted:
+                yield k, to_gray(frame)
+
+
+def _decoded_frames(path: str | Path) -> Iterator[tuple[int, "av.VideoFrame"]]:
+    """Every frame of the video's stream, decoded, with its index (the two iterators' one decoder).
+
+    Raises
+    ------
+    VideoError
+        Missing file, not a video, no video stream, a decoding failure (naming the frame).
+    """
+    path = Path(path)
     container = _open(path)
     try:
         stream = _video_stream(container, path)
-        stream.thread_type = "AUTO"
-        to_gray = _GrayConverter()
+        stream.thread_type = "AUTO"  # FFmpeg's frame threads: decoding overlaps the caller's work
         k = -1
         try:
             for frame in container.decode(stream):
                 k += 1
-                if k > last:
-                    break
-                if k in wanted:
-                    yield k, to_gray(frame)
+                yield k, frame
         except av.error.FFmpegError as exc:
             raise VideoError(path, f"frame {k + 1}", f"decoding failed ({exc})") from exc
     finally:
