@@ -70,6 +70,12 @@ class ResultsLayout:
         """stages/timing/<name>.json: how long a step (or one camera's detection) took."""
         return self.timing_dir / f"{name}.json"
 
+    @property
+    def restore_times(self) -> Path:
+        """stages/timing/restore-methods.json: the restore methods' ms per crop / frame, per camera and in
+        the ablation (apart from stages/restore/: a time differs between identical runs)."""
+        return self.timing("restore-methods")
+
     def relative(self, path: Path) -> str:
         return path.relative_to(self.root).as_posix()
 
@@ -84,19 +90,6 @@ def write_timing(layout: ResultsLayout, name: str, wall_s: float, **extra) -> Pa
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux: kB
     return write_json({"wall_s": float(wall_s), "process_peak_rss_mb": round(peak_mb, 1), **extra},
                       layout.timing(name))
-
-
-def write_timing_facts(layout: ResultsLayout, name: str, facts: dict) -> Path:
-    """stages/timing/<name>.json: a step's own times (per method, per camera), apart from the cached outputs."""
-    from .io import write_json
-
-    return write_json(facts, layout.timing(name))
-
-
-def read_timing_facts(layout: ResultsLayout, name: str) -> dict | None:
-    """stages/timing/<name>.json as written by :func:`write_timing_facts`, or None where there is none."""
-    path = layout.timing(name)
-    return read_json(path) if path.is_file() else None
 
 
 # ------------------------------------------------------------------------------------- readers

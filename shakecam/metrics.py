@@ -379,10 +379,11 @@ def summary_lines(metrics_path) -> list[str]:
     from pathlib import Path
 
     from .io import read_json
-    from .layout import ResultsLayout, read_timing_facts
+    from .layout import ResultsLayout
 
     m = read_json(metrics_path)
-    restore_times = read_timing_facts(ResultsLayout(Path(metrics_path).parent), "restore-methods") or {}
+    times_path = ResultsLayout(Path(metrics_path).parent).restore_times
+    restore_times = read_json(times_path) if times_path.is_file() else {}
     lines = ["", "Sync (reference clock):"]
     for cam, s in m.get("sync", {}).items():
         lines.append(f"  {cam:<8} offset {s['offset_s']:+.6f} s  drift {s['drift_ppm']:+7.2f} ppm  "

@@ -15,7 +15,7 @@ from ..blas import one_blas_thread
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
-from ..layout import ResultsLayout, read_poses, write_timing_facts
+from ..layout import ResultsLayout, read_poses
 from ..params import section_params
 from ..restore import (ABLATION_COLUMNS, ABLATION_TIME_COLUMN, LEARNED_METHODS, METHODS, DeblurFn, OtherView,
                        RestoreStats, TrackModel, ablation_timing, find_missing, predict_missing, restore_video)
@@ -88,7 +88,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
         summary["ablation"] = {"methods": [m for m in METHODS if deblur_fn is not None or m not in LEARNED_METHODS],
                                "deblur_model": str(model) if deblur_fn is not None else None}
     ablation_parts = []
-    times: dict = {"cameras": {}}  # stages/timing/restore-methods.json: apart from the cached outputs
+    times: dict = {"cameras": {}}  # paths.restore_times: apart from the cached outputs
     for name in names:
         cam = campaign.cameras[name]
         info = infos[name]
@@ -152,5 +152,5 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     elif abl_path.is_file():
         abl_path.unlink()  # a stale ablation of an earlier run would be read as this run's
     written.append(write_json(summary, paths.restore_summary))
-    write_timing_facts(paths, "restore-methods", times)
+    write_json(times, paths.restore_times)
     return written
