@@ -45,7 +45,7 @@ from shakecam.blas import one_blas_thread, one_opencv_thread
 from shakecam.errors import VideoError
 from shakecam.params import DetectParams
 from shakecam.subpixel import (ARUCO_DICTIONARIES, TemplateFitSettings, mean_side_px, projective_centre,
-                               refine_corners)
+                               fit_tag, refine_corners)
 from shakecam.video import iter_gray_frames, probe_video
 
 log = logging.getLogger(__name__)
@@ -515,6 +515,20 @@ def detect_frame(gray: np.ndarray, config: DetectorConfig, region: tuple[int, in
     return out
 
 
+#: Correlation with the tag's template above which a tag fitted in the previous frame and fitted
+#: again from its predicted place needs no detector (issue 25: the detector's crops were ~40 % of
+#: detection's time). Sharp tags correlate 0.965-0.988 on the demo (1080p, 20-36 px, noise and
+#: H.264); at 0.95 the demo's detections (3 cameras, every frame, 95 % of them followed) are the
+#: same (frame, tag) pairs as the detector's alone, at 0.90 cam1's frames 880-1099 around
+#: resonance gain 6 the detector misses. Well above the fit's own acceptance
+#: (``template_min_correlation``, 0.8), so that a tag is followed only where the detector finds
+#: it too: the blur misses, which restoration works on, stay the detector's.
+FOLLOW_MIN_CORRELATION = 0.95
+
+#: ``hamming`` of a followed row: no code was decoded in that frame.
+FOLLOWED_HAMMING = -1
+
+
 @dataclass
 class _Track:
     """Recent accepted detections of one tag.
@@ -650,7 +664,7 @@ class _TagTracker:
         self.tracks: dict[int, _Track] = {}
         self.last_full = None
         self.fruitless_full = 0  # consecutive full scans that found no new tag
-        self.stats = {"frames": 0, "full_scans": 0, "crops": 0, "crop_retries": 0,
+        self.stats = {"frames": 0, "full_scans": 0, "followed": 0, "crops": 0, "crop_retries": 0,
                       "crop_px": 0, "rejected_size": 0, "not_refined": 0}
         self.fit = config.template_fit
 
@@ -732,6 +746,17 @@ class _TagTracker:
                     tr.full_scans_while_lost += 1
             new = best.keys() - self.tracks.keys()
             self.fruitless_full = 0 if new else self.fruitless_full + 1
+        fit = self.fit
+        followed: set[int] = set()
+        if cfg.strategy == "track" and fit is not None:
+            # a tag fitted in the previous frame is first fitted here from its predicted place;
+            # only where that fit is not sharp and certain is it searched by the detector
+            for tid, tr in self.tracks.items():
+                if tid not in best and tr.fit_corners is not None and tr.last_frame == k - 1:
+                    obs = self._follow(tid, tr, k, gray)
+                    if obs is not None:
+                        best[tid] = obs
+                        followed.add(tid)
         if cfg.strategy == "track":
             # crops for tracked tags not found yet in this frame
             wanted = {tid: self._crop_for(tr, k) for tid, tr in self.tracks.items()
@@ -761,18 +786,27 @@ class _TagTracker:
                                                              quad_decimate=cfg.crop_retry_decimate, refine=False)
                                      if self._accept(o)]
                             self._keep_best(best, found)
-        fit = self.fit
         for tid, obs in best.items():
             tr = self.tracks.get(tid)
+            if tid in followed:
+                self.stats["followed"] += 1
+                tr.add(k, obs, None)
+                continue
             detected = obs.corners
             if fit is not None:
                 # only the one detection kept per tag is refined; a tag refined in the previous
                 # frame starts from that fit translated by the detector's mean corner motion
                 # since (closer than the detector's corners, whose noise the mean of 4 halves:
-                # 2.8 instead of 3.8 iterations on the demo), else from the detector's corners
+                # 2.8 instead of 3.8 iterations on the demo); one followed there (the detector takes
+                # over as blur sets in) from that fit moved onto the detector's corners' mean (from the
+                # track's prediction instead, as the follow, 2 blurred rows of the demo moved 0.2-0.45 px
+                # off the track); else from the detector's corners
                 start = None
                 if tr is not None and tr.fit_corners is not None and tr.last_frame == k - 1:
-                    start = tr.fit_corners + (detected - tr.detector_corners).sum(axis=0) / 4  # = .mean(axis=0)
+                    if tr.detector_corners is None:  # followed there: its fit moved onto the detection
+                        start = tr.fit_corners + (detected.sum(axis=0) - tr.fit_corners.sum(axis=0)) / 4
+                    else:
+                        start = tr.fit_corners + (detected - tr.detector_corners).sum(axis=0) / 4  # = .mean(axis=0)
                 obs = refine_observation(gray, obs, cfg.family, fit, start)
                 if not obs.refined and start is not None:
                     obs = refine_observation(gray, obs, cfg.family, fit)
@@ -783,6 +817,23 @@ class _TagTracker:
                 tr = self.tracks[tid] = _Track(cfg.history_len)
             tr.add(k, obs, detected)
         return list(best.values())
+
+    def _follow(self, tid: int, tr: _Track, k: int, gray: np.ndarray) -> TagObservation | None:
+        """The tag fitted in frame k from its track's prediction, or None where that fit is not certain.
+
+        The fit's correlation with the tag's own code is the identity check (a neighbour's code,
+        or a tag blurred as the detector starts to miss it, correlates far less); the row has no
+        decoder margin (NaN) and no corrected bits (hamming -1, :data:`FOLLOWED_HAMMING`).
+        """
+        (pu, pv), _ = tr.predict(k)
+        lu, lv = tr.centres[-1]
+        start = tr.fit_corners + (pu - lu, pv - lv)  # the last fit moved by the predicted motion
+        found = fit_tag(gray, start, self.config.family, tid, self.fit, start=start)
+        if found is None or found[1] < FOLLOW_MIN_CORRELATION:
+            return None
+        corners = found[0]
+        centre = projective_centre(corners)
+        return TagObservation(tid, float(centre[0]), float(centre[1]), corners, math.nan, FOLLOWED_HAMMING, True)
 
     def _scan_rects(self, rects: list[list[float]]) -> list[list[int]]:
         """Crop rectangles merged where they overlap, clipped to the frame, with even origins."""
@@ -881,7 +932,10 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
     tag's extrapolated position (or, once its prediction is unreliable, around the
     range of positions it has been seen at), merged where they overlap. On
     full-scan frames, tracked tags the full scan missed are searched in crops as
-    well. ``strategy == "full"`` scans every full frame (the baseline).
+    well. A tag template-fitted in the previous frame is first fitted from its predicted place,
+    and kept without a detector scan where that fit correlates with its template above
+    :data:`FOLLOW_MIN_CORRELATION` (a sharp tag: the detector's crops are for the others).
+    ``strategy == "full"`` scans every full frame (the baseline).
 
     Parameters
     ----------
@@ -904,7 +958,8 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
         frame (int64), tag_id (int64), u, v (float64, px, the tag centre, see
         :class:`TagObservation`, OpenCV convention), corners (object: a list of 4 [u, v] lists,
         [TL, TR, BR, BL]; pyarrow writes list<list<double>>), decision_margin
-        (float64), hamming (int64), source (str, "raw").
+        (float64; NaN where the tag was followed by its fit, not decoded), hamming (int64;
+        :data:`FOLLOWED_HAMMING` there), source (str, "raw").
         ``df.attrs["detect_stats"]`` counts full scans, crops, rejections and
         detections the template fit left as detected (``not_refined``).
 

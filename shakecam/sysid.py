@@ -865,7 +865,8 @@ def ssi_cov(
     frequencies jump by more than ``cluster_tol``, relative; members farther than
     ``cluster_tol`` from their cluster's median are dropped); the n_modes clusters
     with the most members are the modes, with the median frequency and damping
-    of their members and the shape of the member closest to the median frequency.
+    of their members and the shape of the member at the median frequency (of an
+    even count, the lower of the middle two).
 
     Parameters
     ----------
@@ -1008,7 +1009,11 @@ def _select_stable_poles(
         f_med = float(np.median(diag.frequencies_hz[g]))
         freqs.append(f_med)
         zetas.append(float(np.median(diag.damping_ratios[g])))
-        shapes.append(diag.mode_shapes[g[np.argmin(np.abs(diag.frequencies_hz[g] - f_med))]])
+        # the shape of the member at the median frequency (members are in frequency order), the lower
+        # middle one of an even count: "closest to the median" ties there by construction, and the
+        # last bits decided the tie (a lab run's unidentified mode's shape moved by 1e-3 between
+        # processes)
+        shapes.append(diag.mode_shapes[g[(len(g) - 1) // 2]])
         sizes.append(int(len(g)))
         diag.cluster[g] = c
     return np.asarray(freqs), np.asarray(zetas), np.asarray(shapes).reshape(len(chosen), n_levels), sizes

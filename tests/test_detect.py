@@ -14,7 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from shakecam.detect import DetectorConfig, detect_frame, detect_video, get_detector
+from shakecam.detect import FOLLOWED_HAMMING, DetectorConfig, detect_frame, detect_video, get_detector
 from shakecam.errors import VideoError
 from shakecam.subpixel import projective_centre
 
@@ -76,7 +76,14 @@ def test_sharp_recall_accuracy_no_false_positives(sharp_clip, sharp_results, str
     corners = np.array(df["corners"].tolist())  # (N, 4, 2)
     centres = np.array([projective_centre(c) for c in corners])
     np.testing.assert_allclose(centres, df[["u", "v"]].to_numpy(), atol=1e-9)
-    assert (df["source"] == "raw").all() and (df["decision_margin"] > 100).all()
+    assert (df["source"] == "raw").all()
+    decoded = df["hamming"] != FOLLOWED_HAMMING
+    assert (df.loc[decoded, "decision_margin"] > 100).all() and (df.loc[decoded, "hamming"] <= 1).all()
+    # tracking: a sharp tag fitted in the previous frame is followed by its fit, not decoded again
+    followed = (~decoded).sum()
+    assert followed == df.attrs["detect_stats"]["followed"]
+    assert df.loc[~decoded, "decision_margin"].isna().all()
+    assert (followed > 0.8 * len(df)) if strategy == "track" else followed == 0
 
 
 def test_detector_alone_keeps_its_edge_bias_and_mean_of_corners(sharp_clip, sharp_results):
@@ -129,15 +136,21 @@ def test_tracking_at_least_as_good_under_blur(tmp_path):
     truth = write_video(_scene(exposure_s=1 / 60, amp_px=44.0, freq_hz=3.0, n_frames=48), path)
     truth = truth[truth.tag_id != STRANGER]
     assert truth["blur_px"].max() > 14
-    recall = {}
+    recall, found = {}, {}
     for strategy in ("full", "track"):
-        df = detect_video(path, EXPECTED, DetectorConfig(strategy=strategy), progress=False)
+        df = found[strategy] = detect_video(path, EXPECTED, DetectorConfig(strategy=strategy), progress=False)
         m = _match(df, truth)
         recall[strategy] = m["u"].notna().mean()
         assert len(df) == m["u"].notna().sum()  # no false positives
         sharp = m[m["blur_px"] < 6]
         assert sharp["u"].notna().all()  # mildly blurred frames: all found
     assert recall["track"] >= recall["full"] > 0.75
+    # a tag is followed by its fit only where the detector finds it too: the blur misses stay the
+    # detector's (restoration's work); the blurred ones are searched by the detector again
+    followed = found["track"][found["track"]["hamming"] == FOLLOWED_HAMMING]
+    assert 0 < len(followed) < len(found["track"])
+    assert followed.merge(found["full"], on=["frame", "tag_id"]).shape[0] == len(followed)
+    assert truth.merge(followed, on=["frame", "tag_id"])["blur_px"].max() < 14
 
 
 def _single_tag_image(tag_id: int, u: float, v: float, rotation_k: int = 0) -> np.ndarray:

@@ -487,3 +487,24 @@ def test_a_noise_floor_from_the_record_raises_the_floor():
     assert quiet.identified.all()
     assert loud.identified[0] and not loud.identified[2]
     assert "below the noise floor" in loud.reasons[2]
+
+
+def test_ssi_cluster_shape_does_not_depend_on_last_bits():
+    """An even cluster's two middle poles are equally close to its median frequency by construction;
+    its shape must not flip between them when a frequency moves by one ulp (it once moved a lab
+    run's mode shape entry by 1e-3 between processes)."""
+    f = np.array([1.0, 1.25, 1.75, 2.0])  # median 1.5: the middle two exactly 0.25 Hz away each
+    shapes = np.array([[0.5, 1.0], [0.6, 1.0], [0.7, 1.0], [0.8, 1.0]])
+    picked = set()
+    for k in (1, 2):
+        for direction in (-np.inf, np.inf):
+            fk = f.copy()
+            fk[k] = np.nextafter(fk[k], direction)
+            diag = sysid.StabilisationDiagram(
+                orders=np.arange(2, 10, 2), frequencies_hz=fk, damping_ratios=np.full(4, 0.02),
+                mode_shapes=shapes, stable=np.ones(4, bool), stable_frequency=np.ones(4, bool),
+                cluster=np.full(4, -1))
+            freqs, _, chosen, sizes = sysid._select_stable_poles(diag, 1, 0.5)
+            assert sizes == [4] and freqs[0] == pytest.approx(1.5)
+            picked.add(tuple(chosen[0]))
+    assert picked == {(0.6, 1.0)}  # the lower middle member, whatever the last bits
