@@ -35,8 +35,10 @@ demo: setup
 	@echo
 	@echo "demo results: $(abspath data/results/demo) (metrics.json, displacement.parquet, detections/)"
 
+# one worker per core, each test file on one worker (its module and session fixtures, the simulated
+# campaigns, are made once per worker that needs them): 6.8 min instead of 10.7 on 2 cores
 test: setup
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n auto --dist loadfile
 
 # the quick suite, without the end-to-end tests
 test-fast: setup
