@@ -960,8 +960,8 @@ def detect_video(path: str | Path, expected_ids: set[int], config: DetectorConfi
         [TL, TR, BR, BL]; pyarrow writes list<list<double>>), decision_margin
         (float64; NaN where the tag was followed by its fit, not decoded), hamming (int64;
         :data:`FOLLOWED_HAMMING` there), source (str, "raw").
-        ``df.attrs["detect_stats"]`` counts full scans, crops, rejections and
-        detections the template fit left as detected (``not_refined``).
+        ``df.attrs["detect_stats"]`` counts full scans, tags followed by their fit (``followed``),
+        crops, rejections and detections the template fit left as detected (``not_refined``).
 
     Raises
     ------
