@@ -98,6 +98,7 @@ stages:
       - shakecam/__init__.py
       - shakecam/blas.py
       - shakecam/calibrate.py
+      - shakecam/camera_motion.py
       - shakecam/camera_timing.py
       - shakecam/campaign.py
       - shakecam/clocks.py
@@ -382,6 +383,7 @@ stages:
         - shakecam/__init__.py
         - shakecam/blas.py
         - shakecam/calibrate.py
+        - shakecam/camera_motion.py
         - shakecam/camera_timing.py
         - shakecam/campaign.py
         - shakecam/clocks.py

@@ -20,7 +20,7 @@ import pandas as pd
 from . import clocks
 from .campaign import Campaign
 from .dynamics import second_difference
-from .geometry import CameraModel, ray_plane_intersection, solve_pose, triangulate_dlt
+from .geometry import CameraModel, project_points, ray_plane_intersection, solve_pose, triangulate_dlt
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +32,8 @@ __all__ = [
     "multi_view_displacement",
     "reference_grid",
     "exposure_corrected",
+    "segment_offsets",
+    "with_segment_offsets",
     "interpolate_track",
     "nearest_sample",
     "view_names",
@@ -172,6 +174,85 @@ def single_view_displacement(det: pd.DataFrame, camera: CameraModel, view: str, 
     if "source" in det.columns:  # which detection method found the tag (raw, deconv, ...)
         out["detection_source"] = det["source"].to_numpy()
     return out.dropna(subset=["x_mm"]).reset_index(drop=True)
+
+
+#: a later segment's offset of a tag is a difference of two medians (that segment's and the rest
+#: segment's), each over at least this many samples of the tag read by both cameras
+MIN_ALIGN_SAMPLES = 20
+
+
+def segment_offsets(tracks: dict[str, pd.DataFrame], cameras: dict[str, CameraModel], moved: dict,
+                    plane_point, plane_normal, max_gap_frames: int = 1) -> dict[str, dict[int, dict[int, np.ndarray]]]:
+    """Per tag, how far a moved camera's later segments, read in its rest pose, sit from where the
+    cameras that never moved put the tag: camera -> {segment index: {tag: (du, dv) px}}.
+
+    A later segment's pixels are read in the rest pose through a turn about the camera's centre
+    (shakecam.camera_motion.in_rest_pose_pixels), and the turn maps through the campaign's
+    intrinsics: their errors (a principal point 2 px off) move each tag's image by a few hundredths
+    of a pixel, its own amount (the turn's lever arm from the reference tags to the roof), which is
+    a constant offset of that tag's displacement through the rest of the record (the bump scenario's
+    roof: +0.05 mm in cam2 after a 2 px knock). An unmoved camera sees the same tag: its pixels,
+    read in time at the moved camera's instants (6-point, :func:`interpolate_track`) and put on the
+    motion plane, project into the moved camera's rest pose; the residual's median over a later
+    segment less its median over the rest segment is the offset the turn left (the static
+    differences between the two cameras, their own poses', the plane's, cancel in the difference).
+    tracks: camera -> tracked-tag detections (tag_id, frame, time_s, u, v) in each camera's rest
+    pose; moved: camera -> shakecam.camera_motion.CameraMotion, None for a camera that never moved.
+    Several unmoved cameras: the mean of their offsets. A tag with too few samples read by both in
+    either segment (:data:`MIN_ALIGN_SAMPLES`), or no unmoved camera: no offset.
+    """
+    pp, pn = np.asarray(plane_point, float), np.asarray(plane_normal, float)
+    still = [o for o in tracks if moved.get(o) is None]
+    out: dict[str, dict[int, dict[int, np.ndarray]]] = {}
+    for name, motion in moved.items():
+        if motion is None or name not in tracks or not still:
+            continue
+        rest_seg = [i for i, s in enumerate(motion.segments) if not np.any(s.rotation)]
+        if len(rest_seg) != 1:
+            continue
+        base = rest_seg[0]
+        d = tracks[name]
+        for tid, b in d.groupby("tag_id", sort=True):
+            b = b.sort_values("time_s", kind="stable")
+            seg = motion.frame_segment(b["frame"].to_numpy())
+            uv_b = b[["u", "v"]].to_numpy(float)
+            per_still = []
+            for o in still:
+                a = tracks[o]
+                a = a[a["tag_id"] == tid].sort_values("time_s", kind="stable")
+                if len(a) < 2:
+                    continue
+                uv_o, order, _ = interpolate_track(a["time_s"].to_numpy(float), a["frame"].to_numpy(),
+                                                   a[["u", "v"]].to_numpy(float), b["time_s"].to_numpy(float),
+                                                   max_gap_frames, return_order=True)
+                pred = project_points(ray_plane_intersection(uv_o, cameras[o], pp, pn), cameras[name])
+                r = uv_b - pred
+                ok = (order >= 6) & np.all(np.isfinite(r), axis=1)
+                at_base = ok & (seg == base)
+                if at_base.sum() < MIN_ALIGN_SAMPLES:
+                    continue
+                r0 = np.median(r[at_base], axis=0)
+                per_still.append({i: np.median(r[ok & (seg == i)], axis=0) - r0 for i in range(len(motion.segments))
+                                  if i != base and (ok & (seg == i)).sum() >= MIN_ALIGN_SAMPLES})
+            for i in sorted({i for p in per_still for i in p}):
+                offs = [p[i] for p in per_still if i in p]
+                out.setdefault(name, {}).setdefault(i, {})[int(tid)] = np.mean(offs, axis=0)
+    return out
+
+
+def with_segment_offsets(track: pd.DataFrame, motion, offsets: dict[int, dict[int, np.ndarray]]) -> pd.DataFrame:
+    """One moved camera's tracked-tag detections with each later segment's offsets
+    (:func:`segment_offsets`) taken off its tags' pixels; a copy."""
+    out = track.copy()
+    seg = motion.frame_segment(out["frame"].to_numpy())
+    tag = out["tag_id"].to_numpy()
+    uv = out[["u", "v"]].to_numpy(float).copy()
+    for i, per_tag in offsets.items():
+        for tid, off in per_tag.items():
+            m = (seg == i) & (tag == tid)
+            uv[m] -= off
+    out[["u", "v"]] = uv
+    return out
 
 
 EXACT_ORDER = 99  # interpolate_track's order for a query on a sample (no interpolation)

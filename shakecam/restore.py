@@ -633,7 +633,7 @@ def find_missing(raw: pd.DataFrame, tag_ids: Sequence[int], n_frames: int,
 def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height_px: int, exposure_s: float,
                     readout_s: float, camera: CameraModel | None = None,
                     offset_s: float = 0.0, drift_ppm: float = 0.0, views: Sequence[OtherView] = (),
-                    plane_point=None, plane_normal=None, clock=None) -> pd.DataFrame:
+                    plane_point=None, plane_normal=None, clock=None, motion=None) -> pd.DataFrame:
     """Predictions of every missing (frame, tag) of one camera.
 
     Parameters
@@ -654,6 +654,11 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
         Motion plane of the tracked tags (single other view).
     clock : optional
         The camera's frame clock (:func:`shakecam.clocks.frame_clock`; default ``fps``).
+    motion : optional
+        This camera's poses over its record (:class:`shakecam.camera_motion.CameraMotion`, a camera
+        that moved): a miss is predicted from the other views through the pose of its frame's
+        segment (``camera`` is the rest pose), not from them in a transition. ``views`` hold the
+        other cameras' tracks read in their rest poses.
 
     Returns
     -------
@@ -679,9 +684,13 @@ def predict_missing(raw: pd.DataFrame, missing: pd.DataFrame, fps: float, height
                 tau0 = float(clocks.exposure_mid_tau_s(k, p.v, clock, exposure_s, readout_s, height_px))
                 p = tr.predict(tau0)
             pv = None
-            if camera is not None and views:
+            cam_k = camera
+            if camera is not None and motion is not None:  # the pose of the miss's frame (None: moving)
+                i = int(motion.frame_segment(np.array([k]))[0])
+                cam_k = motion.segments[i].camera if i >= 0 else None
+            if cam_k is not None and views:
                 t_ref = float(clocks.to_reference_s(tau0, offset_s, drift_ppm))
-                pv = predict_from_views(int(tid), t_ref, camera, views, plane_point, plane_normal)
+                pv = predict_from_views(int(tid), t_ref, cam_k, views, plane_point, plane_normal)
                 if pv is not None:
                     pv = replace(pv, side_px=tr.side_near(tau0))
             p = _combine(p, pv)

@@ -168,10 +168,11 @@ def test_the_segments_come_back_from_poses_json():
 @pytest.mark.slow
 def test_the_simulators_bumped_camera_is_found_and_its_roof_measured_after_it(tmp_path):
     """The bump scenario (cam2 turned by 2 px and 0.1 deg at 4.0 s, during the table's random motion):
-    detect, sync, measure in-process. Bounds ~2x of what it measured (2026-12-21, docs/measurement.md):
-    found 4 ms after the bump, at its frame; shift 0.012 px and roll 0.002 deg off; the roof's `all`
-    x RMSE 0.021 / 0.023 mm before (1.5-4.0 s), 0.031 / 0.033 mm after (4.0-6.5 s); cam2 alone
-    0.044 / 0.045 -> 0.092 / 0.075 mm; without re-posing cam2 is 4.1 / 3.8 mm off after it."""
+    detect, sync, measure in-process. Bounds ~2x of what it measured (2026-12-22, docs/measurement.md):
+    found 4 ms after the bump, at its frame; shift 0.014 px and roll 0.003 deg off; the roof's `all`
+    x RMSE 0.021 / 0.023 mm before (1.5-4.0 s), 0.024 / 0.022 mm after (4.0-6.5 s); cam2 alone
+    0.047 / 0.047 -> 0.049 / 0.053 mm (re-posed and aligned on cam1, measure.segment_offsets; 0.092 /
+    0.075 without the alignment); without re-posing cam2 is 4.1 / 3.8 mm off after it."""
     import json
     import shutil
 
@@ -212,8 +213,8 @@ def test_the_simulators_bumped_camera_is_found_and_its_roof_measured_after_it(tm
     disp = pd.read_parquet(res / "stages" / "measure" / "displacement.parquet")
     before, after = window_rmse(disp, truth, BEFORE_S), window_rmse(disp, truth, AFTER_S)
     for tag in (0, 1):
-        assert after["all"][tag] < 0.065 and after["all"][tag] < 2.0 * before["all"][tag], (before, after)
-        assert after["cam2"][tag] < 0.18, (before, after)
+        assert after["all"][tag] < 0.05 and after["all"][tag] < 1.5 * before["all"][tag], (before, after)
+        assert after["cam2"][tag] < 0.1 and after["cam2"][tag] < 1.5 * before["cam2"][tag], (before, after)
     # the same without the re-posing: the rest pose throughout for the measurement
     off = tmp_path / "off"
     shutil.copytree(res, off)
@@ -232,3 +233,55 @@ def test_a_camera_without_enough_reference_tags_keeps_its_rest_pose():
     m = camera_motion(few, rest[(det["tag_id"] < 11).to_numpy()], tags, cam, FPS, 60)
     assert not m.moved and [(s.first_frame, s.last_frame) for s in m.segments] == [(0, 59)]
     assert steady_detections(few, m, cam) is few
+
+
+def test_a_moved_cameras_later_segment_is_aligned_on_the_unmoved_camera_per_tag():
+    """A roof tag moving along X in its plane, seen by an unmoved camera and by one whose later segment,
+    read in its rest pose, sits (0.03, -0.02) px off (what a turn through slightly wrong intrinsics
+    leaves): segment_offsets finds that offset within 0.008 px (0.01 px noise) although each camera has its own static
+    error and the cameras are not frame-locked; with_segment_offsets takes it off that segment only."""
+    from shakecam.camera_motion import CameraMotion, PoseSegment
+    from shakecam.geometry import ray_plane_intersection
+    from shakecam.measure import segment_offsets, with_segment_offsets
+
+    cams = {"cam1": _camera(-10.0), "cam2": _camera(24.0)}
+    plane_point, plane_normal = np.array([0.0, -40.0, 0.0]), np.array([0.0, 1.0, 0.0])
+    rng = np.random.default_rng(3)
+    n, knock, true_offset = 240, 120, np.array([0.03, -0.02])
+    tracks = {}
+    for name, lag_s, static in (("cam1", 0.0, (0.02, -0.01)), ("cam2", 0.013, (-0.015, 0.02))):
+        t = np.arange(n) / FPS + lag_s
+        x = (t > 1.0) * (4.0 * np.sin(2 * np.pi * 2.3 * t) + 2.0 * np.sin(2 * np.pi * 4.1 * t + 0.5))
+        rows = []
+        for tid, z in ((0, 330.0), (1, 200.0)):
+            X = np.column_stack([x, np.full(n, -40.0), np.full(n, z)])
+            uv = project_points(X, cams[name]) + np.asarray(static) + rng.normal(0.0, 0.01, (n, 2))
+            if name == "cam2":
+                uv[knock:] += true_offset * (1.0 if tid == 0 else 0.5)
+            rows.append(pd.DataFrame({"frame": np.arange(n), "tag_id": tid, "time_s": t, "u": uv[:, 0], "v": uv[:, 1]}))
+        tracks[name] = pd.concat(rows, ignore_index=True)
+    zero = np.zeros(3)
+    segs = [PoseSegment(0, knock - 1, cams["cam2"], zero, np.zeros(2), 0.0, knock, 0.02),
+            PoseSegment(knock, n - 1, cams["cam2"], np.array([1e-3, 0.0, 0.0]), np.array([1.6, 0.0]), 0.0, n - knock, 0.02)]
+    motion = CameraMotion(segs, [], np.empty(0, np.int64), 0.01)
+    offsets = segment_offsets(tracks, cams, {"cam1": None, "cam2": motion}, plane_point, plane_normal)
+    assert set(offsets) == {"cam2"} and set(offsets["cam2"]) == {1}, offsets
+    for tid, scale in ((0, 1.0), (1, 0.5)):
+        assert np.all(np.abs(offsets["cam2"][1][tid] - scale * true_offset) < 0.008), offsets
+    fixed = with_segment_offsets(tracks["cam2"], motion, offsets["cam2"])
+    before = fixed["frame"] < knock
+    assert np.array_equal(fixed[before][["u", "v"]].to_numpy(), tracks["cam2"][before][["u", "v"]].to_numpy())
+    late = ~before & (fixed["tag_id"] == 0)
+    shift = (tracks["cam2"][late][["u", "v"]].to_numpy() - fixed[late][["u", "v"]].to_numpy()).mean(axis=0)
+    assert np.allclose(shift, offsets["cam2"][1][0])
+    # the single view after the knock: its X back on the truth, as before the knock
+    xyz = ray_plane_intersection(fixed[fixed["tag_id"] == 0][["u", "v"]].to_numpy(), cams["cam2"], plane_point, plane_normal)
+    raw = ray_plane_intersection(tracks["cam2"][tracks["cam2"]["tag_id"] == 0][["u", "v"]].to_numpy(), cams["cam2"],
+                                 plane_point, plane_normal)
+    t2 = np.arange(n) / FPS + 0.013
+    x2 = (t2 > 1.0) * (4.0 * np.sin(2 * np.pi * 2.3 * t2) + 2.0 * np.sin(2 * np.pi * 4.1 * t2 + 0.5))
+    err_fixed, err_raw = xyz[:, 0] - x2, raw[:, 0] - x2
+    step = lambda e: np.median(e[knock:]) - np.median(e[:knock])  # noqa: E731
+    assert abs(step(err_fixed)) < 0.25 * abs(step(err_raw)), (step(err_fixed), step(err_raw))
+    # no camera that never moved: nothing to align on
+    assert segment_offsets(tracks, cams, {"cam1": motion, "cam2": motion}, plane_point, plane_normal) == {}

@@ -33,6 +33,7 @@ from shakecam.restore import (
     line_psf,
     linearize,
     predict_from_views,
+    predict_missing,
     restore_missing,
     restore_video,
     wiener_deconvolve,
@@ -223,21 +224,22 @@ def test_prediction_across_a_gap_of_a_sinusoidal_track():
         assert p.sigma_px < 2.0
 
 
+VIEW_K = np.array([[1200.0, 0, 640], [0, 1200.0, 360], [0, 0, 1]])
+
+
+def _looking_at_origin(centre) -> CameraModel:
+    z = -np.asarray(centre, float)
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x /= np.linalg.norm(x)
+    R = np.vstack([x, np.cross(z, x), z])
+    return CameraModel(VIEW_K, np.zeros(5), R, -R @ np.asarray(centre, float))
+
+
 def test_cross_camera_prediction_through_the_poses():
     """Two other cameras see the tag: triangulated and projected into the third within 0.5 px."""
-    K = [[1200.0, 0, 640], [0, 1200.0, 360], [0, 0, 1]]
-
-    def look_at(centre, target=(0.0, 0.0, 0.0)):
-        z = np.asarray(target, float) - centre
-        z /= np.linalg.norm(z)
-        x = np.cross([0.0, 0.0, 1.0], z)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        R = np.vstack([x, y, z])
-        return CameraModel(K, np.zeros(5), R, -R @ np.asarray(centre, float))
-
-    cams = [look_at(np.array([0.0, -2000.0, 300.0])), look_at(np.array([-800.0, -1800.0, 300.0])),
-            look_at(np.array([800.0, -1800.0, 300.0]))]
+    cams = [_looking_at_origin([0.0, -2000.0, 300.0]), _looking_at_origin([-800.0, -1800.0, 300.0]),
+            _looking_at_origin([800.0, -1800.0, 300.0])]
     fps, f, A = 60.0, 5.0, 50.0
     t = np.arange(90) / fps
 
@@ -259,6 +261,50 @@ def test_cross_camera_prediction_through_the_poses():
     # one other view + the motion plane (y = 0)
     p1 = predict_from_views(TAG, tq, cams[0], views[:1], plane_point=[0, 0, 0], plane_normal=[0, 1, 0])
     assert np.hypot(p1.u - truth[0], p1.v - truth[1]) < 0.5
+
+
+def test_a_knocked_cameras_misses_are_predicted_through_the_pose_of_their_frames():
+    """The restored camera turned by 2 px and 0.1 deg at frame 45 (shakecam/camera_motion.py): its
+    misses after the knock predicted from the other camera through that segment's pose land on the
+    tag's true pixel (within 0.1 px) and join the track's prediction; through the rest pose they were
+    2 px off, and refused as disagreeing with the track."""
+    from shakecam.camera_motion import CameraMotion, PoseSegment
+    from shakecam.simulate.scene import bump_rotation
+
+    rest = _looking_at_origin([0.0, -2000.0, 300.0])
+    other = _looking_at_origin([-800.0, -1800.0, 300.0])
+    dR = bump_rotation(VIEW_K, (1.6, -1.2), 0.1)
+    turned = CameraModel(VIEW_K, np.zeros(5), dR @ rest.R, dR @ rest.t)
+    fps, knock, n = 60.0, 45, 90
+    t = np.arange(n) / fps
+
+    def X(ts):
+        ts = np.atleast_1d(ts)
+        return np.column_stack([50.0 * np.sin(2 * np.pi * 2.0 * ts), np.zeros_like(ts), 200 + 0 * ts])
+
+    uv = np.where((np.arange(n) >= knock)[:, None], project_points(X(t), turned), project_points(X(t), rest))
+    missing = pd.DataFrame({"frame": [60, 61, 62], "tag_id": TAG})
+    keep = ~np.isin(np.arange(n), missing["frame"])
+    side = 40.0
+    corners = [[[u - side / 2, v - side / 2], [u + side / 2, v - side / 2], [u + side / 2, v + side / 2],
+                [u - side / 2, v + side / 2]] for u, v in uv[keep]]
+    raw = pd.DataFrame({"frame": np.arange(n)[keep], "tag_id": TAG, "u": uv[keep, 0], "v": uv[keep, 1],
+                        "corners": corners, "tau_s": t[keep]})
+    views = [OtherView("other", other, 0.0, 0.0, {TAG: TrackModel(t, project_points(X(t), other), np.full(n, side), fps)})]
+    zero = np.zeros(3)
+    motion = CameraMotion([PoseSegment(0, knock - 1, rest, zero, np.zeros(2), 0.0, knock, 0.01),
+                           PoseSegment(knock, n - 1, turned, np.array([1e-3, 0.0, 0.0]), np.array([1.6, -1.2]), 0.1,
+                                       n - knock, 0.01)], [], np.empty(0, np.int64), 0.01)
+    truth = project_points(X(t[missing["frame"]]), turned)
+    p = predict_missing(raw, missing, fps, 720, 0.0, 0.0, camera=rest, views=views, plane_point=[0, 0, 0],
+                        plane_normal=[0, 1, 0], motion=motion)
+    assert list(p["frame"]) == [60, 61, 62] and set(p["pred_source"]) == {"track+views"}, p
+    err = np.hypot(p["u"] - truth[:, 0], p["v"] - truth[:, 1]).to_numpy()
+    assert np.all(err < 0.1), err
+    # through the rest pose the other view's prediction was 2 px off: refused, the track alone
+    p = predict_missing(raw, missing, fps, 720, 0.0, 0.0, camera=rest, views=views, plane_point=[0, 0, 0],
+                        plane_normal=[0, 1, 0])
+    assert all(s.startswith("track (disagree") for s in p["pred_source"]), p
 
 
 def test_find_missing_lists_only_gaps_inside_tracks():

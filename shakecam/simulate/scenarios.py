@@ -302,6 +302,23 @@ def blur(seed: int = 0) -> Scenario:
     return sc
 
 
+def rolling_long(seed: int = 0) -> Scenario:
+    """Like :func:`rolling`, with a test's length of motion: 1 s at rest, a 15 s up-chirp through f1
+    (1 -> 4.6 Hz), 2 s of free vibration. A drift from the table motion alone needs such a record
+    (the 2.4 s chirp of :func:`rolling` pins it only to +-70 ppm; docs/sync.md)."""
+    start_s, dur_s, tail_s, f_start, f_end = 1.0, 15.0, 2.0, 1.0, 4.6
+    sc = _small(seed, "rolling-long", rolling=True)
+    sc.excitation = lambda: structure.upchirp(dur_s, f_start, f_end, 8.0, max_velocity_mm_s=120.0, start_s=start_s,
+                                              end_s=start_s + dur_s + tail_s, taper_s=0.3)
+    sc.excitation_info.update(duration_s=dur_s)
+    sc.excitation_start_s, sc.excitation_end_s = start_s, start_s + dur_s
+    sc.free_vibration_end_s = sc.record_end_s = start_s + dur_s + tail_s
+    sc.resonance_s = start_s + (4.0 - f_start) / (f_end - f_start) * dur_s
+    sc.description = (f"rolling-long: two stories, {dur_s:g} s chirp through f1, two 640x360 cameras "
+                      "(cam2 rolling shutter + distortion)")
+    return sc
+
+
 #: the bump scenario's knock: how far cam2's image moves (px, 2 px in all: a pan and a tilt) and
 #: turns (deg), and when (reference clock, s: mid-record)
 BUMP_SHIFT_PX = (1.6, -1.2)
@@ -334,7 +351,7 @@ def bump(seed: int = 0) -> Scenario:
 
 #: name -> factory(seed) -> Scenario
 SCENARIOS: dict[str, Callable[[int], Scenario]] = {"demo": demo, "smoke": smoke, "rolling": rolling, "vfr": vfr,
-                                                   "blur": blur, "bump": bump}
+                                                   "blur": blur, "bump": bump, "rolling-long": rolling_long}
 
 
 def get_scenario(name: str, seed: int = 0) -> Scenario:

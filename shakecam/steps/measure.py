@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import pandas as pd
@@ -11,9 +12,12 @@ from ..blas import one_blas_thread
 from ..camera_motion import segments_from_json, steady_detections
 from ..io import read_json, read_parquet, write_parquet
 from ..layout import ResultsLayout, read_poses
-from ..measure import exposure_corrected, multi_view_displacement, reference_grid, single_view_displacement
+from ..measure import (exposure_corrected, multi_view_displacement, reference_grid, segment_offsets,
+                       single_view_displacement, with_segment_offsets)
 from ..params import section_params
 from .common import load_campaign_as_measured, read_timed_detections
+
+log = logging.getLogger(__name__)
 
 DETECTION_COLUMNS = ["frame", "time_s", "tag_id", "u", "v", "corners", "decision_margin", "hamming", "source", "tau_s"]
 
@@ -52,7 +56,16 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
         if mp.exposure_correction:  # mid-exposure positions (measure.exposure_corrected)
             tr = exposure_corrected(tr, campaign.cameras[name].exposure_s)
         tracks[name] = tr
-        parts.append(single_view_displacement(tr, cameras[name], name, campaign.motion_plane_point,
+    # a moved camera's later segments: each tag's offset left by the turn, against the unmoved cameras
+    offsets = segment_offsets(tracks, cameras, moved, campaign.motion_plane_point, campaign.motion_plane_normal,
+                              max_gap_frames=mp.max_interp_gap_frames)
+    for name, per_segment in offsets.items():
+        tracks[name] = with_segment_offsets(tracks[name], moved[name], per_segment)
+        for i, per_tag in per_segment.items():
+            log.info("%s: segment %d's tags aligned on the unmoved cameras by %s px", name, i,
+                     ", ".join(f"{t}: ({o[0]:+.3f}, {o[1]:+.3f})" for t, o in sorted(per_tag.items())))
+    for name in campaign.cameras:
+        parts.append(single_view_displacement(tracks[name], cameras[name], name, campaign.motion_plane_point,
                                               campaign.motion_plane_normal, campaign.rest_window_s))
 
     grid = reference_grid(campaign, tracks, infos)

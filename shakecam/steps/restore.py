@@ -12,6 +12,7 @@ import pandas as pd
 
 from .. import clocks
 from ..blas import one_blas_thread
+from ..camera_motion import segments_from_json, steady_detections
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
@@ -79,9 +80,16 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     raws, infos = read_timed_detections(campaign, paths)  # readouts estimated by the sync step applied
     tag_ids = sorted(campaign.tracked_tags)
     level_of = {tid: t.level for tid, t in campaign.tracked_tags.items()}
-    tracks = {name: {int(t): TrackModel.from_detections(d, infos[name]["fps"])
-                     for t, d in raws[name][raws[name]["tag_id"].isin(tag_ids)].groupby("tag_id")}
-              for name in campaign.cameras}
+    # a camera that moved (poses.json's segments): the other cameras predict from its detections read
+    # in its rest pose, and its own misses are predicted through the pose of their frames
+    poses_doc = read_json(paths.poses) if paths.poses.is_file() else {}
+    moved = {name: segments_from_json(poses_doc[name]) if name in poses_doc else None for name in campaign.cameras}
+    tracks = {}
+    for name in campaign.cameras:
+        d = raws[name][raws[name]["tag_id"].isin(tag_ids)]
+        if moved[name] is not None and name in poses:
+            d = steady_detections(d, moved[name], poses[name])
+        tracks[name] = {int(t): TrackModel.from_detections(g, infos[name]["fps"]) for t, g in d.groupby("tag_id")}
     written: list[Path] = []
     summary: dict = {"config": asdict(cfg), "cameras": {}}  # params.yaml restore, as run
     if cfg.ablation:
@@ -112,7 +120,8 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
                                     cam.rolling_shutter_readout_s, camera=poses.get(name),
                                     offset_s=float(s["offset_s"]), drift_ppm=float(s["drift_ppm"]), views=views,
                                     plane_point=campaign.motion_plane_point,
-                                    plane_normal=campaign.motion_plane_normal, clock=clocks.frame_clock(info))
+                                    plane_normal=campaign.motion_plane_normal, clock=clocks.frame_clock(info),
+                                    motion=moved[name])
             if cam.exposure_s <= 0 and "ldd" not in cfg.methods:
                 log.warning("camera %s: exposure_s is 0, the blur cannot be predicted: no deconvolution", name)
             df = restore_video(cam.video, raw, tag_ids, cam.exposure_s, cam.rolling_shutter_readout_s, cfg.methods,
