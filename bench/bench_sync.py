@@ -13,7 +13,9 @@ that the stds are honest, docs/sync.md "Honest stds"). ``--lossless`` renders wi
 (crf 0) instead of the scenario's crf 22: the detections' timing error is the codec's.
 
 docs/sync.md's figures: ``--cases demo --seeds 0-4`` over smoke, rolling and blur (~12 min on
-2 cores: 40-60 s to simulate and detect each small campaign, ~5 s per sync run).
+2 cores: 40-60 s to simulate and detect each small campaign, ~5 s per sync run); the drift from the
+motion over a test's length with a rolling shutter: ``--cases rolling-long:0 ... rolling-long:4``
+(~1.5 min each).
 """
 
 from __future__ import annotations
