@@ -1,7 +1,7 @@
 """Sync by the table motion alone and by auto, against the simulator's truth: errors and stated stds.
 
     .venv/bin/python bench/bench_sync.py [--cases demo rolling:0 smoke:0 blur:0 ...] [--seeds 0-4]
-                                         [--out /tmp/shakecam-sync] [--lossless] [--json FILE]
+                                         [--out /tmp/shakecam-sync] [--x264 KEY=VALUE ...] [--json FILE]
 
 Per case (``scenario:seed``, or ``demo`` for data/campaigns/demo with its detections in
 data/results/demo: run ``make demo`` first), the campaign is simulated and its cameras detected
@@ -9,8 +9,10 @@ once (kept under --out; the demo's under --data), then the sync step runs twice 
 ``sync.method: motion`` (the audio ignored) and ``auto``. Printed per camera: the offset and drift
 errors against truth/sync.json, the stds sync.json states and their ratio z = error / std;
 then, per scenario and method, the rms of z and the share of errors within 2 stds (the check
-that the stds are honest, docs/sync.md "Honest stds"). ``--lossless`` renders with lossless H.264
-(crf 0) instead of the scenario's crf 22: the detections' timing error is the codec's.
+that the stds are honest, docs/sync.md "Honest stds"). ``--x264`` renders the simulated cases with
+these x264 options over the scenario's (crf 22, tune grain, preset ultrafast): ``crf=0`` lossless
+(the detections' timing error is the codec's), ``preset=medium`` a sub-pixel motion search and
+B-frames, as a camera's encoder has.
 
 docs/sync.md's figures: ``--cases demo --seeds 0-4`` over smoke, rolling and blur (~12 min on
 2 cores: 40-60 s to simulate and detect each small campaign, ~5 s per sync run); the drift from the
@@ -39,21 +41,18 @@ from shakecam.simulate import scenarios, simulate_campaign  # noqa: E402
 from shakecam.steps import STEPS  # noqa: E402
 
 METHODS = ("motion", "auto")
-#: lossless H.264 for --lossless (the scenario's options otherwise: crf 22, tune grain)
-LOSSLESS_X264 = {"crf": "0", "preset": "ultrafast", "threads": "1"}
-
-
-def _prepared(case: str, out: Path, lossless: bool, data: Path) -> tuple[Path, Path]:
+def _prepared(case: str, out: Path, x264: dict, data: Path) -> tuple[Path, Path]:
     """(campaign, results with stages/detect) of a case, simulated and detected where not yet."""
     if case == "demo":
         return data / "campaigns" / "demo", data / "results" / "demo"
     name, seed = case.split(":")
-    base = out / (f"{name}-s{seed}" + ("-lossless" if lossless else ""))
+    base = out / (f"{name}-s{seed}" + "".join(f"-{k}{v}" for k, v in sorted(x264.items())))
     camp, res = base / "camp", base / "res"
     if not (camp / "campaign.yaml").is_file():
-        if lossless:  # rendered in this process: the workers rebuild a world from a scenario name
+        if x264:  # rendered in this process: the workers rebuild a world from a scenario name
             factory = scenarios.SCENARIOS[name]
-            scenarios.SCENARIOS[name] = lambda s: dataclasses.replace(factory(s), x264_options=dict(LOSSLESS_X264))
+            scenarios.SCENARIOS[name] = lambda s: dataclasses.replace(factory(s), x264_options={**factory(s).x264_options,
+                                                                                              **x264})
             try:
                 simulate_campaign(name, camp, seed=int(seed), progress=False, workers=1)
             finally:
@@ -118,7 +117,8 @@ def main(argv=None) -> int:
     p.add_argument("--cases", nargs="*", default=[], help="demo and/or scenario:seed")
     p.add_argument("--seeds", default=None, help="e.g. 0-4: smoke, rolling and blur with these seeds")
     p.add_argument("--out", type=Path, default=Path("/tmp/shakecam-sync"))
-    p.add_argument("--lossless", action="store_true", help="lossless H.264 (crf 0) for the simulated cases")
+    p.add_argument("--x264", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="x264 options for the simulated cases over the scenario's (crf=0: lossless)")
     p.add_argument("--json", type=Path, default=None, help="write every row here")
     p.add_argument("--data", type=Path, default=REPO / "data", help="where the demo's campaigns/ and results/ are")
     a = p.parse_args(argv)
@@ -130,7 +130,7 @@ def main(argv=None) -> int:
         cases = ["demo", "rolling:0"]
     rows = []
     for case in cases:
-        camp, res = _prepared(case, a.out, a.lossless, a.data)
+        camp, res = _prepared(case, a.out, dict(kv.split("=", 1) for kv in a.x264), a.data)
         for method in METHODS:
             for r in sync_errors(camp, res, method, a.out / "work" / f"{case.replace(':', '-s')}-{method}"):
                 r.update(case=case, method=method)
