@@ -347,7 +347,8 @@ class _Pass:
             self._refine_camera(name, rt, rx, float(np.linalg.norm(centre[name] - centre[self.ref])))
 
     def _refine_camera(self, name: str, rt: np.ndarray, rx: np.ndarray, distance_mm: float) -> None:
-        from .sync import choose_drift, estimate_motion_offset, motion_timing_error_s, refine_sync_with_motion
+        from .sync import (choose_drift, estimate_motion_offset, motion_timing_error_s, refine_sync_with_motion,
+                           structure_offset)
 
         sp, sync, details, file = self.sp, self.sync, self.details, self.file
         ct, cx = self.motion_of(name, self.sync_now()[name])
@@ -415,9 +416,25 @@ class _Pass:
             # the offset on the drift chosen: refitted with the drift fixed; its std adds the
             # drift's, carried from where the samples are (tau_mean) back to tau = 0
             final = refine_sync_with_motion(rt, rx, ct, cx, ms.offset_s, choice.drift_ppm, fit_drift=False, **kw)
+        offset_s = float(final.offset_s)
         offset_std = (float(np.hypot(final.shift_std_s, final.tau_mean_s * choice.drift_std_ppm * 1e-6))
                       if final is not ms else float(ms.shift_std_s))
-        sync[name].update(offset_s=float(final.offset_s), drift_ppm=float(choice.drift_ppm),
+        # the offset from the structure's tags, which move faster than the table (sync.structure_offset),
+        # where its std is the smaller: it is pinned where the tags move fastest, and the drift's
+        # error carried from there back to tau = 0 is in its std; with an undetermined drift (a short
+        # motion, no audio) the table's joint fit of offset and drift, whose errors cancel at its
+        # own samples, is the better (the vfr campaign's structure offset was 0.43 ms off)
+        struct = structure_offset(self.tag_motions(self.ref), self.tag_motions(name), offset_s, choice.drift_ppm,
+                                  min_samples=MIN_MOTION_SAMPLES)
+        if struct is not None:
+            s_std = float(np.hypot(struct.offset_std_s, struct.tau_mean_s * choice.drift_std_ppm * 1e-6))
+            details[name]["structure"] = {**struct.to_json_dict(), "offset_std_s": s_std,
+                                          "used": bool(s_std < offset_std)}
+            if s_std < offset_std:
+                offset_s, offset_std = struct.offset_s, s_std
+            else:
+                struct = None
+        sync[name].update(offset_s=offset_s, drift_ppm=float(choice.drift_ppm),
                           offset_std_s=_finite_or_none(offset_std),
                           drift_std_ppm=_finite_or_none(choice.drift_std_ppm),
                           offset_from="motion", drift_from=choice.source)
@@ -428,23 +445,35 @@ class _Pass:
         else:
             what = (f"offset and drift from the table motion (correlated over +-{sp.max_offset_s:g} s, refined "
                     "below a frame)")
+        if struct is not None:
+            n_used = sum(t["used"] for t in struct.tags.values())
+            what += f"; the offset from the image motion of {n_used} tracked tag{'s' if n_used != 1 else ''}"
         sync[name]["reason"] = f"{self.why_used[name]}: {what}"
         if not use_audio and choice.drift_std_ppm > sp.max_drift_std_ppm:
             sync[name]["drift_undetermined"] = True  # a warning (shakecam.conditions)
         if est is not None:
-            details[name]["agreement"] = _agreement(est, final, offset_std, ms, choice, distance_mm)
+            details[name]["agreement"] = _agreement(est, offset_s, offset_std, ms, choice, distance_mm)
         log.info("sync %s (%s): offset %.6f s +- %.1e, drift %.2f +- %.2f ppm", name, sync[name]["method"],
-                 final.offset_s, offset_std, choice.drift_ppm, choice.drift_std_ppm)
+                 offset_s, offset_std, choice.drift_ppm, choice.drift_std_ppm)
+
+    def tag_motions(self, name: str) -> dict:
+        """Tracked tag id -> its image motion in camera ``name`` (own clock; sync.image_motion)."""
+        from .sync import image_motion
+
+        d = self.dets[name]
+        d = d[d["tag_id"].isin(list(self.campaign.tracked_tags))]
+        return {int(t): image_motion(g["frame"], g["tag_id"], g["u"], g["v"], g["tau_s"])
+                for t, g in d.groupby("tag_id", sort=True)}
 
 
-def _agreement(est, final, offset_std: float, ms, choice, distance_mm: float) -> dict:
+def _agreement(est, offset_s: float, offset_std: float, ms, choice, distance_mm: float) -> dict:
     """The audio's and the motion's estimates compared: the offsets within the acoustic path and 3 stds, the drifts."""
     from .sync import DISAGREEMENT_SIGMAS, acoustic_path_bound_s
 
     bound = acoustic_path_bound_s(distance_mm)
     a_std = est.offset_std_s if np.isfinite(est.offset_std_s) else 0.0
     std = float(np.hypot(a_std, offset_std))
-    diff = float(est.offset_s - final.offset_s)
+    diff = float(est.offset_s - offset_s)
     allowed = bound + DISAGREEMENT_SIGMAS * std
     agreement = {"offset": {"difference_s": diff, "allowed_s": allowed, "acoustic_path_bound_s": bound,
                             "std_s": std, "agree": bool(abs(diff) <= allowed)}}

@@ -46,6 +46,8 @@ __all__ = [
     "acoustic_path_bound_s",
     "DriftChoice",
     "choose_drift",
+    "StructureOffset",
+    "structure_offset",
 ]
 
 #: Default whitening band of the audio correlation, Hz (clipped to 0.45 x rate).
@@ -1164,6 +1166,107 @@ def motion_timing_error_s(ref_interval_s: float, cam_interval_s: float) -> tuple
     (MOTION_TIMING_BIAS_FRACTION, MOTION_TIMING_WANDER_FRACTION) in quadrature."""
     pair = float(np.hypot(ref_interval_s, cam_interval_s))
     return MOTION_TIMING_BIAS_FRACTION * pair, MOTION_TIMING_WANDER_FRACTION * pair
+
+
+#: The lossy video's error of a tag's image position that runs against its motion, px: each camera's
+#: share. A slow tag is held back by it for a long time, a fast one for a short one: on simulated
+#: campaigns (lossy detections against lossless ones, and the offsets each tracked tag's image
+#: motion gives alone) the table's tags, at 20-50 px/s, run 60-230 us late (0.002-0.0055 px),
+#: the upper floors' tags, at 90-320 px/s, within +-10 us (0.0001-0.002 px); docs/sync.md.
+STRUCTURE_POSITION_ERROR_PX = 0.005
+#: A tag's own offset is left out of the structure's where it is this many of its stds from the
+#: weighted median of the tags' offsets (a track the detector bent).
+STRUCTURE_OUTLIER_SIGMAS = 4.0
+
+
+@dataclass
+class StructureOffset:
+    """A camera's offset from the image motions of the tracked tags both it and the reference see
+    (:func:`structure_offset`): their weighted mean, its std, and each tag's own."""
+
+    offset_s: float
+    offset_std_s: float
+    tau_mean_s: float  # camera clock, s: where the offset is pinned (the drift's lever arm back to tau = 0)
+    tags: dict  # tag id -> {"offset_s", "std_s" (its fit's), "position_std_s" (the video's error), "speed_px_s", "used"}
+
+    def to_json_dict(self) -> dict:
+        return {"offset_s": float(self.offset_s), "offset_std_s": float(self.offset_std_s),
+                "tags": {str(k): v for k, v in sorted(self.tags.items())}}
+
+
+def _speed_px_s(tau: np.ndarray, s: np.ndarray) -> tuple[float, float]:
+    """The rms image speed of a series (px/s) over its consecutive samples, and the time its offset
+    is pinned at (s): the samples' times weighted by the squared speed, the information a time
+    shift has in each."""
+    dt, ds = np.diff(tau), np.diff(s)
+    ok = dt > 0
+    if not ok.any():
+        return 0.0, float("nan")
+    v2 = (ds[ok] / dt[ok]) ** 2
+    mid = 0.5 * (tau[1:] + tau[:-1])[ok]
+    return float(np.sqrt(np.mean(v2))), float(np.sum(v2 * mid) / np.sum(v2)) if np.sum(v2) > 0 else float("nan")
+
+
+def structure_offset(ref_series: dict, cam_series: dict, offset_s: float, drift_ppm: float,
+                     max_shift_s: float = 0.002, min_samples: int = 50) -> StructureOffset | None:
+    """A camera's clock offset from the tracked tags' image motions, the drift fixed.
+
+    The table moves slowly (tens of px/s), and a lossy video holds a slowly moving edge back: the
+    table's tags run up to a few tenths of a millisecond late (a position error of a few
+    thousandths of a pixel against the motion, :data:`STRUCTURE_POSITION_ERROR_PX`, over a slow
+    speed), a camera's own amount, which is an error of its offset from the table motion. The
+    structure's tags move ten times faster near resonance, so the same error is a tenth of the
+    time. Every camera sees each tag's one physical motion: per tag seen by both, its image motion
+    (:func:`image_motion`) is fitted like the table's (:func:`refine_sync_with_motion`, the drift
+    fixed, the offset within ``max_shift_s`` of ``offset_s``), with a std that adds to the fit's the
+    position error over each camera's speed of that tag, in quadrature. The tags' offsets are
+    weighted by their stds; that position error is taken as common to the tags (it is the video's),
+    so the mean's std adds the weighted mean of the tags' position stds to the fits' part, not
+    averaged down. A tag more than :data:`STRUCTURE_OUTLIER_SIGMAS` of its std from the weighted
+    median is left out.
+
+    ref_series, cam_series: tag id -> (time stamps (own clock, the reference's is the reference
+    clock), image displacement px), as :func:`image_motion` gives. Returns None where no tag has
+    ``min_samples`` samples in both and a fit. ``tau_mean_s`` is where the offset is pinned (each
+    tag's samples weighted by their squared speed): a drift error moves the offset at tau = 0 by
+    that lever arm.
+    """
+    tags: dict = {}
+    for tid in sorted(set(ref_series) & set(cam_series)):
+        (rt, rs), (ct, cs) = ref_series[tid], cam_series[tid]
+        if len(rt) < min_samples or len(ct) < min_samples:
+            continue
+        try:
+            ms = refine_sync_with_motion(rt, rs, ct, cs, offset_s, drift_ppm, max_shift_s=max_shift_s,
+                                         fit_drift=False)
+        except ValueError:
+            continue
+        (v_ref, _), (v_cam, pinned) = _speed_px_s(rt, rs), _speed_px_s(ct, cs)
+        if not (v_ref > 0 and v_cam > 0 and np.isfinite(ms.shift_std_s)) or abs(ms.shift_s) >= max_shift_s * (1 - 1e-6):
+            continue
+        pos = float(np.hypot(STRUCTURE_POSITION_ERROR_PX / v_ref, STRUCTURE_POSITION_ERROR_PX / v_cam))
+        tags[int(tid)] = {"offset_s": float(ms.offset_s), "std_s": float(ms.shift_std_s), "position_std_s": pos,
+                          "speed_px_s": float(np.sqrt(v_ref * v_cam)), "n_samples": int(ms.n_samples), "used": True,
+                          "tau_mean_s": pinned}
+    if not tags:
+        return None
+    ids = sorted(tags)
+    o = np.array([tags[t]["offset_s"] for t in ids])
+    fit_std = np.array([tags[t]["std_s"] for t in ids])
+    pos_std = np.array([tags[t]["position_std_s"] for t in ids])
+    total = np.hypot(fit_std, pos_std)
+    w = 1.0 / total ** 2
+    order = np.argsort(o)
+    cw = np.cumsum(w[order])
+    median = float(o[order][np.searchsorted(cw, 0.5 * cw[-1])])
+    used = np.abs(o - median) <= STRUCTURE_OUTLIER_SIGMAS * total
+    for t, u in zip(ids, used):
+        tags[t]["used"] = bool(u)
+    w = np.where(used, w, 0.0)
+    mean = float(np.sum(w * o) / np.sum(w))
+    std = float(np.sqrt(np.sum(w ** 2 * fit_std ** 2)) / np.sum(w) + np.sum(w * pos_std) / np.sum(w))
+    tau_mean = float(np.sum(w * np.array([tags[t].pop("tau_mean_s") for t in ids])) / np.sum(w))
+    return StructureOffset(mean, std, tau_mean, tags)
 
 
 def acoustic_path_bound_s(camera_distance_mm: float) -> float:

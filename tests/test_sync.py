@@ -339,3 +339,34 @@ def test_simulated_camera_without_audio(tmp_path):
     a = [np.asarray(f[-1]) for f in iter_gray_frames(tmp_path / "sound.mp4")]
     b = [np.asarray(f[-1]) for f in iter_gray_frames(tmp_path / "stripped.mp4")]
     assert len(a) == len(b) == 5 and all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_the_structures_tags_give_the_offset_and_a_bent_track_is_left_out():
+    """Three tags on the structure, each camera's image motion of each its own scale and sign, a
+    camera 30 ppm fast and 0.35 s late: structure_offset recovers the offset within 5 us from a
+    start 0.3 ms off, states a std that covers it (the video's position error included), weights
+    the fast tags most, and leaves out a tag whose track runs 1 ms late in one camera."""
+    from shakecam.sync import STRUCTURE_POSITION_ERROR_PX, structure_offset
+
+    rng = np.random.default_rng(5)
+    offset, drift, fps = 0.35, 30.0, 30.0
+    t_ref = np.arange(0, 8.0, 1 / fps) + 0.004
+    tau = np.arange(0, 8.0, 1 / fps) + 0.011
+    t_cam = offset + tau * (1 + drift * 1e-6)
+
+    def motion(t, amp):  # a chirp through resonance, the tag's own amplitude (px)
+        return amp * np.sin(2 * np.pi * (1.0 * t + 0.2 * t ** 2)) * np.clip(t / 2.0, 0, 1)
+
+    ref, cam = {}, {}
+    for tid, amp, scale, late in ((0, 9.0, -0.8, 0.0), (1, 6.0, 1.1, 0.0), (2, 1.0, 0.9, 0.0), (3, 9.0, 1.0, 0.001)):
+        ref[tid] = (t_ref, motion(t_ref, amp) + rng.normal(0, 0.01, t_ref.size))
+        cam[tid] = (tau, scale * motion(t_cam - late, amp) + 3.0 + rng.normal(0, 0.01, tau.size))
+    s = structure_offset(ref, cam, offset + 3e-4, drift)
+    assert s is not None
+    assert [s.tags[t]["used"] for t in range(4)] == [True, True, True, False], s.tags
+    err = s.offset_s - offset
+    assert abs(err) < 5e-6 and abs(err) < 2 * s.offset_std_s, (err, s.offset_std_s)
+    # the std: the position error over the tags' speeds dominates (the fits' own is ~1 us)
+    assert s.offset_std_s >= min(STRUCTURE_POSITION_ERROR_PX / v["speed_px_s"] for v in s.tags.values())
+    assert s.tags[0]["position_std_s"] < s.tags[2]["position_std_s"]  # the fast tag's is the smaller
+    assert structure_offset({0: (t_ref[:20], ref[0][1][:20])}, {0: (tau[:20], cam[0][1][:20])}, offset, drift) is None

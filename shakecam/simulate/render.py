@@ -417,9 +417,11 @@ class CameraRenderer:
         if ro <= 0 or speed_px_s <= 0:
             return [(y0, y1)]
         per_row_px = speed_px_s * ro / self.H
-        # a band is rendered at its centre row's time: bound both the motion across it and its
-        # duration (a tag inside takes the band's time: +-half a band of timing error, which the
-        # sub-frame sync measures; 0.25 px bands gave a 0.23 ms bias over 24 ms of readout)
+        # a band is rendered at its centre row's time (rows b0 .. b1 - 1: centre (b0 + b1 - 1) / 2,
+        # pixel centres at integers; (b0 + b1) / 2 rendered every row half a row late, 33 us at
+        # 24 ms over 360 rows, which the sub-frame sync measured): bound both the motion across it
+        # and its duration (a tag inside takes the band's time: +-half a band of timing error;
+        # 0.25 px bands gave a 0.23 ms bias over 24 ms of readout)
         h_time = self.settings.rolling_band_max_s * self.H / ro
         h = max(1, int(min(self.settings.rolling_band_step_px / per_row_px, h_time)))
         return [(a, min(y1, a + h)) for a in range(y0, y1, h)]
@@ -512,7 +514,7 @@ class CameraRenderer:
         tmp_a = np.zeros_like(acc_p)
         n_out = len(plan.outline_mm)
         for b0, b1 in self._bands(y0, y1, speed):
-            d = displacements(n, 0.5 * (b0 + b1))[:, L]
+            d = displacements(n, 0.5 * (b0 + b1 - 1))[:, L]  # the band's centre row: rows b0 .. b1 - 1
             rows = slice((b0 - y0) * ss, (b1 - y0) * ss)
             band_p = acc_p[rows]
             size = (band_p.shape[1], band_p.shape[0])
@@ -561,7 +563,7 @@ class CameraRenderer:
         tmp = np.zeros_like(acc)
         npts = len(pts0)
         for b0, b1 in self._bands(y0, y1, speed):
-            d = displacements(n, 0.5 * (b0 + b1))  # (n, L)
+            d = displacements(n, 0.5 * (b0 + b1 - 1))  # (n, L) at the centre row of rows b0 .. b1 - 1
             rows = slice((b0 - y0) * ss, (b1 - y0) * ss)
             # all sub-frame polygons projected at once: (n, P, 3) -> (n, P, 2)
             X = np.broadcast_to(pts0, (len(d),) + pts0.shape).copy()
