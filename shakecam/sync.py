@@ -859,7 +859,7 @@ def refine_sync_with_motion(
         offset_drift_cov = np.nan
     if np.abs(sh) >= max_shift_s * (1 - 1e-6):
         logger.warning(
-            "motion sync: the shift hit the search limit (%.4f s); the audio offset may be wrong",
+            "motion sync: the shift hit the search limit (%.4f s); the starting offset may be wrong",
             sh,
         )
     logger.info(
@@ -1168,12 +1168,13 @@ def motion_timing_error_s(ref_interval_s: float, cam_interval_s: float) -> tuple
     return MOTION_TIMING_BIAS_FRACTION * pair, MOTION_TIMING_WANDER_FRACTION * pair
 
 
-#: The lossy video's error of a tag's image position that runs against its motion, px: each camera's
-#: share. A slow tag is held back by it for a long time, a fast one for a short one: on simulated
-#: campaigns (lossy detections against lossless ones, and the offsets each tracked tag's image
-#: motion gives alone) the table's tags, at 20-50 px/s, run 60-230 us late (0.002-0.0055 px),
-#: the upper floors' tags, at 90-320 px/s, within +-10 us (0.0001-0.002 px); docs/sync.md.
-STRUCTURE_POSITION_ERROR_PX = 0.005
+#: A tag's timing error against the reference's, written as a position error that runs against
+#: its motion (px, each camera's share): over a tag's speed it is a time, long for a slow tag,
+#: short for a fast one. On simulated campaigns (the offset each tracked tag's image motion gives
+#: alone, against truth) the upper floors' tags, at 90-320 px/s, are within +-12 us, 0.0001-0.0023 px;
+#: the table's tags, at 20-50 px/s, run 60-230 us late (0.002-0.0055 px: the lossy video, their
+#: lossless renders are within 0.02 ms), which is why they are not used here; docs/sync.md.
+STRUCTURE_POSITION_ERROR_PX = 0.0025
 #: A tag's own offset is left out of the structure's where it is this many of its stds from the
 #: weighted median of the tags' offsets (a track the detector bent).
 STRUCTURE_OUTLIER_SIGMAS = 4.0
@@ -1211,12 +1212,12 @@ def structure_offset(ref_series: dict, cam_series: dict, offset_s: float, drift_
                      max_shift_s: float = 0.002, min_samples: int = 50) -> StructureOffset | None:
     """A camera's clock offset from the tracked tags' image motions, the drift fixed.
 
-    The table moves slowly (tens of px/s), and a lossy video holds a slowly moving edge back: the
-    table's tags run up to a few tenths of a millisecond late (a position error of a few
-    thousandths of a pixel against the motion, :data:`STRUCTURE_POSITION_ERROR_PX`, over a slow
+    The table moves slowly (tens of px/s), and in a lossy video the table's tags run up to a few
+    tenths of a millisecond late (a few thousandths of a pixel against the motion over a slow
     speed), a camera's own amount, which is an error of its offset from the table motion. The
-    structure's tags move ten times faster near resonance, so the same error is a tenth of the
-    time. Every camera sees each tag's one physical motion: per tag seen by both, its image motion
+    structure's tags move five to ten times faster near resonance, and their timing errors are a
+    tenth of the table's (:data:`STRUCTURE_POSITION_ERROR_PX`). Every camera sees each tag's one
+    physical motion: per tag seen by both, its image motion
     (:func:`image_motion`) is fitted like the table's (:func:`refine_sync_with_motion`, the drift
     fixed, the offset within ``max_shift_s`` of ``offset_s``), with a std that adds to the fit's the
     position error over each camera's speed of that tag, in quadrature. The tags' offsets are

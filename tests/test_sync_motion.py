@@ -101,8 +101,12 @@ def test_auto_with_audio_and_with_a_camera_without(smoke_campaign, smoke_detecti
     assert s["method"] == "audio+motion" and s["drift_from"] == "audio+motion" and s["offset_from"] == "motion"
     assert s["reason"].startswith("audio confidence 1.00 >= 0.5: the audio's offset refined")
     e_off, e_drift = _errors(sync, camp)
-    assert abs(e_off) < 0.3e-3 and abs(e_drift) < 2.0, (e_off, e_drift)  # measured -0.149 ms, -0.6 ppm
+    # the offset from the structure's tags (the table's alone: -0.149 ms); measured +0.5 us, -0.6 ppm
+    assert abs(e_off) < 0.05e-3 and abs(e_drift) < 2.0, (e_off, e_drift)
     assert abs(e_off) < 2.5 * s["offset_std_s"] and abs(e_drift) < 2.5 * s["drift_std_ppm"]
+    st = s["details"]["structure"]
+    assert st["used"] and s["reason"].endswith("tracked tags"), s["reason"]
+    assert sum(t["used"] for t in st["tags"].values()) >= 4 and abs(st["offset_s"] - s["offset_s"]) < 1e-12
     agreement = s["details"]["agreement"]
     assert agreement["offset"]["agree"] and agreement["drift"]["agree"]
     # the audio's offset is off by the acoustic paths (~0.3 ms here), within their bound
