@@ -170,9 +170,9 @@ def test_the_simulators_bumped_camera_is_found_and_its_roof_measured_after_it(tm
     """The bump scenario (cam2 turned by 2 px and 0.1 deg at 4.0 s, during the table's random motion):
     detect, sync, measure in-process. Bounds ~2x of what it measured (2026-12-22, docs/measurement.md):
     found 4 ms after the bump, at its frame; shift 0.014 px and roll 0.003 deg off; the roof's `all`
-    x RMSE 0.021 / 0.023 mm before (1.5-4.0 s), 0.024 / 0.022 mm after (4.0-6.5 s); cam2 alone
-    0.047 / 0.047 -> 0.049 / 0.053 mm (re-posed and aligned on cam1, measure.segment_offsets; 0.092 /
-    0.075 without the alignment); without re-posing cam2 is 4.1 / 3.8 mm off after it."""
+    x RMSE 0.021 / 0.022 mm before (1.5-4.0 s), 0.024 / 0.018 mm after (4.0-6.5 s); cam2 alone
+    0.040 / 0.040 -> 0.036 / 0.037 mm (re-posed and aligned on cam1, measure.segment_offsets; 0.094 /
+    0.073 without the alignment); without re-posing cam2 is 4.1 / 3.8 mm off after it."""
     import json
     import shutil
 
