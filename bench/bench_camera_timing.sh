@@ -1,7 +1,7 @@
 #!/bin/bash
 # docs/camera-timing.md's "Measured" table: the rolling and smoke campaigns (seed 0) run as given, without
 # cam2's readout (rolling), and without any exposure or readout; per run the readout estimates, cam2's offset
-# error and the roof's fused x RMSE (metrics.json). ~10 min on 2 cores (2 simulations, 5 runs).
+# error and the roof's fused x RMSE (metrics.json). ~4.5 min on 2 cores (2 simulations, 5 runs).
 #
 #     bench/bench_camera_timing.sh [WORK]   (default /tmp/shakecam-camera-timing)
 set -euo pipefail
