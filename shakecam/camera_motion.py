@@ -40,11 +40,13 @@ about 0.3 px across the table's X for a camera facing the table square-on, less 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from .geometry import CameraModel, project_points, undistort_points
+from .io import read_json
 
 __all__ = [
     "PoseSeries",
@@ -57,6 +59,7 @@ __all__ = [
     "rotation_shift_roll",
     "in_rest_pose_pixels",
     "segments_from_json",
+    "camera_motions",
     "steady_detections",
     "still_table_x",
 ]
@@ -600,6 +603,14 @@ def segments_from_json(doc: dict) -> CameraMotion | None:
                for c in cm.get("changes", [])]
     return CameraMotion(segments, changes, np.asarray(cm.get("transition_frames", []), np.int64),
                         float(cm.get("noise_px") or float("nan")))
+
+
+def camera_motions(poses_path, names) -> dict:
+    """Each camera's poses over its record from poses.json (:func:`segments_from_json`): name ->
+    :class:`CameraMotion`, None for a camera that never moved, that poses.json does not list, or
+    where there is no poses.json."""
+    doc = read_json(poses_path) if Path(poses_path).is_file() else {}
+    return {name: segments_from_json(doc[name]) if name in doc else None for name in names}
 
 
 def still_table_x(t_s: np.ndarray, x_mm: np.ndarray, in_rest: np.ndarray, window_s: float = CHANGE_WINDOW_S):

@@ -426,14 +426,13 @@ class _Pass:
         # own samples, is the better (the vfr campaign's structure offset was 0.43 ms off)
         struct = structure_offset(self.tag_motions(self.ref), self.tag_motions(name), offset_s, choice.drift_ppm,
                                   min_samples=MIN_MOTION_SAMPLES)
+        by_structure = False
         if struct is not None:
             s_std = float(np.hypot(struct.offset_std_s, struct.tau_mean_s * choice.drift_std_ppm * 1e-6))
-            details[name]["structure"] = {**struct.to_json_dict(), "offset_std_s": s_std,
-                                          "used": bool(s_std < offset_std)}
-            if s_std < offset_std:
+            by_structure = s_std < offset_std
+            details[name]["structure"] = {**struct.to_json_dict(), "offset_std_s": s_std, "used": by_structure}
+            if by_structure:
                 offset_s, offset_std = struct.offset_s, s_std
-            else:
-                struct = None
         sync[name].update(offset_s=offset_s, drift_ppm=float(choice.drift_ppm),
                           offset_std_s=_finite_or_none(offset_std),
                           drift_std_ppm=_finite_or_none(choice.drift_std_ppm),
@@ -445,7 +444,7 @@ class _Pass:
         else:
             what = (f"offset and drift from the table motion (correlated over +-{sp.max_offset_s:g} s, refined "
                     "below a frame)")
-        if struct is not None:
+        if by_structure:
             n_used = sum(t["used"] for t in struct.tags.values())
             what += f"; the offset from the image motion of {n_used} tracked tag{'s' if n_used != 1 else ''}"
         sync[name]["reason"] = f"{self.why_used[name]}: {what}"

@@ -9,7 +9,7 @@ import pandas as pd
 
 from .. import clocks
 from ..blas import one_blas_thread
-from ..camera_motion import segments_from_json, steady_detections
+from ..camera_motion import camera_motions, steady_detections
 from ..io import read_json, read_parquet, write_parquet
 from ..layout import ResultsLayout, read_poses
 from ..measure import (exposure_corrected, multi_view_displacement, reference_grid, segment_offsets,
@@ -34,8 +34,7 @@ def measure_step(campaign_dir, results_dir, params: dict) -> Path:
     cameras = read_poses(layout)
     # a camera that moved during the record: its later segments' pixels read in its rest pose, its
     # transition frames left out (shakecam/camera_motion.py); None for a camera that never moved
-    poses_doc = read_json(layout.poses)
-    moved = {name: segments_from_json(poses_doc[name]) for name in campaign.cameras}
+    moved = camera_motions(layout.poses, campaign.cameras)
     mp = section_params(params, "measure")
     tracked = list(campaign.tracked_tags)
 

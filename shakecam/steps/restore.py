@@ -12,7 +12,7 @@ import pandas as pd
 
 from .. import clocks
 from ..blas import one_blas_thread
-from ..camera_motion import segments_from_json, steady_detections
+from ..camera_motion import camera_motions, steady_detections
 from ..detect import DetectorConfig
 from ..errors import CampaignError
 from ..io import read_json, write_json, write_parquet
@@ -82,8 +82,7 @@ def restore_step(campaign_dir, results_dir, params: dict, deblur_fn: DeblurFn | 
     level_of = {tid: t.level for tid, t in campaign.tracked_tags.items()}
     # a camera that moved (poses.json's segments): the other cameras predict from its detections read
     # in its rest pose, and its own misses are predicted through the pose of their frames
-    poses_doc = read_json(paths.poses) if paths.poses.is_file() else {}
-    moved = {name: segments_from_json(poses_doc[name]) if name in poses_doc else None for name in campaign.cameras}
+    moved = camera_motions(paths.poses, campaign.cameras)
     tracks = {}
     for name in campaign.cameras:
         d = raws[name][raws[name]["tag_id"].isin(tag_ids)]
